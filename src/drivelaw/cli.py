@@ -1,0 +1,105 @@
+"""The ``drivelaw`` command.
+
+``drivelaw data ...`` holds the data tools (``synth``, ``inspect``). The Lightning sub-commands
+(``fit``, ``validate``, ``test``, ``predict``) dispatch to a LightningCLI subclass as soon as the
+models land; tool sub-commands are plain argparse programs registered in :data:`TOOLS`, so
+neither kind needs the other's parser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+
+from drivelaw.data.schema import SPLITS
+
+# ---------------------------------------------------------------------------------------------
+# drivelaw data synth | inspect
+# ---------------------------------------------------------------------------------------------
+
+
+def _data_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="drivelaw data", description="Make and check drivelaw.clip/1 shards.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    synth = commands.add_parser(
+        "synth",
+        help="render synthetic driving clips into shards",
+        description="Render clips of the procedural driving world (deterministic by seed) into "
+        "<out>/<split>-synthetic-%%06d.tar shards.",
+    )
+    synth.add_argument("--out", required=True, help="output folder")
+    synth.add_argument("--scenes", type=int, default=32, help="number of clips (default 32)")
+    synth.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    synth.add_argument("--frames", type=int, default=49, help="frames per clip (default 49: 6 s at 8 Hz)")
+    synth.add_argument("--fps", type=float, default=8.0, help="frame rate in Hz (default 8)")
+    synth.add_argument("--width", type=int, default=256, help="frame width in pixels (default 256)")
+    synth.add_argument("--height", type=int, default=128, help="frame height in pixels (default 128)")
+    synth.add_argument("--split", choices=SPLITS, default="train", help="split written into the shards")
+    synth.add_argument("--scenes-per-shard", type=int, default=16, help="clips per shard (default 16)")
+    synth.add_argument("--workers", type=int, default=1, help="rendering processes (default 1)")
+    synth.add_argument("--preview", metavar="PNG", help="also write a contact sheet of the first clips to this PNG")
+
+    inspect = commands.add_parser(
+        "inspect", help="validate shards", description="Validate every sample of the given shards; exit 1 if any is bad."
+    )
+    inspect.add_argument("shards", nargs="+", help="shard files, folders, globs or brace patterns")
+    return parser
+
+
+def data_main(argv: list[str]) -> int:
+    args = _data_parser().parse_args(argv)
+    if args.command == "synth":
+        from drivelaw.data.synthetic import SynthSpec, write_synthetic_shards
+
+        try:
+            spec = SynthSpec(args.scenes, args.seed, args.split, args.frames, args.fps, args.width, args.height, args.scenes_per_shard)
+        except ValueError as error:
+            print(f"drivelaw data synth: {error}", file=sys.stderr)
+            return 2
+        written = write_synthetic_shards(spec, args.out, workers=args.workers)
+        print(f"wrote {spec.scenes} clips in {len(written)} shard(s) to {args.out}")
+        if args.preview:
+            from drivelaw.data.preview import write_contact_sheet
+
+            write_contact_sheet([str(p) for p in written], args.preview)
+            print(f"preview: {args.preview}")
+        return 0
+    if args.command == "inspect":
+        from drivelaw.data.inspect_shards import inspect_shards
+
+        try:
+            report = inspect_shards(args.shards)
+        except FileNotFoundError as error:
+            print(f"drivelaw data inspect: {error}", file=sys.stderr)
+            return 2
+        print(report.format())
+        return 0 if report.ok else 1
+    raise AssertionError(args.command)
+
+
+# ---------------------------------------------------------------------------------------------
+# Dispatch
+# ---------------------------------------------------------------------------------------------
+
+TOOLS: dict[str, Callable[[list[str]], int]] = {"data": data_main}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not argv or argv[0] in ("-h", "--help"):
+        tools = ", ".join(TOOLS)
+        print(f"usage: drivelaw {{{tools}}} ...\n\n  data    make and check drivelaw.clip/1 shards (synth, inspect)")
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command in TOOLS:
+        return TOOLS[command](rest)
+    print(f"drivelaw: unknown command {command!r}; choose one of {', '.join(TOOLS)}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

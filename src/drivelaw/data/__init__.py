@@ -1,0 +1,7 @@
+"""Data: the ``drivelaw.clip/1`` shard contract, the synthetic world, readers, views and DataModules."""
+
+from drivelaw.data.datamodules import PlanningDataModule, SyntheticData, VideoClipDataModule
+from drivelaw.data.pipeline import ClipStream, expand_shards
+from drivelaw.data.schema import SCHEMA
+
+__all__ = ["SCHEMA", "ClipStream", "PlanningDataModule", "SyntheticData", "VideoClipDataModule", "expand_shards"]

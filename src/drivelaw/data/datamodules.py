@@ -1,0 +1,224 @@
+"""LightningDataModules over ``drivelaw.clip/1`` shards: the video view (stages 1-2) and the
+planning view (stage 3).
+
+Each is a bundle of config fields that LightningCLI fills from YAML; the rank and world size
+arrive from the trainer in :meth:`setup`. With ``source: synthetic`` the shards are generated on
+first use (in :meth:`prepare_data`, on one process per node) into a cache folder keyed by the
+synthetic parameters, so ``drivelaw fit --config configs/tiny.yaml`` needs no data preparation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import lightning as L
+
+from drivelaw.data.collate import collate_clips
+from drivelaw.data.pipeline import ClipStream, EpochLoader, Transform
+from drivelaw.data.planning_view import PlanningView
+from drivelaw.data.prompts import MotionWindow
+from drivelaw.data.synthetic import SynthSpec, synthetic_shards
+from drivelaw.data.video_view import VideoView
+
+Stage = Literal["train", "val", "test"]
+
+
+@dataclass(frozen=True)
+class SyntheticData:
+    """Parameters of the synthetic shards used when ``source: synthetic``."""
+
+    train_scenes: int = 64
+    """Clips in the train split."""
+    val_scenes: int = 16
+    """Clips in the val split (also used for test)."""
+    frames: int = 49
+    """Frames per clip (49 at 8 Hz = 6 s covers both the video and the planning view)."""
+    fps: float = 8.0
+    """Frame rate of the clips (Hz)."""
+    width: int = 256
+    """Rendered width (pixels)."""
+    height: int = 128
+    """Rendered height (pixels)."""
+    seed: int = 0
+    """World seed."""
+    scenes_per_shard: int = 8
+    """Clips per shard (more shards let more ranks x workers read in parallel)."""
+    workers: int = 1
+    """Processes that render on first use."""
+
+    def spec(self, split: str) -> SynthSpec:
+        scenes = self.train_scenes if split == "train" else self.val_scenes
+        return SynthSpec(scenes, self.seed, split, self.frames, self.fps, self.width, self.height, self.scenes_per_shard)
+
+
+class ClipDataModule(L.LightningDataModule):
+    """Shared plumbing of the two DataModules below, which differ only in their view."""
+
+    def __init__(
+        self,
+        train_shards: list[str] | None = None,
+        val_shards: list[str] | None = None,
+        test_shards: list[str] | None = None,
+        source: Literal["shards", "synthetic"] = "shards",
+        synthetic: SyntheticData | None = None,
+        cache_dir: str | None = None,
+        batch_size: int = 4,
+        num_workers: int = 4,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        max_skip_fraction: float = 0.1,
+    ) -> None:
+        """
+        Args:
+            train_shards: Shard patterns of the train split (brace patterns, globs or folders).
+            val_shards: Shard patterns of the validation split.
+            test_shards: Shard patterns of the test split (defaults to ``val_shards``).
+            source: ``shards`` reads the patterns above; ``synthetic`` generates shards on first use.
+            synthetic: Parameters of the synthetic shards (``source: synthetic``).
+            cache_dir: Where synthetic shards are cached (default ``$DRIVELAW_CACHE`` or ``~/.cache/drivelaw``).
+            batch_size: Examples per batch on each rank.
+            num_workers: DataLoader worker processes per rank (decoding happens there).
+            shuffle_buffer: Samples held for shuffling in each worker (train only).
+            seed: Seed of the shard order, shuffling and random crops (mixed with the epoch).
+            max_skip_fraction: Stop when more than this fraction of samples is bad.
+        """
+        super().__init__()
+        if source not in ("shards", "synthetic"):
+            raise ValueError(f"source must be 'shards' or 'synthetic', got {source!r}")
+        if source == "shards" and not train_shards and not val_shards and not test_shards:
+            raise ValueError("source: shards needs train_shards/val_shards patterns (or set source: synthetic)")
+        if batch_size < 1 or num_workers < 0:
+            raise ValueError(f"batch_size={batch_size} must be >= 1 and num_workers={num_workers} >= 0")
+        self.save_hyperparameters()
+        self.shards = {"train": train_shards, "val": val_shards, "test": test_shards or val_shards}
+        self.source = source
+        self.synthetic = synthetic or SyntheticData()
+        self.cache_dir = cache_dir
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.shuffle_buffer = shuffle_buffer
+        self.seed = seed
+        self.max_skip_fraction = max_skip_fraction
+        self.datasets: dict[str, ClipStream] = {}
+
+    view: VideoView | PlanningView
+    """Set by the subclass before ``super().__init__``: how a raw sample becomes an example."""
+
+    def make_view(self, split: Stage) -> Transform:
+        """The view for ``split``: random crops / anchors only for train."""
+        return replace(self.view, train=split == "train", seed=self.seed)
+
+    # -- Lightning hooks ------------------------------------------------------------------------
+
+    def _shards(self, split: Stage) -> list[str] | None:
+        if self.source == "synthetic":
+            spec_split = "val" if split == "test" else split
+            return synthetic_shards(self.synthetic.spec(spec_split), self.cache_dir, self.synthetic.workers)
+        return self.shards[split]
+
+    def prepare_data(self) -> None:
+        if self.source == "synthetic":
+            for split in ("train", "val"):
+                self._shards(split)
+
+    def setup(self, stage: str | None = None) -> None:
+        splits: tuple[Stage, ...] = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(
+            stage, ("val",)
+        )
+        rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
+        for split in splits:
+            shards = self._shards(split)
+            if not shards:
+                if split == "train":
+                    raise ValueError("training needs train_shards (or source: synthetic)")
+                continue
+            stream = ClipStream(
+                shards,
+                self.make_view(split),
+                shuffle=split == "train",
+                shuffle_buffer=self.shuffle_buffer,
+                seed=self.seed,
+                max_skip_fraction=self.max_skip_fraction,
+            )
+            stream.set_distributed(rank, world_size)
+            self.datasets[split] = stream
+
+    def _loader(self, split: Stage) -> EpochLoader | list:
+        if split not in self.datasets:
+            return []
+        return EpochLoader(
+            self.datasets[split],
+            batch_size=self.batch_size,
+            num_workers=self.num_workers,
+            collate_fn=collate_clips,
+            persistent_workers=False,
+            pin_memory=False,
+            epoch_source=lambda: self.trainer.current_epoch if self.trainer else 0,
+        )
+
+    def train_dataloader(self):
+        return self._loader("train")
+
+    def val_dataloader(self):
+        return self._loader("val")
+
+    def test_dataloader(self):
+        return self._loader("test")
+
+    def predict_dataloader(self):
+        return self._loader("val" if "val" in self.datasets else "test")
+
+
+class VideoClipDataModule(ClipDataModule):
+    """Stages 1-2: ``video`` float ``(B, 3, T, H, W)`` in [-1, 1], ``ego`` ``(B, T, 8)``, ``prompt`` text, ``key``."""
+
+    def __init__(
+        self,
+        num_frames: int = 25,
+        width: int = 1280,
+        height: int = 704,
+        fps: float = 8.0,
+        history_frames: int = 9,
+        motion_window: MotionWindow = "past",
+        **kwargs,
+    ) -> None:
+        """
+        Args:
+            num_frames: Frames per example; the causal VAE needs 8k+1.
+            width: Frame width; a multiple of 32 (clips are scaled to cover it and center-cropped).
+            height: Frame height; a multiple of 32.
+            fps: Target frame rate (Hz); clips are resampled from their own rate.
+            history_frames: Conditioning (past) frames; the prompt's "past T_h seconds".
+            motion_window: Whether the prompt describes the past frames or the frames to generate.
+            **kwargs: The shared fields of :class:`ClipDataModule`.
+        """
+        self.view = VideoView(num_frames, width, height, fps, history_frames, motion_window=motion_window)
+        super().__init__(**kwargs)
+
+
+class PlanningDataModule(ClipDataModule):
+    """Stage 3: history frames, ego status, the 8x3 future trajectory, agents and map (see PlanningView)."""
+
+    def __init__(
+        self,
+        history_frames: int = 4,
+        history_rate_hz: float = 2.0,
+        future_poses: int = 8,
+        future_rate_hz: float = 2.0,
+        width: int = 512,
+        height: int = 256,
+        **kwargs,
+    ) -> None:
+        """
+        Args:
+            history_frames: Camera frames up to and including the anchor (NAVSIM: 4).
+            history_rate_hz: Rate of the history frames (Hz).
+            future_poses: Future poses to predict (NAVSIM: 8).
+            future_rate_hz: Rate of the future poses (Hz); 8 at 2 Hz cover 4 s.
+            width: History frame width (multiple of 32).
+            height: History frame height (multiple of 32).
+            **kwargs: The shared fields of :class:`ClipDataModule`.
+        """
+        self.view = PlanningView(history_frames, history_rate_hz, future_poses, future_rate_hz, width, height)
+        super().__init__(**kwargs)

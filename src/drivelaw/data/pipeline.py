@@ -1,0 +1,188 @@
+"""Streaming clip shards: shard lists, rank/worker splitting, deterministic shuffling, skip-and-count.
+
+:class:`ClipStream` is a ``torch.utils.data.IterableDataset`` built on webdataset's tar reader
+(``webdataset.tariterators.tarfile_samples``). Per epoch it
+
+1. shuffles the shard list with ``Random((seed, epoch))`` (the same order on every rank),
+2. gives shard ``i`` to global reader ``i % (world_size * num_workers)``, so the samples of
+   different ranks and workers are disjoint,
+3. reads the shards, applies ``transform`` (decoding happens here, inside the DataLoader worker),
+4. shuffles samples through a buffer seeded by ``(seed, epoch, reader)``.
+
+A sample whose reading or transform raises a data error (see :data:`~drivelaw.data.skips.DATA_ERRORS`)
+is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import random
+from collections.abc import Callable, Iterator, Sequence
+
+import torch
+from braceexpand import braceexpand
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from webdataset.tariterators import tarfile_samples
+
+from drivelaw.data.skips import DATA_ERRORS, SkipCounter
+
+Transform = Callable[[dict, int], dict]
+"""``transform(raw_sample, epoch) -> example``; raises a data error for a bad sample."""
+
+
+def expand_shards(patterns: str | Sequence[str]) -> list[str]:
+    """Expand brace patterns (``train-{000000..000009}.tar``) and globs to a sorted list of files.
+
+    Fails at once, naming the pattern, when a pattern matches nothing: a typo in a path must not
+    become an empty epoch three hours into a job.
+    """
+    if isinstance(patterns, str):
+        patterns = [patterns]
+    if not patterns:
+        raise FileNotFoundError("no shard pattern given: set the data module's `shards` (e.g. data/train-*.tar)")
+    urls: list[str] = []
+    for pattern in patterns:
+        found = []
+        for expanded in braceexpand(os.path.expanduser(str(pattern))):
+            if os.path.isdir(expanded):
+                found.extend(sorted(glob.glob(os.path.join(expanded, "*.tar"))))
+            elif any(ch in expanded for ch in "*?["):
+                found.extend(sorted(glob.glob(expanded)))
+            elif os.path.isfile(expanded):
+                found.append(expanded)
+        if not found:
+            raise FileNotFoundError(
+                f"shard pattern {pattern!r} matches no file; check the path, or write shards first "
+                "(`drivelaw data synth --out DIR` for synthetic ones)"
+            )
+        urls.extend(found)
+    return sorted(dict.fromkeys(urls))
+
+
+def reader_index() -> tuple[int, int]:
+    """(worker id, number of workers) of the current DataLoader worker; (0, 1) in the main process."""
+    info = get_worker_info()
+    return (info.id, info.num_workers) if info is not None else (0, 1)
+
+
+def default_rank() -> tuple[int, int]:
+    """(rank, world size) from torch.distributed, or (0, 1) when it is not initialized."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def _error_text(exn: BaseException) -> str:
+    message = str(exn.args[0]) if exn.args else type(exn).__name__
+    return f"{type(exn).__name__}: {message}"
+
+
+class ClipStream(IterableDataset):
+    """An epoch-aware, rank- and worker-split stream of transformed clip samples."""
+
+    def __init__(
+        self,
+        shards: str | Sequence[str],
+        transform: Transform,
+        *,
+        shuffle: bool = False,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        max_skip_fraction: float = 0.1,
+        min_samples_before_check: int = 50,
+    ) -> None:
+        self.urls = expand_shards(shards)
+        self.transform = transform
+        self.shuffle = shuffle
+        self.shuffle_buffer = shuffle_buffer
+        self.seed = seed
+        self.max_skip_fraction = max_skip_fraction
+        self.min_samples_before_check = min_samples_before_check
+        self.epoch = 0
+        self.rank, self.world_size = default_rank()
+        self.skips = SkipCounter(max_skip_fraction, min_samples_before_check)
+
+    # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def set_distributed(self, rank: int, world_size: int) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is outside world size {world_size}")
+        self.rank, self.world_size = rank, world_size
+
+    # -- iteration ------------------------------------------------------------------------------
+
+    def shards_for_reader(self, worker: int, num_workers: int) -> list[str]:
+        """The shards this (rank, worker) reads in the current epoch."""
+        urls = list(self.urls)
+        if self.shuffle:
+            random.Random(f"{self.seed}-{self.epoch}").shuffle(urls)
+        readers = self.world_size * num_workers
+        reader = self.rank * num_workers + worker
+        return urls[reader::readers]
+
+    def _samples(self, urls: list[str]) -> Iterator[dict]:
+        for url in urls:
+            failures: list[BaseException] = []
+
+            def keep_going(exn: BaseException) -> bool:
+                failures.append(exn)
+                return True
+
+            try:
+                for sample in tarfile_samples([{"url": url}], handler=keep_going):
+                    try:
+                        item = self.transform(sample, self.epoch)
+                    except DATA_ERRORS as exn:
+                        self.skips.skip(url, sample.get("__key__"), _error_text(exn))
+                        continue
+                    self.skips.ok()
+                    yield item
+            except DATA_ERRORS as exn:
+                failures.append(exn)
+            for exn in failures:
+                self.skips.skip(url, None, f"unreadable tar: {_error_text(exn)}")
+
+    def __iter__(self) -> Iterator[dict]:
+        worker, num_workers = reader_index()
+        self.skips = SkipCounter(self.max_skip_fraction, self.min_samples_before_check)
+        stream = self._samples(self.shards_for_reader(worker, num_workers))
+        if self.shuffle and self.shuffle_buffer > 1:
+            stream = _buffer_shuffle(stream, self.shuffle_buffer, random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}"))
+        yield from stream
+        self.skips.check()
+
+
+def _buffer_shuffle(stream: Iterator[dict], size: int, rng: random.Random) -> Iterator[dict]:
+    buffer: list[dict] = []
+    for item in stream:
+        if len(buffer) < size:
+            buffer.append(item)
+            continue
+        index = rng.randrange(size)
+        buffer[index], item = item, buffer[index]
+        yield item
+    rng.shuffle(buffer)
+    yield from buffer
+
+
+class EpochLoader(DataLoader):
+    """A DataLoader that tells its :class:`ClipStream` the epoch before each pass.
+
+    Lightning calls ``set_epoch`` only on samplers, which an IterableDataset does not have; the
+    epoch comes from ``epoch_source`` (the trainer's current epoch) or counts passes.
+    """
+
+    def __init__(self, dataset: ClipStream, *args, epoch_source: Callable[[], int] | None = None, **kwargs) -> None:
+        super().__init__(dataset, *args, **kwargs)
+        self._epoch_source = epoch_source
+        self._passes = 0
+
+    def __iter__(self):
+        epoch = self._epoch_source() if self._epoch_source is not None else self._passes
+        self.dataset.set_epoch(epoch)
+        self._passes += 1
+        return super().__iter__()

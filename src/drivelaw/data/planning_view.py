@@ -1,0 +1,141 @@
+"""The planning view of a clip (stage 3), in NAVSIM's conventions.
+
+Around an anchor frame (the "current" frame):
+
+- ``history_frames`` camera frames at ``history_rate_hz`` ending at the anchor (oldest first),
+  and the ego poses at those times in the anchor's ego frame;
+- ego status at the anchor: velocity and acceleration (ego frame, m/s and m/s^2) and the
+  driving command one-hot (left, straight, right, unknown);
+- ``future_poses`` poses (x, y, heading) at ``1 / future_rate_hz`` steps in the anchor's ego
+  frame: 8 poses at 0.5 s cover 4 s;
+- for metrics, the agents at the anchor and at each future pose time (anchor ego frame) and the
+  map (drivable area, lane centerlines) in the anchor's ego frame.
+
+Future poses are interpolated in time (poses are continuous); camera frames and agents are taken
+from the nearest frame. Training draws the anchor at random from ``(seed, epoch, key)`` among the
+frames with enough history and future; evaluation takes the first such frame.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from drivelaw.data.clip import Clip, parse_clip
+from drivelaw.data.ego import interpolate_poses, nearest_frames, points_to_ego_frame, to_ego_frame, wrap_angle
+from drivelaw.data.prompts import PromptBins, motion_prompt
+from drivelaw.data.schema import AGENT, COMMANDS, EGO, SchemaError
+from drivelaw.data.video_view import resize_cover, to_model_video
+
+
+@dataclass
+class PlanningView:
+    """Turns a raw clip sample into a planning example (see module docstring)."""
+
+    history_frames: int = 4
+    history_rate_hz: float = 2.0
+    future_poses: int = 8
+    future_rate_hz: float = 2.0
+    width: int = 512
+    """Width of the history frames (multiple of 32: they go through the video VAE)."""
+    height: int = 256
+    train: bool = True
+    seed: int = 0
+    prompt_bins: PromptBins = field(default_factory=PromptBins)
+
+    def __post_init__(self) -> None:
+        if self.history_frames < 1 or self.future_poses < 1:
+            raise ValueError(f"history_frames={self.history_frames} and future_poses={self.future_poses} must be >= 1")
+        for name, size in (("width", self.width), ("height", self.height)):
+            if size < 32 or size % 32:
+                raise ValueError(f"planning {name}={size} must be a multiple of 32; use {max(32, size // 32 * 32)}")
+
+    @property
+    def history_s(self) -> float:
+        return (self.history_frames - 1) / self.history_rate_hz
+
+    @property
+    def horizon_s(self) -> float:
+        return self.future_poses / self.future_rate_hz
+
+    def anchor_index(self, timestamps_us: np.ndarray, key: str, epoch: int) -> int:
+        first, last = timestamps_us[0], timestamps_us[-1]
+        valid = np.flatnonzero(
+            (timestamps_us - self.history_s * 1e6 >= first - 1.0) & (timestamps_us + self.horizon_s * 1e6 <= last + 1.0)
+        )
+        if len(valid) == 0:
+            raise ValueError(
+                f"clip too short: {(last - first) / 1e6:.2f} s, the planning view needs "
+                f"{self.history_s:.1f} s of history and {self.horizon_s:.1f} s of future"
+            )
+        if not self.train:
+            return int(valid[0])
+        return int(valid[random.Random(f"{self.seed}-{epoch}-{key}").randrange(len(valid))])
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        clip = parse_clip(sample)
+        if clip.ego is None:
+            raise SchemaError("the planning view needs ego.npy; this clip is video-only")
+        timestamps = clip.timestamps_us
+        anchor = self.anchor_index(timestamps, clip.key, epoch)
+        now = float(timestamps[anchor])
+        poses = clip.ego[:, [EGO["x"], EGO["y"], EGO["yaw"]]].astype(np.float64)
+        anchor_pose = poses[anchor]
+
+        history_times = now - np.arange(self.history_frames)[::-1] * 1e6 / self.history_rate_hz
+        history_index = nearest_frames(timestamps, history_times, tolerance_us=0.25e6 / self.history_rate_hz)
+        future_times = now + np.arange(1, self.future_poses + 1) * 1e6 / self.future_rate_hz
+        future_index = nearest_frames(timestamps, future_times, tolerance_us=0.25e6 / self.future_rate_hz)
+
+        frames = resize_cover(clip.frames()[history_index], self.width, self.height)
+        trajectory = to_ego_frame(interpolate_poses(timestamps, poses, future_times), anchor_pose)
+        history_poses = to_ego_frame(poses[history_index], anchor_pose)
+        status = clip.ego[anchor]
+        command = np.zeros(len(COMMANDS), np.float32)
+        command[int(clip.meta["command"][anchor])] = 1.0
+        velocity = status[[EGO["vx"], EGO["vy"]]]
+        acceleration = status[[EGO["ax"], EGO["ay"]]]
+        history_ego = clip.ego[history_index]
+        return {
+            "key": clip.key,
+            "history": to_model_video(frames),  # (3, history_frames, H, W)
+            "history_poses": torch.from_numpy(history_poses.astype(np.float32)),  # (history_frames, 3)
+            "velocity": torch.from_numpy(velocity.copy()),  # (2,)
+            "acceleration": torch.from_numpy(acceleration.copy()),  # (2,)
+            "command": torch.from_numpy(command),  # (4,)
+            "ego_status": torch.from_numpy(np.concatenate([velocity, acceleration, command]).astype(np.float32)),
+            "trajectory": torch.from_numpy(trajectory.astype(np.float32)),  # (future_poses, 3)
+            "agents": torch.from_numpy(self._agents(clip, np.concatenate([[anchor], future_index]), anchor_pose)),
+            "map": self._map(clip, anchor_pose),
+            "prompt": motion_prompt(history_ego, self.history_rate_hz, self.history_frames, "past", self.prompt_bins),
+        }
+
+    @staticmethod
+    def _agents(clip: Clip, frame_index: np.ndarray, anchor_pose: np.ndarray) -> np.ndarray:
+        """Agents at the anchor and each future time, anchor ego frame: float32 ``[1 + F, A, 8]``."""
+        if clip.agents is None:
+            return np.zeros((len(frame_index), 0, 8), np.float32)
+        agents = clip.agents[frame_index].astype(np.float64)
+        out = agents.copy()
+        out[..., [AGENT["x"], AGENT["y"], AGENT["yaw"]]] = to_ego_frame(
+            agents[..., [AGENT["x"], AGENT["y"], AGENT["yaw"]]], anchor_pose
+        )
+        cos, sin = np.cos(anchor_pose[2]), np.sin(anchor_pose[2])
+        vx, vy = agents[..., AGENT["vx"]], agents[..., AGENT["vy"]]
+        out[..., AGENT["vx"]] = cos * vx + sin * vy
+        out[..., AGENT["vy"]] = -sin * vx + cos * vy
+        out[..., AGENT["yaw"]] = wrap_angle(out[..., AGENT["yaw"]])
+        return out.astype(np.float32)
+
+    @staticmethod
+    def _map(clip: Clip, anchor_pose: np.ndarray) -> dict:
+        """Map polygons and centerlines in the anchor ego frame (lists of ``[N, 2]`` float32 arrays)."""
+        if clip.map is None:
+            return {"drivable_area": [], "lane_centerlines": []}
+        return {
+            name: [points_to_ego_frame(np.asarray(item, np.float64), anchor_pose).astype(np.float32) for item in clip.map.get(name, [])]
+            for name in ("drivable_area", "lane_centerlines")
+        }

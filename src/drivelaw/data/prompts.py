@@ -1,0 +1,136 @@
+"""Motion-conditioned prompts (DriveLaW paper, appendix A.3).
+
+Ego kinematics are discretized into semantic bins (speed bin, motion descriptor) and written into
+the paper's fixed template together with a ``[Technical: ...]`` part that grounds the words in
+numbers. The paper does not publish its bin edges; the ones below are drivelaw's choice, kept
+in :class:`PromptBins` so an ablation can change them from YAML.
+
+Which motion the prompt describes is a choice with consequences: ``motion_window="past"``
+(default) describes the conditioning frames only, so a planner that reads the video model's
+features (stage 3) never sees the future through the prompt; ``"future"`` describes the frames
+to be generated, which turns the prompt into a motion control for video-only experiments.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from drivelaw.data.ego import to_ego_frame
+from drivelaw.data.schema import EGO
+
+TEMPLATE = (
+    "A high-quality, photorealistic dashboard camera view of autonomous driving. Based on the past "
+    "{past_s} seconds, predict and generate the next {future_s} seconds of realistic driving "
+    "continuation, moving at {speed_bin} with {motion}, smoothly continue for the next {future_s} "
+    "seconds. Maintain temporal consistency, stable camera perspective, natural motion flow without "
+    "jitter or artifacts, clear details, and realistic physics. [Technical: forward {dx:.1f} m, "
+    "lateral {dy:.1f} m, yaw {dyaw:.1f}\N{DEGREE SIGN}, speed {speed:.1f} m/s]"
+)
+
+# For sources without ego data (OpenDV): the same template without motion terms.
+TEMPLATE_NO_MOTION = (
+    "A high-quality, photorealistic dashboard camera view of autonomous driving. Based on the past "
+    "{past_s} seconds, predict and generate the next {future_s} seconds of realistic driving "
+    "continuation, smoothly continue for the next {future_s} seconds. Maintain temporal consistency, "
+    "stable camera perspective, natural motion flow without jitter or artifacts, clear details, and "
+    "realistic physics."
+)
+
+MotionWindow = Literal["past", "future"]
+
+
+@dataclass(frozen=True)
+class PromptBins:
+    """Bin edges that turn ego kinematics into words."""
+
+    stopped_speed: float = 0.5
+    """Below this speed (m/s) the ego is 'a standstill'."""
+    low_speed: float = 5.0
+    """Upper edge (m/s) of 'low speed'."""
+    moderate_speed: float = 10.0
+    """Upper edge (m/s) of 'moderate speed'."""
+    high_speed: float = 20.0
+    """Upper edge (m/s) of 'high speed'; above it is 'very high speed'."""
+    turn_yaw_deg: float = 8.0
+    """Heading change (degrees) over the window above which the ego is turning."""
+    accel: float = 0.5
+    """Mean longitudinal acceleration (m/s^2) above which the ego is accelerating (below minus: decelerating)."""
+
+
+def speed_bin(speed: float, bins: PromptBins) -> str:
+    if speed < bins.stopped_speed:
+        return "a standstill"
+    if speed < bins.low_speed:
+        return "low speed"
+    if speed < bins.moderate_speed:
+        return "moderate speed"
+    if speed < bins.high_speed:
+        return "high speed"
+    return "very high speed"
+
+
+def motion_descriptor(yaw_change_deg: float, mean_accel: float, speed: float, bins: PromptBins) -> str:
+    if speed < bins.stopped_speed and abs(mean_accel) < bins.accel:
+        return "the vehicle remaining stopped"
+    if yaw_change_deg > bins.turn_yaw_deg:
+        return "turning left"
+    if yaw_change_deg < -bins.turn_yaw_deg:
+        return "turning right"
+    if mean_accel > bins.accel:
+        return "accelerating"
+    if mean_accel < -bins.accel:
+        return "decelerating"
+    return "steady motion"
+
+
+def motion_prompt(
+    ego: np.ndarray | None,
+    fps: float,
+    history_frames: int,
+    motion_window: MotionWindow = "past",
+    bins: PromptBins = PromptBins(),
+) -> str:
+    """The prompt for a clip of ``len(ego)`` frames at ``fps`` whose first ``history_frames`` condition.
+
+    ``ego`` is ``[T, 8]`` as in ``ego.npy`` (or ``None`` for video-only sources). The past lasts
+    ``history_frames / fps`` seconds and the future the rest of the clip.
+    """
+    past_s = history_frames / fps
+    if ego is None:
+        return TEMPLATE_NO_MOTION.format(past_s=_seconds(past_s), future_s="a few")
+    future_s = (len(ego) - history_frames) / fps
+    if motion_window == "past":
+        window = ego[: max(history_frames, 2)]
+    elif motion_window == "future":
+        window = ego[max(history_frames - 1, 0) :]
+    else:
+        raise ValueError(f"motion_window must be 'past' or 'future', got {motion_window!r}")
+    start, end = window[0], window[-1]
+    poses = window[:, [EGO["x"], EGO["y"], EGO["yaw"]]]
+    dx, dy, dyaw = to_ego_frame(poses[-1], poses[0])
+    duration = max((len(window) - 1) / fps, 1e-6)
+    speed = float(math.hypot(end[EGO["vx"]], end[EGO["vy"]]))
+    mean_accel = (math.hypot(end[EGO["vx"]], end[EGO["vy"]]) - math.hypot(start[EGO["vx"]], start[EGO["vy"]])) / duration
+    dyaw_deg = math.degrees(dyaw)
+    return TEMPLATE.format(
+        past_s=_seconds(past_s),
+        future_s=_seconds(future_s),
+        speed_bin=speed_bin(speed, bins),
+        motion=motion_descriptor(dyaw_deg, mean_accel, speed, bins),
+        dx=_no_negative_zero(dx),
+        dy=_no_negative_zero(dy),
+        dyaw=_no_negative_zero(dyaw_deg),
+        speed=speed,
+    )
+
+
+def _no_negative_zero(value: float) -> float:
+    return round(float(value), 1) + 0.0  # so that -0.04 prints as 0.0, not -0.0
+
+
+def _seconds(value: float) -> str:
+    return f"{value:.1f}"

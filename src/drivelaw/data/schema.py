@@ -1,0 +1,145 @@
+"""The ``drivelaw.clip/1`` shard contract: one WebDataset sample is one front-camera clip.
+
+Keys of a sample (WebDataset strips the leading dot of the suffix):
+
+======================  ====================================================================
+``mp4``                 frames at constant ``meta.fps``, RGB, ``meta.width`` x ``meta.height``
+``ego.npy``             float32 ``[T, 8]``: x, y, yaw (world; m, rad), vx, vy, ax, ay
+                        (ego frame; m/s, m/s^2), yaw_rate (rad/s). Omitted only for video-only
+                        sources, whose ``json`` says ``"has_ego": false``.
+``json``                :data:`META_FIELDS` (see :func:`validate_meta`)
+``agents.npy``          optional float32 ``[T, A, 8]``: valid, x, y, yaw, length, width, vx, vy (world)
+``map.json``            optional: ``drivable_area`` polygons and ``lane_centerlines`` (world, m)
+======================  ====================================================================
+
+No pickle anywhere: arrays are ``.npy`` read with ``allow_pickle=False``, metadata is JSON.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from typing import Any
+
+import numpy as np
+
+SCHEMA = "drivelaw.clip/1"
+
+# Column layout of ego.npy and agents.npy; index with these instead of bare numbers.
+EGO_FIELDS = ("x", "y", "yaw", "vx", "vy", "ax", "ay", "yaw_rate")
+EGO = {name: i for i, name in enumerate(EGO_FIELDS)}
+AGENT_FIELDS = ("valid", "x", "y", "yaw", "length", "width", "vx", "vy")
+AGENT = {name: i for i, name in enumerate(AGENT_FIELDS)}
+
+# Driving commands, NAVSIM's one-hot order.
+COMMANDS = ("left", "straight", "right", "unknown")
+COMMAND_LEFT, COMMAND_STRAIGHT, COMMAND_RIGHT, COMMAND_UNKNOWN = range(4)
+
+SPLITS = ("train", "val", "test")
+
+META_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "schema": str,
+    "source": str,
+    "scene": str,
+    "split": str,
+    "fps": (int, float),
+    "width": int,
+    "height": int,
+    "num_frames": int,
+    "timestamps_us": list,
+    "command": list,
+    "camera": dict,
+}
+
+
+class SchemaError(ValueError):
+    """A sample that does not follow ``drivelaw.clip/1``; the message names the key and the fix."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding / decoding of single fields
+# ---------------------------------------------------------------------------------------------
+
+
+def encode_npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def decode_npy(data: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+def encode_json(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode("utf-8")
+
+
+def decode_json(data: bytes) -> Any:
+    return json.loads(data.decode("utf-8"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+# ---------------------------------------------------------------------------------------------
+
+
+def validate_meta(meta: dict) -> None:
+    """Check the ``json`` of a clip sample; raise :class:`SchemaError` naming the bad field."""
+    if not isinstance(meta, dict):
+        raise SchemaError(f"json must be an object, got {type(meta).__name__}")
+    for field, kind in META_FIELDS.items():
+        if field not in meta:
+            raise SchemaError(f"json is missing field {field!r} (required by {SCHEMA})")
+        if not isinstance(meta[field], kind) or isinstance(meta[field], bool):
+            raise SchemaError(f"json field {field!r} has type {type(meta[field]).__name__}, expected {kind}")
+    if meta["schema"] != SCHEMA:
+        raise SchemaError(f"json schema is {meta['schema']!r}, this reader understands {SCHEMA!r}")
+    if meta["split"] not in SPLITS:
+        raise SchemaError(f"json split is {meta['split']!r}, expected one of {SPLITS}")
+    num_frames = meta["num_frames"]
+    if num_frames < 1 or meta["fps"] <= 0 or meta["width"] < 1 or meta["height"] < 1:
+        raise SchemaError(
+            f"json has num_frames={num_frames}, fps={meta['fps']}, size {meta['width']}x{meta['height']}: "
+            "all must be positive"
+        )
+    for field in ("timestamps_us", "command"):
+        if len(meta[field]) != num_frames:
+            raise SchemaError(f"json {field} has {len(meta[field])} entries for num_frames={num_frames}")
+    if any(c not in range(len(COMMANDS)) for c in meta["command"]):
+        raise SchemaError(f"json command values must be in 0..3 ({', '.join(COMMANDS)})")
+
+
+def has_ego(meta: dict) -> bool:
+    return bool(meta.get("has_ego", True))
+
+
+def validate_arrays(meta: dict, ego: np.ndarray | None, agents: np.ndarray | None = None) -> None:
+    """Check ``ego.npy`` / ``agents.npy`` against the meta's frame count."""
+    num_frames = meta["num_frames"]
+    if ego is None:
+        if has_ego(meta):
+            raise SchemaError('sample has no ego.npy; video-only sources must say "has_ego": false in json')
+    else:
+        if ego.dtype != np.float32 or ego.shape != (num_frames, len(EGO_FIELDS)):
+            raise SchemaError(
+                f"ego.npy is {ego.dtype}{list(ego.shape)}, expected float32[{num_frames}, {len(EGO_FIELDS)}]"
+            )
+        if not np.isfinite(ego).all():
+            raise SchemaError("ego.npy holds NaN or inf values")
+    if agents is not None:
+        if agents.dtype != np.float32 or agents.ndim != 3 or agents.shape[0] != num_frames or agents.shape[2] != 8:
+            raise SchemaError(
+                f"agents.npy is {agents.dtype}{list(agents.shape)}, expected float32[{num_frames}, A, 8]"
+            )
+
+
+def validate_map(map_data: dict) -> None:
+    for field in ("drivable_area", "lane_centerlines"):
+        if not isinstance(map_data.get(field), list):
+            raise SchemaError(f"map.json needs a list {field!r} (world coordinates, metres)")
+
+
+def shard_name(split: str, source: str) -> str:
+    """The WebDataset ``ShardWriter`` pattern for a split and source: ``<split>-<source>-%06d.tar``."""
+    return f"{split}-{source}-%06d.tar"

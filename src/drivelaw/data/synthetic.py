@@ -1,0 +1,142 @@
+"""Synthetic ``drivelaw.clip/1`` shards from the procedural driving world (:mod:`drivelaw.data.synth`).
+
+``write_synthetic_shards`` is what ``drivelaw data synth`` runs; ``synthetic_shards`` is the
+``source: synthetic`` path of the DataModules: it generates the shards once into a cache folder
+keyed by their parameters and returns the shard list, so a fresh machine trains with no data
+preparation and a changed parameter never reuses stale data.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from drivelaw.data.ego import driving_commands
+from drivelaw.data.schema import SCHEMA, SPLITS
+from drivelaw.data.video_codec import encode_mp4
+from drivelaw.data.writer import ShardSink, encode_clip_sample
+
+SOURCE = "synthetic"
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class SynthSpec:
+    """What a set of synthetic shards is made of; its hash names the cache folder."""
+
+    scenes: int = 32
+    """Number of clips (one scene each)."""
+    seed: int = 0
+    """World seed; with ``split`` it fixes every byte of the output."""
+    split: str = "train"
+    """train | val | test (each split draws different scenes from the same seed)."""
+    frames: int = 49
+    """Frames per clip."""
+    fps: float = 8.0
+    """Frame rate (Hz)."""
+    width: int = 256
+    """Frame width (pixels)."""
+    height: int = 128
+    """Frame height (pixels)."""
+    scenes_per_shard: int = 16
+    """Clips per tar shard."""
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
+        for name in ("scenes", "frames", "width", "height", "scenes_per_shard"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"synthetic {name} must be positive, got {getattr(self, name)}")
+        if self.fps <= 0:
+            raise ValueError(f"synthetic fps must be positive, got {self.fps}")
+
+    def digest(self) -> str:
+        payload = json.dumps({"schema": SCHEMA, **asdict(self)}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+def scene_seed(spec: SynthSpec, index: int) -> int:
+    """Independent seed of scene ``index``: scenes can be generated in any order or in parallel."""
+    sequence = np.random.SeedSequence([spec.seed, SPLITS.index(spec.split), index])
+    return int(sequence.generate_state(1)[0])
+
+
+def render_clip_sample(spec: SynthSpec, index: int) -> dict:
+    """Simulate, render and encode scene ``index`` of ``spec`` as a WebDataset sample dict."""
+    from drivelaw.data.synth.scene import make_scene
+
+    scene = make_scene(scene_seed(spec, index), spec.frames, spec.fps, spec.width, spec.height)
+    timestamps_us = [round(frame * 1e6 / spec.fps) for frame in range(spec.frames)]
+    commands = driving_commands(scene.ego, np.asarray(timestamps_us))
+    name = f"{spec.split}-s{spec.seed}-{index:06d}"
+    meta = {
+        "schema": SCHEMA,
+        "source": SOURCE,
+        "scene": name,
+        "split": spec.split,
+        "fps": spec.fps,
+        "width": spec.width,
+        "height": spec.height,
+        "num_frames": spec.frames,
+        "timestamps_us": timestamps_us,
+        "command": [int(c) for c in commands],
+        "camera": scene.camera,
+        "has_ego": True,
+        "synthetic": scene.info,
+    }
+    mp4 = encode_mp4(scene.frames, spec.fps)
+    return encode_clip_sample(name, meta, mp4, scene.ego, scene.agents, scene.map)
+
+
+def _render_job(job: tuple[SynthSpec, int]) -> dict:
+    return render_clip_sample(*job)
+
+
+def write_synthetic_shards(spec: SynthSpec, out_dir: str | os.PathLike, workers: int = 1, progress: bool = True) -> list[Path]:
+    """Write ``spec.scenes`` clips as shards under ``out_dir``; returns the shard paths.
+
+    Scenes render in ``workers`` processes; shards are written in scene order, so the output does
+    not depend on ``workers``.
+    """
+    jobs = [(spec, index) for index in range(spec.scenes)]
+    bar = tqdm(total=spec.scenes, desc=f"synth {spec.split}", unit="clip", disable=not progress)
+    with ShardSink(out_dir, spec.split, SOURCE, max_count=spec.scenes_per_shard) as sink:
+        if workers > 1:
+            with get_context("spawn").Pool(workers) as pool:
+                for sample in pool.imap(_render_job, jobs):
+                    sink.write(sample)
+                    bar.update()
+        else:
+            for job in jobs:
+                sink.write(_render_job(job))
+                bar.update()
+    bar.close()
+    return sink.written
+
+
+def default_cache_dir() -> Path:
+    """``$DRIVELAW_CACHE`` or ``~/.cache/drivelaw``."""
+    return Path(os.environ.get("DRIVELAW_CACHE", Path.home() / ".cache" / "drivelaw"))
+
+
+def synthetic_shards(spec: SynthSpec, cache_dir: str | os.PathLike | None = None, workers: int = 1) -> list[str]:
+    """Shards for ``spec``, generated on first use into ``<cache_dir>/synthetic/<split>-<digest>``.
+
+    The manifest is written last, so a folder without one (an interrupted run) is regenerated.
+    """
+    folder = Path(cache_dir or default_cache_dir()) / "synthetic" / f"{spec.split}-{spec.digest()}"
+    manifest = folder / MANIFEST
+    if manifest.is_file():
+        shards = json.loads(manifest.read_text())["shards"]
+        if all((folder / name).is_file() for name in shards):
+            return [str(folder / name) for name in shards]
+    written = write_synthetic_shards(spec, folder, workers=workers)
+    manifest.write_text(json.dumps({"spec": asdict(spec), "shards": [p.name for p in written]}, indent=1))
+    return [str(p) for p in written]

@@ -1,0 +1,114 @@
+"""The video view of a clip (stages 1-2): ``num_frames`` frames at the target rate and size.
+
+Temporal resampling picks, for each target time ``start + j / fps``, the source frame nearest in
+time (images cannot be interpolated); a source slower than the target is refused instead of
+repeating frames. Training draws the start frame at random from ``(seed, epoch, key)``;
+validation always starts at the first frame. Spatially, the clip is scaled so that it covers the
+target size and is center-cropped: the first time a source size is cropped, a log line says
+how many pixels were cut.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from drivelaw.data.clip import parse_clip
+from drivelaw.data.ego import nearest_frames
+from drivelaw.data.prompts import MotionWindow, PromptBins, motion_prompt
+
+log = logging.getLogger("drivelaw.data")
+_reported_crops: set[tuple[int, int, int, int]] = set()
+
+
+def check_video_shape(num_frames: int, width: int, height: int) -> None:
+    """The LTX VAE compresses 8x in time (causal: 1 + 8k frames) and 32x in space."""
+    if num_frames < 1 or (num_frames - 1) % 8:
+        below = max(1, (num_frames - 1) // 8 * 8 + 1)
+        raise ValueError(
+            f"num_frames={num_frames} is not of the form 8k+1 that the causal VAE needs; "
+            f"use {below} or {below + 8}"
+        )
+    for name, size in (("width", width), ("height", height)):
+        if size < 32 or size % 32:
+            raise ValueError(
+                f"{name}={size} is not a multiple of 32 (the VAE's spatial compression); use {max(32, size // 32 * 32)} "
+                f"(clips are then scaled to cover it and center-cropped)"
+            )
+
+
+def resize_cover(frames: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Scale ``uint8 [T, h, w, 3]`` to cover ``width x height`` and center-crop: ``[T, height, width, 3]``."""
+    num_frames, src_h, src_w, _ = frames.shape
+    scale = max(width / src_w, height / src_h)
+    new_w, new_h = max(width, round(src_w * scale)), max(height, round(src_h * scale))
+    if (new_w, new_h) != (src_w, src_h):
+        interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        frames = np.stack([cv2.resize(frame, (new_w, new_h), interpolation=interpolation) for frame in frames])
+    top, left = (new_h - height) // 2, (new_w - width) // 2
+    if (new_w, new_h) != (width, height) and (src_w, src_h, width, height) not in _reported_crops:
+        _reported_crops.add((src_w, src_h, width, height))
+        log.info(
+            "clips of %dx%d are scaled to %dx%d and center-cropped to %dx%d (%d px cut horizontally, %d vertically)",
+            src_w, src_h, new_w, new_h, width, height, new_w - width, new_h - height,
+        )
+    return np.ascontiguousarray(frames[:, top : top + height, left : left + width])
+
+
+def to_model_video(frames: np.ndarray) -> torch.Tensor:
+    """``uint8 [T, H, W, 3]`` -> float ``(3, T, H, W)`` in [-1, 1]."""
+    video = torch.from_numpy(np.ascontiguousarray(frames)).permute(3, 0, 1, 2)
+    return video.float().div_(127.5).sub_(1.0)
+
+
+@dataclass
+class VideoView:
+    """Turns a raw clip sample into a video training example (see module docstring)."""
+
+    num_frames: int = 25
+    width: int = 1280
+    height: int = 704
+    fps: float = 8.0
+    history_frames: int = 9
+    train: bool = True
+    seed: int = 0
+    motion_window: MotionWindow = "past"
+    prompt_bins: PromptBins = field(default_factory=PromptBins)
+
+    def __post_init__(self) -> None:
+        check_video_shape(self.num_frames, self.width, self.height)
+        if not 0 < self.history_frames < self.num_frames:
+            raise ValueError(f"history_frames={self.history_frames} must be in 1..num_frames-1={self.num_frames - 1}")
+
+    def frame_indices(self, timestamps_us: np.ndarray, key: str, epoch: int) -> np.ndarray:
+        span_us = (self.num_frames - 1) * 1e6 / self.fps
+        starts = np.flatnonzero(timestamps_us <= timestamps_us[-1] - span_us + 1.0)
+        if len(starts) == 0:
+            have = (timestamps_us[-1] - timestamps_us[0]) / 1e6
+            raise ValueError(f"clip too short: {have:.2f} s, the view needs {span_us / 1e6:.2f} s")
+        start = starts[random.Random(f"{self.seed}-{epoch}-{key}").randrange(len(starts))] if self.train else starts[0]
+        query = timestamps_us[start] + np.arange(self.num_frames) * 1e6 / self.fps
+        try:
+            return nearest_frames(timestamps_us, query, tolerance_us=0.5e6 / self.fps)
+        except ValueError as error:
+            raise ValueError(f"clip frame rate cannot be resampled to {self.fps} Hz: {error}") from None
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        clip = parse_clip(sample)
+        indices = self.frame_indices(clip.timestamps_us, clip.key, epoch)
+        frames = resize_cover(clip.frames()[indices], self.width, self.height)
+        ego = clip.ego[indices] if clip.ego is not None else None
+        return {
+            "key": clip.key,
+            "video": to_model_video(frames),
+            "ego": torch.from_numpy(ego if ego is not None else np.zeros((self.num_frames, 8), np.float32)),
+            "has_ego": ego is not None,
+            "prompt": motion_prompt(ego, self.fps, self.history_frames, self.motion_window, self.prompt_bins),
+            "command": torch.as_tensor(np.asarray(clip.meta["command"])[indices]),
+            "fps": self.fps,
+        }

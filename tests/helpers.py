@@ -1,0 +1,110 @@
+"""Clips and shards that tests build by hand: exact kinematics, no synthetic world involved."""
+
+from __future__ import annotations
+
+import io
+import tarfile
+from pathlib import Path
+
+import numpy as np
+from webdataset import TarWriter
+
+from drivelaw.data.ego import driving_commands
+from drivelaw.data.schema import SCHEMA
+from drivelaw.data.video_codec import encode_mp4
+from drivelaw.data.writer import encode_clip_sample
+
+
+def arc_ego(num_frames: int, fps: float, speed: float, yaw_rate: float = 0.0, start=(10.0, -5.0, 0.3)) -> np.ndarray:
+    """Ego rows ``[T, 8]`` of a car at constant ``speed`` (m/s) and ``yaw_rate`` (rad/s)."""
+    t = np.arange(num_frames) / fps
+    x0, y0, yaw0 = start
+    yaw = yaw0 + yaw_rate * t
+    if abs(yaw_rate) < 1e-9:
+        x, y = x0 + speed * t * np.cos(yaw0), y0 + speed * t * np.sin(yaw0)
+    else:
+        radius = speed / yaw_rate
+        x = x0 + radius * (np.sin(yaw) - np.sin(yaw0))
+        y = y0 - radius * (np.cos(yaw) - np.cos(yaw0))
+    ego = np.zeros((num_frames, 8), np.float32)
+    ego[:, 0], ego[:, 1], ego[:, 2] = x, y, yaw
+    ego[:, 3] = speed
+    ego[:, 6] = speed * yaw_rate
+    ego[:, 7] = yaw_rate
+    return ego
+
+
+def clip_frames(num_frames: int, width: int, height: int, seed: int = 0) -> np.ndarray:
+    """A moving gradient with a bright square, RGB ``uint8 [T, H, W, 3]``."""
+    rng = np.random.default_rng(seed)
+    base = np.zeros((height, width, 3), np.uint8)
+    base[..., 0] = np.linspace(0, 255, width)[None, :]
+    base[..., 2] = np.linspace(255, 0, height)[:, None]
+    frames = np.repeat(base[None], num_frames, axis=0)
+    top = int(rng.integers(0, height // 2))
+    for i in range(num_frames):
+        left = (i * 3) % max(1, width - 8)
+        frames[i, top : top + 8, left : left + 8] = 255
+    return frames
+
+
+def make_clip_sample(
+    key: str = "clip-000",
+    num_frames: int = 49,
+    fps: float = 8.0,
+    width: int = 64,
+    height: int = 32,
+    speed: float = 8.0,
+    yaw_rate: float = 0.0,
+    split: str = "train",
+    with_agents: bool = True,
+    seed: int = 0,
+) -> dict:
+    ego = arc_ego(num_frames, fps, speed, yaw_rate)
+    timestamps = [round(i * 1e6 / fps) for i in range(num_frames)]
+    meta = {
+        "schema": SCHEMA,
+        "source": "handmade",
+        "scene": key,
+        "split": split,
+        "fps": fps,
+        "width": width,
+        "height": height,
+        "num_frames": num_frames,
+        "timestamps_us": timestamps,
+        "command": [int(c) for c in driving_commands(ego, np.asarray(timestamps))],
+        "camera": {"name": "CAM_FRONT", "intrinsics": [[width, 0, width / 2], [0, width, height / 2], [0, 0, 1]]},
+    }
+    agents = None
+    if with_agents:
+        agents = np.zeros((num_frames, 2, 8), np.float32)
+        agents[:, 0] = [1, 0, 0, 0, 4.5, 1.9, 0, 0]
+        agents[:, 0, 1:3] = ego[:, :2] + 30.0
+    map_data = {"drivable_area": [[[-100, -100], [100, -100], [100, 100], [-100, 100]]], "lane_centerlines": [[[0, 0], [50, 0]]]}
+    return encode_clip_sample(key, meta, encode_mp4(clip_frames(num_frames, width, height, seed), fps), ego, agents, map_data)
+
+
+def write_shard(path: Path, samples: list[dict]) -> Path:
+    with TarWriter(str(path), encoder=False, mtime=0.0) as writer:
+        for sample in samples:
+            writer.write(sample)
+    return path
+
+
+def write_clip_shards(folder: Path, shards: int, per_shard: int, **clip_kwargs) -> list[str]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for s in range(shards):
+        samples = [make_clip_sample(f"clip-{s:02d}-{i:03d}", seed=s * 100 + i, **clip_kwargs) for i in range(per_shard)]
+        paths.append(str(write_shard(folder / f"train-handmade-{s:06d}.tar", samples)))
+    return paths
+
+
+def raw_tar_bytes(members: dict[str, bytes]) -> bytes:
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return buffer.getvalue()

@@ -1,0 +1,101 @@
+"""Bad input is skipped, counted and logged; too much of it stops the run naming the worst shard."""
+
+import logging
+
+import numpy as np
+import pytest
+
+from drivelaw.data.pipeline import ClipStream, expand_shards
+from drivelaw.data.schema import encode_npy
+from drivelaw.data.skips import TooManyBadSamples
+from drivelaw.data.video_view import VideoView
+from helpers import make_clip_sample, raw_tar_bytes, write_clip_shards, write_shard
+
+VIEW = VideoView(num_frames=9, width=64, height=32, history_frames=4, train=False)
+
+
+def good(i):
+    return make_clip_sample(f"good-{i:03d}", num_frames=17, seed=i)
+
+
+def corrupt_mp4(sample):
+    sample["mp4"] = sample["mp4"][: len(sample["mp4"]) // 3]
+    return sample
+
+
+def missing_key(sample):
+    del sample["ego.npy"]
+    return sample
+
+
+def wrong_ego_shape(sample):
+    sample["ego.npy"] = encode_npy(np.zeros((17, 5), np.float32))
+    return sample
+
+
+@pytest.mark.parametrize(
+    "damage, reason",
+    [(corrupt_mp4, "VideoDecodeError"), (missing_key, "ego.npy"), (wrong_ego_shape, "ego.npy")],
+)
+def test_bad_sample_is_skipped_counted_and_logged(tmp_path, caplog, damage, reason):
+    samples = [good(i) for i in range(5)]
+    samples[2] = damage(make_clip_sample("bad-000", num_frames=17))
+    shard = write_shard(tmp_path / "train-x-000000.tar", samples)
+    stream = ClipStream([str(shard)], VIEW, max_skip_fraction=0.5)
+    with caplog.at_level(logging.WARNING, logger="drivelaw.data"):
+        keys = [item["key"] for item in stream]
+    assert keys == ["good-000", "good-001", "good-003", "good-004"]
+    assert stream.skips.skipped == 1 and stream.skips.seen == 5
+    assert stream.skips.per_shard == {str(shard): 1}
+    (line,) = [r.getMessage() for r in caplog.records if "skipped sample" in r.getMessage()]
+    assert str(shard) in line and "bad-000" in line and reason in line
+
+
+def test_truncated_tar_keeps_the_samples_before_the_cut(tmp_path):
+    shard = write_shard(tmp_path / "train-x-000000.tar", [good(i) for i in range(4)])
+    data = shard.read_bytes()
+    shard.write_bytes(data[: int(len(data) * 0.7)])
+    stream = ClipStream([str(shard)], VIEW, max_skip_fraction=0.9)
+    keys = [item["key"] for item in stream]
+    assert 1 <= len(keys) < 4 and keys == [f"good-{i:03d}" for i in range(len(keys))]
+    assert stream.skips.skipped >= 1
+
+
+def test_garbage_tar_is_skipped_and_the_next_shard_still_read(tmp_path):
+    garbage = tmp_path / "train-x-000000.tar"
+    garbage.write_bytes(b"this is not a tar file at all" * 100)
+    fine = write_shard(tmp_path / "train-x-000001.tar", [good(i) for i in range(3)])
+    stream = ClipStream([str(garbage), str(fine)], VIEW, max_skip_fraction=0.5)
+    assert len(list(stream)) == 3
+    assert stream.skips.per_shard[str(garbage)] == 1
+    assert "unreadable tar" in "".join(stream.skips.reasons)
+
+
+def test_sample_without_json_is_skipped(tmp_path):
+    shard = tmp_path / "train-x-000000.tar"
+    shard.write_bytes(raw_tar_bytes({"lonely.mp4": b"\x00" * 10}))
+    stream = ClipStream([str(shard)], VIEW, max_skip_fraction=1.0)
+    assert list(stream) == [] and stream.skips.skipped == 1
+
+
+def test_too_many_bad_samples_stop_the_run_naming_the_worst_shard(tmp_path):
+    fine = write_shard(tmp_path / "train-x-000000.tar", [good(i) for i in range(3)])
+    bad = write_shard(tmp_path / "train-x-000001.tar", [corrupt_mp4(good(10 + i)) for i in range(3)])
+    stream = ClipStream([str(fine), str(bad)], VIEW, max_skip_fraction=0.2)
+    with pytest.raises(TooManyBadSamples, match="train-x-000001.tar") as error:
+        list(stream)
+    assert "max_skip_fraction=0.2" in str(error.value)
+
+
+def test_missing_shard_pattern_fails_at_start_up_with_the_pattern(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing-here-"):
+        expand_shards([str(tmp_path / "nothing-here-{000000..000003}.tar")])
+    with pytest.raises(FileNotFoundError, match="no shard pattern"):
+        expand_shards([])
+
+
+def test_patterns_expand_braces_globs_and_folders(tmp_path):
+    paths = write_clip_shards(tmp_path, shards=3, per_shard=1, num_frames=9)
+    assert expand_shards(str(tmp_path / "train-handmade-{000000..000002}.tar")) == paths
+    assert expand_shards(str(tmp_path / "*.tar")) == paths
+    assert expand_shards(str(tmp_path)) == paths

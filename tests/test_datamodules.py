@@ -1,0 +1,76 @@
+import pytest
+import torch
+
+from drivelaw.data import PlanningDataModule, VideoClipDataModule
+from helpers import write_clip_shards
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    return write_clip_shards(tmp_path_factory.mktemp("dm"), shards=2, per_shard=3, num_frames=49, width=96, height=48)
+
+
+def test_video_datamodule_yields_model_ready_batches(shards):
+    dm = VideoClipDataModule(
+        num_frames=17, width=64, height=32, history_frames=9, train_shards=shards, val_shards=shards[:1],
+        batch_size=2, num_workers=0,
+    )
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["video"].shape == (2, 3, 17, 32, 64) and batch["video"].dtype == torch.float32
+    assert -1.0 <= batch["video"].min() and batch["video"].max() <= 1.0
+    assert batch["ego"].shape == (2, 17, 8)
+    assert len(batch["prompt"]) == 2 and "Technical" in batch["prompt"][0]
+    assert len(batch["key"]) == 2
+    val = [k for b in dm.val_dataloader() for k in b["key"]]
+    assert val == sorted(val) and len(val) == 3
+
+
+def test_video_datamodule_resamples_to_the_target_rate(shards):
+    dm = VideoClipDataModule(num_frames=9, width=64, height=32, fps=4.0, history_frames=4, val_shards=shards, num_workers=0)
+    dm.setup("validate")
+    batch = next(iter(dm.val_dataloader()))
+    # 8 Hz clips at 4 Hz: every second frame, so the ego moves 2 m per sample at 8 m/s
+    step = (batch["ego"][0, 1, :2] - batch["ego"][0, 0, :2]).norm()
+    assert abs(step.item() - 2.0) < 1e-3
+
+
+def test_train_crops_are_random_per_epoch_val_crops_fixed(shards):
+    dm = VideoClipDataModule(num_frames=9, width=64, height=32, history_frames=4, train_shards=shards, num_workers=0)
+    view = dm.make_view("train")
+    import numpy as np
+
+    times = np.arange(49) * 125_000
+    starts = {int(view.frame_indices(times, "k", epoch)[0]) for epoch in range(10)}
+    assert len(starts) > 1
+    assert int(dm.make_view("val").frame_indices(times, "k", 3)[0]) == 0
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_frames": 24}, "8k\\+1.*use 17 or 25"),
+        ({"width": 740}, "width=740.*use 736"),
+        ({"height": 100}, "height=100.*use 96"),
+    ],
+)
+def test_bad_video_sizes_are_refused_with_the_fix(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        VideoClipDataModule(**{"num_frames": 17, "width": 64, "height": 32, "train_shards": ["x"], **kwargs})
+
+
+def test_missing_shards_fail_at_setup_with_the_pattern(tmp_path):
+    dm = VideoClipDataModule(num_frames=9, width=64, height=32, history_frames=4, train_shards=[str(tmp_path / "none-*.tar")])
+    with pytest.raises(FileNotFoundError, match="none-"):
+        dm.setup("fit")
+
+
+def test_planning_datamodule_batches(shards):
+    dm = PlanningDataModule(width=64, height=32, train_shards=shards, batch_size=3, num_workers=0)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["history"].shape == (3, 3, 4, 32, 64)
+    assert batch["trajectory"].shape == (3, 8, 3)
+    assert batch["ego_status"].shape == (3, 8) and batch["command"].shape == (3, 4)
+    assert batch["agents"].shape[:2] == (3, 9)
+    assert len(batch["map"]) == 3

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+from webdataset.tariterators import tarfile_samples
+
+from drivelaw.data.clip import parse_clip
+from drivelaw.data.schema import SchemaError, decode_json, validate_meta
+from drivelaw.data.video_codec import decode_mp4, encode_mp4
+from drivelaw.data.writer import ShardSink
+from helpers import make_clip_sample
+
+
+def test_clip_round_trips_through_a_shard(tmp_path):
+    sample = make_clip_sample("clip-a", num_frames=17, width=64, height=32)
+    with ShardSink(tmp_path, "train", "handmade", max_count=10) as sink:
+        sink.write(sample)
+    assert [p.name for p in sink.written] == ["train-handmade-000000.tar"]
+    (read,) = list(tarfile_samples([{"url": str(sink.written[0])}]))
+    clip = parse_clip(read)
+    assert clip.key == "clip-a"
+    assert clip.meta == decode_json(sample["json"])
+    np.testing.assert_array_equal(clip.ego, np.load(__import__("io").BytesIO(sample["ego.npy"])))
+    assert clip.agents.shape == (17, 2, 8) and clip.agents.dtype == np.float32
+    assert clip.map["lane_centerlines"] == [[[0, 0], [50, 0]]]
+    frames = clip.frames()
+    assert frames.shape == (17, 32, 64, 3) and frames.dtype == np.uint8
+
+
+def test_mp4_codec_is_lossy_but_close_and_rgb_ordered():
+    frames = np.zeros((9, 32, 64, 3), np.uint8)
+    frames[..., 0] = 200  # pure red must stay red, not turn blue (BGR mix-up)
+    decoded = decode_mp4(encode_mp4(frames, 8.0), expected_frames=9)
+    assert np.abs(decoded.astype(int) - frames).mean() < 6
+    assert decoded[..., 0].mean() > 150 and decoded[..., 2].mean() < 50
+
+
+def test_unfinished_shard_is_never_left_under_its_final_name(tmp_path):
+    sample = make_clip_sample("clip-a", num_frames=9)
+    with pytest.raises(RuntimeError), ShardSink(tmp_path, "train", "handmade") as sink:
+        sink.write(sample)
+        raise RuntimeError("interrupted")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"schema": "other/2"}, "schema"),
+        ({"split": "dev"}, "split"),
+        ({"num_frames": 3}, "timestamps_us"),
+        ({"fps": "8"}, "fps"),
+    ],
+)
+def test_meta_errors_name_the_field(change, message):
+    meta = decode_json(make_clip_sample(num_frames=9)["json"])
+    meta.update(change)
+    with pytest.raises(SchemaError, match=message):
+        validate_meta(meta)
+
+
+def test_key_with_a_dot_is_refused():
+    with pytest.raises(ValueError, match="must not contain"):
+        make_clip_sample("clip.a", num_frames=9)

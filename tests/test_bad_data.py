@@ -9,6 +9,7 @@ from drivelaw.data.pipeline import ClipStream, expand_shards
 from drivelaw.data.schema import encode_npy
 from drivelaw.data.skips import TooManyBadSamples
 from drivelaw.data.video_view import VideoView
+
 from helpers import make_clip_sample, raw_tar_bytes, write_clip_shards, write_shard
 
 VIEW = VideoView(num_frames=9, width=64, height=32, history_frames=4, train=False)

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from drivelaw.data import PlanningDataModule, VideoClipDataModule
+
 from helpers import write_clip_shards
 
 

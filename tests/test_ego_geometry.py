@@ -4,6 +4,7 @@ import pytest
 from drivelaw.data.ego import driving_commands, interpolate_poses, nearest_frames, to_ego_frame
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.schema import COMMAND_LEFT, COMMAND_RIGHT, COMMAND_STRAIGHT, COMMAND_UNKNOWN
+
 from helpers import arc_ego, make_clip_sample
 
 

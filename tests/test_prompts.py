@@ -1,6 +1,7 @@
 import pytest
 
 from drivelaw.data.prompts import PromptBins, motion_prompt
+
 from helpers import arc_ego
 
 

@@ -6,6 +6,7 @@ from drivelaw.data.clip import parse_clip
 from drivelaw.data.schema import SchemaError, decode_json, validate_meta
 from drivelaw.data.video_codec import decode_mp4, encode_mp4
 from drivelaw.data.writer import ShardSink
+
 from helpers import make_clip_sample
 
 

@@ -5,6 +5,7 @@ from torch.utils.data import DataLoader
 
 from drivelaw.data.collate import collate_clips
 from drivelaw.data.pipeline import ClipStream, EpochLoader
+
 from helpers import write_clip_shards
 
 

@@ -1,9 +1,8 @@
 """The ``drivelaw`` command.
 
-``drivelaw data ...`` holds the data tools (``synth``, ``inspect``). The Lightning sub-commands
-(``fit``, ``validate``, ``test``, ``predict``) dispatch to a LightningCLI subclass as soon as the
-models land; tool sub-commands are plain argparse programs registered in :data:`TOOLS`, so
-neither kind needs the other's parser.
+The Lightning sub-commands (``fit``, ``validate``, ``test``, ``predict``) go to the LightningCLI
+subclass in :mod:`drivelaw.lightning_cli`; tool sub-commands (``data synth|inspect``, ...) are
+plain argparse programs registered in :data:`TOOLS`, so neither kind imports the other's stack.
 """
 
 from __future__ import annotations
@@ -85,19 +84,30 @@ def data_main(argv: list[str]) -> int:
 # ---------------------------------------------------------------------------------------------
 
 TOOLS: dict[str, Callable[[list[str]], int]] = {"data": data_main}
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
+USAGE = """usage: drivelaw {{{commands}}} ...
+
+  fit | validate | test | predict   LightningCLI: drivelaw fit --config configs/stage2.yaml [--config ...]
+  data                              make and check drivelaw.clip/1 shards (synth, inspect)"""
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    commands = (*LIGHTNING_COMMANDS, *TOOLS)
     if not argv or argv[0] in ("-h", "--help"):
-        tools = ", ".join(TOOLS)
-        print(f"usage: drivelaw {{{tools}}} ...\n\n  data    make and check drivelaw.clip/1 shards (synth, inspect)")
+        print(USAGE.format(commands=", ".join(commands)))
         return 0
     command, rest = argv[0], argv[1:]
+    if command in LIGHTNING_COMMANDS:
+        from drivelaw.lightning_cli import lightning_main
+
+        return lightning_main(argv)
     if command in TOOLS:
         return TOOLS[command](rest)
-    print(f"drivelaw: unknown command {command!r}; choose one of {', '.join(TOOLS)}", file=sys.stderr)
+    print(f"drivelaw: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
     return 2
 
 

@@ -11,10 +11,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from tqdm.auto import tqdm
-from webdataset.tariterators import tarfile_samples
 
 from drivelaw.data.clip import parse_clip
-from drivelaw.data.pipeline import expand_shards
+from drivelaw.data.pipeline import expand_shards, read_shard
 from drivelaw.data.skips import DATA_ERRORS
 
 KNOWN_KEYS = {"__key__", "__url__", "__local_path__", "mp4", "json", "ego.npy", "agents.npy", "map.json"}
@@ -58,19 +57,15 @@ def inspect_shards(patterns: list[str], progress: bool = True) -> InspectReport:
     urls = expand_shards(patterns)
     report.shards = len(urls)
     for url in tqdm(urls, desc="inspect", unit="shard", disable=not progress):
-        failures: list[BaseException] = []
-        try:
-            for sample in tarfile_samples([{"url": url}], handler=lambda exn: failures.append(exn) or True):
-                try:
-                    source, split, num_frames = inspect_sample(sample)
-                except DATA_ERRORS as exn:
-                    report.problems.append((url, sample.get("__key__", "?"), f"{type(exn).__name__}: {exn}"))
-                    continue
-                report.good[(source, split)] += 1
-                report.frames[(source, split)] += num_frames
-        except DATA_ERRORS as exn:
-            failures.append(exn)
-        for exn in failures:
-            message = exn.args[0] if exn.args else type(exn).__name__
-            report.problems.append((url, "-", f"unreadable tar: {type(exn).__name__}: {message}"))
+        for sample, failure in read_shard(url):
+            if failure is not None:
+                report.problems.append((url, "-", failure))
+                continue
+            try:
+                source, split, num_frames = inspect_sample(sample)
+            except DATA_ERRORS as exn:
+                report.problems.append((url, sample.get("__key__", "?"), f"{type(exn).__name__}: {exn}"))
+                continue
+            report.good[(source, split)] += 1
+            report.frames[(source, split)] += num_frames
     return report

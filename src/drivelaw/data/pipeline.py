@@ -78,6 +78,22 @@ def _error_text(exn: BaseException) -> str:
     return f"{type(exn).__name__}: {message}"
 
 
+def read_shard(url: str) -> Iterator[tuple[dict | None, str | None]]:
+    """Raw samples of one tar as ``(sample, None)``, then ``(None, reason)`` per tar-level failure.
+
+    A truncated tar yields the samples before the cut (the last one may be incomplete, which
+    parsing then reports as a missing key) followed by the failure.
+    """
+    failures: list[BaseException] = []
+    try:
+        for sample in tarfile_samples([{"url": url}], handler=lambda exn: failures.append(exn) or True):
+            yield sample, None
+    except DATA_ERRORS as exn:
+        failures.append(exn)
+    for exn in failures:
+        yield None, f"unreadable tar: {_error_text(exn)}"
+
+
 class ClipStream(IterableDataset):
     """An epoch-aware, rank- and worker-split stream of transformed clip samples."""
 
@@ -126,25 +142,17 @@ class ClipStream(IterableDataset):
 
     def _samples(self, urls: list[str]) -> Iterator[dict]:
         for url in urls:
-            failures: list[BaseException] = []
-
-            def keep_going(exn: BaseException) -> bool:
-                failures.append(exn)
-                return True
-
-            try:
-                for sample in tarfile_samples([{"url": url}], handler=keep_going):
-                    try:
-                        item = self.transform(sample, self.epoch)
-                    except DATA_ERRORS as exn:
-                        self.skips.skip(url, sample.get("__key__"), _error_text(exn))
-                        continue
-                    self.skips.ok()
-                    yield item
-            except DATA_ERRORS as exn:
-                failures.append(exn)
-            for exn in failures:
-                self.skips.skip(url, None, f"unreadable tar: {_error_text(exn)}")
+            for sample, failure in read_shard(url):
+                if failure is not None:
+                    self.skips.skip(url, None, failure)
+                    continue
+                try:
+                    item = self.transform(sample, self.epoch)
+                except DATA_ERRORS as exn:
+                    self.skips.skip(url, sample.get("__key__"), _error_text(exn))
+                    continue
+                self.skips.ok()
+                yield item
 
     def __iter__(self) -> Iterator[dict]:
         worker, num_workers = reader_index()

@@ -1,0 +1,59 @@
+# DriveLaW stage 2: Video DiT on high-resolution, short clips (paper sec. 3.5 / 4.1).
+# 1280x704x25 at 8 Hz, 30k iterations, batch 4, AdamW lr 1e-5, weight decay 5e-2, bf16.
+# Set model.init_args.pretrained to your local LTX-Video folder and init_checkpoint to the
+# stage-1 checkpoint (null: the "w/o stage 1" ablation). CPU try-out: add --config configs/tiny.yaml.
+seed_everything: 0
+trainer:
+  max_steps: 30000
+  precision: bf16-mixed
+  gradient_clip_val: 1.0
+  log_every_n_steps: 50
+  val_check_interval: 2000
+  check_val_every_n_epoch: null
+  limit_val_batches: 8
+  default_root_dir: outputs/stage2
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args:
+      project: drivelaw
+      name: stage2
+      save_dir: outputs/stage2
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        every_n_train_steps: 2000
+        save_last: true
+        save_top_k: -1
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: drivelaw.callbacks.VideoPredictionWriter
+model:
+  class_path: drivelaw.lit.video.VideoWorldModel
+  init_args:
+    preset: paper
+    pretrained: checkpoints/LTX-Video-0.9.1
+    init_checkpoint: null
+    history_frames: 9
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 1.0e-05
+        weight_decay: 0.05
+    gradient_checkpointing: true
+    sampling_steps: 30
+data:
+  class_path: drivelaw.data.VideoClipDataModule
+  init_args:
+    num_frames: 25
+    width: 1280
+    height: 704
+    fps: 8.0
+    history_frames: 9
+    train_shards:
+      - data/shards/train-nuscenes-*.tar
+      - data/shards/train-nuplan-*.tar
+    val_shards:
+      - data/shards/val-nuscenes-*.tar
+    batch_size: 4
+    num_workers: 8

@@ -1,0 +1,46 @@
+# CPU overlay for any stage: tiny random models, synthetic shards generated on first use
+# (cached under $DRIVELAW_CACHE or ~/.cache/drivelaw), a few hundred steps, W&B offline.
+#   drivelaw fit --config configs/stage2.yaml --config configs/tiny.yaml
+# Only fields every stage shares are set here, so the same file overlays stages 1, 2 and 3.
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 200
+  log_every_n_steps: 10
+  val_check_interval: 100
+  limit_val_batches: 2
+  num_sanity_val_steps: 0
+  default_root_dir: outputs/tiny
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args:
+      project: drivelaw
+      name: tiny
+      save_dir: outputs/tiny
+      offline: true
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        every_n_train_steps: 100
+    - class_path: drivelaw.callbacks.VideoPredictionWriter
+model:
+  init_args:
+    preset: tiny
+    pretrained: null
+    sampling_steps: 8
+data:
+  init_args:
+    source: synthetic
+    width: 128
+    height: 64
+    batch_size: 2
+    num_workers: 1
+    synthetic:
+      train_scenes: 16
+      val_scenes: 4
+      frames: 121
+      width: 128
+      height: 64
+      scenes_per_shard: 4

@@ -1,0 +1,5 @@
+"""Lightning callbacks: prediction writers, noise reinjection, feature caches, loggers."""
+
+from drivelaw.callbacks.video_writer import VideoPredictionWriter
+
+__all__ = ["VideoPredictionWriter"]

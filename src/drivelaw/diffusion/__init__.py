@@ -1,0 +1,44 @@
+"""Flow matching for the video model: math, schedules, Euler sampler, noise reinjection.
+
+Plain torch, no Lightning. One convention throughout (details in ``flow.py``):
+``x_s = (1 - s) x0 + s eps`` with ``s = 0`` clean and ``s = 1`` noise, the model predicts
+``v = eps - x0``; latents are ``(B, C, F, h, w)`` and noise levels are per token ``(B, F, h, w)``.
+"""
+
+from drivelaw.diffusion.flow import (
+    TokenSigmas,
+    add_noise,
+    conditioning_frame_mask,
+    expand_sigma,
+    flow_matching_loss,
+    noise_from_velocity,
+    sample_token_sigmas,
+    velocity_target,
+    x0_from_velocity,
+)
+from drivelaw.diffusion.reinjection import NoiseReinjection, high_frequency_mask, to_latent_mask
+from drivelaw.diffusion.sampler import FlowEulerSampler, SampleResult, StepState, guided, hybrid_decode
+from drivelaw.diffusion.schedules import resolution_shift, shifted_sigmas, time_shift
+
+__all__ = [
+    "FlowEulerSampler",
+    "NoiseReinjection",
+    "SampleResult",
+    "StepState",
+    "TokenSigmas",
+    "add_noise",
+    "conditioning_frame_mask",
+    "expand_sigma",
+    "flow_matching_loss",
+    "guided",
+    "high_frequency_mask",
+    "hybrid_decode",
+    "noise_from_velocity",
+    "resolution_shift",
+    "sample_token_sigmas",
+    "shifted_sigmas",
+    "time_shift",
+    "to_latent_mask",
+    "velocity_target",
+    "x0_from_velocity",
+]

@@ -1,0 +1,234 @@
+"""Euler sampler for the flow-matching video model, with step hooks and hybrid decoding.
+
+Conventions are those of ``flow.py``: ``x_s = (1 - s) x0 + s eps``, the denoiser returns
+``v = eps - x0`` and one Euler step is ``x <- x + (s_next - s) v``.
+
+Shapes: latents ``(B, C, F, h, w)``; per-token noise levels ``(B, F, h, w)``. A ``denoise`` callable
+``denoise(latents, sigma) -> velocity`` is bound by the caller (the DiT with its prompt, guidance,
+conditioning); the sampler never builds a model.
+
+Conditioning tokens (the encoded past frames) are marked by ``clean_mask``: they are shown to the
+denoiser with sigma 0, and reset to ``clean_latents`` before every step, after the hooks and at
+the end, so sampling returns them bit-exact.
+
+Hybrid decoding (paper sec. 3.2): ``set_timesteps(..., end=t1)`` stops the latent schedule at
+``t1`` and :func:`hybrid_decode` lets a timestep-conditioned decoder take the last step in pixel
+space, ``x0 = D(z_t1, t1)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from drivelaw.diffusion.flow import SigmaLike, expand_sigma
+from drivelaw.diffusion.schedules import shifted_sigmas
+
+Denoiser = Callable[[Tensor, Tensor], Tensor]
+"""``denoise(latents (B, C, F, h, w), sigma (B, F, h, w)) -> velocity (B, C, F, h, w)``."""
+
+Decoder = Callable[[Tensor, float], Tensor]
+"""``decoder(latents (B, C, F, h, w), timestep) -> frames (B, 3, T, H, W)``."""
+
+
+@dataclass
+class StepState:
+    """What a step hook sees before step ``index`` (before that step's denoiser pass)."""
+
+    index: int
+    """Step number, ``0 .. num_steps - 1``."""
+    num_steps: int
+    sigma: float
+    """Noise level of ``latents`` (of the generated tokens; conditioning tokens are at 0)."""
+    sigma_next: float
+    """Noise level after this step."""
+    latents: Tensor
+    """``(B, C, F, h, w)`` at ``sigma``; after an earlier hook, that hook's output."""
+    clean_mask: Tensor | None
+    """Bool ``(B, 1 or C, F, h, w)``, True on conditioning tokens, or None."""
+    denoise: Denoiser
+    """The sampler's denoiser; calls made through it are counted in ``velocities_evaluated``."""
+    previous_velocity: Tensor | None
+    """``(B, C, F, h, w)``: the velocity of the previous Euler step (None at step 0)."""
+    generator: torch.Generator | None
+
+    def token_sigma(self, sigma: float | None = None) -> Tensor:
+        """Per-token noise levels ``(B, F, h, w)`` as the denoiser sees them (0 on clean tokens)."""
+        return _token_sigma(self.sigma if sigma is None else sigma, self.latents, self.clean_mask)
+
+
+StepHook = Callable[[StepState], "Tensor | None"]
+"""Called before each step; may return new latents ``(B, C, F, h, w)`` (for example reinjected)."""
+
+
+@dataclass
+class SampleResult:
+    """Output of :meth:`FlowEulerSampler.sample`."""
+
+    latents: Tensor
+    """``(B, C, F, h, w)`` at noise level ``sigma_end``."""
+    sigma_end: float
+    """Where the schedule stopped: 0, or ``t1`` for hybrid decoding."""
+    velocities_evaluated: int
+    """Calls of ``denoise``, hooks' calls included (a guided denoiser counts once per call)."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _normalize_clean_mask(clean_mask: Tensor | None, latents: Tensor) -> Tensor | None:
+    """Bool ``(B, 1 or C, F, h, w)`` from a ``(B, F, h, w)`` or 5-d mask."""
+    if clean_mask is None:
+        return None
+    clean_mask = clean_mask.to(device=latents.device, dtype=torch.bool)
+    if clean_mask.ndim == latents.ndim - 1:  # (B, F, h, w) -> (B, 1, F, h, w)
+        clean_mask = clean_mask.unsqueeze(1)
+    if clean_mask.ndim != latents.ndim:
+        raise ValueError(
+            f"clean_mask {tuple(clean_mask.shape)} does not match latents {tuple(latents.shape)}"
+        )
+    return clean_mask
+
+
+def _token_sigma(sigma: float, latents: Tensor, clean_mask: Tensor | None) -> Tensor:
+    """``(B, F, h, w)`` filled with ``sigma``, 0 where any channel of a token is conditioning."""
+    batch, _, frames, height, width = latents.shape
+    token_sigma = torch.full(
+        (batch, frames, height, width), sigma, dtype=latents.dtype, device=latents.device
+    )
+    if clean_mask is not None:
+        token_sigma = token_sigma.masked_fill(clean_mask.any(dim=1), 0.0)
+    return token_sigma
+
+
+def guided(denoise_cond: Denoiser, denoise_uncond: Denoiser, scale: float) -> Denoiser:
+    """Classifier-free guidance: a denoiser returning ``v_u + scale (v_c - v_u)``.
+
+    ``scale == 1`` returns ``denoise_cond`` itself (no unconditional pass).
+    """
+    if scale == 1.0:
+        return denoise_cond
+
+    def denoise(latents: Tensor, sigma: Tensor) -> Tensor:
+        v_uncond = denoise_uncond(latents, sigma)
+        v_cond = denoise_cond(latents, sigma)
+        return v_uncond + scale * (v_cond - v_uncond)
+
+    return denoise
+
+
+def hybrid_decode(decoder: Decoder, latents: Tensor, t1: float) -> Tensor:
+    """Final step of hybrid decoding: ``x0 = D(z_t1, t1)`` with a timestep-conditioned decoder.
+
+    ``latents`` ``(B, C, F, h, w)`` are at noise level ``t1`` (a sampler run with ``end=t1``);
+    returns the decoder's frames, for example ``(B, 3, T, H, W)`` in [-1, 1].
+    """
+    return decoder(latents, float(t1))
+
+
+# --------------------------------------------------------------------------------------------------
+# Sampler
+# --------------------------------------------------------------------------------------------------
+
+
+class FlowEulerSampler:
+    """Euler integration of ``dx/ds = v`` from s = 1 to ``end`` on a shifted schedule.
+
+    Usage mirrors a diffusers scheduler: ``set_timesteps(num_steps, shift, end)`` fills
+    ``self.sigmas`` (``[num_steps + 1]``, from 1 to ``end``), then either call :meth:`step` yourself
+    or run the whole loop with :meth:`sample`.
+    """
+
+    def __init__(self, num_steps: int = 30, shift: float = 1.0, end: float = 0.0):
+        self.set_timesteps(num_steps, shift=shift, end=end)
+
+    def set_timesteps(self, num_steps: int, shift: float = 1.0, end: float = 0.0) -> None:
+        """Set the schedule; ``end > 0`` stops at that level (hybrid decoding's ``t1``)."""
+        self.num_steps = num_steps
+        self.shift = shift
+        self.end = end
+        exact = shifted_sigmas(num_steps, shift=shift, end=end, dtype=torch.float64)  # (N + 1,)
+        self.sigmas = exact.float()
+        # Python floats for hooks and the loop, so ``sigma_end`` is exactly ``end``.
+        self.sigma_values: list[float] = exact.tolist()
+
+    def step(self, velocity: Tensor, sigma: SigmaLike, sigma_next: SigmaLike, latents: Tensor) -> Tensor:
+        """One Euler step ``x + (sigma_next - sigma) v``; sigmas are floats or per token ``(B, F, h, w)``.
+
+        Computed in float32 and cast back to the latents' dtype.
+        """
+        step_size = expand_sigma(sigma_next, latents.float()) - expand_sigma(sigma, latents.float())
+        return (latents.float() + step_size * velocity.float()).to(latents.dtype)
+
+    def sample(
+        self,
+        denoise: Denoiser,
+        latents: Tensor,
+        clean_latents: Tensor | None = None,
+        clean_mask: Tensor | None = None,
+        hooks: Sequence[StepHook] = (),
+        generator: torch.Generator | None = None,
+    ) -> SampleResult:
+        """Run the schedule in ``self.sigmas``.
+
+        Args:
+            denoise: ``denoise(latents (B, C, F, h, w), sigma (B, F, h, w)) -> velocity``.
+            latents: ``(B, C, F, h, w)`` at noise level 1 (pure noise on the generated tokens).
+            clean_latents: ``(B, C, F, h, w)`` holding the conditioning tokens; if None while
+                ``clean_mask`` is given, the conditioning values are taken from ``latents``.
+            clean_mask: bool ``(B, 1 or C, F, h, w)`` or ``(B, F, h, w)``, True on conditioning tokens.
+            hooks: called in order before each step; each may return new latents.
+            generator: handed to hooks (for example for reinjection noise).
+        """
+        clean_mask = _normalize_clean_mask(clean_mask, latents)
+        if clean_latents is not None and clean_mask is None:
+            raise ValueError("clean_latents needs a clean_mask saying which tokens are conditioning")
+        if clean_mask is not None and clean_latents is None:
+            clean_latents = latents.clone()
+
+        def reset_clean(current: Tensor) -> Tensor:
+            if clean_mask is None:
+                return current
+            return torch.where(clean_mask, clean_latents, current)
+
+        evaluations = 0
+
+        def counted_denoise(current: Tensor, sigma: Tensor) -> Tensor:
+            nonlocal evaluations
+            evaluations += 1
+            return denoise(current, sigma)
+
+        sigmas = self.sigma_values
+        latents = reset_clean(latents)
+        previous_velocity = None
+        for index in range(self.num_steps):
+            sigma, sigma_next = sigmas[index], sigmas[index + 1]
+            state = StepState(
+                index=index,
+                num_steps=self.num_steps,
+                sigma=sigma,
+                sigma_next=sigma_next,
+                latents=latents,
+                clean_mask=clean_mask,
+                denoise=counted_denoise,
+                previous_velocity=previous_velocity,
+                generator=generator,
+            )
+            for hook in hooks:
+                new_latents = hook(state)
+                if new_latents is not None:
+                    state.latents = new_latents
+            latents = reset_clean(state.latents)
+
+            token_sigma = _token_sigma(sigma, latents, clean_mask)  # (B, F, h, w)
+            token_sigma_next = _token_sigma(sigma_next, latents, clean_mask)  # (B, F, h, w)
+            velocity = counted_denoise(latents, token_sigma)  # (B, C, F, h, w)
+            latents = reset_clean(self.step(velocity, token_sigma, token_sigma_next, latents))
+            previous_velocity = velocity
+
+        return SampleResult(latents=latents, sigma_end=sigmas[-1], velocities_evaluated=evaluations)

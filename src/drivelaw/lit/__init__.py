@@ -1,0 +1,1 @@
+"""LightningModules: losses, optimizers, logging; they receive their networks' configs."""

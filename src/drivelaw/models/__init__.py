@@ -1,0 +1,1 @@
+"""Networks (plain ``nn.Module``s, no Lightning): the LTX VAE and Video DiT, the T5 prompt encoder."""

@@ -1,0 +1,106 @@
+"""Build the video-side models from a preset (random init) or a local diffusers LTX-Video folder.
+
+A pretrained folder has the diffusers pipeline layout::
+
+    <folder>/vae/           AutoencoderKLLTXVideo   (config.json + safetensors)
+    <folder>/transformer/   LTXVideoTransformer3DModel
+    <folder>/text_encoder/  T5EncoderModel
+    <folder>/tokenizer/     the T5 tokenizer
+
+Nothing is ever downloaded (``local_files_only=True``); a missing piece is named in the error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from drivelaw.models.presets import VideoModelPreset, video_preset
+from drivelaw.models.text import PromptEncoder, prompt_tokenizer
+from drivelaw.models.vae import VideoVAE
+from drivelaw.models.video_dit import VideoDiT
+
+PRETRAINED_PARTS = ("vae", "transformer", "text_encoder", "tokenizer")
+
+
+@dataclass
+class VideoModels:
+    vae: VideoVAE
+    dit: VideoDiT
+    text: PromptEncoder
+
+
+def check_pretrained_folder(folder: str | Path, parts: tuple[str, ...] = PRETRAINED_PARTS) -> Path:
+    path = Path(folder).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(
+            f"pretrained folder {str(path)!r} does not exist; point `pretrained` at a local diffusers LTX-Video "
+            f"folder with {', '.join(p + '/' for p in parts)} (nothing is downloaded), or set it to null for random init"
+        )
+    missing = [part for part in parts if not (path / part).is_dir()]
+    if missing:
+        raise FileNotFoundError(
+            f"pretrained folder {str(path)!r} lacks {', '.join(m + '/' for m in missing)}; a diffusers LTX-Video "
+            f"folder has {', '.join(p + '/' for p in parts)}"
+        )
+    return path
+
+
+def build_vae(preset: VideoModelPreset, pretrained: str | None = None) -> VideoVAE:
+    from diffusers import AutoencoderKLLTXVideo
+
+    if pretrained:
+        folder = check_pretrained_folder(pretrained, ("vae",))
+        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder / "vae", local_files_only=True))
+    return VideoVAE(AutoencoderKLLTXVideo(**preset.vae))
+
+
+def build_dit(preset: VideoModelPreset, pretrained: str | None = None, vae: VideoVAE | None = None) -> VideoDiT:
+    from diffusers import LTXVideoTransformer3DModel
+
+    if pretrained:
+        folder = check_pretrained_folder(pretrained, ("transformer",))
+        transformer = LTXVideoTransformer3DModel.from_pretrained(folder / "transformer", local_files_only=True)
+    else:
+        transformer = LTXVideoTransformer3DModel(**preset.transformer)
+    spatial, temporal = (vae.spatial_compression, vae.temporal_compression) if vae is not None else (32, 8)
+    return VideoDiT(transformer, spatial_compression=spatial, temporal_compression=temporal)
+
+
+def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None) -> PromptEncoder:
+    from transformers import AutoTokenizer, T5Config, T5EncoderModel
+
+    if pretrained:
+        folder = check_pretrained_folder(pretrained, ("text_encoder", "tokenizer"))
+        tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer", local_files_only=True)
+        encoder = T5EncoderModel.from_pretrained(folder / "text_encoder", local_files_only=True)
+    else:
+        tokenizer = prompt_tokenizer()
+        config = T5Config(vocab_size=len(tokenizer), pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id, **preset.text_encoder)
+        encoder = T5EncoderModel(config)
+    return PromptEncoder(encoder, tokenizer, max_tokens=preset.max_prompt_tokens)
+
+
+def build_video_models(preset: str = "tiny", pretrained: str | None = None, seed: int | None = 0) -> VideoModels:
+    """The VAE, Video DiT and prompt encoder: random ``preset`` weights (seeded) or ``pretrained``."""
+    spec = video_preset(preset)
+    if pretrained:
+        check_pretrained_folder(pretrained)
+    with torch.random.fork_rng(enabled=seed is not None):
+        if seed is not None:
+            torch.manual_seed(seed)
+        vae = build_vae(spec, pretrained)
+        dit = build_dit(spec, pretrained, vae)
+        text = build_text_encoder(spec, pretrained)
+    if dit.transformer.config.in_channels != vae.latent_channels:
+        raise ValueError(
+            f"the transformer takes {dit.transformer.config.in_channels} latent channels, the VAE makes {vae.latent_channels}"
+        )
+    if dit.transformer.config.caption_channels != text.hidden_size:
+        raise ValueError(
+            f"the transformer expects {dit.transformer.config.caption_channels}-d prompt embeddings, "
+            f"the text encoder gives {text.hidden_size}"
+        )
+    return VideoModels(vae, dit, text)

@@ -1,0 +1,91 @@
+"""The frozen T5 prompt encoder (transformers ``T5EncoderModel``) with a per-prompt embedding cache.
+
+Motion-conditioned prompts repeat a lot (the bins are coarse), so each unique prompt runs
+through T5 once and its padded embedding is kept on the CPU in an LRU cache.
+
+For the ``tiny`` preset, where no tokenizer can be downloaded, :func:`prompt_tokenizer` builds a
+word-level tokenizer from the vocabulary of drivelaw's prompt templates (numbers split into
+digits), deterministically and offline.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import torch
+from torch import nn
+
+from drivelaw.data import prompts as prompt_templates
+
+SPECIAL_TOKENS = ("<pad>", "</s>", "<unk>")
+
+
+def prompt_vocabulary() -> list[str]:
+    """Every text the prompt builder can emit: templates, bins, descriptors, digits."""
+    bins = ["a standstill", "low speed", "moderate speed", "high speed", "very high speed"]
+    motions = ["the vehicle remaining stopped", "turning left", "turning right", "accelerating", "decelerating", "steady motion"]
+    return [prompt_templates.TEMPLATE, prompt_templates.TEMPLATE_NO_MOTION, *bins, *motions, "0123456789 -.,:[]/"]
+
+
+def prompt_tokenizer():
+    """A ``PreTrainedTokenizerFast`` over :func:`prompt_vocabulary` (lower-cased words, single digits)."""
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tokenizer = Tokenizer(models.WordLevel(unk_token="<unk>"))
+    tokenizer.normalizer = normalizers.Lowercase()
+    tokenizer.pre_tokenizer = pre_tokenizers.Sequence(
+        [pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation(), pre_tokenizers.Digits(individual_digits=True)]
+    )
+    tokenizer.train_from_iterator(prompt_vocabulary(), trainers.WordLevelTrainer(special_tokens=list(SPECIAL_TOKENS)))
+    eos = tokenizer.token_to_id("</s>")
+    tokenizer.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", eos)])
+    return PreTrainedTokenizerFast(tokenizer_object=tokenizer, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
+
+
+class PromptEncoder(nn.Module):
+    """Frozen T5 encoder: prompts -> ``(embeds (B, L, D), mask (B, L))`` padded to ``max_tokens``."""
+
+    def __init__(self, encoder: nn.Module, tokenizer, max_tokens: int = 128, cache_size: int = 4096) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.encoder.requires_grad_(False)
+        self.encoder.eval()
+        self.tokenizer = tokenizer
+        self.max_tokens = max_tokens
+        self.cache_size = cache_size
+        self._cache: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self.encoder_calls = 0
+
+    def train(self, mode: bool = True) -> PromptEncoder:
+        return super().train(False)  # frozen
+
+    @property
+    def hidden_size(self) -> int:
+        return self.encoder.config.d_model
+
+    @torch.no_grad()
+    def _run(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        tokens = self.tokenizer(
+            texts, padding="max_length", max_length=self.max_tokens, truncation=True, return_tensors="pt"
+        )
+        device = next(self.encoder.parameters()).device
+        ids, mask = tokens.input_ids.to(device), tokens.attention_mask.to(device)
+        self.encoder_calls += 1
+        return self.encoder(input_ids=ids, attention_mask=mask).last_hidden_state, mask
+
+    @torch.no_grad()
+    def forward(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        missing = list(dict.fromkeys(p for p in prompts if p not in self._cache))
+        if missing:
+            embeds, masks = self._run(missing)
+            for text, embed, mask in zip(missing, embeds.cpu(), masks.cpu()):
+                self._cache[text] = (embed, mask)
+        device = next(self.encoder.parameters()).device
+        embeds = torch.stack([self._cache[p][0] for p in prompts]).to(device)  # (B, L, D)
+        masks = torch.stack([self._cache[p][1] for p in prompts]).to(device)  # (B, L)
+        for text in prompts:
+            self._cache.move_to_end(text)
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return embeds, masks

@@ -1,0 +1,91 @@
+"""The Video DiT: diffusers ``LTXVideoTransformer3DModel`` on ``(B, C, F, h, w)`` latents.
+
+The wrapper only serializes latents to tokens (1x1x1 patches: token order frame, row, column)
+and back, converts per-token noise levels to LTX's timestep scale (sigma x 1000), and sets RoPE's
+fractional coordinates from the frame rate and the VAE's compression (LTX's
+``rope_interpolation_scale``). Per-block features are read with forward hooks on
+``transformer.transformer_blocks[i]``, which return plain ``(B, N, D)`` tensors.
+"""
+
+from __future__ import annotations
+
+import torch
+from diffusers import LTXVideoTransformer3DModel
+from torch import nn
+
+# LTX-Video's timestep embedding was trained on sigma * 1000.
+TIMESTEP_SCALE = 1000.0
+
+
+def latents_to_tokens(latents: torch.Tensor) -> torch.Tensor:
+    """``(B, C, F, h, w)`` -> ``(B, F*h*w, C)``."""
+    return latents.flatten(2).transpose(1, 2)
+
+
+def tokens_to_latents(tokens: torch.Tensor, frames: int, height: int, width: int) -> torch.Tensor:
+    """``(B, F*h*w, C)`` -> ``(B, C, F, h, w)``."""
+    return tokens.transpose(1, 2).unflatten(2, (frames, height, width))
+
+
+class VideoDiT(nn.Module):
+    """Velocity model v = eps - x0 over normalized latents, conditioned on prompt embeddings."""
+
+    def __init__(self, transformer: LTXVideoTransformer3DModel, spatial_compression: int = 32, temporal_compression: int = 8):
+        super().__init__()
+        if transformer.config.patch_size != 1 or transformer.config.patch_size_t != 1:
+            raise ValueError("drivelaw's Video DiT serializes 1x1x1 patches; the transformer has patch size "
+                             f"{transformer.config.patch_size_t}x{transformer.config.patch_size}x{transformer.config.patch_size}")
+        self.transformer = transformer
+        self.spatial_compression = spatial_compression
+        self.temporal_compression = temporal_compression
+
+    @property
+    def blocks(self) -> nn.ModuleList:
+        return self.transformer.transformer_blocks
+
+    @property
+    def hidden_size(self) -> int:
+        return self.transformer.config.num_attention_heads * self.transformer.config.attention_head_dim
+
+    def set_gradient_checkpointing(self, enabled: bool) -> None:
+        if enabled:
+            self.transformer.enable_gradient_checkpointing()
+        else:
+            self.transformer.disable_gradient_checkpointing()
+
+    def forward(
+        self,
+        latents: torch.Tensor,
+        sigma: torch.Tensor,
+        prompt_embeds: torch.Tensor,
+        prompt_mask: torch.Tensor,
+        fps: float,
+    ) -> torch.Tensor:
+        """Predict the velocity.
+
+        Args:
+            latents: noisy normalized latents ``(B, C, F, h, w)``.
+            sigma: noise level per token ``(B, F, h, w)`` in [0, 1] (0 on clean conditioning frames).
+            prompt_embeds: text-encoder states ``(B, L, D_text)``.
+            prompt_mask: ``(B, L)``, 1 for real tokens.
+            fps: frame rate of the pixel video (Hz), for RoPE's temporal coordinates.
+
+        Returns:
+            velocity ``(B, C, F, h, w)``.
+        """
+        batch, _, frames, height, width = latents.shape
+        tokens = latents_to_tokens(latents)  # (B, N, C)
+        timestep = (sigma.reshape(batch, -1) * TIMESTEP_SCALE).to(tokens.dtype)  # (B, N)
+        rope_scale = (self.temporal_compression / fps, self.spatial_compression, self.spatial_compression)
+        out = self.transformer(
+            hidden_states=tokens,
+            encoder_hidden_states=prompt_embeds.to(tokens.dtype),
+            timestep=timestep,
+            encoder_attention_mask=prompt_mask,
+            num_frames=frames,
+            height=height,
+            width=width,
+            rope_interpolation_scale=rope_scale,
+            return_dict=False,
+        )[0]  # (B, N, C)
+        return tokens_to_latents(out, frames, height, width)

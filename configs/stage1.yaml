@@ -18,7 +18,6 @@ trainer:
     init_args:
       project: drivelaw
       name: stage1
-      save_dir: outputs/stage1
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -29,6 +28,11 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: drivelaw.callbacks.VideoPredictionWriter
+    - class_path: drivelaw.callbacks.NoiseReinjection  # paper sec. 3.3; inference only
+      init_args:
+        beta: 1.0
+        strength: 0.3
+        steps: 3
 model:
   class_path: drivelaw.lit.video.VideoWorldModel
   init_args:

@@ -17,7 +17,6 @@ trainer:
     init_args:
       project: drivelaw
       name: stage2
-      save_dir: outputs/stage2
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -28,6 +27,11 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: drivelaw.callbacks.VideoPredictionWriter
+    - class_path: drivelaw.callbacks.NoiseReinjection  # paper sec. 3.3; inference only
+      init_args:
+        beta: 1.0
+        strength: 0.3
+        steps: 3
 model:
   class_path: drivelaw.lit.video.VideoWorldModel
   init_args:

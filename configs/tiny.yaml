@@ -17,7 +17,6 @@ trainer:
     init_args:
       project: drivelaw
       name: tiny
-      save_dir: outputs/tiny
       offline: true
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
@@ -25,6 +24,7 @@ trainer:
         save_last: true
         every_n_train_steps: 100
     - class_path: drivelaw.callbacks.VideoPredictionWriter
+    - class_path: drivelaw.callbacks.NoiseReinjection
 model:
   init_args:
     preset: tiny

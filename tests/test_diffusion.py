@@ -10,7 +10,7 @@ import torch
 
 from drivelaw.diffusion import (
     FlowEulerSampler,
-    NoiseReinjection,
+    ReinjectionHook,
     StepState,
     add_noise,
     flow_matching_loss,
@@ -338,7 +338,7 @@ def test_reinjection_changes_only_masked_tokens_in_first_steps(x0_from):
     x0 = torch.randn(LATENT_SHAPE, generator=g)
     clean_mask = conditioning_mask(1)
     decoder = EdgeDecoder()
-    reinjection = NoiseReinjection(decoder, beta=1.0, strength=0.3, steps=reinjected_steps, x0_from=x0_from)
+    reinjection = ReinjectionHook(decoder, beta=1.0, strength=0.3, steps=reinjected_steps, x0_from=x0_from)
     changed: list[torch.Tensor] = []
 
     def watching_hook(state: StepState):
@@ -390,5 +390,5 @@ def test_previous_step_estimate_equals_previous_clean_prediction():
         previous_velocity=v_prev,
         generator=None,
     )
-    estimate = NoiseReinjection(EdgeDecoder(), x0_from="previous_step").estimate_x0(state)
+    estimate = ReinjectionHook(EdgeDecoder(), x0_from="previous_step").estimate_x0(state)
     torch.testing.assert_close(estimate, x0_from_velocity(x_prev, v_prev, sigma_prev))

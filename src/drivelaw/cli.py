@@ -83,14 +83,28 @@ def data_main(argv: list[str]) -> int:
 # Dispatch
 # ---------------------------------------------------------------------------------------------
 
-TOOLS: dict[str, Callable[[list[str]], int]] = {"data": data_main}
+def export_main(argv: list[str]) -> int:
+    from drivelaw.export import export_main as run
+
+    return run(argv)
+
+
+def preprocess_main(argv: list[str]) -> int:
+    from drivelaw.preprocess import preprocess_main as run
+
+    return run(argv)
+
+
+TOOLS: dict[str, Callable[[list[str]], int]] = {"data": data_main, "preprocess": preprocess_main, "export": export_main}
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 
 USAGE = """usage: drivelaw {{{commands}}} ...
 
   fit | validate | test | predict   LightningCLI: drivelaw fit --config configs/stage2.yaml [--config ...]
-  data                              make and check drivelaw.clip/1 shards (synth, inspect)"""
+  data                              make and check drivelaw.clip/1 shards (synth, inspect)
+  preprocess                        encode clip shards into latent shards (VAE latents + prompt embeddings)
+  export                            write a trained video model as a diffusers folder"""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,6 +31,17 @@ class DriveLawCLI(LightningCLI):
         )
 
 
+    def before_instantiate_classes(self) -> None:
+        """Loggers without a ``save_dir`` write under ``trainer.default_root_dir``, and so do checkpoints."""
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        trainer = config["trainer"]
+        loggers = trainer.get("logger")
+        for logger in loggers if isinstance(loggers, list) else [loggers]:
+            init_args = getattr(logger, "init_args", None)
+            if init_args is not None and "save_dir" in init_args and init_args["save_dir"] in (None, "."):
+                init_args["save_dir"] = trainer.get("default_root_dir") or "."
+
+
 def lightning_main(args: list[str]) -> int:
     DriveLawCLI(args=args)
     return 0

@@ -1,5 +1,6 @@
 """Lightning callbacks: prediction writers, noise reinjection, feature caches, loggers."""
 
+from drivelaw.callbacks.noise_reinjection import NoiseReinjection
 from drivelaw.callbacks.video_writer import VideoPredictionWriter
 
-__all__ = ["VideoPredictionWriter"]
+__all__ = ["NoiseReinjection", "VideoPredictionWriter"]

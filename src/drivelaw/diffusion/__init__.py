@@ -16,13 +16,13 @@ from drivelaw.diffusion.flow import (
     velocity_target,
     x0_from_velocity,
 )
-from drivelaw.diffusion.reinjection import NoiseReinjection, high_frequency_mask, to_latent_mask
+from drivelaw.diffusion.reinjection import ReinjectionHook, high_frequency_mask, to_latent_mask
 from drivelaw.diffusion.sampler import FlowEulerSampler, SampleResult, StepState, guided, hybrid_decode
 from drivelaw.diffusion.schedules import resolution_shift, shifted_sigmas, time_shift
 
 __all__ = [
     "FlowEulerSampler",
-    "NoiseReinjection",
+    "ReinjectionHook",
     "SampleResult",
     "StepState",
     "TokenSigmas",

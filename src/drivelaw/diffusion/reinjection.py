@@ -93,7 +93,7 @@ def to_latent_mask(pixel_mask: Tensor, latent_shape: tuple[int, int, int]) -> Te
     return picked.float()
 
 
-class NoiseReinjection:
+class ReinjectionHook:
     """Step hook that re-noises high-frequency regions before the first ``steps`` sampler steps.
 
     Args:

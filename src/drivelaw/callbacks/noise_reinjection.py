@@ -1,0 +1,72 @@
+"""``NoiseReinjection``: installs the paper's noise-reinjection step hook (sec. 3.3) on a video model.
+
+Inference only: the hook is in the model's ``sampling_hooks`` while predicting, validating and
+testing, and removed again afterwards, so training never pays for it. The hook decodes the
+x0 estimate with the model's VAE (clean decode, t = 0) before each of the first ``steps`` steps.
+Cost per reinjected step: one VAE decode, plus one DiT pass with ``x0_from: extra_pass`` (the
+paper, and the published implementation) or none with ``previous_step`` (reuses the previous
+step's velocity; step 0 still pays one extra pass). ``benchmarks/video_sampling.py`` measures both.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities import rank_zero_warn
+
+from drivelaw.diffusion.reinjection import ReinjectionHook
+
+
+class NoiseReinjection(Callback):
+    def __init__(
+        self,
+        beta: float = 1.0,
+        strength: float = 0.3,
+        steps: int = 3,
+        x0_from: Literal["extra_pass", "previous_step"] = "extra_pass",
+    ) -> None:
+        """
+        Args:
+            beta: Threshold factor: a pixel is high-frequency when its |Laplacian| > beta * std of its frame.
+            strength: Noise strength sigma' added on the masked latent tokens.
+            steps: Reinject before the first ``steps`` sampler steps.
+            x0_from: ``extra_pass`` (one more DiT pass per reinjected step) or ``previous_step`` (reuse).
+        """
+        if steps < 0 or strength < 0 or beta < 0:
+            raise ValueError(f"beta={beta}, strength={strength} and steps={steps} must be >= 0")
+        self.beta, self.strength, self.steps, self.x0_from = beta, strength, steps, x0_from
+        self.hook: ReinjectionHook | None = None
+
+    def install(self, pl_module) -> ReinjectionHook | None:
+        if not hasattr(pl_module, "sampling_hooks"):
+            rank_zero_warn(f"NoiseReinjection does nothing on {type(pl_module).__name__}: it samples no video")
+            return None
+        self.hook = ReinjectionHook(
+            lambda latents: pl_module.vae.decode(latents), self.beta, self.strength, self.steps, self.x0_from
+        )
+        pl_module.sampling_hooks.append(self.hook)
+        return self.hook
+
+    def remove(self, pl_module) -> None:
+        if self.hook is not None and self.hook in pl_module.sampling_hooks:
+            pl_module.sampling_hooks.remove(self.hook)
+        self.hook = None
+
+    def on_predict_start(self, trainer, pl_module) -> None:
+        self.install(pl_module)
+
+    def on_predict_end(self, trainer, pl_module) -> None:
+        self.remove(pl_module)
+
+    def on_validation_start(self, trainer, pl_module) -> None:
+        self.install(pl_module)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        self.remove(pl_module)
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        self.install(pl_module)
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        self.remove(pl_module)

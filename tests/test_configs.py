@@ -1,0 +1,56 @@
+"""Every YAML under configs/ parses against the code (LightningCLI, nothing instantiated)."""
+
+from pathlib import Path
+
+import pytest
+
+from drivelaw.lightning_cli import DriveLawCLI
+
+CONFIGS = Path(__file__).parents[1] / "configs"
+STAGES = sorted(p for p in CONFIGS.glob("stage*.yaml"))
+OVERLAYS = sorted(p for p in CONFIGS.rglob("*.yaml") if p not in STAGES)
+
+
+class ParseOnly(DriveLawCLI):
+    def instantiate_classes(self) -> None:  # parse and type-check, build nothing
+        pass
+
+
+def parse(*files, extra=()):
+    args = [arg for f in files for arg in ("--config", str(f))] + list(extra)
+    return ParseOnly(args=args, run=False).config
+
+
+def test_there_are_stage_configs():
+    assert {p.name for p in STAGES} >= {"stage1.yaml", "stage2.yaml"}
+
+
+@pytest.mark.parametrize("stage", STAGES, ids=lambda p: p.name)
+def test_stage_config_parses_with_the_papers_values(stage):
+    config = parse(stage)
+    model = config["model"]["init_args"]
+    assert config["trainer"]["max_steps"] > 0
+    if stage.name in ("stage1.yaml", "stage2.yaml"):
+        assert model["optimizer"]["init_args"]["lr"] == 1e-5
+        assert model["optimizer"]["init_args"]["weight_decay"] == 0.05
+        assert config["data"]["init_args"]["batch_size"] == 4
+        assert config["trainer"]["max_steps"] == 30000
+
+
+def test_stage_sizes_match_the_paper():
+    stage1 = parse(CONFIGS / "stage1.yaml")["data"]["init_args"]
+    stage2 = parse(CONFIGS / "stage2.yaml")["data"]["init_args"]
+    assert (stage1["width"], stage1["height"], stage1["num_frames"]) == (736, 352, 121)
+    assert (stage2["width"], stage2["height"], stage2["num_frames"]) == (1280, 704, 25)
+
+
+@pytest.mark.parametrize("stage", STAGES, ids=lambda p: p.name)
+@pytest.mark.parametrize("overlay", OVERLAYS, ids=lambda p: str(p.relative_to(CONFIGS)))
+def test_overlays_compose_on_every_stage(stage, overlay):
+    parse(stage, overlay)
+
+
+def test_sweep_style_overrides_parse():
+    config = parse(CONFIGS / "stage2.yaml", CONFIGS / "tiny.yaml", extra=["--model.init_args.guidance_scale=3.0", "--model.init_args.hybrid_t1=0.05"])
+    assert config["model"]["init_args"]["guidance_scale"] == 3.0
+    assert config["model"]["init_args"]["preset"] == "tiny"

@@ -159,3 +159,27 @@ def test_paper_preset_has_the_papers_sizes():
     assert len(transformer.transformer_blocks) == 28
     assert transformer.config.num_attention_heads * transformer.config.attention_head_dim == 2048
     assert 1.8e9 < parameters < 2.2e9  # the paper's "2B video DiT"
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    batch = video_batch(batch_size=1)
+    grads = []
+    for checkpointing in (False, True):
+        model = tiny_model(gradient_checkpointing=checkpointing, seed=5)
+        model.train()
+        loss = model.flow_loss(batch, generator=torch.Generator().manual_seed(0))
+        loss.backward()
+        grads.append(torch.cat([p.grad.flatten() for p in model.dit.parameters() if p.grad is not None]))
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)
+
+
+def test_ema_follows_the_dit_and_is_used_for_sampling():
+    model = tiny_model(ema_decay=0.5)
+    for step in range(2):
+        with torch.no_grad():
+            for parameter in model.dit.parameters():
+                parameter.add_(1.0)
+        model.on_train_batch_end(None, None, step)  # first update copies, the second averages
+    assert model.sampling_dit is model.ema.module
+    raw, ema = next(model.dit.parameters()), next(model.ema.module.parameters())
+    torch.testing.assert_close(raw - ema, torch.full_like(raw, 0.5))

@@ -9,7 +9,7 @@ neither runs in the loop.
 
 Generation: Euler over ``sampling_steps`` on a shifted schedule with the conditioning tokens
 kept clean, optional classifier-free guidance, step hooks (``self.sampling_hooks``, where the
-``NoiseReinjection`` callback installs itself) and hybrid decoding at ``hybrid_t1``.
+``NoiseReinjection`` callback installs its hook) and hybrid decoding at ``hybrid_t1``.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from drivelaw.diffusion.flow import (
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided, hybrid_decode
 from drivelaw.diffusion.schedules import resolution_shift
 from drivelaw.models.build import build_video_models
+from drivelaw.models.fingerprint import check_latent_provenance
 from drivelaw.models.presets import PresetName
 
 FROZEN_PREFIXES = ("vae.", "text.")
@@ -94,6 +95,11 @@ class VideoWorldModel(L.LightningModule):
         self.lr_scheduler = lr_scheduler
         self.sampler = FlowEulerSampler(sampling_steps)
         self.sampling_hooks: list[Callable] = []
+
+    def setup(self, stage: str) -> None:
+        # Latent shards (LatentDataModule) must come from this model's frozen VAE and text encoder.
+        datamodule = getattr(self._trainer, "datamodule", None)
+        check_latent_provenance(getattr(datamodule, "provenance", None), vae=self.vae, text_encoder=self.text)
 
     # -- geometry ------------------------------------------------------------------------------
 

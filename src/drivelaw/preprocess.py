@@ -1,0 +1,331 @@
+"""``drivelaw preprocess``: encode clip shards once into ``drivelaw.latents/1`` shards.
+
+The frozen VAE and T5 cost a large part of a stage 1-2 training step; their outputs do not change
+between epochs in the deterministic view, so they can be computed once::
+
+    drivelaw preprocess --config configs/stage2.yaml [--config configs/tiny.yaml ...] --out latents/ \\
+        [--split train|val|test] [--windows-per-clip N] [--batch-size B] [--num-workers W] \\
+        [--device cuda] [--precision 32|bf16-mixed] [--samples-per-shard 100] [--overwrite] \\
+        [--data.init_args.train_shards='[data/shards/train-*.tar]' ...]
+
+Model and data come from the same LightningCLI YAMLs a run trains with (``model`` must be a
+``VideoWorldModel``, ``data`` a ``VideoClipDataModule``; a synthetic source is generated first, as
+in training). Extra ``--model.*``, ``--data.*`` and ``--trainer.*`` arguments override them like
+in ``drivelaw fit``; ``trainer.logger`` is turned off (nothing is logged).
+
+For each clip of ``--split`` the video view runs in its deterministic (validation) mode at
+``--windows-per-clip`` evenly spaced start frames: 1 (default) is the first window, the one
+validation would use; N > 1 spreads N windows from the first to the last valid start (fewer when
+the clip has fewer valid starts), a fixed stand-in for the random starts of online training (which
+latents cannot reproduce: a run on them sees the same windows every epoch). Each window becomes
+one sample ``<clip key>-w<start frame of the source clip>`` in ``<out>/<split>-latents-%06d.tar``; see
+:mod:`drivelaw.data.latents` for the layout and for how to train from these shards.
+
+Bad clips are skipped and counted as in training (``data.init_args.max_skip_fraction`` applies).
+Shards are written atomically (``.tar.tmp``, renamed when complete), and an output folder that
+already holds ``<split>-latents-*.tar`` is refused unless ``--overwrite`` (which deletes them
+first), so shards of two runs never mix.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections import Counter
+from contextlib import nullcontext
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from drivelaw.data.clip import parse_clip
+from drivelaw.data.datamodules import VideoClipDataModule
+from drivelaw.data.latents import LATENT_SCHEMA
+from drivelaw.data.pipeline import ClipStream, expand_shards
+from drivelaw.data.prompts import motion_prompt
+from drivelaw.data.schema import SPLITS, encode_json, encode_npy
+from drivelaw.data.skips import TooManyBadSamples
+from drivelaw.data.video_view import VideoView, resize_cover, to_model_video
+from drivelaw.data.writer import ShardSink
+
+SOURCE = "latents"
+"""The ``<source>`` part of the output shard names: ``<split>-latents-%06d.tar``."""
+OVERRIDE_PREFIXES = ("--model", "--data", "--trainer", "--seed_everything")
+SKIPS_ITEM = "__skips__"
+
+
+# ---------------------------------------------------------------------------------------------
+# Windows of a clip
+# ---------------------------------------------------------------------------------------------
+
+
+def window_starts(timestamps_us: np.ndarray, num_frames: int, fps: float, windows: int) -> np.ndarray:
+    """Start frames of ``windows`` evenly spaced ``num_frames``-frame windows at ``fps`` (unique, sorted).
+
+    A start is valid when the window ends by the last frame (the rule of ``VideoView.frame_indices``);
+    an empty result means the clip is too short.
+    """
+    span_us = (num_frames - 1) * 1e6 / fps
+    valid = np.flatnonzero(timestamps_us <= timestamps_us[-1] - span_us + 1.0)
+    if len(valid) == 0:
+        return valid
+    picks = np.linspace(0, len(valid) - 1, min(windows, len(valid))).round().astype(int)
+    return valid[np.unique(picks)]
+
+
+@dataclass
+class WindowedVideoView:
+    """The deterministic video view of a clip at several start frames; the clip is decoded once.
+
+    Returns ``{"key", "meta", "windows": [{"start", "video" (3, T, H, W), "ego" [T, 8], "prompt"}]}``.
+    """
+
+    view: VideoView
+    """The view with ``train=False`` (its first valid start is the window's start)."""
+    windows_per_clip: int = 1
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        view = self.view
+        clip = parse_clip(sample)
+        timestamps = clip.timestamps_us
+        starts = window_starts(timestamps, view.num_frames, view.fps, self.windows_per_clip)
+        if len(starts) == 0:
+            view.frame_indices(timestamps, clip.key, epoch)  # raises the view's "clip too short" error
+        frames = clip.frames()
+        windows = []
+        for start in starts:
+            # On the clip cut at ``start``, the deterministic view's first window starts at ``start``.
+            indices = start + view.frame_indices(timestamps[start:], clip.key, epoch)
+            ego = clip.ego[indices] if clip.ego is not None else None
+            windows.append(
+                {
+                    "start": int(start),
+                    "video": to_model_video(resize_cover(frames[indices], view.width, view.height)),
+                    "ego": ego if ego is not None else np.zeros((view.num_frames, 8), np.float32),
+                    "prompt": motion_prompt(ego, view.fps, view.history_frames, view.motion_window, view.prompt_bins),
+                }
+            )
+        return {"key": clip.key, "meta": clip.meta, "windows": windows}
+
+
+class ReportingClipStream(ClipStream):
+    """A ClipStream whose every reader ends with ``{SKIPS_ITEM: skip summary}``, so that the counts of
+    DataLoader worker processes reach the main process."""
+
+    def __iter__(self):
+        yield from super().__iter__()
+        yield {SKIPS_ITEM: self.skips.summary()}
+
+
+def _as_is(item):
+    return item
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding and writing
+# ---------------------------------------------------------------------------------------------
+
+
+def latent_sample(clip: dict, window: dict, latent: np.ndarray, embeds: np.ndarray, mask: np.ndarray, provenance: dict) -> dict:
+    """The WebDataset sample of one encoded window (layout in :mod:`drivelaw.data.latents`)."""
+    meta = {
+        **clip["meta"],
+        "window_start": window["start"],
+        "prompt": window["prompt"],
+        "latents": {**provenance, "source_key": clip["key"]},
+    }
+    return {
+        "__key__": f"{clip['key']}-w{window['start']}",
+        "latent.npy": encode_npy(latent.astype(np.float16)),
+        "prompt.npy": encode_npy(embeds.astype(np.float16)),
+        "prompt_mask.npy": encode_npy(mask.astype(np.uint8)),
+        "ego.npy": encode_npy(np.asarray(window["ego"], np.float32)),
+        "json": encode_json(meta),
+    }
+
+
+class WindowEncoder:
+    """Encodes windows in batches of ``batch_size`` with the VAE and the text encoder, then writes them."""
+
+    def __init__(self, vae, text, sink, provenance: dict, batch_size: int, device: torch.device, precision: str):
+        self.vae, self.text, self.sink = vae, text, sink
+        self.provenance = provenance
+        self.batch_size = batch_size
+        self.device = device
+        self.precision = precision
+        self.pending: list[tuple[dict, dict]] = []
+        self.written = 0
+
+    def add(self, clip: dict, window: dict) -> None:
+        self.pending.append((clip, window))
+        if len(self.pending) >= self.batch_size:
+            self.flush()
+
+    @torch.no_grad()
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        batch, self.pending = self.pending, []
+        video = torch.stack([window["video"] for _, window in batch]).to(self.device)  # (B, 3, T, H, W)
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if self.precision == "bf16-mixed" else nullcontext()
+        )
+        with autocast:
+            latents = self.vae.encode(video)  # (B, C, F, h, w)
+            embeds, masks = self.text([window["prompt"] for _, window in batch])  # (B, L, D), (B, L)
+        latents = latents.float().cpu().numpy().astype(np.float16)
+        embeds = embeds.float().cpu().numpy().astype(np.float16)
+        if not (np.isfinite(latents).all() and np.isfinite(embeds).all()):
+            raise RuntimeError(
+                "latents or prompt embeddings overflow float16 (or are NaN); check the model's weights and --precision"
+            )
+        masks = masks.cpu().numpy()
+        for row, (clip, window) in enumerate(batch):
+            self.sink.write(latent_sample(clip, window, latents[row], embeds[row], masks[row], self.provenance))
+            self.written += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="drivelaw preprocess",
+        description="Encode drivelaw.clip/1 shards once with the frozen VAE and text encoder into "
+        "<out>/<split>-latents-%%06d.tar (drivelaw.latents/1). Further --model.*, --data.*, --trainer.* "
+        "arguments override the configs as in `drivelaw fit`.",
+    )
+    parser.add_argument("--config", action="append", required=True, help="a LightningCLI YAML (repeat to stack; later wins)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--split", choices=SPLITS, default="train", help="which split of the data config to encode (default train)")
+    parser.add_argument(
+        "--windows-per-clip",
+        type=int,
+        default=1,
+        help="evenly spaced windows per clip, first to last valid start (default 1: the first window, as validation)",
+    )
+    parser.add_argument("--batch-size", type=int, default=4, help="windows per VAE batch (default 4)")
+    parser.add_argument("--num-workers", type=int, help="decoding worker processes (default: the data config's num_workers)")
+    parser.add_argument("--samples-per-shard", type=int, default=100, help="samples per output shard (default 100)")
+    parser.add_argument("--device", help="where the models run (default cuda if available, else cpu)")
+    parser.add_argument(
+        "--precision", choices=("32", "bf16-mixed"), default="32", help="32 (default) or bf16 autocast while encoding"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="delete this split's latent shards in --out first")
+    return parser
+
+
+def _fail(message: str) -> int:
+    print(f"drivelaw preprocess: {message}", file=sys.stderr)
+    return 2
+
+
+def _old_outputs(out: Path, split: str) -> list[Path]:
+    """This split's shards (finished or ``.tar.tmp`` left by a killed run) already in ``out``."""
+    return sorted(out.glob(f"{split}-{SOURCE}-*.tar")) + sorted(out.glob(f"{split}-{SOURCE}-*.tar.tmp"))
+
+
+def preprocess_main(argv: list[str]) -> int:
+    parser = _parser()
+    args, overrides = parser.parse_known_args(argv)
+    unknown = [a for a in overrides if a.startswith("-") and not a.startswith(OVERRIDE_PREFIXES)]
+    if unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)} (config overrides start with --model, --data or --trainer)")
+    if args.windows_per_clip < 1 or args.batch_size < 1 or args.samples_per_shard < 1:
+        parser.error("--windows-per-clip, --batch-size and --samples-per-shard must be >= 1")
+    out = Path(args.out).expanduser()
+    old = _old_outputs(out, args.split)
+    if old and not args.overwrite:
+        return _fail(
+            f"{out} already holds {len(old)} {args.split}-{SOURCE} shard file(s) (from an earlier or interrupted "
+            "run); pass --overwrite to replace them, or choose another --out"
+        )
+
+    # The model stack (diffusers, transformers) loads only when the command runs.
+    from drivelaw.lightning_cli import DriveLawCLI
+    from drivelaw.lit.video import VideoWorldModel
+    from drivelaw.models.fingerprint import model_fingerprint
+
+    cli_args = [a for config in args.config for a in ("--config", config)] + overrides + ["--trainer.logger=false"]
+    cli = DriveLawCLI(args=cli_args, run=False)
+    model, datamodule = cli.model, cli.datamodule
+    if not isinstance(model, VideoWorldModel):
+        return _fail(f"the config's model is {type(model).__name__}; preprocess needs a drivelaw.lit.video.VideoWorldModel")
+    if not isinstance(datamodule, VideoClipDataModule):
+        return _fail(
+            f"the config's data is {type(datamodule).__name__}; preprocess reads a drivelaw.data.VideoClipDataModule "
+            "(clip shards or source: synthetic)"
+        )
+    datamodule.prepare_data()
+    # Only the chosen split is resolved: setup("fit") would also insist on the val shards.
+    patterns = datamodule._shards(args.split)
+    if not patterns:
+        return _fail(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
+    urls = expand_shards(patterns)
+    for path in old:  # --overwrite, once the configs are known to work
+        path.unlink()
+
+    # Fingerprints of the models as the config builds them, before any move or cast.
+    provenance = {
+        "schema": LATENT_SCHEMA,
+        "vae": model_fingerprint(model.vae),
+        "text_encoder": model_fingerprint(model.text),
+        "num_frames": datamodule.view.num_frames,
+        "width": datamodule.view.width,
+        "height": datamodule.view.height,
+        "fps": float(datamodule.view.fps),
+    }
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    vae, text = model.vae.to(device), model.text.to(device)
+    view = WindowedVideoView(replace(datamodule.view, train=False), args.windows_per_clip)
+    stream = ReportingClipStream(urls, view, shuffle=False, max_skip_fraction=datamodule.max_skip_fraction)
+    num_workers = datamodule.num_workers if args.num_workers is None else args.num_workers
+    loader = torch.utils.data.DataLoader(stream, batch_size=None, num_workers=num_workers, collate_fn=_as_is)
+    print(
+        f"drivelaw preprocess: {len(urls)} {args.split} shard(s) -> {out}; vae {provenance['vae']}, "
+        f"text_encoder {provenance['text_encoder']}; {provenance['num_frames']} frames at {provenance['width']}x"
+        f"{provenance['height']}, {provenance['fps']:g} Hz; {args.windows_per_clip} window(s) per clip on {device}"
+    )
+
+    clips, skipped, reasons = 0, 0, Counter()
+    sink = ShardSink(out, args.split, SOURCE, max_count=args.samples_per_shard)
+    try:
+        with sink, tqdm(desc="preprocess", unit="clip", file=sys.stderr) as progress:
+            encoder = WindowEncoder(vae, text, sink, provenance, args.batch_size, device, args.precision)
+            for item in loader:
+                if SKIPS_ITEM in item:
+                    skipped += item[SKIPS_ITEM]["skipped"]
+                    reasons.update(item[SKIPS_ITEM]["reasons"])
+                    continue
+                clips += 1
+                for window in item["windows"]:
+                    encoder.add(item, window)
+                progress.update(1)
+                progress.set_postfix(samples=encoder.written + len(encoder.pending), skipped=skipped)
+            encoder.flush()
+    except TooManyBadSamples as error:
+        print(f"drivelaw preprocess: {error}", file=sys.stderr)
+        print(f"the {len(sink.written)} shard(s) finished so far stay in {out}; rerun with --overwrite", file=sys.stderr)
+        return 1
+    written = sink.written
+    total_bytes = sum(path.stat().st_size for path in written)
+    per_sample = total_bytes / encoder.written if encoder.written else 0.0
+    why = f" ({', '.join(f'{k}: {v}' for k, v in reasons.most_common())})" if skipped else ""
+    print(f"clips: {clips} written, {skipped} skipped{why}")
+    print(f"samples: {encoder.written} in {len(written)} shard(s), {per_sample:,.0f} bytes per sample")
+    print(f"latent shards: {out}")
+    return 0 if encoder.written else 1
+
+
+def main() -> int:  # pragma: no cover - `python -m drivelaw.preprocess`
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    return preprocess_main(sys.argv[1:])
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

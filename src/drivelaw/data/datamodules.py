@@ -208,6 +208,7 @@ class PlanningDataModule(ClipDataModule):
         future_rate_hz: float = 2.0,
         width: int = 512,
         height: int = 256,
+        with_future_frames: bool = False,
         **kwargs,
     ) -> None:
         """
@@ -218,7 +219,11 @@ class PlanningDataModule(ClipDataModule):
             future_rate_hz: Rate of the future poses (Hz); 8 at 2 Hz cover 4 s.
             width: History frame width (multiple of 32).
             height: History frame height (multiple of 32).
+            with_future_frames: Also yield ``future`` frames at the pose times (the video loss of
+                ``video_mode: isolated`` needs them).
             **kwargs: The shared fields of :class:`ClipDataModule`.
         """
-        self.view = PlanningView(history_frames, history_rate_hz, future_poses, future_rate_hz, width, height)
+        self.view = PlanningView(
+            history_frames, history_rate_hz, future_poses, future_rate_hz, width, height, with_future_frames
+        )
         super().__init__(**kwargs)

@@ -42,6 +42,8 @@ class PlanningView:
     width: int = 512
     """Width of the history frames (multiple of 32: they go through the video VAE)."""
     height: int = 256
+    with_future_frames: bool = False
+    """Also return the camera frames at the future pose times (for the video loss of stage 3)."""
     train: bool = True
     seed: int = 0
     prompt_bins: PromptBins = field(default_factory=PromptBins)
@@ -90,7 +92,8 @@ class PlanningView:
         future_times = now + np.arange(1, self.future_poses + 1) * 1e6 / self.future_rate_hz
         future_index = nearest_frames(timestamps, future_times, tolerance_us=0.25e6 / self.future_rate_hz)
 
-        frames = resize_cover(clip.frames()[history_index], self.width, self.height)
+        decoded = clip.frames()
+        frames = resize_cover(decoded[history_index], self.width, self.height)
         trajectory = to_ego_frame(interpolate_poses(timestamps, poses, future_times), anchor_pose)
         history_poses = to_ego_frame(poses[history_index], anchor_pose)
         status = clip.ego[anchor]
@@ -99,7 +102,7 @@ class PlanningView:
         velocity = status[[EGO["vx"], EGO["vy"]]]
         acceleration = status[[EGO["ax"], EGO["ay"]]]
         history_ego = clip.ego[history_index]
-        return {
+        example = {
             "key": clip.key,
             "history": to_model_video(frames),  # (3, history_frames, H, W)
             "history_poses": torch.from_numpy(history_poses.astype(np.float32)),  # (history_frames, 3)
@@ -112,6 +115,10 @@ class PlanningView:
             "map": self._map(clip, anchor_pose),
             "prompt": motion_prompt(history_ego, self.history_rate_hz, self.history_frames, "past", self.prompt_bins),
         }
+        if self.with_future_frames:
+            future = resize_cover(decoded[future_index], self.width, self.height)
+            example["future"] = to_model_video(future)  # (3, future_poses, H, W)
+        return example
 
     @staticmethod
     def _agents(clip: Clip, frame_index: np.ndarray, anchor_pose: np.ndarray) -> np.ndarray:

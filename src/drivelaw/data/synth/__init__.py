@@ -1,0 +1,9 @@
+"""Procedural synthetic driving world: roads, traffic rules and a perspective camera.
+
+:func:`make_scene` is the entry point; :mod:`.world` lays out roads and drives the vehicles
+(pure numpy), :mod:`.render` draws the front camera (OpenCV).
+"""
+
+from drivelaw.data.synth.scene import SyntheticScene, make_scene
+
+__all__ = ["SyntheticScene", "make_scene"]

@@ -1,0 +1,70 @@
+"""`drivelaw data synth`: deterministic shards that pass inspect; the synthetic source of the DataModules."""
+
+from pathlib import Path
+
+import numpy as np
+from webdataset.tariterators import tarfile_samples
+
+from drivelaw.cli import main
+from drivelaw.data import SyntheticData, VideoClipDataModule
+from drivelaw.data.clip import parse_clip
+from drivelaw.data.synthetic import SynthSpec, synthetic_shards, write_synthetic_shards
+
+SMALL = dict(scenes=3, seed=7, split="train", frames=17, fps=8.0, width=64, height=32, scenes_per_shard=2)
+
+
+def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
+    first = write_synthetic_shards(SynthSpec(**SMALL), tmp_path / "a", progress=False)
+    again = write_synthetic_shards(SynthSpec(**SMALL), tmp_path / "b", progress=False)
+    other = write_synthetic_shards(SynthSpec(**{**SMALL, "seed": 8}), tmp_path / "c", progress=False)
+    assert [p.name for p in first] == ["train-synthetic-000000.tar", "train-synthetic-000001.tar"]
+    assert [p.read_bytes() for p in first] == [p.read_bytes() for p in again]
+    assert first[0].read_bytes() != other[0].read_bytes()
+
+
+def test_commands_in_the_json_match_the_ego_path(tmp_path):
+    from drivelaw.data.ego import driving_commands
+
+    shards = write_synthetic_shards(SynthSpec(**SMALL), tmp_path, progress=False)
+    for sample in tarfile_samples([{"url": str(shards[0])}]):
+        clip = parse_clip(sample)
+        assert clip.meta["command"] == driving_commands(clip.ego, clip.timestamps_us).tolist()
+        assert clip.agents is not None and clip.map["lane_centerlines"]
+
+
+def test_cli_synth_then_inspect_and_preview(tmp_path, capsys):
+    out = tmp_path / "synth"
+    assert main(["data", "synth", "--out", str(out), "--scenes", "2", "--frames", "9", "--width", "64", "--height", "32",
+                 "--split", "val", "--preview", str(tmp_path / "preview.png")]) == 0
+    assert (tmp_path / "preview.png").stat().st_size > 0
+    assert main(["data", "inspect", str(out)]) == 0
+    assert "synthetic   val: 2 clips, 18 frames" in capsys.readouterr().out
+
+
+def test_bad_synth_arguments_exit_with_a_message(tmp_path, capsys):
+    assert main(["data", "synth", "--out", str(tmp_path), "--scenes", "0"]) == 2
+    assert "scenes must be positive" in capsys.readouterr().err
+
+
+def test_synthetic_source_generates_once_into_a_cache_keyed_by_parameters(tmp_path):
+    spec = SynthSpec(**SMALL)
+    shards = synthetic_shards(spec, tmp_path)
+    stamp = Path(shards[0]).stat().st_mtime_ns
+    assert synthetic_shards(spec, tmp_path) == shards  # reused, not regenerated
+    assert Path(shards[0]).stat().st_mtime_ns == stamp
+    assert synthetic_shards(SynthSpec(**{**SMALL, "width": 96}), tmp_path) != shards
+
+
+def test_video_datamodule_on_the_synthetic_source(tmp_path):
+    dm = VideoClipDataModule(
+        num_frames=9, width=64, height=32, history_frames=1, source="synthetic", cache_dir=str(tmp_path),
+        synthetic=SyntheticData(train_scenes=2, val_scenes=1, frames=17, width=64, height=32, scenes_per_shard=1),
+        batch_size=2, num_workers=0,
+    )
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["video"].shape == (2, 3, 9, 32, 64)
+    video = batch["video"].numpy()
+    assert video[:, :, :, :8].mean() != video[:, :, :, -8:].mean()  # sky differs from road: not noise
+    assert np.isfinite(video).all()

@@ -36,12 +36,20 @@ def _decode_count(blob: bytes) -> int:
     return len(decode_mp4(blob))
 
 
-def loader_pass(dm: VideoClipDataModule, frames_per_clip: int) -> tuple[int, int, float]:
-    """(clips, decoded frames, seconds) for one epoch of the train loader, workers started inside."""
+def loader_pass(dm: VideoClipDataModule, frames_per_clip: int) -> dict[str, tuple[int, int, float]]:
+    """(clips, decoded frames, seconds) for one epoch of the train loader: the whole epoch
+    (worker start-up included) and the steady state after the first batch."""
     loader = dm.train_dataloader()
     start = time.perf_counter()
-    clips = sum(len(batch["key"]) for batch in loader)
-    return clips, clips * frames_per_clip, time.perf_counter() - start
+    iterator = iter(loader)
+    first = len(next(iterator)["key"])
+    steady_start = time.perf_counter()
+    rest = sum(len(batch["key"]) for batch in iterator)
+    end = time.perf_counter()
+    return {
+        "train loader": (first + rest, (first + rest) * frames_per_clip, end - start),
+        "  (steady)": (rest, rest * frames_per_clip, end - steady_start),
+    }
 
 
 def main() -> None:
@@ -65,7 +73,7 @@ def main() -> None:
     dm.setup("fit")
 
     bare_decode(shards[:1], 1)  # warm up the codec and the page cache
-    results = {"bare decode": bare_decode(shards, args.workers), "train loader": loader_pass(dm, args.frames)}
+    results = {"bare decode": bare_decode(shards, args.workers), **loader_pass(dm, args.frames)}
     processes = max(1, args.workers)
     print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {processes} process(es)")
     print(f"{'':>14} {'clips/s':>9} {'frames/s':>10}")
@@ -73,8 +81,8 @@ def main() -> None:
     for name, (clips, frames, seconds) in results.items():
         rates[name] = clips / seconds
         print(f"{name:>14} {clips / seconds:9.2f} {frames / seconds:10.1f}")
-    ratio = rates["train loader"] / rates["bare decode"]
-    print(f"ratio loader / bare decode: {ratio:.2f} (target >= 0.80)")
+    print(f"ratio loader / bare decode: {rates['train loader'] / rates['bare decode']:.2f} whole epoch, "
+          f"{rates['  (steady)'] / rates['bare decode']:.2f} steady state (target >= 0.80)")
 
 
 if __name__ == "__main__":

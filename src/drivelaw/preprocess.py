@@ -89,7 +89,7 @@ class WindowedVideoView:
 
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
         view = self.view
-        clip = parse_clip(sample)
+        clip = parse_clip(sample, with_scene=False)
         timestamps = clip.timestamps_us
         starts = window_starts(timestamps, view.num_frames, view.fps, self.windows_per_clip)
         if len(starts) == 0:

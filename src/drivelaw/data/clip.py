@@ -42,17 +42,22 @@ class Clip:
     def timestamps_us(self) -> np.ndarray:
         return np.asarray(self.meta["timestamps_us"], dtype=np.int64)
 
-    def frames(self) -> np.ndarray:
-        """Decoded RGB ``uint8 [T, H, W, 3]``; raises if the count or size disagrees with the json."""
-        frames = decode_mp4(self.mp4, expected_frames=self.num_frames)
+    def frames(self, stop_after: int | None = None) -> np.ndarray:
+        """Decoded RGB ``uint8 [T, H, W, 3]`` (the first ``stop_after`` frames if given); raises if the
+        count or size disagrees with the json."""
+        frames = decode_mp4(self.mp4, expected_frames=self.num_frames, stop_after=stop_after)
         height, width = frames.shape[1:3]
         if (width, height) != (self.meta["width"], self.meta["height"]):
             raise SchemaError(f"mp4 is {width}x{height}, json says {self.meta['width']}x{self.meta['height']}")
         return frames
 
 
-def parse_clip(sample: dict) -> Clip:
-    """Check a raw WebDataset sample (suffix -> bytes) and parse everything but the video."""
+def parse_clip(sample: dict, with_scene: bool = True) -> Clip:
+    """Check a raw WebDataset sample (suffix -> bytes) and parse everything but the video.
+
+    ``with_scene=False`` leaves ``agents.npy`` and ``map.json`` unparsed (``None``): the video
+    view needs neither, and a detailed map costs more to parse than the rest of the sample.
+    """
     key = sample.get("__key__", "?")
     for required in ("json", "mp4"):
         if required not in sample:
@@ -62,9 +67,9 @@ def parse_clip(sample: dict) -> Clip:
     if has_ego(meta) and "ego.npy" not in sample:
         raise SchemaError("sample is missing key 'ego.npy' (json does not say has_ego: false)")
     ego = decode_npy(sample["ego.npy"]) if "ego.npy" in sample else None
-    agents = decode_npy(sample["agents.npy"]) if "agents.npy" in sample else None
+    agents = decode_npy(sample["agents.npy"]) if with_scene and "agents.npy" in sample else None
     validate_arrays(meta, ego, agents)
-    map_data = decode_json(sample["map.json"]) if "map.json" in sample else None
+    map_data = decode_json(sample["map.json"]) if with_scene and "map.json" in sample else None
     if map_data is not None:
         validate_map(map_data)
     return Clip(key, sample.get("__url__", "?"), meta, sample["mp4"], ego, agents, map_data)

@@ -15,7 +15,7 @@ def write_contact_sheet(shards: list[str], path: str, clips: int = 4, frames_per
     rows = []
     for url in expand_shards(shards):
         for sample in tarfile_samples([{"url": url}]):
-            frames = parse_clip(sample).frames()
+            frames = parse_clip(sample, with_scene=False).frames()
             picks = np.linspace(0, len(frames) - 1, frames_per_clip).round().astype(int)
             rows.append(np.concatenate([np.pad(frames[i], ((2, 2), (2, 2), (0, 0))) for i in picks], axis=1))
             if len(rows) == clips:

@@ -47,11 +47,13 @@ def encode_mp4(frames: np.ndarray, fps: float, quality: int = 95) -> bytes:
         os.unlink(path)
 
 
-def decode_mp4(data: bytes, expected_frames: int | None = None) -> np.ndarray:
+def decode_mp4(data: bytes, expected_frames: int | None = None, stop_after: int | None = None) -> np.ndarray:
     """Decode mp4 bytes to RGB ``uint8 [T, H, W, 3]``.
 
     Raises :class:`VideoDecodeError` when nothing decodes, or when ``expected_frames`` is given
     and the stream holds a different number of frames (a truncated upload decodes partially).
+    With ``stop_after``, decoding stops after that many frames (a training window rarely needs
+    the clip's tail); the count check then only asks for ``stop_after`` frames.
     """
     # OpenCV does not keep the stream alive: hold it in a local for the capture's lifetime,
     # or the capture reads freed memory.
@@ -60,7 +62,7 @@ def decode_mp4(data: bytes, expected_frames: int | None = None) -> np.ndarray:
     if not capture.isOpened():
         raise VideoDecodeError("not a decodable mp4 stream")
     frames = []
-    while True:
+    while stop_after is None or len(frames) < stop_after:
         ok, frame = capture.read()
         if not ok:
             break
@@ -68,6 +70,7 @@ def decode_mp4(data: bytes, expected_frames: int | None = None) -> np.ndarray:
     capture.release()
     if not frames:
         raise VideoDecodeError("mp4 stream holds no decodable frame")
-    if expected_frames is not None and len(frames) != expected_frames:
+    wanted = expected_frames if stop_after is None or expected_frames is None else min(stop_after, expected_frames)
+    if wanted is not None and len(frames) != wanted:
         raise VideoDecodeError(f"mp4 holds {len(frames)} frames, json says num_frames={expected_frames}")
     return np.stack(frames)

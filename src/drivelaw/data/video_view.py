@@ -99,9 +99,9 @@ class VideoView:
             raise ValueError(f"clip frame rate cannot be resampled to {self.fps} Hz: {error}") from None
 
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
-        clip = parse_clip(sample)
+        clip = parse_clip(sample, with_scene=False)
         indices = self.frame_indices(clip.timestamps_us, clip.key, epoch)
-        frames = resize_cover(clip.frames()[indices], self.width, self.height)
+        frames = resize_cover(clip.frames(stop_after=int(indices[-1]) + 1)[indices], self.width, self.height)
         ego = clip.ego[indices] if clip.ego is not None else None
         return {
             "key": clip.key,

@@ -1,0 +1,148 @@
+"""Video DiT features at a denoise step: DriveLaW-Act's planning state (paper sec. 3.4, appendix A.2).
+
+The history frames (NAVSIM: 4 at 2 Hz, oldest first) are VAE-encoded one frame per latent frame:
+the causal encoder encodes a clip's first frame on its own, so a single-frame encode is exactly
+how LTX conditions on images. ``future_frames`` latent frames of pure noise follow (default 8:
+one per future pose, 0.5 s apart). RoPE sees the latent frames ``1 / history_rate_hz`` apart,
+since the DiT is told a frame rate of ``temporal_compression x history_rate_hz``.
+
+At denoise step ``k`` (1 = the first step, the paper's default) the sampler first runs ``k - 1``
+Euler steps of an ``sampling_steps``-step schedule, then one DiT pass whose per-block hidden
+states ``(B, N, D)`` are captured by forward hooks on ``transformer_blocks[i]``. Tokens are
+ordered (frame, row, column); ``pool`` averages ``pool x pool`` spatial neighbourhoods per frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from contextlib import contextmanager
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from drivelaw.diffusion.flow import conditioning_frame_mask
+from drivelaw.diffusion.sampler import FlowEulerSampler
+from drivelaw.models.text import PromptEncoder
+from drivelaw.models.vae import VideoVAE
+from drivelaw.models.video_dit import VideoDiT
+
+
+@contextmanager
+def capture_blocks(dit: VideoDiT, blocks: Sequence[int]):
+    """Collect the outputs ``(B, N, D)`` of ``dit.blocks[i]`` for ``i in blocks`` into a dict."""
+    captured: dict[int, torch.Tensor] = {}
+    handles = [
+        dit.blocks[index].register_forward_hook(lambda _m, _i, output, index=index: captured.__setitem__(index, output))
+        for index in blocks
+    ]
+    try:
+        yield captured
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def pool_tokens(tokens: torch.Tensor, frames: int, height: int, width: int, pool: int) -> torch.Tensor:
+    """Average ``pool x pool`` spatial neighbourhoods: ``(B, F*h*w, D)`` -> ``(B, F*(h/p)*(w/p), D)``."""
+    if pool == 1:
+        return tokens
+    batch, _, dim = tokens.shape
+    grid = tokens.view(batch, frames, height, width, dim).permute(0, 1, 4, 2, 3).flatten(0, 1)  # (B*F, D, h, w)
+    pooled = F.avg_pool2d(grid, pool, ceil_mode=True)  # (B*F, D, h', w')
+    return pooled.unflatten(0, (batch, frames)).permute(0, 1, 3, 4, 2).reshape(batch, -1, dim)
+
+
+class VideoDiTFeatures(nn.Module):
+    """Feature source for the planner: ``forward(history, prompts) -> [(B, N, D)] * len(blocks)``."""
+
+    def __init__(
+        self,
+        vae: VideoVAE,
+        dit: VideoDiT,
+        text: PromptEncoder,
+        blocks: Sequence[int] | None = None,
+        denoise_step: int = 1,
+        sampling_steps: int = 30,
+        sampling_shift: float = 1.0,
+        future_frames: int = 8,
+        history_rate_hz: float = 2.0,
+        pool: int = 1,
+    ) -> None:
+        super().__init__()
+        self.vae, self.dit, self.text = vae, dit, text
+        depth = len(dit.blocks)
+        self.blocks = list(range(depth)) if blocks is None else list(blocks)
+        bad = [b for b in self.blocks if not 0 <= b < depth]
+        if bad or not self.blocks:
+            raise ValueError(f"feature blocks {bad or self.blocks} are outside the Video DiT's 0..{depth - 1}")
+        if not 1 <= denoise_step <= sampling_steps:
+            raise ValueError(f"denoise_step={denoise_step} must be in 1..sampling_steps={sampling_steps}")
+        if pool < 1 or future_frames < 1:
+            raise ValueError(f"pool={pool} and future_frames={future_frames} must be >= 1")
+        self.denoise_step = denoise_step
+        self.sampler = FlowEulerSampler(sampling_steps, shift=sampling_shift)
+        self.future_frames = future_frames
+        self.history_rate_hz = history_rate_hz
+        self.pool = pool
+
+    @property
+    def feature_dims(self) -> tuple[int, ...]:
+        return (self.dit.hidden_size,) * len(self.blocks)
+
+    @property
+    def levels(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def fps(self) -> float:
+        return self.vae.temporal_compression * self.history_rate_hz
+
+    def encode_history(self, history: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, T, H, W)`` -> normalized latents ``(B, C, T, h, w)``, one latent frame per image."""
+        batch, _, frames, height, width = history.shape
+        single = history.permute(0, 2, 1, 3, 4).reshape(batch * frames, 3, 1, height, width)  # (B*T, 3, 1, H, W)
+        latents = self.vae.encode(single)  # (B*T, C, 1, h, w)
+        return latents.squeeze(2).unflatten(0, (batch, frames)).permute(0, 2, 1, 3, 4)  # (B, C, T, h, w)
+
+    def forward(
+        self,
+        history: torch.Tensor | None = None,
+        prompts: list[str] | None = None,
+        history_latents: torch.Tensor | None = None,
+        prompt_embeds: torch.Tensor | None = None,
+        prompt_mask: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> list[torch.Tensor]:
+        """Per-block features at the denoise step.
+
+        Takes raw ``history`` frames ``(B, 3, T, H, W)`` and ``prompts``, or their cached encodings
+        ``history_latents`` ``(B, C, T, h, w)`` and ``prompt_embeds`` / ``prompt_mask``.
+        """
+        if history_latents is None:
+            history_latents = self.encode_history(history)
+        if prompt_embeds is None:
+            prompt_embeds, prompt_mask = self.text(list(prompts))
+        batch, channels, past, height, width = history_latents.shape
+        dtype = next(self.dit.parameters()).dtype
+        history_latents = history_latents.to(dtype)
+        noise = torch.randn(
+            (batch, channels, self.future_frames, height, width), generator=generator, device=history_latents.device, dtype=dtype
+        )
+        latents = torch.cat([history_latents, noise], dim=2)  # (B, C, T + F, h, w)
+        frames = past + self.future_frames
+        clean = conditioning_frame_mask((batch, frames, height, width), past, latents.device)  # (B, T+F, h, w)
+        prompt_embeds = prompt_embeds.to(dtype)
+
+        def denoise(x, sigma):
+            return self.dit(x, sigma.to(dtype), prompt_embeds, prompt_mask, self.fps)
+
+        sigmas = self.sampler.sigma_values
+        for index in range(self.denoise_step - 1):
+            sigma = torch.where(clean, 0.0, sigmas[index]).to(dtype)
+            sigma_next = torch.where(clean, 0.0, sigmas[index + 1]).to(dtype)
+            latents = torch.where(clean.unsqueeze(1), latents, self.sampler.step(denoise(latents, sigma), sigma, sigma_next, latents))
+        sigma = torch.where(clean, 0.0, sigmas[self.denoise_step - 1]).to(dtype)  # (B, T+F, h, w)
+        with capture_blocks(self.dit, self.blocks) as captured:
+            denoise(latents, sigma)
+        return [pool_tokens(captured[b], frames, height, width, self.pool) for b in self.blocks]

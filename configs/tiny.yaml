@@ -18,18 +18,11 @@ trainer:
       project: drivelaw
       name: tiny
       offline: true
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        save_last: true
-        every_n_train_steps: 100
-    - class_path: drivelaw.callbacks.VideoPredictionWriter
-    - class_path: drivelaw.callbacks.NoiseReinjection
 model:
   init_args:
     preset: tiny
     pretrained: null
-    sampling_steps: 8
+    sampling_steps: 10
 data:
   init_args:
     source: synthetic

@@ -1,0 +1,63 @@
+# DriveLaW stage 3: DriveLaW-Act, a flow-matching Action DiT on the stage-2 Video DiT's features
+# (paper sec. 3.4 / 4.1): 4 history frames at 2 Hz, 8 poses at 0.5 s over 4 s, batch 192,
+# 44k steps, AdamW lr 3e-5 (fixed), weight decay 1e-5, 5 action steps, features of the first
+# video denoise step, gradient isolation (the Video DiT keeps its own video loss).
+# Set model.init_args.pretrained (LTX-Video folder) and video_checkpoint (the stage-2 checkpoint).
+# CPU try-out: add --config configs/tiny.yaml. Ablations: --config configs/ablations/<name>.yaml.
+seed_everything: 0
+trainer:
+  max_steps: 44000
+  precision: bf16-mixed
+  gradient_clip_val: 1.0
+  log_every_n_steps: 50
+  val_check_interval: 2000
+  check_val_every_n_epoch: null
+  limit_val_batches: 32
+  default_root_dir: outputs/stage3
+  logger:
+    class_path: lightning.pytorch.loggers.WandbLogger
+    init_args:
+      project: drivelaw
+      name: stage3
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        every_n_train_steps: 2000
+        save_last: true
+        save_top_k: -1
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: drivelaw.callbacks.PlanningPredictionWriter
+model:
+  class_path: drivelaw.lit.planner.ChainedPlanner
+  init_args:
+    representation: video
+    video_mode: isolated
+    preset: paper
+    pretrained: checkpoints/LTX-Video-0.9.1
+    video_checkpoint: null
+    denoise_step: 1
+    sampling_steps: 30
+    action_steps: 5
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 3.0e-05
+        weight_decay: 1.0e-05
+data:
+  class_path: drivelaw.data.PlanningDataModule
+  init_args:
+    history_frames: 4
+    history_rate_hz: 2.0
+    future_poses: 8
+    future_rate_hz: 2.0
+    width: 1024
+    height: 512
+    with_future_frames: true
+    train_shards:
+      - data/shards/train-navsim-*.tar
+    val_shards:
+      - data/shards/test-navsim-*.tar
+    batch_size: 192  # per rank: the paper's 192 in total is e.g. 24 on each of 8 GPUs
+    num_workers: 8

@@ -1,0 +1,279 @@
+"""``ChainedPlanner``: DriveLaW-Act (stage 3), a flow-matching Action DiT on Video DiT features.
+
+Loss (paper eq. 10, in drivelaw's sign convention): with normalized GT poses a0, eps ~ N(0, I)
+and t ~ U[0, 1], a_t = (1 - t) a0 + t eps, and the Action DiT predicts v = eps - a0 (the paper's
+target a0 - eps is -v). Inference integrates 5 Euler steps from t = 1 to 0; the features are
+computed once and reused by every action step.
+
+``video_mode`` says how the Video DiT takes part:
+
+- ``frozen``: no gradient anywhere in it; features can also come from feature shards
+  (``drivelaw cache-features``), in which case the DiT never runs;
+- ``isolated`` (the paper's gradient isolation): features reach the planner detached, and the DiT
+  keeps training on its own flow loss over history + future frames (``future`` in the batch);
+- ``joint``: the action loss flows into the DiT as well.
+
+``representation`` picks the feature source of the ablation: ``video`` (default), ``image`` (a
+ResNet's perspective features: the paper's "BEV features" row) or ``vlm`` (LLaVA hidden states).
+Trajectory normalization statistics are fitted on training batches at the start of the first
+fit and saved in the checkpoint as buffers.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+
+from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
+from drivelaw.models.action_dit import build_action_dit
+from drivelaw.models.trajectory_norm import TrajectoryNormalizer
+from drivelaw.models.video_features import VideoDiTFeatures
+
+Representation = Literal["video", "image", "vlm"]
+VideoMode = Literal["frozen", "isolated", "joint"]
+
+
+def l2_at_horizons(prediction: torch.Tensor, target: torch.Tensor, steps: tuple[int, ...] = (1, 3, 5)) -> dict[str, torch.Tensor]:
+    """UniAD-style L2 (m) at the given pose indices (0.5 s steps: 1 s, 2 s, 3 s) and the average."""
+    error = (prediction[..., :2] - target[..., :2]).norm(dim=-1)  # (B, H)
+    out = {f"l2_{(i + 1) / 2:g}s": error[:, i].mean() for i in steps}
+    out["l2_avg"] = torch.stack(list(out.values())).mean()
+    return out
+
+
+class ChainedPlanner(L.LightningModule):
+    def __init__(
+        self,
+        representation: Representation = "video",
+        video_mode: VideoMode = "isolated",
+        preset: Literal["tiny", "paper"] = "paper",
+        pretrained: str | None = None,
+        video_checkpoint: str | None = None,
+        denoise_step: int = 1,
+        sampling_steps: int = 30,
+        feature_blocks: list[int] | None = None,
+        feature_pool: int = 1,
+        future_latent_frames: int = 8,
+        history_rate_hz: float = 2.0,
+        image_backbone: str = "tiny",
+        image_pretrained: str | None = None,
+        vlm: str = "tiny",
+        vlm_pretrained: str | None = None,
+        action_preset: Literal["tiny", "paper"] | None = None,
+        action_steps: int = 5,
+        video_loss_weight: float = 1.0,
+        normalizer_batches: int = 50,
+        optimizer: OptimizerCallable = torch.optim.AdamW,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        seed: int = 0,
+    ) -> None:
+        """
+        Args:
+            representation: Feature source: ``video`` (Video DiT latents), ``image`` (ResNet), ``vlm`` (LLaVA).
+            video_mode: ``frozen``, ``isolated`` (paper: detached features + video loss) or ``joint``.
+            preset: Sizes of the video model (when ``pretrained`` is null) and, unless
+                ``action_preset`` says otherwise, of the Action DiT: ``tiny`` or ``paper``.
+            pretrained: Local diffusers LTX-Video folder (VAE, DiT, T5).
+            video_checkpoint: Stage-2 drivelaw checkpoint whose Video DiT weights are loaded.
+            denoise_step: Video denoise step whose block features feed the planner (1 = first step).
+            sampling_steps: Length of the video schedule the denoise step belongs to.
+            feature_blocks: Video DiT blocks to read (null: all).
+            feature_pool: Average-pool video tokens spatially by this factor.
+            future_latent_frames: Noise latent frames after the history (one per future pose).
+            history_rate_hz: Rate of the history frames (Hz), for RoPE's temporal coordinates.
+            image_backbone: ResNet preset for ``representation: image`` (tiny | paper).
+            image_pretrained: Local transformers ResNet folder.
+            vlm: LLaVA preset for ``representation: vlm``.
+            vlm_pretrained: Local transformers LLaVA folder.
+            action_preset: Action DiT sizes (paper: ~133M parameters); null follows ``preset``.
+            action_steps: Euler steps of the planner at inference (paper: 5).
+            video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
+            normalizer_batches: Training batches used to fit the trajectory statistics.
+            optimizer: Optimizer over the trainable parameters (paper: AdamW, lr 3e-5, wd 1e-5).
+            lr_scheduler: Optional scheduler, stepped every optimizer step.
+            seed: Seed of random initializations.
+        """
+        super().__init__()
+        self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
+        if action_steps < 1 or normalizer_batches < 1:
+            raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
+        if representation != "video" and video_mode != "frozen":
+            raise ValueError(f"video_mode={video_mode!r} needs representation: video; image and vlm features are frozen")
+        torch.manual_seed(seed)
+        self.features = self._build_features()
+        self.action_dit = build_action_dit(action_preset or preset, feature_dims=self.features.feature_dims)
+        self.normalizer = TrajectoryNormalizer(horizon=self.action_dit.config.horizon)
+        self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
+        if video_mode == "frozen" and representation == "video":
+            self.features.dit.requires_grad_(False)
+
+    def _build_features(self):
+        hp = self.hparams
+        if hp.representation == "video":
+            from drivelaw.lit.video import load_dit_weights
+            from drivelaw.models.build import build_video_models
+
+            models = build_video_models(hp.preset, hp.pretrained, seed=hp.seed)
+            if hp.video_checkpoint:
+                load_dit_weights(models.dit, hp.video_checkpoint)
+            return VideoDiTFeatures(
+                models.vae, models.dit, models.text, hp.feature_blocks, hp.denoise_step, hp.sampling_steps,
+                future_frames=hp.future_latent_frames, history_rate_hz=hp.history_rate_hz, pool=hp.feature_pool,
+            )
+        if hp.representation == "image":
+            from drivelaw.models.image_features import ImageBackboneFeatures
+
+            return ImageBackboneFeatures(hp.image_backbone, pretrained=hp.image_pretrained)
+        if hp.representation == "vlm":
+            from drivelaw.models.vlm_features import VLMHiddenStates
+
+            return VLMHiddenStates(hp.vlm, pretrained=hp.vlm_pretrained)
+        raise ValueError(f"representation must be video, image or vlm, got {hp.representation!r}")
+
+    # -- features -----------------------------------------------------------------------------
+
+    def compute_features(self, batch: dict, generator: torch.Generator | None = None) -> list[torch.Tensor]:
+        """Per-level features ``[(B, N, C)]``: from the batch (feature shards) or the source."""
+        if "features" in batch:
+            return [f.to(self.dtype) for f in batch["features"]]
+        with_grad = self.hparams.video_mode == "joint" and self.training
+        with torch.set_grad_enabled(with_grad and torch.is_grad_enabled()):
+            if self.hparams.representation == "video":
+                features = self.features(
+                    history=batch.get("history"),
+                    prompts=batch.get("prompt"),
+                    history_latents=batch.get("history_latents"),
+                    prompt_embeds=batch.get("prompt_embeds"),
+                    prompt_mask=batch.get("prompt_mask"),
+                    generator=generator,
+                )
+            else:
+                features = self.features(batch["history"])
+        return features if with_grad else [f.detach() for f in features]
+
+    # -- losses ---------------------------------------------------------------------------------
+
+    def action_loss(self, batch: dict, features: list[torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        a0 = self.normalizer.normalize(batch["trajectory"].to(self.dtype))  # (B, H, 3)
+        t = torch.rand(a0.shape[0], generator=generator, device=a0.device, dtype=a0.dtype)  # (B,)
+        noise = torch.randn(a0.shape, generator=generator, device=a0.device, dtype=a0.dtype)
+        a_t = add_noise(a0, noise, t)
+        velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), features)  # (B, H, 3)
+        return F.mse_loss(velocity.float(), velocity_target(a0, noise).float())
+
+    def video_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The Video DiT's own flow loss on history + future frames (one latent frame each)."""
+        if "future" not in batch:
+            raise ValueError(
+                f"video_mode={self.hparams.video_mode!r} trains the Video DiT on future frames: set "
+                "data.init_args.with_future_frames: true (or use video_mode: frozen)"
+            )
+        source: VideoDiTFeatures = self.features
+        history = source.encode_history(batch["history"])  # (B, C, T, h, w)
+        future = source.encode_history(batch["future"])  # (B, C, F, h, w)
+        latents = torch.cat([history, future], dim=2).to(self.dtype)
+        batch_size, _, frames, height, width = latents.shape
+        prompt_embeds, prompt_mask = source.text(list(batch["prompt"]))
+        sigma, loss_mask = sample_token_sigmas((batch_size, frames, height, width), history.shape[2], generator, device=latents.device)
+        noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+        velocity = source.dit(add_noise(latents, noise, sigma), sigma.to(latents.dtype), prompt_embeds.to(latents.dtype), prompt_mask, source.fps)
+        return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        features = self.compute_features(batch)
+        loss = self.action_loss(batch, features)
+        self.log("train/action_loss", loss, prog_bar=True, batch_size=len(batch["key"]))
+        if self.hparams.representation == "video" and self.hparams.video_mode in ("isolated", "joint") and "features" not in batch:
+            video = self.video_loss(batch)
+            self.log("train/video_loss", video, batch_size=len(batch["key"]))
+            loss = loss + self.hparams.video_loss_weight * video
+        self.log("train/loss", loss, batch_size=len(batch["key"]))
+        return loss
+
+    def _evaluate(self, batch: dict, batch_idx: int, prefix: str) -> dict:
+        generator = torch.Generator(self.device).manual_seed(40_000 + batch_idx)
+        features = self.compute_features(batch, generator)
+        plan = self.plan(batch, features=features, generator=generator)
+        metrics = l2_at_horizons(plan, batch["trajectory"])
+        metrics["action_loss"] = self.action_loss(batch, features, generator)
+        self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
+        return {"plan": plan, **metrics}
+
+    def validation_step(self, batch: dict, batch_idx: int) -> dict:
+        return self._evaluate(batch, batch_idx, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> dict:
+        return self._evaluate(batch, batch_idx, "test")
+
+    # -- planning -------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def plan(
+        self,
+        batch: dict,
+        features: list[torch.Tensor] | None = None,
+        steps: int | None = None,
+        reuse_features: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame) by Euler steps
+        from noise. ``reuse_features=False`` recomputes the features at every action step (what
+        public implementations do; kept for the benchmark)."""
+        if features is None:
+            features = self.compute_features(batch, generator)
+        steps = steps or self.hparams.action_steps
+        ego_status = batch["ego_status"].to(self.dtype)
+        shape = (ego_status.shape[0], self.action_dit.config.horizon, self.action_dit.config.pose_dim)
+        actions = torch.randn(shape, generator=generator, device=ego_status.device, dtype=self.dtype)
+        times = torch.linspace(1.0, 0.0, steps + 1, device=ego_status.device)
+        for index in range(steps):
+            if not reuse_features and index > 0:
+                features = self.compute_features(batch, generator)
+            t = times[index].expand(shape[0]).to(self.dtype)
+            velocity = self.action_dit(actions, t, ego_status, features)
+            actions = actions + (times[index + 1] - times[index]) * velocity
+        return self.normalizer.denormalize(actions)
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        generator = torch.Generator(self.device).manual_seed(50_000 + batch_idx)
+        return {"key": batch["key"], "plan": self.plan(batch, generator=generator), "batch": batch}
+
+    # -- set-up ---------------------------------------------------------------------------------
+
+    def on_fit_start(self) -> None:
+        if bool(self.normalizer.fitted):
+            return
+        loader = self.trainer.datamodule.train_dataloader()
+        trajectories = []
+        for index, batch in enumerate(loader):
+            trajectories.append(batch["trajectory"])
+            if index + 1 >= self.hparams.normalizer_batches:
+                break
+        local = torch.cat(trajectories).to(self.device)
+        # Every rank fits on the same gathered set, so the statistics agree across ranks.
+        gathered = self.all_gather(local)
+        self.normalizer.fit(gathered.reshape(-1, *local.shape[1:]).cpu())
+        self.normalizer.to(self.device)
+
+    def configure_optimizers(self):
+        parameters = [p for p in self.parameters() if p.requires_grad]
+        optimizer = self.optimizer(parameters)
+        if self.lr_scheduler is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.lr_scheduler(optimizer), "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # The frozen VAE and T5 are rebuilt from the preset / pretrained folder, not saved.
+        state = checkpoint["state_dict"]
+        for key in [k for k in state if k.startswith(("features.vae.", "features.text."))]:
+            del state[key]
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        state = checkpoint["state_dict"]
+        for key, value in self.state_dict().items():
+            if key.startswith(("features.vae.", "features.text.")):
+                state.setdefault(key, value)

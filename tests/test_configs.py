@@ -8,7 +8,15 @@ from drivelaw.lightning_cli import DriveLawCLI
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 STAGES = sorted(p for p in CONFIGS.glob("stage*.yaml"))
-OVERLAYS = sorted(p for p in CONFIGS.rglob("*.yaml") if p not in STAGES)
+ABLATIONS = sorted((CONFIGS / "ablations").glob("*.yaml"))
+OVERLAYS = sorted(p for p in CONFIGS.rglob("*.yaml") if p not in STAGES and p not in ABLATIONS)
+
+
+def overlaid_stages(ablation: Path) -> list[str]:
+    """An ablation's first line names the stages it overlays: ``# overlays: stage3``."""
+    first = ablation.read_text().splitlines()[0]
+    assert first.startswith("# overlays:"), f"{ablation.name} must start with '# overlays: stageN ...'"
+    return first.split(":", 1)[1].split()
 
 
 class ParseOnly(DriveLawCLI):
@@ -21,8 +29,10 @@ def parse(*files, extra=()):
     return ParseOnly(args=args, run=False).config
 
 
-def test_there_are_stage_configs():
-    assert {p.name for p in STAGES} >= {"stage1.yaml", "stage2.yaml"}
+def test_there_are_stage_and_ablation_configs():
+    assert {p.name for p in STAGES} >= {"stage1.yaml", "stage2.yaml", "stage3.yaml"}
+    names = {p.stem for p in ABLATIONS}
+    assert {"representation_bev", "representation_vlm", "denoise_step_5", "reinjection_off", "without_stage1"} <= names
 
 
 @pytest.mark.parametrize("stage", STAGES, ids=lambda p: p.name)
@@ -35,6 +45,14 @@ def test_stage_config_parses_with_the_papers_values(stage):
         assert model["optimizer"]["init_args"]["weight_decay"] == 0.05
         assert config["data"]["init_args"]["batch_size"] == 4
         assert config["trainer"]["max_steps"] == 30000
+    if stage.name == "stage3.yaml":
+        assert model["optimizer"]["init_args"]["lr"] == 3e-5
+        assert model["optimizer"]["init_args"]["weight_decay"] == 1e-5
+        assert (model["action_steps"], model["denoise_step"]) == (5, 1)
+        assert config["data"]["init_args"]["batch_size"] == 192
+        assert config["trainer"]["max_steps"] == 44000
+        data = config["data"]["init_args"]
+        assert (data["history_frames"], data["future_poses"], data["future_rate_hz"]) == (4, 8, 2.0)
 
 
 def test_stage_sizes_match_the_paper():
@@ -48,6 +66,18 @@ def test_stage_sizes_match_the_paper():
 @pytest.mark.parametrize("overlay", OVERLAYS, ids=lambda p: str(p.relative_to(CONFIGS)))
 def test_overlays_compose_on_every_stage(stage, overlay):
     parse(stage, overlay)
+
+
+@pytest.mark.parametrize("ablation", ABLATIONS, ids=lambda p: p.name)
+def test_every_ablation_parses_on_its_stage_alone_and_on_tiny(ablation):
+    for stage in overlaid_stages(ablation):
+        parse(CONFIGS / f"{stage}.yaml", ablation)
+        parse(CONFIGS / f"{stage}.yaml", CONFIGS / "tiny.yaml", ablation)
+
+
+def test_ablations_hold_only_what_changes():
+    for ablation in ABLATIONS:
+        assert len(ablation.read_text().splitlines()) < 25, f"{ablation.name} should only hold what changes"
 
 
 def test_sweep_style_overrides_parse():

@@ -1,0 +1,9 @@
+# overlays: stage3
+# Baseline (paper Table 2, "Constant Velocity"): replaces the planner. Stack it last (after
+# configs/tiny.yaml too): a new class_path keeps only the options that class has.
+trainer:
+  max_steps: 1
+model:
+  class_path: drivelaw.lit.baselines.BaselinePlanner
+  init_args:
+    kind: constant_velocity

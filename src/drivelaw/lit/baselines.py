@@ -1,0 +1,76 @@
+"""``BaselinePlanner``: the paper's table baselines, trained and evaluated like the planner.
+
+- ``constant_velocity``: extrapolates the anchor velocity; nothing to train (the optimizer step is
+  skipped, validation and test report its L2).
+- ``ego_status_mlp``: NAVSIM's Ego Status MLP, an MLP from velocity, acceleration and command to
+  the 8 poses, trained with an L1 loss on the poses.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import lightning as L
+import torch
+from lightning.pytorch.cli import OptimizerCallable
+
+from drivelaw.lit.planner import l2_at_horizons
+from drivelaw.models.baselines import ConstantVelocity, EgoStatusMLP
+
+
+class BaselinePlanner(L.LightningModule):
+    def __init__(
+        self,
+        kind: Literal["constant_velocity", "ego_status_mlp"] = "ego_status_mlp",
+        hidden_dim: int = 512,
+        dt: float = 0.5,
+        horizon: int = 8,
+        optimizer: OptimizerCallable = torch.optim.AdamW,
+    ) -> None:
+        """
+        Args:
+            kind: ``constant_velocity`` or ``ego_status_mlp``.
+            hidden_dim: Width of the Ego Status MLP.
+            dt: Time between poses (s).
+            horizon: Number of poses.
+            optimizer: Optimizer of the MLP.
+        """
+        super().__init__()
+        self.save_hyperparameters(ignore=["optimizer"])
+        if kind == "constant_velocity":
+            self.model = ConstantVelocity(dt=dt, horizon=horizon)
+        elif kind == "ego_status_mlp":
+            self.model = EgoStatusMLP(hidden_dim=hidden_dim, horizon=horizon)
+        else:
+            raise ValueError(f"kind must be constant_velocity or ego_status_mlp, got {kind!r}")
+        self.optimizer = optimizer
+        self.automatic_optimization = kind != "constant_velocity"
+
+    def plan(self, batch: dict) -> torch.Tensor:
+        """Trajectories ``(B, H, 3)`` in the anchor ego frame."""
+        return self.model.plan(batch)
+
+    def training_step(self, batch: dict, batch_idx: int):
+        if not self.automatic_optimization:
+            return None  # constant velocity has nothing to learn
+        loss = self.model.loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
+        return loss
+
+    def _evaluate(self, batch: dict, prefix: str) -> dict:
+        metrics = l2_at_horizons(self.plan(batch), batch["trajectory"])
+        self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
+        return metrics
+
+    def validation_step(self, batch: dict, batch_idx: int) -> dict:
+        return self._evaluate(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> dict:
+        return self._evaluate(batch, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        return {"key": batch["key"], "plan": self.plan(batch)}
+
+    def configure_optimizers(self):
+        parameters = list(self.model.parameters())
+        return self.optimizer(parameters) if parameters else None

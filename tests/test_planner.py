@@ -1,0 +1,112 @@
+"""DriveLaW-Act on the tiny presets: plan shapes, gradient isolation, baselines, one training step."""
+
+import pytest
+import torch
+from helpers import write_clip_shards
+
+from drivelaw.data import PlanningDataModule
+from drivelaw.lit.baselines import BaselinePlanner
+from drivelaw.lit.planner import ChainedPlanner
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    shards = write_clip_shards(tmp_path_factory.mktemp("plan"), shards=1, per_shard=2, num_frames=49, width=64, height=32)
+    dm = PlanningDataModule(width=64, height=32, with_future_frames=True, train_shards=shards, batch_size=2, num_workers=0)
+    dm.setup("fit")
+    return next(iter(dm.train_dataloader()))
+
+
+def planner(video_mode="isolated", **kwargs) -> ChainedPlanner:
+    model = ChainedPlanner(preset="tiny", video_mode=video_mode, normalizer_batches=1, sampling_steps=10, **kwargs)
+    model.normalizer.fit(torch.randn(16, 8, 3) * torch.tensor([10.0, 1.0, 0.1]))
+    return model
+
+
+def test_plan_is_b_by_8_by_3_and_finite(batch):
+    model = planner().eval()
+    plan = model.plan(batch, generator=torch.Generator().manual_seed(0))
+    assert plan.shape == (2, 8, 3) and torch.isfinite(plan).all()
+
+
+def test_features_come_from_the_chosen_blocks_at_the_chosen_step(batch):
+    model = planner(feature_blocks=[0, 2], denoise_step=3, feature_pool=2).eval()
+    features = model.compute_features(batch, torch.Generator().manual_seed(0))
+    # 4 history + 8 future latent frames; 64x32 -> 2x1 latent grid, pooled 2x2 -> 1x1
+    assert [f.shape for f in features] == [torch.Size([2, 12, 64])] * 2
+    assert model.action_dit.feature_dims == (64, 64)
+
+
+def dit_gradients(model, batch):
+    # adaLN-Zero starts with closed gates, which would block any gradient into the features:
+    # open them as a trained planner has them.
+    with torch.no_grad():
+        for parameter in model.action_dit.parameters():
+            parameter.add_(0.02 * torch.randn_like(parameter))
+    model.train()
+    loss = model.action_loss(batch, model.compute_features(batch))
+    loss.backward()
+    return [p.grad for p in model.features.dit.parameters()]
+
+
+def test_isolated_mode_stops_the_action_loss_at_the_features(batch):
+    grads = dit_gradients(planner("isolated"), batch)
+    assert all(g is None or g.abs().sum() == 0 for g in grads)
+
+
+def test_joint_mode_lets_the_action_loss_reach_the_dit(batch):
+    grads = dit_gradients(planner("joint"), batch)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+
+
+def test_isolated_mode_trains_the_dit_on_its_own_video_loss(batch):
+    model = planner("isolated")
+    model.train()
+    loss = model.training_step(batch, 0)
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.features.dit.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.action_dit.parameters())
+
+
+def test_isolated_mode_without_future_frames_says_what_to_set(batch):
+    model = planner("isolated")
+    model.train()
+    without = {k: v for k, v in batch.items() if k != "future"}
+    with pytest.raises(ValueError, match="with_future_frames: true"):
+        model.training_step(without, 0)
+
+
+def test_frozen_mode_trains_only_the_action_dit(batch):
+    model = planner("frozen")
+    trainable = {name.split(".")[0] for name, p in model.named_parameters() if p.requires_grad}
+    assert trainable == {"action_dit"}
+
+
+@pytest.mark.parametrize("representation", ["image", "vlm"])
+def test_other_representations_feed_the_same_planner(batch, representation):
+    model = planner("frozen", representation=representation).eval()
+    assert model.plan(batch).shape == (2, 8, 3)
+
+
+def test_image_features_cannot_be_trained_jointly():
+    with pytest.raises(ValueError, match="representation: video"):
+        ChainedPlanner(preset="tiny", representation="image", video_mode="joint")
+
+
+def test_normalizer_statistics_are_saved_with_the_planner():
+    model = planner()
+    state = model.state_dict()
+    assert {"normalizer.mean", "normalizer.std"} <= set(state)
+
+
+def test_constant_velocity_baseline_extrapolates(batch):
+    plan = BaselinePlanner(kind="constant_velocity").plan(batch)
+    torch.testing.assert_close(plan[:, :, 0], batch["trajectory"][:, :, 0], atol=1e-3, rtol=0)  # handmade clips drive straight at 8 m/s
+
+
+def test_ego_status_mlp_baseline_trains(batch):
+    model = BaselinePlanner(kind="ego_status_mlp", hidden_dim=32)
+    loss = model.training_step(batch, 0)
+    loss.backward()
+    assert torch.isfinite(loss)

@@ -1,0 +1,105 @@
+"""Oriented boxes in the plane and their overlap test (separating axis theorem), in torch.
+
+A box is ``(..., 5)``: x, y (centre, m), heading (rad), length (along the heading, m), width (m).
+All functions broadcast over the leading dimensions, so every ego box of a batch of trajectories is
+tested against every agent box of its scene in one call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from drivelaw.data.schema import AGENT
+
+
+@dataclass(frozen=True)
+class EgoShape:
+    """The ego footprint. Defaults: the nuScenes ego box of the ST-P3/UniAD protocols, centred at the pose."""
+
+    length: float = 4.084
+    """Length along the heading, metres."""
+    width: float = 1.85
+    """Width, metres."""
+    pose_to_center: float = 0.0
+    """Distance from the pose to the box centre along the heading, metres (> 0 for rear-axle poses)."""
+
+
+def box_corners(boxes: Tensor) -> Tensor:
+    """Corners ``(..., 4, 2)`` of boxes ``(..., 5)``, counter-clockwise from front-left."""
+    x, y, heading, length, width = boxes.unbind(-1)
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    signs = boxes.new_tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) along, across
+    along = signs[:, 0] * (length / 2)[..., None]  # (..., 4)
+    across = signs[:, 1] * (width / 2)[..., None]
+    corner_x = x[..., None] + along * cos[..., None] - across * sin[..., None]
+    corner_y = y[..., None] + along * sin[..., None] + across * cos[..., None]
+    return torch.stack([corner_x, corner_y], dim=-1)
+
+
+def boxes_overlap(first: Tensor, second: Tensor) -> Tensor:
+    """Whether boxes ``(..., 5)`` overlap with positive area (broadcast); touching is not overlap.
+
+    Separating axis theorem for rectangles: they are disjoint iff, on one of the four edge normals,
+    the distance of the centres exceeds the sum of the half-extents.
+    """
+    first, second = torch.broadcast_tensors(first, second)
+    delta = second[..., :2] - first[..., :2]  # (..., 2)
+
+    def frame(boxes: Tensor) -> tuple[Tensor, Tensor]:
+        heading = boxes[..., 2]
+        along = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+        across = torch.stack([-torch.sin(heading), torch.cos(heading)], dim=-1)
+        return along, across
+
+    first_axes, second_axes = frame(first), frame(second)
+    separated = torch.zeros(delta.shape[:-1], dtype=torch.bool, device=delta.device)
+    for axis in (*first_axes, *second_axes):
+        reach = torch.zeros_like(separated, dtype=delta.dtype)
+        for boxes, (along, across) in ((first, first_axes), (second, second_axes)):
+            reach = reach + boxes[..., 3] / 2 * (along * axis).sum(-1).abs() + boxes[..., 4] / 2 * (across * axis).sum(-1).abs()
+        separated |= (delta * axis).sum(-1).abs() >= reach - 1e-9
+    return ~separated
+
+
+def ego_boxes(poses: Tensor, ego: EgoShape) -> Tensor:
+    """Ego boxes ``(..., 5)`` at poses ``(..., 3)`` (x, y, heading)."""
+    x, y, heading = poses.unbind(-1)
+    x = x + ego.pose_to_center * torch.cos(heading)
+    y = y + ego.pose_to_center * torch.sin(heading)
+    return torch.stack([x, y, heading, torch.full_like(x, ego.length), torch.full_like(x, ego.width)], dim=-1)
+
+
+def agent_boxes(agents: Tensor) -> tuple[Tensor, Tensor]:
+    """Boxes ``(..., A, 5)`` and validity ``(..., A)`` of agent rows ``(..., A, 8)`` (schema ``AGENT`` layout)."""
+    columns = [AGENT["x"], AGENT["y"], AGENT["yaw"], AGENT["length"], AGENT["width"]]
+    return agents[..., columns], agents[..., AGENT["valid"]] > 0.5
+
+
+def collisions_per_step(trajectory: Tensor, agents: Tensor, ego: EgoShape) -> Tensor:
+    """Whether the ego box at each planned pose overlaps a valid GT agent box at that time.
+
+    Args:
+        trajectory: planned poses ``(B, F, 3)``, anchor ego frame, at the future pose times.
+        agents: ``(B, 1 + F, A, 8)``: agents at the anchor and at each future pose time.
+
+    Returns:
+        ``(B, F)`` bool.
+    """
+    check_agents(trajectory, agents)
+    boxes, valid = agent_boxes(agents[:, 1:].to(trajectory.dtype))  # (B, F, A, 5), (B, F, A)
+    overlap = boxes_overlap(ego_boxes(trajectory, ego)[:, :, None], boxes)  # (B, F, A)
+    return (overlap & valid).any(dim=-1)
+
+
+def check_agents(trajectory: Tensor, agents: Tensor) -> None:
+    if trajectory.ndim != 3 or trajectory.shape[-1] != 3:
+        raise ValueError(f"trajectory must be (B, F, 3) x, y, heading; got {tuple(trajectory.shape)}")
+    batch, steps = trajectory.shape[:2]
+    if agents.ndim != 4 or agents.shape[0] != batch or agents.shape[1] != steps + 1 or agents.shape[3] != 8:
+        raise ValueError(
+            f"agents must be (B, 1 + F, A, 8) = ({batch}, {steps + 1}, A, 8) for a ({batch}, {steps}, 3) "
+            f"trajectory; got {tuple(agents.shape)}"
+        )

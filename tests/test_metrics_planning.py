@@ -1,0 +1,224 @@
+"""Planning metrics on hand-built scenes: L2 and collision protocols, PDMS-style local sub-scores."""
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+import torch
+
+from drivelaw.metrics.planning import (
+    CollisionRate,
+    EgoShape,
+    PDMSLocal,
+    PlanningL2,
+    boxes_overlap,
+    collisions_per_step,
+)
+from drivelaw.metrics.planning.geometry import box_corners
+from drivelaw.metrics.planning.kinematics import kinematics
+from drivelaw.metrics.planning.map_geometry import ego_progress
+
+STEPS = 8
+TIMES = torch.arange(1, STEPS + 1, dtype=torch.float64) * 0.5  # 0.5 .. 4.0 s
+
+
+def straight(speed: float = 10.0) -> torch.Tensor:
+    """Poses (1, 8, 3) of a car driving along +x at ``speed`` m/s from the anchor."""
+    return torch.stack([speed * TIMES, torch.zeros_like(TIMES), torch.zeros_like(TIMES)], dim=-1)[None]
+
+
+def agents_at(rows_per_step: list[list[list[float]]]) -> torch.Tensor:
+    """Agents (1, 1 + 8, A, 8) from per-time rows [x, y, yaw, length, width, vx, vy] (valid = 1)."""
+    out = torch.zeros(1, STEPS + 1, len(rows_per_step[0]), 8, dtype=torch.float64)
+    for time, rows in enumerate(rows_per_step):
+        for slot, row in enumerate(rows):
+            out[0, time, slot] = torch.tensor([1.0, *row], dtype=torch.float64)
+    return out
+
+
+def static_agent(x: float, y: float = 0.0, length: float = 4.0, width: float = 2.0) -> torch.Tensor:
+    return agents_at([[[x, y, 0.0, length, width, 0.0, 0.0]]] * (STEPS + 1))
+
+
+ROAD = {
+    "drivable_area": [np.array([[-10, -4], [60, -4], [60, 4], [-10, 4]], np.float32)],
+    "lane_centerlines": [np.array([[-10, 0], [60, 0]], np.float32), np.array([[-10, 30], [60, 30]], np.float32)],
+}
+VELOCITY = torch.tensor([[10.0, 0.0]])
+
+
+def pdms(trajectory, target=None, agents=None, maps=None, velocity=VELOCITY):
+    target = straight() if target is None else target
+    agents = torch.zeros(1, STEPS + 1, 0, 8) if agents is None else agents
+    metric = PDMSLocal()
+    metric.update(trajectory, target, agents, [ROAD] if maps is None else maps, velocity)
+    return {name.removeprefix("pdms_local/"): float(value) for name, value in metric.compute().items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# L2
+# ---------------------------------------------------------------------------------------------
+
+
+def test_l2_protocols_by_hand():
+    target = straight()
+    errors = torch.arange(1, STEPS + 1, dtype=torch.float64)  # 1, 2, ..., 8 m at 0.5, ..., 4 s
+    first = target.clone()
+    first[..., 0] += errors
+    second = target.clone()
+    second[..., 1] -= 2.0  # 2 m everywhere
+    metric = PlanningL2()
+    metric.update(first.float(), target.float())
+    metric.update(second, target)
+    out = {name: float(value) for name, value in metric.compute().items()}
+    # ST-P3: mean over steps up to t -> (1+2)/2, (1+..+4)/4, (1+..+6)/6; UniAD: at t -> 2, 4, 6
+    expected = {
+        "l2_stp3_1s": (1.5 + 2) / 2, "l2_stp3_2s": (2.5 + 2) / 2, "l2_stp3_3s": (3.5 + 2) / 2,
+        "l2_uniad_1s": (2 + 2) / 2, "l2_uniad_2s": (4 + 2) / 2, "l2_uniad_3s": (6 + 2) / 2,
+    }
+    expected["l2_stp3_avg"] = (expected["l2_stp3_1s"] + expected["l2_stp3_2s"] + expected["l2_stp3_3s"]) / 3
+    expected["l2_uniad_avg"] = (expected["l2_uniad_1s"] + expected["l2_uniad_2s"] + expected["l2_uniad_3s"]) / 3
+    assert out == pytest.approx(expected, rel=1e-6)
+
+
+def test_l2_rejects_horizon_beyond_trajectory():
+    metric = PlanningL2(horizons_s=(1.0, 5.0))
+    with pytest.raises(ValueError, match="horizon 5.0 s"):
+        metric.update(straight(), straight())
+
+
+# ---------------------------------------------------------------------------------------------
+# Collision
+# ---------------------------------------------------------------------------------------------
+
+
+def test_collision_at_second_step_only():
+    # Ego at x = 5, 10, 15, ... m; a 4 m box at x = 10 overlaps only the ego box at step index 1 (1.0 s):
+    # at 0.5 s ego spans [2.96, 7.04] vs [8, 12]; at 1.5 s [12.96, 17.04].
+    metric = CollisionRate()
+    metric.update(straight(), static_agent(10.0))
+    out = {name: float(value) for name, value in metric.compute().items()}
+    assert out["collision_uniad_1s"] == 1 and out["collision_uniad_2s"] == 0 and out["collision_uniad_3s"] == 0
+    assert out["collision_stp3_1s"] == pytest.approx(1 / 2)
+    assert out["collision_stp3_2s"] == pytest.approx(1 / 4)
+    assert out["collision_stp3_3s"] == pytest.approx(1 / 6)
+    assert [out[f"collision_any_{t}s"] for t in (1, 2, 3)] == [1, 1, 1]
+
+
+def test_collision_at_two_seconds_and_rates_over_scenes():
+    # Box at x = 20 overlaps only step index 3 (2.0 s); a second scene without agents.
+    metric = CollisionRate()
+    agents = torch.cat([static_agent(20.0), torch.zeros(1, STEPS + 1, 1, 8, dtype=torch.float64)])
+    metric.update(torch.cat([straight(), straight()]), agents)
+    out = {name: float(value) for name, value in metric.compute().items()}
+    assert [out[f"collision_uniad_{t}s"] for t in (1, 2, 3)] == [0, 0.5, 0]
+    assert [out[f"collision_stp3_{t}s"] for t in (1, 2, 3)] == pytest.approx([0, 1 / 8, 1 / 12])
+    assert [out[f"collision_any_{t}s"] for t in (1, 2, 3)] == [0, 0.5, 0.5]
+    assert out["collision_uniad_avg"] == pytest.approx(0.5 / 3)
+
+
+def test_invalid_agents_are_ignored():
+    agents = static_agent(10.0)
+    agents[..., 0] = 0.0
+    metric = CollisionRate()
+    metric.update(straight(), agents)
+    assert float(metric.compute()["collision_any_3s"]) == 0
+
+
+def test_box_overlap_agrees_with_shapely():
+    generator = torch.Generator().manual_seed(0)
+    count = 400
+    first = torch.cat([torch.rand(count, 2, generator=generator) * 6, torch.rand(count, 1, generator=generator) * 6.3,
+                       1 + 4 * torch.rand(count, 2, generator=generator)], dim=1).double()
+    second = torch.cat([torch.rand(count, 2, generator=generator) * 6, torch.rand(count, 1, generator=generator) * 6.3,
+                        1 + 4 * torch.rand(count, 2, generator=generator)], dim=1).double()
+    ours = boxes_overlap(first, second).numpy()
+    polygons = [shapely.polygons(box_corners(boxes).numpy()) for boxes in (first, second)]
+    reference = shapely.area(shapely.intersection(*polygons)) > 1e-9
+    assert (ours == reference).all() and 0 < ours.sum() < count
+
+
+# ---------------------------------------------------------------------------------------------
+# PDMS-style, local
+# ---------------------------------------------------------------------------------------------
+
+
+def test_expert_on_empty_straight_road_scores_one():
+    out = pdms(straight())
+    assert out == pytest.approx({"nc": 1, "dac": 1, "ttc": 1, "comfort": 1, "ep": 1, "score": 1, "scenes": 1, "skipped_scenes": 0})
+
+
+def test_head_on_agent_fails_no_collision():
+    # Oncoming car from x = 30 at 10 m/s: it meets the ego around 1.5 s.
+    rows = [[[30.0 - 10.0 * t, 0.0, math.pi, 4.5, 1.9, -10.0, 0.0]] for t in np.arange(STEPS + 1) * 0.5]
+    out = pdms(straight(), agents=agents_at(rows))
+    assert out["nc"] == 0 and out["ttc"] == 0 and out["score"] == 0
+
+
+def test_leaving_the_drivable_area_fails_dac():
+    swerve = straight()
+    swerve[0, :, 1] = torch.linspace(0.5, 8.0, STEPS, dtype=torch.float64)  # drifts past the road edge at y = 4
+    swerve[0, :, 2] = 0.3
+    out = pdms(swerve)
+    assert out["dac"] == 0 and out["score"] == 0 and out["nc"] == 1
+
+
+def test_agent_within_one_second_ahead_fails_ttc_only():
+    # A parked car whose rear is 2.96 m beyond the final ego box: no overlap at the pose times,
+    # but the constant-velocity projection from the last pose reaches it within 0.3 s.
+    out = pdms(straight(), agents=static_agent(47.0))
+    assert out["nc"] == 1 and out["ttc"] == 0 and out["dac"] == 1
+    assert out["score"] == pytest.approx((5 * 0 + 5 * 1 + 2 * 1) / 12)
+
+
+def test_harsh_brake_fails_comfort():
+    # From 10 m/s to a stop within 1 s: about -10 m/s^2, beyond NAVSIM's -4.05 m/s^2.
+    x = torch.tensor([3.75, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0], dtype=torch.float64)
+    brake = torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], dim=-1)[None]
+    motion = kinematics(brake, VELOCITY, 0.5)
+    assert float(motion["lon_acceleration"].min()) < -4.05
+    out = pdms(brake)
+    assert out["comfort"] == 0 and out["nc"] == 1 and out["dac"] == 1
+
+
+def test_gentle_acceleration_is_comfortable():
+    t = TIMES
+    x = 10.0 * t + 0.5 * 1.0 * t**2  # 1 m/s^2
+    plan = torch.stack([x, torch.zeros_like(t), torch.zeros_like(t)], dim=-1)[None]
+    assert pdms(plan)["comfort"] == 1
+
+
+def test_standing_still_makes_no_progress():
+    still = torch.zeros(1, STEPS, 3, dtype=torch.float64)
+    assert ego_progress(still[0].numpy(), straight()[0].numpy(), ROAD["lane_centerlines"]) == 0.0
+    assert ego_progress(still[0].numpy(), straight()[0].numpy(), []) == 0.0  # along the expert path
+    assert pdms(still, velocity=torch.zeros(1, 2))["ep"] == 0
+
+
+def test_half_the_expert_progress():
+    half = straight(5.0)
+    assert ego_progress(half[0].numpy(), straight()[0].numpy(), ROAD["lane_centerlines"]) == pytest.approx(0.5)
+    assert ego_progress(half[0].numpy(), straight()[0].numpy(), []) == pytest.approx(0.5)
+
+
+def test_scene_without_map_is_skipped_and_counted():
+    metric = PDMSLocal()
+    empty = {"drivable_area": [], "lane_centerlines": []}
+    metric.update(torch.cat([straight(), straight()]), torch.cat([straight(), straight()]),
+                  torch.zeros(2, STEPS + 1, 0, 8), [ROAD, empty], VELOCITY.repeat(2, 1))
+    out = metric.compute()
+    assert float(out["pdms_local/score"]) == 1 and float(out["pdms_local/scenes"]) == 1
+    assert float(out["pdms_local/skipped_scenes"]) == 1
+    assert all(name.startswith("pdms_local/") for name in out)
+    per_scene = metric.per_scene(straight(), straight(), torch.zeros(1, STEPS + 1, 0, 8), [empty], VELOCITY)
+    assert not per_scene["scored"][0] and math.isnan(float(per_scene["score"][0]))
+
+
+def test_ego_shape_offset_moves_the_box():
+    # Agent spans x in [8, 10]. At 0.5 s (pose x = 5) a centred 4 m box spans [3, 7]: clear; with the
+    # pose 1.5 m behind the centre (rear axle) it spans [4.5, 8.5]: overlap.
+    agents = static_agent(9.0, length=2.0)
+    centred = collisions_per_step(straight(), agents, EgoShape(4.0, 2.0))
+    rear_axle = collisions_per_step(straight(), agents, EgoShape(4.0, 2.0, pose_to_center=1.5))
+    assert not centred[0, 0] and rear_axle[0, 0]

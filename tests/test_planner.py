@@ -2,11 +2,12 @@
 
 import pytest
 import torch
-from helpers import write_clip_shards
 
 from drivelaw.data import PlanningDataModule
 from drivelaw.lit.baselines import BaselinePlanner
 from drivelaw.lit.planner import ChainedPlanner
+
+from helpers import write_clip_shards
 
 
 @pytest.fixture(scope="module")

@@ -95,7 +95,18 @@ def preprocess_main(argv: list[str]) -> int:
     return run(argv)
 
 
-TOOLS: dict[str, Callable[[list[str]], int]] = {"data": data_main, "preprocess": preprocess_main, "export": export_main}
+def cache_features_main(argv: list[str]) -> int:
+    from drivelaw.cache_features import cache_features_main as run
+
+    return run(argv)
+
+
+TOOLS: dict[str, Callable[[list[str]], int]] = {
+    "data": data_main,
+    "preprocess": preprocess_main,
+    "cache-features": cache_features_main,
+    "export": export_main,
+}
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 

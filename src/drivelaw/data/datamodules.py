@@ -68,6 +68,7 @@ class ClipDataModule(L.LightningDataModule):
         shuffle_buffer: int = 64,
         seed: int = 0,
         max_skip_fraction: float = 0.1,
+        predict_split: Stage = "val",
     ) -> None:
         """
         Args:
@@ -82,8 +83,12 @@ class ClipDataModule(L.LightningDataModule):
             shuffle_buffer: Samples held for shuffling in each worker (train only).
             seed: Seed of the shard order, shuffling and random crops (mixed with the epoch).
             max_skip_fraction: Stop when more than this fraction of samples is bad.
+            predict_split: Split that ``predict`` reads, always in the deterministic (validation)
+                view and in shard order: ``drivelaw cache-features --split train`` sets ``train``.
         """
         super().__init__()
+        if predict_split not in ("train", "val", "test"):
+            raise ValueError(f"predict_split must be train, val or test, got {predict_split!r}")
         if source not in ("shards", "synthetic"):
             raise ValueError(f"source must be 'shards' or 'synthetic', got {source!r}")
         if source == "shards" and not train_shards and not val_shards and not test_shards:
@@ -100,6 +105,7 @@ class ClipDataModule(L.LightningDataModule):
         self.shuffle_buffer = shuffle_buffer
         self.seed = seed
         self.max_skip_fraction = max_skip_fraction
+        self.predict_split: Stage = predict_split
         self.datasets: dict[str, ClipStream] = {}
 
     view: VideoView | PlanningView
@@ -123,26 +129,28 @@ class ClipDataModule(L.LightningDataModule):
                 self._shards(split)
 
     def setup(self, stage: str | None = None) -> None:
+        predicting = stage == "predict"
         splits: tuple[Stage, ...] = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(
-            stage, ("val",)
+            stage, (self.predict_split,) if predicting else ("val",)
         )
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         for split in splits:
             shards = self._shards(split)
             if not shards:
-                if split == "train":
+                if split == "train" and not predicting:
                     raise ValueError("training needs train_shards (or source: synthetic)")
                 continue
+            view = replace(self.make_view(split), train=False) if predicting else self.make_view(split)
             stream = ClipStream(
                 shards,
-                self.make_view(split),
-                shuffle=split == "train",
+                view,
+                shuffle=split == "train" and not predicting,
                 shuffle_buffer=self.shuffle_buffer,
                 seed=self.seed,
                 max_skip_fraction=self.max_skip_fraction,
             )
             stream.set_distributed(rank, world_size)
-            self.datasets[split] = stream
+            self.datasets["predict" if predicting else split] = stream
 
     def _loader(self, split: Stage) -> EpochLoader | list:
         if split not in self.datasets:
@@ -167,7 +175,7 @@ class ClipDataModule(L.LightningDataModule):
         return self._loader("test")
 
     def predict_dataloader(self):
-        return self._loader("val" if "val" in self.datasets else "test")
+        return self._loader("predict")
 
 
 class VideoClipDataModule(ClipDataModule):

@@ -239,10 +239,21 @@ class ChainedPlanner(L.LightningModule):
         return self.normalizer.denormalize(actions)
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        """``key``, ``plan`` ``(B, H, 3)``, the ``features`` it planned from (``[(B, N, D)]``) and the ``batch``."""
         generator = torch.Generator(self.device).manual_seed(50_000 + batch_idx)
-        return {"key": batch["key"], "plan": self.plan(batch, generator=generator), "batch": batch}
+        features = self.compute_features(batch, generator)
+        plan = self.plan(batch, features=features, generator=generator)
+        return {"key": batch["key"], "plan": plan, "features": features, "batch": batch}
 
     # -- set-up ---------------------------------------------------------------------------------
+
+    def setup(self, stage: str) -> None:
+        # Feature shards (FeatureDataModule) must come from this planner's feature source and settings.
+        provenance = getattr(getattr(self._trainer, "datamodule", None), "provenance", None)
+        if provenance is not None:
+            from drivelaw.data.features import check_feature_provenance
+
+            check_feature_provenance(provenance, self)
 
     def on_fit_start(self) -> None:
         if bool(self.normalizer.fitted):

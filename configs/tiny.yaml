@@ -23,6 +23,10 @@ model:
     preset: tiny
     pretrained: null
     sampling_steps: 10
+    optimizer:  # tiny random models learn visibly in 200 steps at this rate (the stages' 1e-5 / 3e-5 suit pretrained ones)
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 1.0e-03
 data:
   init_args:
     source: synthetic

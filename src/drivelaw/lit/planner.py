@@ -27,6 +27,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from lightning.pytorch.utilities import rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.models.action_dit import build_action_dit
@@ -239,11 +240,18 @@ class ChainedPlanner(L.LightningModule):
         return self.normalizer.denormalize(actions)
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        """``key``, ``plan`` ``(B, H, 3)``, the ``features`` it planned from (``[(B, N, D)]``) and the ``batch``."""
+        """``key``, ``plan`` ``(B, H, 3)``, the ``features`` it planned from (``[(B, N, D)]``) and the ``batch``.
+
+        A planner whose trajectory statistics are not fitted yet (not trained: what
+        ``drivelaw cache-features`` runs) returns no ``plan``, only the features."""
         generator = torch.Generator(self.device).manual_seed(50_000 + batch_idx)
         features = self.compute_features(batch, generator)
-        plan = self.plan(batch, features=features, generator=generator)
-        return {"key": batch["key"], "plan": plan, "features": features, "batch": batch}
+        out = {"key": batch["key"], "features": features, "batch": batch}
+        if bool(self.normalizer.fitted):
+            out["plan"] = self.plan(batch, features=features, generator=generator)
+        else:
+            rank_zero_warn("ChainedPlanner.predict_step: the planner is not trained (trajectory statistics not fitted); no plan, features only")
+        return out
 
     # -- set-up ---------------------------------------------------------------------------------
 

@@ -155,7 +155,11 @@ def test_video_fid_feeds_every_frame_and_separates_sets(random_inception, capsys
     metric.update(clips, real=True)
     metric.update(clips.flip(-1) // 3, real=False)
     assert metric.real_stats.num_samples == 4 and metric.fake_stats.num_samples == 4
-    assert metric.compute() > 1e-3 * float(metric.real_stats.mean_cov(2)[1].trace())
+    # (The 2048-d distance itself costs ~10 s of eigendecompositions on a CPU; it is exercised once,
+    # in test_fid_zero_for_identical_images, and separation is checked on cheap features below.)
+    real_mean, _ = metric.real_stats.mean_cov(2)
+    fake_mean, _ = metric.fake_stats.mean_cov(2)
+    assert not torch.allclose(real_mean, fake_mean)
 
 
 class PixelFeatures(nn.Module):

@@ -1,0 +1,429 @@
+"""``drivelaw.features/1`` shards: the planner's video features at one denoise step, cached once.
+
+With a frozen Video DiT (``video_mode: frozen``) the features of a planning example never change,
+so ``drivelaw cache-features`` (:mod:`drivelaw.cache_features`, through the
+:class:`~drivelaw.callbacks.DenoiseStepLatentCache` callback) computes them once and stage 3 then
+trains from these shards without running the VAE, T5 or the DiT. Shards are
+``<split>-features-r<rank>-%06d.tar`` (one writer per rank); one sample is one planning example
+(the deterministic view: the first anchor of the clip), keyed ``<clip key>-a<anchor frame index>``:
+
+======================  ====================================================================
+``features.npy``        ``[L, N, D]`` per-level token features (L blocks, N tokens in
+                        (frame, row, column) order after pooling, D channels); float16 or
+                        float32, or the raw bits of bfloat16 as uint16 (``dtype`` says which)
+``trajectory.npy``      float32 ``[H, 3]``: future poses x, y (m), heading (rad), anchor ego frame
+``ego_status.npy``      float32 ``[8]``: velocity (2), acceleration (2), command one-hot (4)
+``velocity.npy``        float32 ``[2]`` (m/s, ego frame); ``acceleration.npy`` float32 ``[2]`` (m/s^2)
+``command.npy``         float32 ``[4]``: left, straight, right, unknown (one-hot)
+``history_poses.npy``   float32 ``[T, 3]``: the history poses in the anchor ego frame
+``agents.npy``          float32 ``[1 + H, A, 8]``: agents at the anchor and each future time (anchor ego frame)
+``map.json``            ``drivable_area`` / ``lane_centerlines`` in the anchor ego frame (m)
+``json``                ``key``, ``prompt``, the source clip's meta (``source_schema``, ``source``,
+                        ``scene``, ``split``, ``fps``, ...; when the cache ran through
+                        :class:`AnchoredPlanningView`), ``source_key``, ``anchor_index``,
+                        ``anchor_timestamp_us``, and ``features``: the provenance record
+======================  ====================================================================
+
+``json["features"]`` holds ``schema`` (``drivelaw.features/1``), the fingerprints ``dit``, ``vae``
+and ``text_encoder`` (:func:`drivelaw.models.fingerprint.model_fingerprint`; for the ``image`` /
+``vlm`` representations ``dit`` is the backbone's and the others are null), ``representation``,
+``denoise_step``, ``sampling_steps``, ``blocks``, ``pool``, ``future_latent_frames``,
+``history_rate_hz``, the storage ``dtype``, the shape ``levels`` / ``tokens`` / ``dim``, the
+planning view (``history_frames``, ``width``, ``height``, ``future_poses``, ``future_rate_hz``)
+and the trainer ``precision``. :class:`FeatureDataModule` takes the first sample's record as
+:attr:`~FeatureDataModule.provenance` and skips (and counts) samples whose record differs, naming the
+field; ``ChainedPlanner.setup`` refuses to train when the fields of :data:`PLANNER_FIELDS` are not
+its own (:func:`check_feature_provenance`).
+
+The future-frame noise of the denoise step is drawn per sample from a generator seeded with
+:func:`noise_seed` of the sample key, so a sample's features do not depend on the batch, the rank
+or the worker count, and can be recomputed online:
+``planner.compute_features(one_example_batch, noise_generator(key, device))``.
+
+Training from features: keep the stage config, freeze the DiT and swap the data module. The
+planning-view fields such as ``width`` are dropped with the class change, but ``train_shards`` /
+``val_shards`` carry over: give both (stage 3's clip ``val_shards`` would be refused at setup), or
+``--data.val_shards=null --trainer.limit_val_batches=0``::
+
+    drivelaw fit --config configs/stage3.yaml --config configs/ablations/video_mode_frozen.yaml \\
+        --data drivelaw.data.FeatureDataModule \\
+        --data.train_shards='[features/train-features-*.tar]' \\
+        --data.val_shards='[features/val-features-*.tar]'
+
+Put ``configs/tiny.yaml`` before ``--data ...`` when using it, and repeat any ``--model.init_args.*``
+override the cache was made with (``feature_blocks``, ``feature_pool``, ``denoise_step``): the
+planner's start-up check names the ones that differ. The DiT is still built (its fingerprint is
+checked) but never runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from drivelaw.data.datamodules import ClipDataModule, Stage
+from drivelaw.data.pipeline import expand_shards, read_shard
+from drivelaw.data.planning_view import PlanningView
+from drivelaw.data.schema import SchemaError, decode_json, decode_npy, encode_json, encode_npy
+from drivelaw.data.skips import DATA_ERRORS
+
+log = logging.getLogger("drivelaw.data")
+
+FEATURE_SCHEMA = "drivelaw.features/1"
+FEATURE_DTYPES = {"float16": np.float16, "float32": np.float32, "bfloat16": np.uint16}
+"""Storage dtype name -> numpy dtype of ``features.npy`` (bfloat16 is stored as its raw uint16 bits)."""
+ARRAY_KEYS = ("trajectory.npy", "ego_status.npy", "velocity.npy", "acceleration.npy", "command.npy", "history_poses.npy")
+FEATURE_KEYS = ("features.npy", *ARRAY_KEYS, "agents.npy", "map.json", "json")
+PROVENANCE_KEYS = ("schema", "dit", "representation", "denoise_step", "sampling_steps", "blocks", "pool",
+                   "future_latent_frames", "dtype", "levels", "tokens", "dim")  # fmt: skip
+"""Fields every ``json["features"]`` record must have."""
+PLANNER_FIELDS = {
+    "representation": "representation",
+    "dit": None,
+    "vae": None,
+    "text_encoder": None,
+    "denoise_step": "denoise_step",
+    "sampling_steps": "sampling_steps",
+    "blocks": "feature_blocks",
+    "pool": "feature_pool",
+    "future_latent_frames": "future_latent_frames",
+    "history_rate_hz": "history_rate_hz",
+}
+"""Provenance fields a planner must share with the shards -> its hyperparameter (None: a model fingerprint)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Keys, noise, provenance
+# ---------------------------------------------------------------------------------------------
+
+
+def feature_key(clip_key: str, anchor_index: int | None) -> str:
+    """``<clip key>-a<anchor index>``, or the clip key when the anchor is unknown."""
+    if "." in clip_key:
+        raise ValueError(f"sample key {clip_key!r} must not contain '.' (WebDataset splits key and suffix there)")
+    return clip_key if anchor_index is None else f"{clip_key}-a{int(anchor_index)}"
+
+
+def noise_seed(key: str) -> int:
+    """The seed of a sample's future-frame noise: the first 63 bits of sha256(key)."""
+    return int.from_bytes(hashlib.sha256(key.encode("utf-8")).digest()[:8], "little") & (2**63 - 1)
+
+
+def noise_generator(key: str, device: torch.device | str = "cpu") -> torch.Generator:
+    return torch.Generator(device).manual_seed(noise_seed(key))
+
+
+def feature_source_provenance(planner: Any) -> dict:
+    """The :data:`PLANNER_FIELDS` of a ``ChainedPlanner``'s feature source, as they stand now."""
+    from drivelaw.models.fingerprint import fingerprint_config, model_fingerprint
+
+    hp, source = planner.hparams, planner.features
+    if hp.representation != "video":
+        return {"representation": hp.representation, "dit": model_fingerprint(source), "vae": None, "text_encoder": None,
+                "denoise_step": None, "sampling_steps": None, "blocks": None, "pool": None,
+                "future_latent_frames": None, "history_rate_hz": None}  # fmt: skip
+    dit = source.dit
+    dit_config = {**fingerprint_config(dit.transformer), "spatial_compression": dit.spatial_compression,
+                  "temporal_compression": dit.temporal_compression}  # fmt: skip
+    return {
+        "representation": "video",
+        "dit": model_fingerprint(dit, dit_config),
+        "vae": model_fingerprint(source.vae),
+        "text_encoder": model_fingerprint(source.text),
+        "denoise_step": int(source.denoise_step),
+        "sampling_steps": int(hp.sampling_steps),
+        "blocks": [int(b) for b in source.blocks],
+        "pool": int(source.pool),
+        "future_latent_frames": int(source.future_frames),
+        "history_rate_hz": float(source.history_rate_hz),
+    }
+
+
+def check_feature_provenance(provenance: dict | None, planner: Any) -> None:
+    """Refuse feature shards (``provenance`` = their ``json["features"]``) of another feature source."""
+    if not provenance:
+        return
+    if provenance.get("schema") != FEATURE_SCHEMA:
+        raise ValueError(
+            f"the data module's shards are {provenance.get('schema')!r}; ChainedPlanner reads {FEATURE_SCHEMA} "
+            "feature shards (drivelaw.data.FeatureDataModule) or clip shards (PlanningDataModule)"
+        )
+    if planner.hparams.video_mode != "frozen":
+        raise ValueError(
+            f"video_mode={planner.hparams.video_mode!r} trains the Video DiT, which feature shards cannot: add "
+            "--config configs/ablations/video_mode_frozen.yaml (model.init_args.video_mode: frozen)"
+        )
+    mine = feature_source_provenance(planner)
+    differ = [name for name in PLANNER_FIELDS if provenance.get(name) != mine[name]]
+    if not differ:
+        return
+    wrong = "; ".join(f"{name} differs (shards: {provenance.get(name)}, this planner: {mine[name]})" for name in differ)
+    settings = [
+        f"--model.init_args.{PLANNER_FIELDS[name]}={'null' if provenance.get(name) is None else provenance[name]}".replace(" ", "")
+        for name in differ
+        if PLANNER_FIELDS[name] is not None
+    ]
+    fix = "rerun `drivelaw cache-features` with this model's config"
+    if any(PLANNER_FIELDS[name] is None for name in differ):
+        fix += " (a fingerprint differs: the cache was made with other weights or another model config)"
+    if settings:
+        fix += f", or train with the cache's settings: {' '.join(settings)}"
+    raise ValueError(f"the feature shards were made by another feature source than this planner's: {wrong}. Fix: {fix}")
+
+
+def feature_provenance(meta: dict) -> dict:
+    """``json["features"]`` of a feature sample, checked; raises :class:`SchemaError` naming the problem."""
+    provenance = meta.get("features") if isinstance(meta, dict) else None
+    if not isinstance(provenance, dict):
+        raise SchemaError(
+            "json has no 'features' record: this is not a drivelaw.features/1 sample (a drivelaw.clip/1 shard? "
+            "cache it with `drivelaw cache-features`, or read it with PlanningDataModule)"
+        )
+    missing = [k for k in PROVENANCE_KEYS if k not in provenance]
+    if missing:
+        raise SchemaError(f"json['features'] lacks {missing} (written by an older drivelaw cache-features?)")
+    if provenance["schema"] != FEATURE_SCHEMA:
+        raise SchemaError(f"json['features'] schema is {provenance['schema']!r}, this reader understands {FEATURE_SCHEMA!r}")
+    if provenance["dtype"] not in FEATURE_DTYPES:
+        raise SchemaError(f"json['features'] dtype is {provenance['dtype']!r}, expected one of {list(FEATURE_DTYPES)}")
+    return provenance
+
+
+def check_same_provenance(found: dict, expected: dict) -> None:
+    """Raise :class:`SchemaError` naming every field in which ``found`` differs from ``expected``."""
+    names = list(dict.fromkeys([*expected, *found]))
+    other = [k for k in names if found.get(k) != expected.get(k)]
+    if other:
+        differ = ", ".join(f"{k}={found.get(k)} (first shard: {expected.get(k)})" for k in other)
+        raise SchemaError(f"features of another provenance: {differ}; shards of two cache-features runs are mixed, keep only one")
+
+
+def read_provenance(urls: list[str]) -> dict:
+    """``json["features"]`` of the first readable feature sample in ``urls`` (in order)."""
+    reasons = []
+    for url in urls:
+        for sample, failure in read_shard(url):
+            if failure is not None:
+                reasons.append(f"{url}: {failure}")
+                break
+            try:
+                return feature_provenance(decode_json(sample["json"]))
+            except DATA_ERRORS as exn:
+                reasons.append(f"{url} key={sample.get('__key__')}: {exn}")
+                log.warning("no provenance in shard=%s key=%s: %s", url, sample.get("__key__"), exn)
+    raise ValueError(
+        f"no readable {FEATURE_SCHEMA} sample in {len(urls)} shard(s) starting at {urls[0] if urls else '-'}: "
+        f"{reasons[0] if reasons else 'the shards are empty'}"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding
+# ---------------------------------------------------------------------------------------------
+
+
+def encode_features(features: torch.Tensor, dtype: str) -> np.ndarray:
+    """``[L, N, D]`` float tensor -> the array stored in ``features.npy`` (see :data:`FEATURE_DTYPES`)."""
+    features = features.detach().cpu()
+    if dtype == "bfloat16":
+        return features.to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
+    array = features.float().numpy().astype(FEATURE_DTYPES[dtype])
+    if not np.isfinite(array).all():
+        raise RuntimeError(f"the features overflow {dtype} (or are NaN): cache with --dtype bfloat16 or float32")
+    return array
+
+
+def decode_features(array: np.ndarray, dtype: str) -> torch.Tensor:
+    """The stored ``features.npy`` array -> float32 ``[L, N, D]``."""
+    if array.dtype != FEATURE_DTYPES[dtype]:
+        raise SchemaError(f"features.npy is {array.dtype}, json['features'] says {dtype} (stored as {np.dtype(FEATURE_DTYPES[dtype]).name})")
+    if dtype == "bfloat16":
+        return torch.from_numpy(array.view(np.int16).copy()).view(torch.bfloat16).float()
+    return torch.from_numpy(array.astype(np.float32))
+
+
+def _numpy(value) -> np.ndarray:
+    return value.detach().cpu().float().numpy() if isinstance(value, torch.Tensor) else np.asarray(value, np.float32)
+
+
+def _json_points(points) -> list[list[float]]:
+    """``[N, 2]`` float32 points as JSON numbers in float32's shortest repr (exact when read back as float32)."""
+    return [[float(str(value)) for value in row] for row in _numpy(points).astype(np.float32).reshape(-1, 2)]
+
+
+def feature_sample(key: str, example: dict, features: np.ndarray, provenance: dict, meta: dict | None = None) -> dict:
+    """The WebDataset sample of one planning example (its batch row) and its stored features."""
+    map_data = example.get("map") or {}
+    record = {
+        **(meta or {}),
+        "key": key,
+        "prompt": str(example.get("prompt", "")),
+        "features": provenance,
+    }
+    sample = {"__key__": key, "features.npy": encode_npy(features)}
+    for name in ARRAY_KEYS:
+        sample[name] = encode_npy(_numpy(example[name.removesuffix(".npy")]).astype(np.float32))
+    sample["agents.npy"] = encode_npy(_numpy(example["agents"]).astype(np.float32))
+    sample["map.json"] = encode_json({name: [_json_points(item) for item in map_data.get(name, [])]
+                                      for name in ("drivable_area", "lane_centerlines")})  # fmt: skip
+    sample["json"] = encode_json(record)
+    return sample
+
+
+# ---------------------------------------------------------------------------------------------
+# The view that tags an example with its source (used while caching)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class AnchoredPlanningView(PlanningView):
+    """:class:`PlanningView` plus ``clip_meta``: the source clip's meta (``source_schema`` instead of
+    ``schema``), ``source_key``, ``anchor_index`` and ``anchor_timestamp_us``, for the feature cache."""
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        example = super().__call__(sample, epoch)
+        meta = dict(decode_json(sample["json"]))
+        timestamps = np.asarray(meta["timestamps_us"], np.int64)
+        anchor = self.anchor_index(timestamps, example["key"], epoch)
+        meta["source_schema"] = meta.pop("schema", None)
+        example["clip_meta"] = {**meta, "source_key": example["key"], "anchor_index": anchor,
+                                "anchor_timestamp_us": int(timestamps[anchor])}  # fmt: skip
+        return example
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+
+def _array(sample: dict, name: str, ndim: int, shape: tuple[int | None, ...] = ()) -> np.ndarray:
+    array = decode_npy(sample[name])
+    if array.dtype != np.float32 or array.ndim != ndim or any(s is not None and s != a for s, a in zip(shape, array.shape)):
+        expected = "x".join("?" if s is None else str(s) for s in shape) if shape else f"{ndim}-d"
+        raise SchemaError(f"{name} is {array.dtype}{list(array.shape)}, expected a float32 [{expected}] array")
+    return array
+
+
+@dataclass
+class FeatureView:
+    """Turns a raw feature sample into a planning example with ``features`` (no decoding, no model)."""
+
+    provenance: dict | None = None
+    """Samples of another provenance are refused; ``None`` accepts any."""
+    train: bool = True
+    """Unused (cached features have one anchor); kept so that ``ClipDataModule.make_view`` applies."""
+    seed: int = 0
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        if "json" not in sample:
+            raise SchemaError(f"sample is missing key 'json' (required by {FEATURE_SCHEMA})")
+        meta = decode_json(sample["json"])
+        provenance = feature_provenance(meta)  # a clip sample fails here, saying so
+        if self.provenance is not None:
+            check_same_provenance(provenance, self.provenance)
+        for name in FEATURE_KEYS:
+            if name not in sample:
+                raise SchemaError(f"sample is missing key {name!r} (required by {FEATURE_SCHEMA})")
+        stored = decode_npy(sample["features.npy"])
+        shape = (provenance["levels"], provenance["tokens"], provenance["dim"])
+        if stored.shape != shape:
+            raise SchemaError(f"features.npy is {list(stored.shape)}, json['features'] says levels x tokens x dim = {list(shape)}")
+        features = decode_features(stored, provenance["dtype"])  # (L, N, D)
+        trajectory = _array(sample, "trajectory.npy", 2, (None, 3))  # (H, 3)
+        velocity = _array(sample, "velocity.npy", 1, (2,))
+        acceleration = _array(sample, "acceleration.npy", 1, (2,))
+        command = _array(sample, "command.npy", 1, (4,))
+        ego_status = _array(sample, "ego_status.npy", 1, (8,))
+        history_poses = _array(sample, "history_poses.npy", 2, (None, 3))
+        agents = _array(sample, "agents.npy", 3, (trajectory.shape[0] + 1, None, 8))
+        map_data = decode_json(sample["map.json"])
+        return {
+            "key": sample["__key__"],
+            "features": list(features.unbind(0)),  # L x (N, D)
+            "history_poses": torch.from_numpy(history_poses),
+            "velocity": torch.from_numpy(velocity),
+            "acceleration": torch.from_numpy(acceleration),
+            "command": torch.from_numpy(command),
+            "ego_status": torch.from_numpy(ego_status),
+            "trajectory": torch.from_numpy(trajectory),
+            "agents": torch.from_numpy(agents),
+            "map": {name: [np.asarray(item, np.float32).reshape(-1, 2) for item in map_data.get(name, [])]
+                    for name in ("drivable_area", "lane_centerlines")},  # fmt: skip
+            "prompt": str(meta.get("prompt", "")),
+        }
+
+
+class FeatureDataModule(ClipDataModule):
+    """Stage 3 from ``drivelaw.features/1`` shards: a PlanningDataModule batch without ``history``
+    (``trajectory`` ``(B, H, 3)``, ``ego_status`` ``(B, 8)``, ``velocity``, ``acceleration``,
+    ``command``, ``history_poses``, ``agents`` ``(B, 1 + H, A, 8)``, ``map``, ``prompt``, ``key``)
+    plus ``features``: a list of L float32 tensors ``(B, N, D)``.
+
+    :meth:`setup` reads :attr:`provenance` (``json["features"]`` of the first sample of the first
+    train shard, else val, else test); samples of another provenance are skipped and counted like
+    any bad sample, and ``ChainedPlanner.setup`` checks it against the planner.
+    """
+
+    def __init__(
+        self,
+        train_shards: list[str] | None = None,
+        val_shards: list[str] | None = None,
+        test_shards: list[str] | None = None,
+        batch_size: int = 4,
+        num_workers: int = 4,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        max_skip_fraction: float = 0.1,
+        predict_split: Stage = "val",
+    ) -> None:
+        """
+        Args:
+            train_shards: Feature shard patterns of the train split (brace patterns, globs or folders).
+            val_shards: Feature shard patterns of the validation split.
+            test_shards: Feature shard patterns of the test split (defaults to ``val_shards``).
+            batch_size: Examples per batch on each rank.
+            num_workers: DataLoader worker processes per rank.
+            shuffle_buffer: Samples held for shuffling in each worker (train only).
+            seed: Seed of the shard order and shuffling (mixed with the epoch).
+            max_skip_fraction: Stop when more than this fraction of samples is bad.
+            predict_split: Split that ``predict`` reads.
+        """
+        if not train_shards and not val_shards and not test_shards:
+            raise ValueError("FeatureDataModule needs train_shards/val_shards: feature shards written by `drivelaw cache-features`")
+        self.view = FeatureView()
+        super().__init__(
+            train_shards=train_shards,
+            val_shards=val_shards,
+            test_shards=test_shards,
+            source="shards",
+            batch_size=batch_size,
+            num_workers=num_workers,
+            shuffle_buffer=shuffle_buffer,
+            seed=seed,
+            max_skip_fraction=max_skip_fraction,
+            predict_split=predict_split,
+        )
+        self.provenance: dict | None = None
+        """``json["features"]`` of the first sample (set in :meth:`setup`); every sample must match it."""
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.provenance is None:
+            splits = [s for s in ("train", "val", "test") if self.shards[s]]
+            self.provenance = read_provenance(expand_shards(self.shards[splits[0]]))
+            # Fail now, not at the first validation, when a split holds other shards (stage 3's clip
+            # val_shards that survived the class change, or a cache of another run).
+            for split in splits[1:]:
+                try:
+                    check_same_provenance(read_provenance(expand_shards(self.shards[split])), self.provenance)
+                except (ValueError, SchemaError) as error:
+                    raise ValueError(
+                        f"{split}_shards {self.shards[split]} do not match the {splits[0]}_shards' features: {error}"
+                    ) from None
+            log.info("feature shards: %s", self.provenance)
+        self.view = FeatureView(self.provenance)
+        super().setup(stage)

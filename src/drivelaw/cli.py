@@ -115,6 +115,7 @@ USAGE = """usage: drivelaw {{{commands}}} ...
   fit | validate | test | predict   LightningCLI: drivelaw fit --config configs/stage2.yaml [--config ...]
   data                              make and check drivelaw.clip/1 shards (synth, inspect)
   preprocess                        encode clip shards into latent shards (VAE latents + prompt embeddings)
+  cache-features                    write the planner's Video DiT features at the denoise step to feature shards
   export                            write a trained video model as a diffusers folder"""
 
 

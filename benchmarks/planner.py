@@ -5,7 +5,7 @@
 (b) stage-3 training steps/s from feature shards (``drivelaw cache-features``, frozen DiT, no DiT
     in the loop) next to the same training with the DiT online.
 
-    python benchmarks/planner.py --batch 8 --steps 20
+    python benchmarks/planner.py --batch 8 --train-steps 20
 """
 
 from __future__ import annotations
@@ -38,6 +38,56 @@ def plans_per_second(model: ChainedPlanner, batch: dict, reuse: bool, repeats: i
     return repeats * len(batch["key"]) / (time.perf_counter() - start)
 
 
+def training_steps_per_second(model: ChainedPlanner, data, steps: int) -> float:
+    """Optimizer steps/s of ``steps`` training steps (timed after the first, which warms up)."""
+    import lightning as L
+
+    class Timer(L.Callback):
+        def on_train_batch_start(self, trainer, *args):
+            if trainer.global_step == 1:
+                self.start = time.perf_counter()
+
+    timer = Timer()
+    trainer = L.Trainer(max_steps=steps + 1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        limit_val_batches=0, enable_progress_bar=False, enable_model_summary=False, callbacks=[timer])
+    trainer.fit(model, datamodule=data)
+    return steps / (time.perf_counter() - timer.start)
+
+
+def feature_shard_training(args, cache: str) -> tuple[float, float]:
+    """(steps/s from feature shards, steps/s with the DiT online) for the frozen tiny planner."""
+    from pathlib import Path
+
+    from drivelaw.cache_features import cache_features_main
+    from drivelaw.data import FeatureDataModule
+
+    configs = Path(__file__).parents[1] / "configs"
+    synthetic = [
+        f"--data.init_args.cache_dir={cache}", "--data.init_args.num_workers=0",
+        f"--data.init_args.width={args.width}", f"--data.init_args.height={args.height}",
+        "--data.init_args.synthetic.train_scenes=32", "--data.init_args.synthetic.val_scenes=4",
+        "--data.init_args.synthetic.frames=49", f"--data.init_args.synthetic.width={args.width}",
+        f"--data.init_args.synthetic.height={args.height}", f"--data.init_args.batch_size={args.batch}",
+    ]
+    out = Path(cache) / "features"
+    status = cache_features_main([
+        "--config", str(configs / "stage3.yaml"), "--config", str(configs / "ablations" / "video_mode_frozen.yaml"),
+        "--config", str(configs / "tiny.yaml"), "--out", str(out), "--split", "train", "--dtype", "float32", *synthetic,
+    ])
+    if status != 0:
+        raise RuntimeError("drivelaw cache-features failed")
+    online_data = PlanningDataModule(
+        width=args.width, height=args.height, source="synthetic", cache_dir=cache, batch_size=args.batch, num_workers=0,
+        synthetic=SyntheticData(train_scenes=32, val_scenes=4, frames=49, width=args.width, height=args.height),
+    )
+    shard_data = FeatureDataModule(train_shards=[str(out / "train-features-*.tar")], batch_size=args.batch, num_workers=0)
+    rates = []
+    for data in (shard_data, online_data):
+        model = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10, normalizer_batches=1)
+        rates.append(training_steps_per_second(model, data, args.train_steps))
+    return rates[0], rates[1]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=8)
@@ -45,6 +95,7 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--train-steps", type=int, default=20, help="timed training steps for (b)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cache = tempfile.mkdtemp(prefix="drivelaw-bench-")
@@ -59,6 +110,13 @@ def main() -> None:
     print(f"{'features buffered (one DiT pass)':<34} {buffered:9.2f}")
     print(f"{'DiT rerun at every action step':<34} {rerun:9.2f}")
     print(f"ratio buffered / rerun: {buffered / rerun:.2f}")
+
+    from_shards, online = feature_shard_training(args, cache)
+    print(f"\n(b) tiny stage 3 (frozen Video DiT), batch {args.batch}, {args.train_steps} timed steps")
+    print(f"{'':<34} {'steps/s':>9}")
+    print(f"{'from feature shards (no DiT)':<34} {from_shards:9.2f}")
+    print(f"{'DiT online (VAE + T5 + DiT pass)':<34} {online:9.2f}")
+    print(f"ratio shards / online: {from_shards / online:.2f}")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,17 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: drivelaw.callbacks.VideoPredictionWriter
+    - class_path: drivelaw.callbacks.VideoMetricsReport  # drivelaw test: FID / FVD table + test_metrics.json
+      init_args:
+        i3d_weights: null         # local i3d_pretrained_400.pt (null: FVD skipped, said so)
+        inception_weights: null   # local pt_inception-2015-12-05-6726825d.pth (null: FID skipped)
+        sampler: vista            # vista: one window per val scene; epona: non-overlapping windows
+    - class_path: drivelaw.callbacks.FVDLogger  # generated val clips to W&B every 2000 steps
+      init_args:
+        every_n_steps: 2000
+        num_clips: 8
+        i3d_weights: null
+        inception_weights: null
     - class_path: drivelaw.callbacks.NoiseReinjection  # paper sec. 3.3; inference only
       init_args:
         beta: 1.0

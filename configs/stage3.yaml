@@ -29,6 +29,11 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: drivelaw.callbacks.PlanningPredictionWriter
+    - class_path: drivelaw.callbacks.PlanningMetricsReport  # drivelaw test: L2 / collision / PDMS-style tables
+    - class_path: drivelaw.callbacks.TrajectoryPlotLogger  # BEV plots of the first val samples to W&B
+      init_args:
+        every_n_validations: 1
+        num_samples: 8
 model:
   class_path: drivelaw.lit.planner.ChainedPlanner
   init_args:

@@ -1,8 +1,19 @@
-"""Lightning callbacks: prediction writers, noise reinjection, feature caches, loggers."""
+"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers."""
 
+from drivelaw.callbacks.evaluation import PlanningMetricsReport, VideoMetricsReport
 from drivelaw.callbacks.feature_cache import DenoiseStepLatentCache
+from drivelaw.callbacks.loggers import FVDLogger, TrajectoryPlotLogger
 from drivelaw.callbacks.noise_reinjection import NoiseReinjection
 from drivelaw.callbacks.planning_writer import PlanningPredictionWriter
 from drivelaw.callbacks.video_writer import VideoPredictionWriter
 
-__all__ = ["DenoiseStepLatentCache", "NoiseReinjection", "PlanningPredictionWriter", "VideoPredictionWriter"]
+__all__ = [
+    "DenoiseStepLatentCache",
+    "FVDLogger",
+    "NoiseReinjection",
+    "PlanningMetricsReport",
+    "PlanningPredictionWriter",
+    "TrajectoryPlotLogger",
+    "VideoMetricsReport",
+    "VideoPredictionWriter",
+]

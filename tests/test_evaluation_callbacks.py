@@ -1,0 +1,198 @@
+"""Test reports and media loggers on tiny runs: printed tables, JSON, W&B media (offline)."""
+
+import json
+
+import lightning
+import pytest
+import wandb
+from lightning.pytorch.loggers import WandbLogger
+
+from drivelaw.callbacks import FVDLogger, PlanningMetricsReport, TrajectoryPlotLogger, VideoMetricsReport
+from drivelaw.data import PlanningDataModule, VideoClipDataModule
+from drivelaw.lit.baselines import BaselinePlanner
+from drivelaw.lit.video import VideoWorldModel
+from drivelaw.metrics.eval_sampler import describe, evaluation_windows, window_key
+
+from helpers import write_clip_shards
+
+# Small detector inputs keep the real architectures fast on a CPU (defaults: 224 and 299).
+RANDOM_DETECTORS = {"allow_random_weights": True, "fvd_frame_size": 16, "fid_image_size": 75}
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    return write_clip_shards(tmp_path_factory.mktemp("clips"), shards=1, per_shard=4, num_frames=49, width=64, height=32)
+
+
+@pytest.fixture(scope="module")
+def one_clip(tmp_path_factory):
+    """Detectors on a CPU cost seconds per clip: the scoring tests use one scene."""
+    return write_clip_shards(tmp_path_factory.mktemp("one"), shards=1, per_shard=1, num_frames=49, width=64, height=32)
+
+
+def trainer(tmp_path, callbacks, logger=False, **kwargs):
+    return lightning.Trainer(
+        logger=logger, default_root_dir=tmp_path, callbacks=callbacks, accelerator="cpu", devices=1,
+        enable_progress_bar=False, enable_model_summary=False, enable_checkpointing=False, **kwargs,
+    )
+
+
+def video_data(shards, batch_size=2, **kwargs):
+    return VideoClipDataModule(
+        num_frames=17, width=64, height=32, history_frames=9, val_shards=shards, num_workers=0, batch_size=batch_size, **kwargs
+    )
+
+
+def video_model():
+    return VideoWorldModel(preset="tiny", pretrained=None, history_frames=9, sampling_steps=2)
+
+
+def planning_data(shards, **kwargs):
+    return PlanningDataModule(width=64, height=32, num_workers=0, val_shards=shards, batch_size=2, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Planning report
+# ---------------------------------------------------------------------------------------------
+
+
+def test_planning_report_prints_both_tables_and_writes_json(shards, tmp_path, capsys):
+    output = tmp_path / "report" / "planning.json"
+    results = trainer(tmp_path, [PlanningMetricsReport(output=str(output))]).test(
+        BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False
+    )
+    printed = capsys.readouterr().out
+    assert "Planning (open loop): 4 scenes" in printed
+    assert "L2 (m)" in printed and "Collision (%)" in printed
+    assert "ST-P3 (mean up to t)" in printed and "UniAD (value at t)" in printed
+    assert "PDMS-style (local, not NAVSIM): 4 scenes scored" in printed
+    assert all(column in printed for column in ("NC", "DAC", "TTC", "C", "EP", "PDMS"))
+
+    report = json.loads(output.read_text())["planning"]
+    open_loop = report["open_loop"]
+    assert open_loop["scenes"] == 4
+    for protocol in ("stp3", "uniad"):
+        assert set(open_loop[protocol]["l2_m"]) == {"1s", "2s", "3s", "avg"}
+        # Constant velocity on the handmade straight, constant-speed clips is the ground truth.
+        assert all(value < 1e-3 for value in open_loop[protocol]["l2_m"].values())
+        assert all(value == 0.0 for value in open_loop[protocol]["collision"].values())
+    assert {"NC", "DAC", "TTC", "C", "EP", "PDMS", "scenes", "skipped_scenes"} <= set(report["pdms_local"])
+    assert report["pdms_local"]["NC"] == 1.0 and report["pdms_local"]["scenes"] == 4
+    assert results[0]["test/l2_uniad_3s"] < 1e-3 and "test/pdms_local/score" in results[0]
+
+
+def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
+    trainer(tmp_path, [PlanningMetricsReport(pdms_local=False)]).test(
+        BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False
+    )
+    report = json.loads((tmp_path / "test_metrics.json").read_text())["planning"]
+    assert "pdms_local" not in report and report["open_loop"]["scenes"] == 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Video report
+# ---------------------------------------------------------------------------------------------
+
+
+def test_video_report_without_weights_prints_the_skip_line_and_the_loss(shards, tmp_path, capsys):
+    trainer(tmp_path, [VideoMetricsReport()]).test(video_model(), datamodule=video_data(shards), verbose=False)
+    printed = capsys.readouterr().out
+    assert "FVD skipped: no i3d_weights given" in printed and "FID skipped: no inception_weights given" in printed
+    assert "Video:" in printed and "FID" in printed and "FVD" in printed and "4 clips" in printed
+    report = json.loads((tmp_path / "test_metrics.json").read_text())["video"]
+    assert report["fvd"] is None and report["fid"] is None and report["n_clips"] == 4
+    assert report["test_loss"] is not None and report["test_loss"] > 0
+
+
+def test_video_report_says_when_n_is_too_small_for_the_gaussians(one_clip, tmp_path, capsys):
+    run = trainer(tmp_path, [VideoMetricsReport(**RANDOM_DETECTORS)])
+    run.test(video_model(), datamodule=video_data(one_clip), verbose=False)
+    printed = capsys.readouterr().out
+    assert "1 clips (8 frames after the 9 conditioning frames)" in printed
+    assert "n too small for a 400-d Gaussian (need > 400 clips, have 1)" in printed
+    assert "n too small for a 2048-d Gaussian (need > 2048 frames, have 8)" in printed
+    # each detector's preprocessing is printed beside its number
+    assert "resized to 16x16" in printed and "resized to 75x75" in printed and "RANDOM WEIGHTS" in printed
+    assert "sampler vista: one window per val scene" in printed
+
+
+def test_video_report_epona_windows_give_an_fvd(one_clip, tmp_path, capsys):
+    callback = VideoMetricsReport(metrics=["fvd"], min_samples=2, sampler="epona", **RANDOM_DETECTORS)
+    trainer(tmp_path, [callback]).test(video_model(), datamodule=video_data(one_clip), verbose=False)
+    printed = capsys.readouterr().out
+    # 49 frames at 8 Hz hold two non-overlapping 17-frame windows (starts 0 and 17): the val view's and one more
+    assert "n = 2 windows from 1 scenes" in printed and "2 clips" in printed
+    report = json.loads((tmp_path / "test_metrics.json").read_text())["video"]
+    assert report["n_clips"] == 2 and report["fvd"] is not None and report["fvd"] >= 0
+    assert report["fid"] is None and "not requested" in report["fid_note"]
+
+
+# ---------------------------------------------------------------------------------------------
+# The evaluation sampler
+# ---------------------------------------------------------------------------------------------
+
+
+def test_evaluation_windows_follow_the_documented_rules():
+    index = [("a", 49, 8.0), ("b", 240, 12.0), ("short", 10, 8.0), ("slow", 100, 2.0)]
+    assert evaluation_windows(index, "vista", 17, 8.0) == [("a", 0), ("b", 0)]
+    epona = evaluation_windows(index, "epona", 17, 8.0)
+    # at 12 Hz a 17-frame, 8 Hz window spans 24 source frames and the next one starts 26 frames later
+    assert [w for w in epona if w[0] == "a"] == [("a", 0), ("a", 17)]
+    assert [w for w in epona if w[0] == "b"] == [("b", 26 * k) for k in range(9)]
+    assert evaluation_windows(index, "epona", 17, 8.0, per_scene=2) == [("a", 0), ("a", 17), ("b", 0), ("b", 26)]
+    text = describe("epona", epona, 17, 8.0, scenes=len(index))
+    assert "n = 11 windows from 2 scenes" in text and "2 of 4 scenes" in text
+    assert window_key("b", 0) == "b" and window_key("b", 26) == "b-w26"
+    with pytest.raises(ValueError, match="epona"):
+        evaluation_windows(index, "all", 17, 8.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Media loggers with W&B offline
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def wandb_logger(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    logger = WandbLogger(offline=True, save_dir=str(tmp_path), project="drivelaw-tests")
+    logged: list[dict] = []
+    original = logger.experiment.log
+
+    def record(data, *args, **kwargs):
+        logged.append(dict(data))
+        return original(data, *args, **kwargs)
+
+    monkeypatch.setattr(logger.experiment, "log", record)
+    yield logger, logged
+    wandb.finish()
+
+
+def test_fvd_logger_writes_mp4s_and_logs_a_video_table(shards, tmp_path, wandb_logger):
+    logger, logged = wandb_logger
+    callback = FVDLogger(every_n_steps=1, num_clips=2, metrics=["fvd"], min_samples=2, **RANDOM_DETECTORS)
+    data = video_data(shards, train_shards=shards)
+    trainer(tmp_path, [callback], logger=logger, max_steps=1, limit_val_batches=0, log_every_n_steps=1).fit(video_model(), datamodule=data)
+    videos = sorted((tmp_path / "media" / "generations").rglob("*.mp4"))
+    assert len(videos) == 2 and all(path.stat().st_size > 0 for path in videos)
+    tables = [entry["val/generations"] for entry in logged if "val/generations" in entry]
+    assert len(tables) == 1 and len(tables[0].data) == 2
+    assert all(isinstance(row[-1], wandb.Video) for row in tables[0].data)
+    assert any("val/fvd" in entry for entry in logged)
+
+
+def test_fvd_logger_without_wandb_writes_files_only(shards, tmp_path):
+    data = video_data(shards, train_shards=shards)
+    trainer(tmp_path, [FVDLogger(every_n_steps=1, num_clips=1)], max_steps=1, limit_val_batches=0).fit(video_model(), datamodule=data)
+    assert len(list((tmp_path / "media" / "generations").rglob("*.mp4"))) == 1
+
+
+def test_trajectory_plot_logger_writes_pngs_and_logs_images(shards, tmp_path, wandb_logger):
+    logger, logged = wandb_logger
+    callback = TrajectoryPlotLogger(num_samples=3)
+    trainer(tmp_path, [callback], logger=logger).validate(BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False)
+    pngs = sorted((tmp_path / "media" / "trajectories").rglob("*.png"))
+    assert len(pngs) == 3
+    images = [entry["val/trajectories"] for entry in logged if "val/trajectories" in entry]
+    assert len(images) == 1 and len(images[0]) == 3 and all(isinstance(image, wandb.Image) for image in images[0])

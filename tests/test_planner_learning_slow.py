@@ -22,7 +22,7 @@ def l2_3s(planner, loader) -> float:
 def test_tiny_planner_beats_constant_velocity_on_held_out_scenes(tmp_path):
     torch.manual_seed(0)
     data = PlanningDataModule(
-        width=64, height=32, source="synthetic", cache_dir=str(tmp_path), batch_size=16, num_workers=1,
+        width=64, height=32, source="synthetic", cache_dir=str(tmp_path), batch_size=16, num_workers=2,
         synthetic=SyntheticData(train_scenes=96, val_scenes=24, frames=49, width=64, height=32, scenes_per_shard=8),
     )
     model = ChainedPlanner(

@@ -92,7 +92,8 @@ class PlanningView:
         future_times = now + np.arange(1, self.future_poses + 1) * 1e6 / self.future_rate_hz
         future_index = nearest_frames(timestamps, future_times, tolerance_us=0.25e6 / self.future_rate_hz)
 
-        decoded = clip.frames()
+        last_needed = max(history_index.max(), future_index.max() if self.with_future_frames else 0)
+        decoded = clip.frames(stop_after=int(last_needed) + 1)  # the clip's tail is not needed
         frames = resize_cover(decoded[history_index], self.width, self.height)
         trajectory = to_ego_frame(interpolate_poses(timestamps, poses, future_times), anchor_pose)
         history_poses = to_ego_frame(poses[history_index], anchor_pose)

@@ -62,8 +62,10 @@ def resize_cover(frames: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def to_model_video(frames: np.ndarray) -> torch.Tensor:
     """``uint8 [T, H, W, 3]`` -> float ``(3, T, H, W)`` in [-1, 1]."""
-    video = torch.from_numpy(np.ascontiguousarray(frames)).permute(3, 0, 1, 2)
-    return video.float().div_(127.5).sub_(1.0)
+    # Reorder while still uint8, so the float tensor is contiguous: collating permuted views is
+    # several times slower than the conversion itself.
+    video = torch.from_numpy(np.ascontiguousarray(frames)).permute(3, 0, 1, 2).contiguous()
+    return video.float().mul_(1 / 127.5).sub_(1.0)
 
 
 @dataclass

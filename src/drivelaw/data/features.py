@@ -67,10 +67,10 @@ import numpy as np
 import torch
 
 from drivelaw.data.datamodules import ClipDataModule, Stage
-from drivelaw.data.pipeline import expand_shards, read_shard
+from drivelaw.data.pipeline import expand_shards
 from drivelaw.data.planning_view import PlanningView
+from drivelaw.data.provenance import read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, encode_json, encode_npy
-from drivelaw.data.skips import DATA_ERRORS
 
 log = logging.getLogger("drivelaw.data")
 
@@ -205,21 +205,7 @@ def check_same_provenance(found: dict, expected: dict) -> None:
 
 def read_provenance(urls: list[str]) -> dict:
     """``json["features"]`` of the first readable feature sample in ``urls`` (in order)."""
-    reasons = []
-    for url in urls:
-        for sample, failure in read_shard(url):
-            if failure is not None:
-                reasons.append(f"{url}: {failure}")
-                break
-            try:
-                return feature_provenance(decode_json(sample["json"]))
-            except DATA_ERRORS as exn:
-                reasons.append(f"{url} key={sample.get('__key__')}: {exn}")
-                log.warning("no provenance in shard=%s key=%s: %s", url, sample.get("__key__"), exn)
-    raise ValueError(
-        f"no readable {FEATURE_SCHEMA} sample in {len(urls)} shard(s) starting at {urls[0] if urls else '-'}: "
-        f"{reasons[0] if reasons else 'the shards are empty'}"
-    )
+    return read_first_provenance(urls, feature_provenance, FEATURE_SCHEMA)
 
 
 # ---------------------------------------------------------------------------------------------

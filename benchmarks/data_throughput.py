@@ -42,9 +42,10 @@ def loader_pass(dm: VideoClipDataModule, frames_per_clip: int) -> dict[str, tupl
     loader = dm.train_dataloader()
     start = time.perf_counter()
     iterator = iter(loader)
-    first = len(next(iterator)["key"])
+    # on_after_batch_transfer is where a training run gets its float frames (on the device there)
+    first = len(dm.on_after_batch_transfer(next(iterator), 0)["key"])
     steady_start = time.perf_counter()
-    rest = sum(len(batch["key"]) for batch in iterator)
+    rest = sum(len(dm.on_after_batch_transfer(batch, 0)["key"]) for batch in iterator)
     end = time.perf_counter()
     return {
         "train loader": (first + rest, (first + rest) * frames_per_clip, end - start),
@@ -61,6 +62,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="DataLoader workers = bare-decode processes")
     parser.add_argument("--num-frames", type=int, default=25, help="frames per training example")
     parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--float-frames", action="store_true", help="send float frames through the loader (uint8_frames: false)")
     args = parser.parse_args()
 
     cache = args.cache_dir or tempfile.mkdtemp(prefix="drivelaw-bench-")
@@ -68,14 +70,15 @@ def main() -> None:
     shards = synthetic_shards(spec, cache, workers=max(1, args.workers))
     dm = VideoClipDataModule(
         num_frames=args.num_frames, width=args.width, height=args.height, history_frames=9,
-        train_shards=shards, batch_size=4, num_workers=args.workers, shuffle_buffer=16,
+        train_shards=shards, batch_size=4, num_workers=args.workers, shuffle_buffer=16, uint8_frames=not args.float_frames,
     )
     dm.setup("fit")
 
     bare_decode(shards[:1], 1)  # warm up the codec and the page cache
     results = {"bare decode": bare_decode(shards, args.workers), **loader_pass(dm, args.frames)}
     processes = max(1, args.workers)
-    print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {processes} process(es)")
+    frames = "float32" if args.float_frames else "uint8 (converted after the loader, as on_after_batch_transfer does)"
+    print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {processes} process(es), {frames} frames")
     print(f"{'':>14} {'clips/s':>9} {'frames/s':>10}")
     rates = {}
     for name, (clips, frames, seconds) in results.items():

@@ -75,3 +75,15 @@ def test_planning_datamodule_batches(shards):
     assert batch["ego_status"].shape == (3, 8) and batch["command"].shape == (3, 4)
     assert batch["agents"].shape[:2] == (3, 9)
     assert len(batch["map"]) == 3
+
+
+def test_uint8_frames_travel_small_and_become_the_same_floats_after_transfer(shards):
+    kwargs = dict(num_frames=9, width=64, height=32, history_frames=4, val_shards=shards[:1], num_workers=0, batch_size=2)
+    floats = VideoClipDataModule(**kwargs)
+    small = VideoClipDataModule(uint8_frames=True, **kwargs)
+    for dm in (floats, small):
+        dm.setup("validate")
+    reference = next(iter(floats.val_dataloader()))["video"]
+    raw = next(iter(small.val_dataloader()))
+    assert raw["video"].dtype == torch.uint8
+    assert torch.equal(small.on_after_batch_transfer(raw, 0)["video"], reference)

@@ -13,15 +13,18 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import lightning as L
+import torch
 
 from drivelaw.data.collate import collate_clips
 from drivelaw.data.pipeline import ClipStream, EpochLoader, Transform
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards
-from drivelaw.data.video_view import VideoView
+from drivelaw.data.video_view import VideoView, uint8_to_model
 
 Stage = Literal["train", "val", "test"]
+FRAME_KEYS = ("video", "history", "future")
+"""Batch entries that hold frames ``(B, 3, T, H, W)``."""
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,14 @@ class ClipDataModule(L.LightningDataModule):
             epoch_source=lambda: self.trainer.current_epoch if self.trainer else 0,
         )
 
+    def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
+        """uint8 frames (``uint8_frames: true``) become [-1, 1] floats here, on the device."""
+        for name in FRAME_KEYS:
+            value = batch.get(name) if isinstance(batch, dict) else None
+            if isinstance(value, torch.Tensor) and value.dtype == torch.uint8:
+                batch[name] = uint8_to_model(value)
+        return batch
+
     def train_dataloader(self):
         return self._loader("train")
 
@@ -189,6 +200,7 @@ class VideoClipDataModule(ClipDataModule):
         fps: float = 8.0,
         history_frames: int = 9,
         motion_window: MotionWindow = "past",
+        uint8_frames: bool = False,
         **kwargs,
     ) -> None:
         """
@@ -199,9 +211,13 @@ class VideoClipDataModule(ClipDataModule):
             fps: Target frame rate (Hz); clips are resampled from their own rate.
             history_frames: Conditioning (past) frames; the prompt's "past T_h seconds".
             motion_window: Whether the prompt describes the past frames or the frames to generate.
+            uint8_frames: Move frames through the DataLoader as uint8 and convert them to [-1, 1]
+                after the batch reached the device (4x less inter-process traffic).
             **kwargs: The shared fields of :class:`ClipDataModule`.
         """
-        self.view = VideoView(num_frames, width, height, fps, history_frames, motion_window=motion_window)
+        self.view = VideoView(
+            num_frames, width, height, fps, history_frames, motion_window=motion_window, uint8_frames=uint8_frames
+        )
         super().__init__(**kwargs)
 
 
@@ -217,6 +233,7 @@ class PlanningDataModule(ClipDataModule):
         width: int = 512,
         height: int = 256,
         with_future_frames: bool = False,
+        uint8_frames: bool = False,
         **kwargs,
     ) -> None:
         """
@@ -229,9 +246,12 @@ class PlanningDataModule(ClipDataModule):
             height: History frame height (multiple of 32).
             with_future_frames: Also yield ``future`` frames at the pose times (the video loss of
                 ``video_mode: isolated`` needs them).
+            uint8_frames: Move frames through the DataLoader as uint8 and convert them to [-1, 1]
+                after the batch reached the device.
             **kwargs: The shared fields of :class:`ClipDataModule`.
         """
         self.view = PlanningView(
-            history_frames, history_rate_hz, future_poses, future_rate_hz, width, height, with_future_frames
+            history_frames, history_rate_hz, future_poses, future_rate_hz, width, height, with_future_frames,
+            uint8_frames=uint8_frames,
         )
         super().__init__(**kwargs)

@@ -28,7 +28,7 @@ from drivelaw.data.clip import Clip, parse_clip
 from drivelaw.data.ego import interpolate_poses, nearest_frames, points_to_ego_frame, to_ego_frame, wrap_angle
 from drivelaw.data.prompts import PromptBins, motion_prompt
 from drivelaw.data.schema import AGENT, COMMANDS, EGO, SchemaError
-from drivelaw.data.video_view import resize_cover, to_model_video
+from drivelaw.data.video_view import frames_out, resize_cover
 
 
 @dataclass
@@ -44,6 +44,8 @@ class PlanningView:
     height: int = 256
     with_future_frames: bool = False
     """Also return the camera frames at the future pose times (for the video loss of stage 3)."""
+    uint8_frames: bool = False
+    """Yield ``history`` / ``future`` as uint8; the DataModule converts them after transfer."""
     train: bool = True
     seed: int = 0
     prompt_bins: PromptBins = field(default_factory=PromptBins)
@@ -105,7 +107,7 @@ class PlanningView:
         history_ego = clip.ego[history_index]
         example = {
             "key": clip.key,
-            "history": to_model_video(frames),  # (3, history_frames, H, W)
+            "history": frames_out(frames, self.uint8_frames),  # (3, history_frames, H, W)
             "history_poses": torch.from_numpy(history_poses.astype(np.float32)),  # (history_frames, 3)
             "velocity": torch.from_numpy(velocity.copy()),  # (2,)
             "acceleration": torch.from_numpy(acceleration.copy()),  # (2,)
@@ -118,7 +120,7 @@ class PlanningView:
         }
         if self.with_future_frames:
             future = resize_cover(decoded[future_index], self.width, self.height)
-            example["future"] = to_model_video(future)  # (3, future_poses, H, W)
+            example["future"] = frames_out(future, self.uint8_frames)  # (3, future_poses, H, W)
         return example
 
     @staticmethod

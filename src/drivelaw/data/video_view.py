@@ -60,12 +60,26 @@ def resize_cover(frames: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.ascontiguousarray(frames[:, top : top + height, left : left + width])
 
 
+def to_channels_first(frames: np.ndarray) -> torch.Tensor:
+    """``uint8 [T, H, W, 3]`` -> contiguous ``uint8 (3, T, H, W)``."""
+    # Reorder while still uint8, so the tensor is contiguous: collating permuted views is several
+    # times slower than the conversion itself.
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(3, 0, 1, 2).contiguous()
+
+
+def uint8_to_model(video: torch.Tensor) -> torch.Tensor:
+    """``uint8`` video of any layout -> float in [-1, 1]."""
+    return video.float().mul_(1 / 127.5).sub_(1.0)
+
+
 def to_model_video(frames: np.ndarray) -> torch.Tensor:
     """``uint8 [T, H, W, 3]`` -> float ``(3, T, H, W)`` in [-1, 1]."""
-    # Reorder while still uint8, so the float tensor is contiguous: collating permuted views is
-    # several times slower than the conversion itself.
-    video = torch.from_numpy(np.ascontiguousarray(frames)).permute(3, 0, 1, 2).contiguous()
-    return video.float().mul_(1 / 127.5).sub_(1.0)
+    return uint8_to_model(to_channels_first(frames))
+
+
+def frames_out(frames: np.ndarray, uint8_frames: bool) -> torch.Tensor:
+    """The view's video tensor ``(3, T, H, W)``: uint8 to be converted after transfer, or float in [-1, 1]."""
+    return to_channels_first(frames) if uint8_frames else to_model_video(frames)
 
 
 @dataclass
@@ -81,6 +95,9 @@ class VideoView:
     seed: int = 0
     motion_window: MotionWindow = "past"
     prompt_bins: PromptBins = field(default_factory=PromptBins)
+    uint8_frames: bool = False
+    """Yield ``video`` as uint8 (4x less to move through the DataLoader); the DataModule turns it
+    into [-1, 1] floats in ``on_after_batch_transfer``, i.e. on the device."""
 
     def __post_init__(self) -> None:
         check_video_shape(self.num_frames, self.width, self.height)
@@ -107,7 +124,7 @@ class VideoView:
         ego = clip.ego[indices] if clip.ego is not None else None
         return {
             "key": clip.key,
-            "video": to_model_video(frames),
+            "video": frames_out(frames, self.uint8_frames),
             "ego": torch.from_numpy(ego if ego is not None else np.zeros((self.num_frames, 8), np.float32)),
             "has_ego": ego is not None,
             "prompt": motion_prompt(ego, self.fps, self.history_frames, self.motion_window, self.prompt_bins),

@@ -255,3 +255,60 @@ class PlanningDataModule(ClipDataModule):
             uint8_frames=uint8_frames,
         )
         super().__init__(**kwargs)
+
+
+class DerivedShardDataModule(ClipDataModule):
+    """Shared fields of the DataModules over derived shards (latent shards, feature shards).
+
+    Subclasses name their view (``view_class``, built with the shards' provenance in ``setup``)
+    and the command that writes their shards (``made_by``, for the error message).
+    """
+
+    view_class: type
+    made_by: str
+
+    def __init__(
+        self,
+        train_shards: list[str] | None = None,
+        val_shards: list[str] | None = None,
+        test_shards: list[str] | None = None,
+        batch_size: int = 4,
+        num_workers: int = 4,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        max_skip_fraction: float = 0.1,
+        predict_split: Stage = "val",
+    ) -> None:
+        """
+        Args:
+            train_shards: Shard patterns of the train split (brace patterns, globs or folders).
+            val_shards: Shard patterns of the validation split.
+            test_shards: Shard patterns of the test split (defaults to ``val_shards``).
+            batch_size: Examples per batch on each rank.
+            num_workers: DataLoader worker processes per rank.
+            shuffle_buffer: Samples held for shuffling in each worker (train only).
+            seed: Seed of the shard order and shuffling (mixed with the epoch).
+            max_skip_fraction: Stop when more than this fraction of samples is bad.
+            predict_split: Split that ``predict`` reads.
+        """
+        if not train_shards and not val_shards and not test_shards:
+            raise ValueError(f"{type(self).__name__} needs train_shards/val_shards: shards written by `{self.made_by}`")
+        self.view = self.view_class()
+        super().__init__(
+            train_shards=train_shards,
+            val_shards=val_shards,
+            test_shards=test_shards,
+            source="shards",
+            batch_size=batch_size,
+            num_workers=num_workers,
+            shuffle_buffer=shuffle_buffer,
+            seed=seed,
+            max_skip_fraction=max_skip_fraction,
+            predict_split=predict_split,
+        )
+        self.provenance: dict | None = None
+        """The provenance record of the first sample (set in ``setup``); every sample must match it."""
+
+    def splits_with_shards(self) -> list[Stage]:
+        """The splits that have shard patterns, train first."""
+        return [split for split in ("train", "val", "test") if self.shards[split]]

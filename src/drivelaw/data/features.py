@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from drivelaw.data.datamodules import ClipDataModule, Stage
+from drivelaw.data.datamodules import DerivedShardDataModule
 from drivelaw.data.pipeline import expand_shards
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.provenance import read_first_provenance
@@ -344,7 +344,7 @@ class FeatureView:
         }
 
 
-class FeatureDataModule(ClipDataModule):
+class FeatureDataModule(DerivedShardDataModule):
     """Stage 3 from ``drivelaw.features/1`` shards: a PlanningDataModule batch without ``history``
     (``trajectory`` ``(B, H, 3)``, ``ego_status`` ``(B, 8)``, ``velocity``, ``acceleration``,
     ``command``, ``history_poses``, ``agents`` ``(B, 1 + H, A, 8)``, ``map``, ``prompt``, ``key``)
@@ -355,51 +355,12 @@ class FeatureDataModule(ClipDataModule):
     any bad sample, and ``ChainedPlanner.setup`` checks it against the planner.
     """
 
-    def __init__(
-        self,
-        train_shards: list[str] | None = None,
-        val_shards: list[str] | None = None,
-        test_shards: list[str] | None = None,
-        batch_size: int = 4,
-        num_workers: int = 4,
-        shuffle_buffer: int = 64,
-        seed: int = 0,
-        max_skip_fraction: float = 0.1,
-        predict_split: Stage = "val",
-    ) -> None:
-        """
-        Args:
-            train_shards: Feature shard patterns of the train split (brace patterns, globs or folders).
-            val_shards: Feature shard patterns of the validation split.
-            test_shards: Feature shard patterns of the test split (defaults to ``val_shards``).
-            batch_size: Examples per batch on each rank.
-            num_workers: DataLoader worker processes per rank.
-            shuffle_buffer: Samples held for shuffling in each worker (train only).
-            seed: Seed of the shard order and shuffling (mixed with the epoch).
-            max_skip_fraction: Stop when more than this fraction of samples is bad.
-            predict_split: Split that ``predict`` reads.
-        """
-        if not train_shards and not val_shards and not test_shards:
-            raise ValueError("FeatureDataModule needs train_shards/val_shards: feature shards written by `drivelaw cache-features`")
-        self.view = FeatureView()
-        super().__init__(
-            train_shards=train_shards,
-            val_shards=val_shards,
-            test_shards=test_shards,
-            source="shards",
-            batch_size=batch_size,
-            num_workers=num_workers,
-            shuffle_buffer=shuffle_buffer,
-            seed=seed,
-            max_skip_fraction=max_skip_fraction,
-            predict_split=predict_split,
-        )
-        self.provenance: dict | None = None
-        """``json["features"]`` of the first sample (set in :meth:`setup`); every sample must match it."""
+    view_class = FeatureView
+    made_by = "drivelaw cache-features"
 
     def setup(self, stage: str | None = None) -> None:
         if self.provenance is None:
-            splits = [s for s in ("train", "val", "test") if self.shards[s]]
+            splits = self.splits_with_shards()
             self.provenance = read_provenance(expand_shards(self.shards[splits[0]]))
             # Fail now, not at the first validation, when a split holds other shards (stage 3's clip
             # val_shards that survived the class change, or a cache of another run).

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from drivelaw.data.datamodules import ClipDataModule, Stage
+from drivelaw.data.datamodules import DerivedShardDataModule
 from drivelaw.data.pipeline import expand_shards
 from drivelaw.data.provenance import read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, has_ego
@@ -144,7 +144,7 @@ class LatentView:
         }
 
 
-class LatentDataModule(ClipDataModule):
+class LatentDataModule(DerivedShardDataModule):
     """Stages 1-2 from ``drivelaw.latents/1`` shards: ``latents`` float ``(B, C, F, h, w)``,
     ``prompt_embeds`` float ``(B, L, D)``, ``prompt_mask`` long ``(B, L)``, ``ego`` ``(B, T, 8)``,
     ``prompt`` and ``key`` (lists of str), ``fps``.
@@ -154,50 +154,12 @@ class LatentDataModule(ClipDataModule):
     like any bad sample.
     """
 
-    def __init__(
-        self,
-        train_shards: list[str] | None = None,
-        val_shards: list[str] | None = None,
-        test_shards: list[str] | None = None,
-        batch_size: int = 4,
-        num_workers: int = 4,
-        shuffle_buffer: int = 64,
-        seed: int = 0,
-        max_skip_fraction: float = 0.1,
-    ) -> None:
-        """
-        Args:
-            train_shards: Latent shard patterns of the train split (brace patterns, globs or folders).
-            val_shards: Latent shard patterns of the validation split.
-            test_shards: Latent shard patterns of the test split (defaults to ``val_shards``).
-            batch_size: Examples per batch on each rank.
-            num_workers: DataLoader worker processes per rank.
-            shuffle_buffer: Samples held for shuffling in each worker (train only).
-            seed: Seed of the shard order and shuffling (mixed with the epoch).
-            max_skip_fraction: Stop when more than this fraction of samples is bad.
-        """
-        if not train_shards and not val_shards and not test_shards:
-            raise ValueError(
-                "LatentDataModule needs train_shards/val_shards: latent shards written by `drivelaw preprocess`"
-            )
-        self.view = LatentView()
-        super().__init__(
-            train_shards=train_shards,
-            val_shards=val_shards,
-            test_shards=test_shards,
-            source="shards",
-            batch_size=batch_size,
-            num_workers=num_workers,
-            shuffle_buffer=shuffle_buffer,
-            seed=seed,
-            max_skip_fraction=max_skip_fraction,
-        )
-        self.provenance: dict | None = None
-        """``json["latents"]`` of the first sample (set in :meth:`setup`); every sample must match it."""
+    view_class = LatentView
+    made_by = "drivelaw preprocess"
 
     def setup(self, stage: str | None = None) -> None:
         if self.provenance is None:
-            split: Stage = next(s for s in ("train", "val", "test") if self.shards[s])
+            split = self.splits_with_shards()[0]
             self.provenance = {k: v for k, v in read_provenance(expand_shards(self.shards[split])).items() if k != "source_key"}
             log.info("latent shards: %s", self.provenance)
         self.view = LatentView(self.provenance)

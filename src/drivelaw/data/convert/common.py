@@ -1,0 +1,372 @@
+"""What every dataset converter shares: the raw clip a converter yields, its encoding into a
+``drivelaw.clip/1`` sample, and the resumable, parallel job that writes the shards.
+
+A converter (one module per dataset) only knows its dataset's on-disk format. It lists *units*
+(a nuScenes scene, a nuPlan log, a NAVSIM log, an OpenDV video) and, inside a worker process,
+turns one unit into :class:`RawClip` objects: image files or a frame loader at the sensor's own
+rate, timestamps, world poses, agents. This module does the rest the same way for all of them:
+
+- resampling to the target rate: query times every ``1 / fps`` from the first frame; each query
+  takes the nearest camera frame (images cannot be interpolated) and must find one within
+  ``0.5 / min(fps, native fps)``, poses are interpolated linearly in time (yaw unwrapped), agents
+  are taken from the nearest frame;
+- ego velocities, accelerations and yaw rate from the resampled poses by finite differences
+  (:func:`ego_from_poses`), unless the converter supplies measured ones;
+- driving commands from the future path (:func:`drivelaw.data.ego.driving_commands`);
+- sharding: units are sorted by name and grouped ``units_per_shard`` to a shard, so shard ``i``
+  of a split always holds the same units. A shard whose final file exists is not rewritten
+  (resume), a shard is written to ``.tar.tmp`` and renamed when complete, and a unit or clip
+  that fails is skipped, counted and reported with its reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections import Counter
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm.auto import tqdm
+
+from drivelaw.data.ego import driving_commands, interpolate_poses, nearest_frames, wrap_angle
+from drivelaw.data.schema import SCHEMA, SPLITS, SchemaError, shard_name
+from drivelaw.data.video_codec import encode_mp4
+from drivelaw.data.writer import ShardSink, encode_clip_sample
+
+
+class DatasetError(ValueError):
+    """The dataset on disk is missing, misplaced or incomplete; the message names what and where."""
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One independently convertible piece of a dataset (scene, log or video); picklable."""
+
+    name: str
+    split: str
+    ref: object = None
+    """Converter-specific handle (a path, a token); must be picklable."""
+
+
+@dataclass
+class Skip:
+    """A clip a converter had to leave out, with the reason (counted and reported)."""
+
+    key: str
+    reason: str
+
+
+@dataclass
+class RawClip:
+    """One front-camera clip at the sensor's own rate, before resampling and encoding.
+
+    ``frames`` is either a list of image files (read with OpenCV, in time order) or a callable
+    returning the selected frames: it receives the frame indices to keep and returns RGB
+    ``uint8 [len(indices), H, W, 3]`` (video sources decode only what they need).
+    """
+
+    key: str
+    """Sample key: unique, stable across runs, no '.' (e.g. ``nuscenes-scene-0061``)."""
+    scene: str
+    split: str
+    timestamps_us: np.ndarray
+    """int64 ``[T]`` microseconds, strictly increasing."""
+    frames: list[Path] | Callable[[np.ndarray], np.ndarray]
+    camera: dict
+    """``{"name": ..., "intrinsics": 3x3 list}`` (intrinsics of the stored resolution's source)."""
+    poses: np.ndarray | None = None
+    """float64 ``[T, 3]`` world x, y (m), yaw (rad); ``None`` for video-only sources."""
+    velocity: np.ndarray | None = None
+    """Optional measured ego-frame ``[T, 2]`` vx, vy (m/s); else finite differences."""
+    acceleration: np.ndarray | None = None
+    """Optional measured ego-frame ``[T, 2]`` ax, ay (m/s^2); else finite differences."""
+    agents: np.ndarray | None = None
+    """float32 ``[T, A, 8]`` valid, x, y, yaw, length, width, vx, vy (world)."""
+    map_data: dict | None = None
+    commands: np.ndarray | None = None
+    """Optional int ``[T]`` commands the dataset ships (NAVSIM); else derived from the path."""
+    extra: dict = field(default_factory=dict)
+    """Extra json fields (dataset tokens, log names): kept in the sample's ``json``."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry and resampling
+# ---------------------------------------------------------------------------------------------
+
+
+def yaw_from_quaternion(w: float | np.ndarray, x, y, z) -> np.ndarray:
+    """Heading (rotation about the up axis, rad) of a ``(w, x, y, z)`` quaternion."""
+    return np.arctan2(2.0 * (np.asarray(w) * z + np.asarray(x) * y), 1.0 - 2.0 * (np.asarray(y) ** 2 + np.asarray(z) ** 2))
+
+
+def ego_from_poses(
+    timestamps_us: np.ndarray,
+    poses: np.ndarray,
+    velocity: np.ndarray | None = None,
+    acceleration: np.ndarray | None = None,
+) -> np.ndarray:
+    """``ego.npy`` float32 ``[T, 8]`` from world poses ``[T, 3]`` at ``timestamps_us``.
+
+    World velocity and acceleration are central finite differences in time (one-sided at the
+    ends, ``np.gradient``), rotated into each frame's ego frame (x forward, y left); yaw rate is
+    the difference of the unwrapped yaw. ``velocity`` / ``acceleration`` (ego frame ``[T, 2]``)
+    replace the differences where a dataset measured them.
+    """
+    t = np.asarray(timestamps_us, dtype=np.float64) / 1e6
+    poses = np.asarray(poses, dtype=np.float64)
+    if len(t) < 2:
+        raise ValueError("a clip needs at least 2 poses to difference velocities")
+    yaw = np.unwrap(poses[:, 2])
+    world_v = np.stack([np.gradient(poses[:, 0], t), np.gradient(poses[:, 1], t)], axis=-1)
+    world_a = np.stack([np.gradient(world_v[:, 0], t), np.gradient(world_v[:, 1], t)], axis=-1)
+    cos, sin = np.cos(yaw), np.sin(yaw)
+
+    def to_ego(vector: np.ndarray) -> np.ndarray:
+        return np.stack([cos * vector[:, 0] + sin * vector[:, 1], -sin * vector[:, 0] + cos * vector[:, 1]], axis=-1)
+
+    ego_v = to_ego(world_v) if velocity is None else np.asarray(velocity, dtype=np.float64)
+    ego_a = to_ego(world_a) if acceleration is None else np.asarray(acceleration, dtype=np.float64)
+    yaw_rate = np.gradient(yaw, t)
+    ego = np.concatenate([poses[:, :2], wrap_angle(yaw)[:, None], ego_v, ego_a, yaw_rate[:, None]], axis=-1)
+    return ego.astype(np.float32)
+
+
+def resample_times(timestamps_us: np.ndarray, fps: float) -> np.ndarray:
+    """Query times (int64 us) every ``1 / fps`` from the first timestamp up to the last."""
+    timestamps = np.asarray(timestamps_us, dtype=np.int64)
+    span = float(timestamps[-1] - timestamps[0])
+    count = int(math.floor(span * fps / 1e6 + 1e-6)) + 1
+    return timestamps[0] + np.round(np.arange(count) * 1e6 / fps).astype(np.int64)
+
+
+def native_fps(timestamps_us: np.ndarray) -> float:
+    return 1e6 / float(np.median(np.diff(np.asarray(timestamps_us, dtype=np.float64))))
+
+
+def read_image(path: Path) -> np.ndarray:
+    """RGB ``uint8 [H, W, 3]`` of an image file; a missing or unreadable file raises."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"cannot read image {path} (missing or corrupt; is the sensor download complete?)")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def fit_size(frame: np.ndarray, width: int | None, height: int | None) -> np.ndarray:
+    """Resize to ``width x height`` (area filter); ``None`` keeps the native size."""
+    if width is None or height is None or (frame.shape[1], frame.shape[0]) == (width, height):
+        return frame
+    return cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA)
+
+
+@dataclass(frozen=True)
+class EncodeOptions:
+    source: str
+    fps: float
+    """Target frame rate (Hz)."""
+    width: int | None = None
+    height: int | None = None
+    """Stored size; ``None`` keeps the camera's native resolution."""
+    min_frames: int = 2
+
+
+def encode_raw_clip(raw: RawClip, options: EncodeOptions) -> dict:
+    """Resample, load, encode: the WebDataset sample dict of one :class:`RawClip`."""
+    timestamps = np.asarray(raw.timestamps_us, dtype=np.int64)
+    if len(timestamps) < 2 or (np.diff(timestamps) <= 0).any():
+        raise ValueError(f"timestamps of {raw.key} must be at least 2 and strictly increasing")
+    query = resample_times(timestamps, options.fps)
+    if len(query) < options.min_frames:
+        raise ValueError(f"{raw.key}: {len(query)} frames at {options.fps} Hz, need at least {options.min_frames}")
+    tolerance_us = 0.5e6 / min(options.fps, native_fps(timestamps))
+    index = nearest_frames(timestamps, query, tolerance_us=tolerance_us)
+    if callable(raw.frames):
+        frames = raw.frames(index)
+    else:
+        frames = np.stack([read_image(raw.frames[i]) for i in index])
+    frames = np.stack([fit_size(frame, options.width, options.height) for frame in frames])
+    height, width = frames.shape[1:3]
+
+    ego = commands = None
+    if raw.poses is not None:
+        poses = interpolate_poses(timestamps, np.asarray(raw.poses, dtype=np.float64), query)
+        velocity = None if raw.velocity is None else _interp_columns(timestamps, raw.velocity, query)
+        acceleration = None if raw.acceleration is None else _interp_columns(timestamps, raw.acceleration, query)
+        ego = ego_from_poses(query, poses, velocity, acceleration)
+        commands = driving_commands(ego, query) if raw.commands is None else np.asarray(raw.commands)[index]
+    else:
+        commands = np.full(len(query), 3, dtype=np.int64)
+    agents = None if raw.agents is None else np.asarray(raw.agents, dtype=np.float32)[index]
+    meta = {
+        "schema": SCHEMA,
+        "source": options.source,
+        "scene": raw.scene,
+        "split": raw.split,
+        "fps": float(options.fps),
+        "width": int(width),
+        "height": int(height),
+        "num_frames": len(query),
+        "timestamps_us": [int(t) for t in query],
+        "command": [int(c) for c in commands],
+        "camera": raw.camera,
+        "has_ego": ego is not None,
+        **raw.extra,
+    }
+    mp4 = encode_mp4(np.ascontiguousarray(frames), options.fps)
+    return encode_clip_sample(raw.key, meta, mp4, ego, agents, raw.map_data)
+
+
+def _interp_columns(timestamps: np.ndarray, values: np.ndarray, query: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64)
+    return np.stack([np.interp(query, timestamps, values[:, c]) for c in range(values.shape[1])], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Converters and the job
+# ---------------------------------------------------------------------------------------------
+
+
+class Converter:
+    """Base of the dataset converters; subclasses set the class fields and override two methods."""
+
+    source: str = ""
+    """Source name in the shard names and ``json`` (``nuscenes``, ``nuplan``, ...)."""
+    default_fps: float = 8.0
+    units_per_shard: int = 8
+
+    def __init__(self, root: str | Path, **options) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"dataset root {self.root} does not exist or is not a folder (--root)")
+        self.options = options
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Converter-specific command-line options (``drivelaw data convert <name> --help``)."""
+
+    def units(self, split: str | None) -> list[Unit]:
+        """Every unit of ``split`` (``None``: all splits), after checking the layout on disk."""
+        raise NotImplementedError
+
+    def clips(self, unit: Unit) -> Iterator[RawClip | Skip]:
+        """The clips of one unit (runs in a worker process)."""
+        raise NotImplementedError
+
+
+@dataclass
+class ConvertReport:
+    written: list[Path] = field(default_factory=list)
+    resumed: list[Path] = field(default_factory=list)
+    """Shards that already existed and were kept."""
+    clips: Counter = field(default_factory=Counter)
+    """Clips written per split."""
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    """(unit or clip key, reason)."""
+
+    def format(self) -> str:
+        lines = [
+            f"{sum(self.clips.values())} clip(s) in {len(self.written)} new shard(s); "
+            f"{len(self.resumed)} finished shard(s) kept; {len(self.skipped)} skipped"
+        ]
+        lines += [f"  {split:>5}: {count} clips" for split, count in sorted(self.clips.items())]
+        lines += [f"  SKIPPED {key}: {reason}" for key, reason in self.skipped]
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    converter: Converter
+    options: EncodeOptions
+    out_dir: Path
+    split: str
+    index: int
+    units: tuple[Unit, ...]
+
+
+def _write_shard(job: ShardJob) -> tuple[Path | None, int, list[tuple[str, str]]]:
+    """Convert the units of one shard in a worker; returns (shard or None, clips, skipped)."""
+    skipped: list[tuple[str, str]] = []
+    clips = 0
+    sink = ShardSink(job.out_dir, job.split, job.options.source, max_count=10**9, start_index=job.index)
+    try:
+        for unit in job.units:
+            try:
+                for raw in job.converter.clips(unit):
+                    if isinstance(raw, Skip):
+                        skipped.append((raw.key, raw.reason))
+                        continue
+                    try:
+                        sink.write(encode_raw_clip(raw, job.options))
+                        clips += 1
+                    except (ValueError, OSError, SchemaError) as error:
+                        skipped.append((raw.key, f"{type(error).__name__}: {error}"))
+            except (ValueError, OSError, KeyError, SchemaError) as error:
+                skipped.append((f"{unit.name}", f"{type(error).__name__}: {error}"))
+        written = sink.close()
+    except BaseException:
+        sink.abort()
+        raise
+    return (written[0] if written else None), clips, skipped
+
+
+def plan_shards(units: list[Unit], units_per_shard: int) -> dict[str, list[tuple[int, tuple[Unit, ...]]]]:
+    """Per split: ``(shard index, units)`` with units sorted by name; stable across reruns."""
+    plan: dict[str, list[tuple[int, tuple[Unit, ...]]]] = {}
+    for split in SPLITS:
+        members = sorted((u for u in units if u.split == split), key=lambda u: u.name)
+        groups = [tuple(members[i : i + units_per_shard]) for i in range(0, len(members), units_per_shard)]
+        if groups:
+            plan[split] = list(enumerate(groups))
+    return plan
+
+
+def run_conversion(
+    converter: Converter,
+    out_dir: str | Path,
+    split: str | None = None,
+    workers: int = 1,
+    options: EncodeOptions | None = None,
+    units_per_shard: int | None = None,
+    progress: bool = True,
+) -> ConvertReport:
+    """Convert every unit of ``split`` into shards under ``out_dir`` (see the module docstring)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    options = options or EncodeOptions(converter.source, converter.default_fps)
+    units = converter.units(split)
+    if not units:
+        raise DatasetError(f"no {converter.source} units found under {converter.root} for split {split or 'any'}")
+    report = ConvertReport()
+    jobs = []
+    for shard_split, groups in plan_shards(units, units_per_shard or converter.units_per_shard).items():
+        for index, group in groups:
+            final = out_dir / (shard_name(shard_split, options.source) % index)
+            if final.exists():
+                report.resumed.append(final)
+            else:
+                jobs.append(ShardJob(converter, options, out_dir, shard_split, index, group))
+    bar = tqdm(total=sum(len(job.units) for job in jobs), desc=f"convert {converter.source}", unit="unit", disable=not progress)
+
+    def collect(job: ShardJob, result: tuple[Path | None, int, list[tuple[str, str]]]) -> None:
+        shard, clips, skipped = result
+        if shard is not None:
+            report.written.append(shard)
+        report.clips[job.split] += clips
+        report.skipped.extend(skipped)
+        bar.update(len(job.units))
+
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+            for job, result in zip(jobs, pool.map(_write_shard, jobs)):
+                collect(job, result)
+    else:
+        for job in jobs:
+            collect(job, _write_shard(job))
+    bar.close()
+    report.written.sort()
+    return report

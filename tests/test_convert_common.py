@@ -1,0 +1,125 @@
+"""The shared converter machinery: resampling, finite-difference ego, resumable sharding, skips."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from drivelaw.data.clip import parse_clip
+from drivelaw.data.convert.common import (
+    Converter,
+    DatasetError,
+    EncodeOptions,
+    RawClip,
+    Skip,
+    Unit,
+    ego_from_poses,
+    encode_raw_clip,
+    resample_times,
+    run_conversion,
+    yaw_from_quaternion,
+)
+from drivelaw.data.inspect_shards import inspect_shards
+from drivelaw.data.pipeline import read_shard
+from drivelaw.data.schema import EGO
+
+
+def test_ego_from_poses_on_a_circle():
+    # Constant speed 10 m/s on a circle of radius 50 m, counter-clockwise: vx = 10, vy = 0,
+    # lateral acceleration v^2 / r = 2 m/s^2 to the left, yaw rate v / r = 0.2 rad/s.
+    t_us = np.arange(0, 5_000_001, 50_000)
+    angle = 0.2 * t_us / 1e6
+    poses = np.stack([50 * np.sin(angle), 50 * (1 - np.cos(angle)), angle], axis=-1)
+    ego = ego_from_poses(t_us, poses)
+    inner = slice(2, -2)
+    np.testing.assert_allclose(ego[inner, EGO["vx"]], 10.0, atol=0.01)
+    np.testing.assert_allclose(ego[inner, EGO["vy"]], 0.0, atol=0.01)
+    np.testing.assert_allclose(ego[inner, EGO["ax"]], 0.0, atol=0.02)
+    np.testing.assert_allclose(ego[inner, EGO["ay"]], 2.0, atol=0.02)
+    np.testing.assert_allclose(ego[:, EGO["yaw_rate"]], 0.2, atol=1e-4)
+
+
+def test_yaw_from_quaternion():
+    for yaw in (-3.0, -0.5, 0.0, 1.2, 3.1):
+        assert math.isclose(float(yaw_from_quaternion(math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))), yaw, abs_tol=1e-9)
+
+
+def test_resample_times_12hz_to_8hz():
+    native = np.round(np.arange(25) * 1e6 / 12).astype(np.int64)  # 2 s at 12 Hz
+    query = resample_times(native, 8.0)
+    assert len(query) == 17 and query[0] == 0 and query[-1] == 2_000_000
+
+
+def _image_files(tmp_path, count, width=64, height=32):
+    paths = []
+    for i in range(count):
+        image = np.full((height, width, 3), (i * 10) % 256, np.uint8)
+        path = tmp_path / f"frame{i:03d}.jpg"
+        cv2.imwrite(str(path), image)
+        paths.append(path)
+    return paths
+
+
+def _raw_clip(tmp_path, key="clip0", split="train", count=25, rate=12.0):
+    t_us = np.round(np.arange(count) * 1e6 / rate).astype(np.int64)
+    poses = np.stack([5.0 * t_us / 1e6, np.zeros(count), np.zeros(count)], axis=-1)
+    return RawClip(key, key, split, t_us, _image_files(tmp_path, count), {"name": "CAM", "intrinsics": np.eye(3).tolist()}, poses)
+
+
+def test_encode_raw_clip_resamples_and_differences(tmp_path):
+    sample = encode_raw_clip(_raw_clip(tmp_path), EncodeOptions("test", 8.0, 64, 32))
+    clip = parse_clip(sample)
+    assert clip.meta["num_frames"] == 17 and clip.meta["fps"] == 8.0
+    assert clip.frames().shape == (17, 32, 64, 3)
+    np.testing.assert_allclose(clip.ego[:, EGO["x"]], 5.0 * np.arange(17) / 8, atol=1e-5)
+    np.testing.assert_allclose(clip.ego[:, EGO["vx"]], 5.0, atol=1e-4)
+
+
+class ListConverter(Converter):
+    """A converter over units held in memory (for testing the job)."""
+
+    source = "testset"
+    units_per_shard = 2
+
+    def __init__(self, root, tmp_path, names, broken=()):
+        super().__init__(root)
+        self.tmp_path, self.names, self.broken = tmp_path, names, set(broken)
+
+    def units(self, split):
+        return [Unit(name, "val" if name.endswith("v") else "train") for name in self.names if split in (None, ("val" if name.endswith("v") else "train"))]
+
+    def clips(self, unit):
+        if unit.name in self.broken:
+            raise ValueError(f"unit {unit.name} is broken")
+        folder = self.tmp_path / unit.name
+        folder.mkdir(exist_ok=True)
+        yield _raw_clip(folder, key=unit.name, split=unit.split)
+        yield Skip(f"{unit.name}-extra", "too short")
+
+
+def test_run_conversion_shards_resumes_and_skips(tmp_path):
+    names = ["a", "b", "c", "dv", "e"]
+    converter = ListConverter(tmp_path, tmp_path, names, broken={"e"})
+    out = tmp_path / "out"
+    report = run_conversion(converter, out, options=EncodeOptions("testset", 8.0), progress=False)
+    assert sorted(p.name for p in report.written) == ["train-testset-000000.tar", "train-testset-000001.tar", "val-testset-000000.tar"]
+    assert report.clips == {"train": 3, "val": 1}
+    assert ("e", "ValueError: unit e is broken") in report.skipped and ("a-extra", "too short") in report.skipped
+    keys = [sample["__key__"] for sample, _ in read_shard(str(out / "train-testset-000000.tar"))]
+    assert keys == ["a", "b"]
+    assert inspect_shards([str(out)], progress=False).ok
+    assert not list(out.glob("*.tmp"))
+
+    before = (out / "train-testset-000000.tar").stat().st_mtime_ns
+    again = run_conversion(converter, out, workers=2, options=EncodeOptions("testset", 8.0), progress=False)
+    assert len(again.resumed) == 3 and (out / "train-testset-000000.tar").stat().st_mtime_ns == before
+    # The shard with the broken unit had a good unit too, so it exists and is kept.
+    assert again.written == []
+
+
+def test_missing_root_is_named(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        ListConverter(tmp_path / "nope", tmp_path, [])

@@ -3,7 +3,10 @@
 (a) plans/s with the Video DiT features computed once and buffered for all action steps, next
     to recomputing them at every action step (what public implementations do);
 (b) stage-3 training steps/s from feature shards (``drivelaw cache-features``, frozen DiT, no DiT
-    in the loop) next to the same training with the DiT online.
+    in the loop) next to the same training with the DiT online;
+(c) stage-3 training steps/s with the Video DiT training (``video_mode: isolated``) from
+    planning-latent shards (``drivelaw preprocess`` with the stage-3 config: no VAE or T5 in the
+    loop) next to the same training from clip shards.
 
     python benchmarks/planner.py --batch 8 --train-steps 20
 """
@@ -88,6 +91,37 @@ def feature_shard_training(args, cache: str) -> tuple[float, float]:
     return rates[0], rates[1]
 
 
+def planning_latent_training(args, cache: str) -> tuple[float, float]:
+    """(steps/s from planning-latent shards, steps/s from clips) for the isolated tiny planner."""
+    from pathlib import Path
+
+    from drivelaw.data import PlanningLatentDataModule
+    from drivelaw.preprocess import preprocess_main
+
+    configs = Path(__file__).parents[1] / "configs"
+    out = Path(cache) / "planlatents"
+    status = preprocess_main([
+        "--config", str(configs / "stage3.yaml"), "--config", str(configs / "tiny.yaml"), "--out", str(out),
+        "--split", "train", "--num-workers", "0", f"--data.init_args.cache_dir={cache}",
+        f"--data.init_args.width={args.width}", f"--data.init_args.height={args.height}",
+        "--data.init_args.synthetic.train_scenes=32", "--data.init_args.synthetic.val_scenes=4",
+        "--data.init_args.synthetic.frames=49", f"--data.init_args.synthetic.width={args.width}",
+        f"--data.init_args.synthetic.height={args.height}",
+    ])  # fmt: skip
+    if status != 0:
+        raise RuntimeError("drivelaw preprocess (stage 3) failed")
+    clip_data = PlanningDataModule(
+        width=args.width, height=args.height, source="synthetic", cache_dir=cache, batch_size=args.batch, num_workers=0,
+        with_future_frames=True, synthetic=SyntheticData(train_scenes=32, val_scenes=4, frames=49, width=args.width, height=args.height),
+    )
+    latent_data = PlanningLatentDataModule(train_shards=[str(out / "train-planlatents-*.tar")], batch_size=args.batch, num_workers=0)
+    rates = []
+    for data in (latent_data, clip_data):
+        model = ChainedPlanner(preset="tiny", video_mode="isolated", sampling_steps=10, normalizer_batches=1)
+        rates.append(training_steps_per_second(model, data, args.train_steps))
+    return rates[0], rates[1]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=8)
@@ -117,6 +151,13 @@ def main() -> None:
     print(f"{'from feature shards (no DiT)':<34} {from_shards:9.2f}")
     print(f"{'DiT online (VAE + T5 + DiT pass)':<34} {online:9.2f}")
     print(f"ratio shards / online: {from_shards / online:.2f}")
+
+    from_latents, from_clips = planning_latent_training(args, cache)
+    print(f"\n(c) tiny stage 3 (isolated: the Video DiT trains), batch {args.batch}, {args.train_steps} timed steps")
+    print(f"{'':<34} {'steps/s':>9}")
+    print(f"{'from planning-latent shards':<34} {from_latents:9.2f}")
+    print(f"{'from clips (decode + VAE + T5)':<34} {from_clips:9.2f}")
+    print(f"ratio latents / clips: {from_latents / from_clips:.2f}")
 
 
 if __name__ == "__main__":

@@ -45,8 +45,9 @@ def test_past_window_does_not_see_the_future():
 
 
 def test_video_only_clip_gets_the_template_without_motion_terms():
-    prompt = motion_prompt(None, 8.0, history_frames=9)
+    prompt = motion_prompt(None, 8.0, history_frames=9, num_frames=25)
     assert "Technical" not in prompt and "moving at" not in prompt
+    assert "past 1.1 seconds" in prompt and "next 2.0 seconds" in prompt
 
 
 def test_bins_are_configurable():

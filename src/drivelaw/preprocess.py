@@ -1,7 +1,8 @@
 """``drivelaw preprocess``: encode clip shards once into ``drivelaw.latents/1`` shards.
 
 The frozen VAE and T5 cost a large part of a stage 1-2 training step; their outputs do not change
-between epochs in the deterministic view, so they can be computed once::
+between epochs in the deterministic view, so they can be computed once (with a stage-3 config,
+:mod:`drivelaw.preprocess_planning` writes planning-latent shards instead)::
 
     drivelaw preprocess --config configs/stage2.yaml [--config configs/tiny.yaml ...] --out latents/ \\
         [--split train|val|test] [--windows-per-clip N] [--batch-size B] [--num-workers W] \\
@@ -33,6 +34,7 @@ import argparse
 import logging
 import sys
 from collections import Counter
+from collections.abc import Callable, Iterable
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -105,7 +107,7 @@ class WindowedVideoView:
                     "start": int(start),
                     "video": to_model_video(resize_cover(frames[indices], view.width, view.height)),
                     "ego": ego if ego is not None else np.zeros((view.num_frames, 8), np.float32),
-                    "prompt": motion_prompt(ego, view.fps, view.history_frames, view.motion_window, view.prompt_bins),
+                    "prompt": motion_prompt(ego, view.fps, view.history_frames, view.motion_window, view.prompt_bins, view.num_frames),
                 }
             )
         return {"key": clip.key, "meta": clip.meta, "windows": windows}
@@ -159,8 +161,9 @@ class WindowEncoder:
         self.pending: list[tuple[dict, dict]] = []
         self.written = 0
 
-    def add(self, clip: dict, window: dict) -> None:
-        self.pending.append((clip, window))
+    def add(self, entry: tuple[dict, dict]) -> None:
+        """Queue one ``(clip, window)`` pair."""
+        self.pending.append(entry)
         if len(self.pending) >= self.batch_size:
             self.flush()
 
@@ -197,7 +200,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drivelaw preprocess",
         description="Encode drivelaw.clip/1 shards once with the frozen VAE and text encoder into "
-        "<out>/<split>-latents-%%06d.tar (drivelaw.latents/1). Further --model.*, --data.*, --trainer.* "
+        "<out>/<split>-latents-%%06d.tar (drivelaw.latents/1; a stage-3 config writes "
+        "<split>-planlatents-%%06d.tar, drivelaw.planning-latents/1). Further --model.*, --data.*, --trainer.* "
         "arguments override the configs as in `drivelaw fit`.",
     )
     parser.add_argument("--config", action="append", required=True, help="a LightningCLI YAML (repeat to stack; later wins)")
@@ -207,7 +211,7 @@ def _parser() -> argparse.ArgumentParser:
         "--windows-per-clip",
         type=int,
         default=1,
-        help="evenly spaced windows per clip, first to last valid start (default 1: the first window, as validation)",
+        help="evenly spaced windows (stage 3: anchors) per clip, first to last valid one (default 1: the first, as validation)",
     )
     parser.add_argument("--batch-size", type=int, default=4, help="windows per VAE batch (default 4)")
     parser.add_argument("--num-workers", type=int, help="decoding worker processes (default: the data config's num_workers)")
@@ -225,9 +229,16 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _old_outputs(out: Path, split: str) -> list[Path]:
+def _old_outputs(out: Path, split: str, source: str = SOURCE) -> list[Path]:
     """This split's shards (finished or ``.tar.tmp`` left by a killed run) already in ``out``."""
-    return sorted(out.glob(f"{split}-{SOURCE}-*.tar")) + sorted(out.glob(f"{split}-{SOURCE}-*.tar.tmp"))
+    return sorted(out.glob(f"{split}-{source}-*.tar")) + sorted(out.glob(f"{split}-{source}-*.tar.tmp"))
+
+
+def refuse_old_message(out: Path, split: str, source: str, old: list[Path]) -> str:
+    return (
+        f"{out} already holds {len(old)} {split}-{source} shard file(s) (from an earlier or interrupted "
+        "run); pass --overwrite to replace them, or choose another --out"
+    )
 
 
 def preprocess_main(argv: list[str]) -> int:
@@ -239,28 +250,33 @@ def preprocess_main(argv: list[str]) -> int:
     if args.windows_per_clip < 1 or args.batch_size < 1 or args.samples_per_shard < 1:
         parser.error("--windows-per-clip, --batch-size and --samples-per-shard must be >= 1")
     out = Path(args.out).expanduser()
-    old = _old_outputs(out, args.split)
-    if old and not args.overwrite:
-        return _fail(
-            f"{out} already holds {len(old)} {args.split}-{SOURCE} shard file(s) (from an earlier or interrupted "
-            "run); pass --overwrite to replace them, or choose another --out"
-        )
 
     # The model stack (diffusers, transformers) loads only when the command runs.
     from drivelaw.lightning_cli import DriveLawCLI
+    from drivelaw.lit.planner import ChainedPlanner
     from drivelaw.lit.video import VideoWorldModel
     from drivelaw.models.fingerprint import model_fingerprint
 
     cli_args = [a for config in args.config for a in ("--config", config)] + overrides + ["--trainer.logger=false"]
     cli = DriveLawCLI(args=cli_args, run=False)
     model, datamodule = cli.model, cli.datamodule
+    if isinstance(model, ChainedPlanner):
+        from drivelaw.preprocess_planning import preprocess_planning
+
+        return preprocess_planning(args, model, datamodule, out)
     if not isinstance(model, VideoWorldModel):
-        return _fail(f"the config's model is {type(model).__name__}; preprocess needs a drivelaw.lit.video.VideoWorldModel")
+        return _fail(
+            f"the config's model is {type(model).__name__}; preprocess needs a drivelaw.lit.video.VideoWorldModel "
+            "(stages 1-2) or a drivelaw.lit.planner.ChainedPlanner (stage 3)"
+        )
     if not isinstance(datamodule, VideoClipDataModule):
         return _fail(
             f"the config's data is {type(datamodule).__name__}; preprocess reads a drivelaw.data.VideoClipDataModule "
             "(clip shards or source: synthetic)"
         )
+    old = _old_outputs(out, args.split)
+    if old and not args.overwrite:
+        return _fail(refuse_old_message(out, args.split, SOURCE, old))
     datamodule.prepare_data()
     # Only the chosen split is resolved: setup("fit") would also insist on the val shards.
     patterns = datamodule._shards(args.split)
@@ -292,19 +308,26 @@ def preprocess_main(argv: list[str]) -> int:
         f"{provenance['height']}, {provenance['fps']:g} Hz; {args.windows_per_clip} window(s) per clip on {device}"
     )
 
-    clips, skipped, reasons = 0, 0, Counter()
     sink = ShardSink(out, args.split, SOURCE, max_count=args.samples_per_shard)
+    encoder = WindowEncoder(vae, text, sink, provenance, args.batch_size, device, args.precision)
+    return run_encoding(loader, encoder, sink, out, lambda item: ((item, window) for window in item["windows"]), "latent shards")
+
+
+def run_encoding(loader, encoder, sink: ShardSink, out: Path, entries: Callable[[dict], Iterable], label: str) -> int:
+    """Feed the ``entries(item)`` of every clip the loader yields to ``encoder`` (``add`` /
+    ``flush`` / ``written``), which writes into ``sink``; shows progress, reports skips and sizes,
+    and returns the exit status."""
+    clips, skipped, reasons = 0, 0, Counter()
     try:
         with sink, tqdm(desc="preprocess", unit="clip", file=sys.stderr) as progress:
-            encoder = WindowEncoder(vae, text, sink, provenance, args.batch_size, device, args.precision)
             for item in loader:
                 if SKIPS_ITEM in item:
                     skipped += item[SKIPS_ITEM]["skipped"]
                     reasons.update(item[SKIPS_ITEM]["reasons"])
                     continue
                 clips += 1
-                for window in item["windows"]:
-                    encoder.add(item, window)
+                for entry in entries(item):
+                    encoder.add(entry)
                 progress.update(1)
                 progress.set_postfix(samples=encoder.written + len(encoder.pending), skipped=skipped)
             encoder.flush()
@@ -313,12 +336,11 @@ def preprocess_main(argv: list[str]) -> int:
         print(f"the {len(sink.written)} shard(s) finished so far stay in {out}; rerun with --overwrite", file=sys.stderr)
         return 1
     written = sink.written
-    total_bytes = sum(path.stat().st_size for path in written)
-    per_sample = total_bytes / encoder.written if encoder.written else 0.0
+    per_sample = sum(path.stat().st_size for path in written) / encoder.written if encoder.written else 0.0
     why = f" ({', '.join(f'{k}: {v}' for k, v in reasons.most_common())})" if skipped else ""
     print(f"clips: {clips} written, {skipped} skipped{why}")
     print(f"samples: {encoder.written} in {len(written)} shard(s), {per_sample:,.0f} bytes per sample")
-    print(f"latent shards: {out}")
+    print(f"{label}: {out}")
     return 0 if encoder.written else 1
 
 

@@ -78,7 +78,9 @@ FEATURE_SCHEMA = "drivelaw.features/1"
 FEATURE_DTYPES = {"float16": np.float16, "float32": np.float32, "bfloat16": np.uint16}
 """Storage dtype name -> numpy dtype of ``features.npy`` (bfloat16 is stored as its raw uint16 bits)."""
 ARRAY_KEYS = ("trajectory.npy", "ego_status.npy", "velocity.npy", "acceleration.npy", "command.npy", "history_poses.npy")
-FEATURE_KEYS = ("features.npy", *ARRAY_KEYS, "agents.npy", "map.json", "json")
+PLANNING_KEYS = (*ARRAY_KEYS, "agents.npy", "map.json")
+"""The planning example's targets and scene, shared by feature and planning-latent samples."""
+FEATURE_KEYS = ("features.npy", *PLANNING_KEYS, "json")
 PROVENANCE_KEYS = ("schema", "dit", "representation", "denoise_step", "sampling_steps", "blocks", "pool",
                    "future_latent_frames", "dtype", "levels", "tokens", "dim")  # fmt: skip
 """Fields every ``json["features"]`` record must have."""
@@ -242,23 +244,25 @@ def _json_points(points) -> list[list[float]]:
     return [[float(str(value)) for value in row] for row in _numpy(points).astype(np.float32).reshape(-1, 2)]
 
 
+def encode_planning_fields(example: dict) -> dict:
+    """The planning example's targets and scene (:data:`PLANNING_KEYS`) as sample entries (suffix -> bytes)."""
+    map_data = example.get("map") or {}
+    sample = {name: encode_npy(_numpy(example[name.removesuffix(".npy")]).astype(np.float32)) for name in ARRAY_KEYS}
+    sample["agents.npy"] = encode_npy(_numpy(example["agents"]).astype(np.float32))
+    sample["map.json"] = encode_json({name: [_json_points(item) for item in map_data.get(name, [])]
+                                      for name in ("drivable_area", "lane_centerlines")})  # fmt: skip
+    return sample
+
+
 def feature_sample(key: str, example: dict, features: np.ndarray, provenance: dict, meta: dict | None = None) -> dict:
     """The WebDataset sample of one planning example (its batch row) and its stored features."""
-    map_data = example.get("map") or {}
     record = {
         **(meta or {}),
         "key": key,
         "prompt": str(example.get("prompt", "")),
         "features": provenance,
     }
-    sample = {"__key__": key, "features.npy": encode_npy(features)}
-    for name in ARRAY_KEYS:
-        sample[name] = encode_npy(_numpy(example[name.removesuffix(".npy")]).astype(np.float32))
-    sample["agents.npy"] = encode_npy(_numpy(example["agents"]).astype(np.float32))
-    sample["map.json"] = encode_json({name: [_json_points(item) for item in map_data.get(name, [])]
-                                      for name in ("drivable_area", "lane_centerlines")})  # fmt: skip
-    sample["json"] = encode_json(record)
-    return sample
+    return {"__key__": key, "features.npy": encode_npy(features), **encode_planning_fields(example), "json": encode_json(record)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -320,28 +324,35 @@ class FeatureView:
         if stored.shape != shape:
             raise SchemaError(f"features.npy is {list(stored.shape)}, json['features'] says levels x tokens x dim = {list(shape)}")
         features = decode_features(stored, provenance["dtype"])  # (L, N, D)
-        trajectory = _array(sample, "trajectory.npy", 2, (None, 3))  # (H, 3)
-        velocity = _array(sample, "velocity.npy", 1, (2,))
-        acceleration = _array(sample, "acceleration.npy", 1, (2,))
-        command = _array(sample, "command.npy", 1, (4,))
-        ego_status = _array(sample, "ego_status.npy", 1, (8,))
-        history_poses = _array(sample, "history_poses.npy", 2, (None, 3))
-        agents = _array(sample, "agents.npy", 3, (trajectory.shape[0] + 1, None, 8))
-        map_data = decode_json(sample["map.json"])
         return {
             "key": sample["__key__"],
             "features": list(features.unbind(0)),  # L x (N, D)
-            "history_poses": torch.from_numpy(history_poses),
-            "velocity": torch.from_numpy(velocity),
-            "acceleration": torch.from_numpy(acceleration),
-            "command": torch.from_numpy(command),
-            "ego_status": torch.from_numpy(ego_status),
-            "trajectory": torch.from_numpy(trajectory),
-            "agents": torch.from_numpy(agents),
-            "map": {name: [np.asarray(item, np.float32).reshape(-1, 2) for item in map_data.get(name, [])]
-                    for name in ("drivable_area", "lane_centerlines")},  # fmt: skip
+            **decode_planning_fields(sample),
             "prompt": str(meta.get("prompt", "")),
         }
+
+
+def decode_planning_fields(sample: dict) -> dict:
+    """The :data:`PLANNING_KEYS` of a derived sample as a planning example's tensors (shapes checked)."""
+    trajectory = _array(sample, "trajectory.npy", 2, (None, 3))  # (H, 3)
+    velocity = _array(sample, "velocity.npy", 1, (2,))
+    acceleration = _array(sample, "acceleration.npy", 1, (2,))
+    command = _array(sample, "command.npy", 1, (4,))
+    ego_status = _array(sample, "ego_status.npy", 1, (8,))
+    history_poses = _array(sample, "history_poses.npy", 2, (None, 3))
+    agents = _array(sample, "agents.npy", 3, (trajectory.shape[0] + 1, None, 8))
+    map_data = decode_json(sample["map.json"])
+    return {
+        "history_poses": torch.from_numpy(history_poses),
+        "velocity": torch.from_numpy(velocity),
+        "acceleration": torch.from_numpy(acceleration),
+        "command": torch.from_numpy(command),
+        "ego_status": torch.from_numpy(ego_status),
+        "trajectory": torch.from_numpy(trajectory),
+        "agents": torch.from_numpy(agents),
+        "map": {name: [np.asarray(item, np.float32).reshape(-1, 2) for item in map_data.get(name, [])]
+                for name in ("drivable_area", "lane_centerlines")},  # fmt: skip
+    }
 
 
 class FeatureDataModule(DerivedShardDataModule):

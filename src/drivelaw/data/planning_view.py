@@ -66,10 +66,8 @@ class PlanningView:
         return self.future_poses / self.future_rate_hz
 
     def anchor_index(self, timestamps_us: np.ndarray, key: str, epoch: int) -> int:
-        first, last = timestamps_us[0], timestamps_us[-1]
-        valid = np.flatnonzero(
-            (timestamps_us - self.history_s * 1e6 >= first - 1.0) & (timestamps_us + self.horizon_s * 1e6 <= last + 1.0)
-        )
+        first, last = timestamps_us[0], timestamps_us[-1]  # for the error message
+        valid = self.valid_anchors(timestamps_us)
         if len(valid) == 0:
             raise ValueError(
                 f"clip too short: {(last - first) / 1e6:.2f} s, the planning view needs "
@@ -79,12 +77,28 @@ class PlanningView:
             return int(valid[0])
         return int(valid[random.Random(f"{self.seed}-{epoch}-{key}").randrange(len(valid))])
 
+    def valid_anchors(self, timestamps_us: np.ndarray) -> np.ndarray:
+        """Frame indices with enough history and future (the candidates of :meth:`anchor_index`)."""
+        first, last = timestamps_us[0], timestamps_us[-1]
+        return np.flatnonzero(
+            (timestamps_us - self.history_s * 1e6 >= first - 1.0) & (timestamps_us + self.horizon_s * 1e6 <= last + 1.0)
+        )
+
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        clip = self.parse(sample)
+        return self.example(clip, self.anchor_index(clip.timestamps_us, clip.key, epoch))
+
+    @staticmethod
+    def parse(sample: dict) -> Clip:
         clip = parse_clip(sample)
         if clip.ego is None:
             raise SchemaError("the planning view needs ego.npy; this clip is video-only")
+        return clip
+
+    def example(self, clip: Clip, anchor: int, decoded: np.ndarray | None = None) -> dict:
+        """The planning example of ``clip`` at frame ``anchor``; ``decoded`` reuses frames decoded
+        for an earlier anchor (they must reach the frames this one needs)."""
         timestamps = clip.timestamps_us
-        anchor = self.anchor_index(timestamps, clip.key, epoch)
         now = float(timestamps[anchor])
         poses = clip.ego[:, [EGO["x"], EGO["y"], EGO["yaw"]]].astype(np.float64)
         anchor_pose = poses[anchor]
@@ -95,7 +109,8 @@ class PlanningView:
         future_index = nearest_frames(timestamps, future_times, tolerance_us=0.25e6 / self.future_rate_hz)
 
         last_needed = max(history_index.max(), future_index.max() if self.with_future_frames else 0)
-        decoded = clip.frames(stop_after=int(last_needed) + 1)  # the clip's tail is not needed
+        if decoded is None or len(decoded) <= last_needed:
+            decoded = clip.frames(stop_after=int(last_needed) + 1)  # the clip's tail is not needed
         frames = resize_cover(decoded[history_index], self.width, self.height)
         trajectory = to_ego_frame(interpolate_poses(timestamps, poses, future_times), anchor_pose)
         history_poses = to_ego_frame(poses[history_index], anchor_pose)

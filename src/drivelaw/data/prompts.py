@@ -93,16 +93,21 @@ def motion_prompt(
     history_frames: int,
     motion_window: MotionWindow = "past",
     bins: PromptBins = PromptBins(),
+    num_frames: int | None = None,
 ) -> str:
     """The prompt for a clip of ``len(ego)`` frames at ``fps`` whose first ``history_frames`` condition.
 
-    ``ego`` is ``[T, 8]`` as in ``ego.npy`` (or ``None`` for video-only sources). The past lasts
+    ``ego`` is ``[T, 8]`` as in ``ego.npy``, or ``None`` for video-only sources, which get the
+    template without motion terms; their clip length is ``num_frames``. The past lasts
     ``history_frames / fps`` seconds and the future the rest of the clip.
     """
     past_s = history_frames / fps
+    total = len(ego) if ego is not None else num_frames
+    if total is None:
+        raise ValueError("motion_prompt needs num_frames when there is no ego data")
+    future_s = (total - history_frames) / fps
     if ego is None:
-        return TEMPLATE_NO_MOTION.format(past_s=_seconds(past_s), future_s="a few")
-    future_s = (len(ego) - history_frames) / fps
+        return TEMPLATE_NO_MOTION.format(past_s=_seconds(past_s), future_s=_seconds(future_s))
     if motion_window == "past":
         window = ego[: max(history_frames, 2)]
     elif motion_window == "future":

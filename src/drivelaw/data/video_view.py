@@ -127,7 +127,7 @@ class VideoView:
             "video": frames_out(frames, self.uint8_frames),
             "ego": torch.from_numpy(ego if ego is not None else np.zeros((self.num_frames, 8), np.float32)),
             "has_ego": ego is not None,
-            "prompt": motion_prompt(ego, self.fps, self.history_frames, self.motion_window, self.prompt_bins),
+            "prompt": motion_prompt(ego, self.fps, self.history_frames, self.motion_window, self.prompt_bins, self.num_frames),
             "command": torch.as_tensor(np.asarray(clip.meta["command"])[indices]),
             "fps": self.fps,
         }

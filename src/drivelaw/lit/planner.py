@@ -168,17 +168,23 @@ class ChainedPlanner(L.LightningModule):
 
     def video_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """The Video DiT's own flow loss on history + future frames (one latent frame each)."""
-        if "future" not in batch:
+        if "future" not in batch and "future_latents" not in batch:
             raise ValueError(
                 f"video_mode={self.hparams.video_mode!r} trains the Video DiT on future frames: set "
                 "data.init_args.with_future_frames: true (or use video_mode: frozen)"
             )
         source: VideoDiTFeatures = self.features
-        history = source.encode_history(batch["history"])  # (B, C, T, h, w)
-        future = source.encode_history(batch["future"])  # (B, C, F, h, w)
+        with torch.no_grad():  # the VAE and T5 are frozen; planning-latent shards bring their outputs
+            history = batch.get("history_latents")
+            history = source.encode_history(batch["history"]) if history is None else history  # (B, C, T, h, w)
+            future = batch.get("future_latents")
+            future = source.encode_history(batch["future"]) if future is None else future  # (B, C, F, h, w)
+            if "prompt_embeds" in batch:
+                prompt_embeds, prompt_mask = batch["prompt_embeds"], batch["prompt_mask"]
+            else:
+                prompt_embeds, prompt_mask = source.text(list(batch["prompt"]))
         latents = torch.cat([history, future], dim=2).to(self.dtype)
         batch_size, _, frames, height, width = latents.shape
-        prompt_embeds, prompt_mask = source.text(list(batch["prompt"]))
         sigma, loss_mask = sample_token_sigmas((batch_size, frames, height, width), history.shape[2], generator, device=latents.device)
         noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
         velocity = source.dit(add_noise(latents, noise, sigma), sigma.to(latents.dtype), prompt_embeds.to(latents.dtype), prompt_mask, source.fps)
@@ -256,9 +262,16 @@ class ChainedPlanner(L.LightningModule):
     # -- set-up ---------------------------------------------------------------------------------
 
     def setup(self, stage: str) -> None:
-        # Feature shards (FeatureDataModule) must come from this planner's feature source and settings.
+        # Feature shards (FeatureDataModule) must come from this planner's feature source and settings,
+        # planning-latent shards (PlanningLatentDataModule) must come from this planner's VAE and T5.
         provenance = getattr(getattr(self._trainer, "datamodule", None), "provenance", None)
-        if provenance is not None:
+        if provenance is None:
+            return
+        from drivelaw.data.planning_latents import PLANNING_LATENT_SCHEMA, check_planner_provenance
+
+        if provenance.get("schema") == PLANNING_LATENT_SCHEMA:
+            check_planner_provenance(provenance, self)
+        else:
             from drivelaw.data.features import check_feature_provenance
 
             check_feature_provenance(provenance, self)

@@ -1,0 +1,254 @@
+"""``drivelaw.planning-latents/1`` shards: stage 3's VAE and T5 inputs encoded once.
+
+When the Video DiT trains in stage 3 (``video_mode: isolated`` or ``joint``) its features cannot
+be cached, but its inputs can: the VAE latents of the history (and future) frames and the prompt
+embeddings do not change, since the VAE and T5 are frozen. ``drivelaw preprocess`` with a stage-3
+config (a ``ChainedPlanner`` and a ``PlanningDataModule``) writes ``<split>-planlatents-%06d.tar``;
+one sample is one planning example at one anchor, keyed ``<clip key>-a<anchor frame index>``:
+
+========================  ==================================================================
+``history_latent.npy``    float16 ``[C, T, h, w]``: one normalized latent frame per history image
+                          (``VideoDiTFeatures.encode_history``)
+``future_latent.npy``     float16 ``[C, F, h, w]``: the same for the frames at the future pose
+                          times; present when the data config has ``with_future_frames: true``
+``prompt.npy``            float16 ``[L, D]`` T5 embeddings; ``prompt_mask.npy`` uint8 ``[L]``
+``trajectory.npy`` ...    the planning targets and scene, as in feature shards
+                          (:data:`drivelaw.data.features.PLANNING_KEYS`)
+``json``                  the clip's meta (``source_schema``, ``source``, ``scene``, ...),
+                          ``source_key``, ``anchor_index``, ``anchor_timestamp_us``, ``prompt``,
+                          and ``planning_latents``: the provenance record
+========================  ==================================================================
+
+``json["planning_latents"]`` holds the fingerprints of the VAE and the text encoder and the
+planning view that produced the sample (:data:`PROVENANCE_KEYS`). :class:`PlanningLatentDataModule`
+skips samples of another provenance, and ``ChainedPlanner.setup`` refuses shards whose VAE,
+text encoder or history rate are not its own, and shards without future latents when its Video
+DiT trains. Training from these shards: keep the stage-3 config and swap the data module::
+
+    drivelaw fit --config configs/stage3.yaml \\
+        --data drivelaw.data.PlanningLatentDataModule \\
+        --data.train_shards='[latents/train-planlatents-*.tar]' \\
+        --data.val_shards='[latents/val-planlatents-*.tar]'
+
+The VAE and T5 are still built (their fingerprints are checked, the VAE decodes generated video)
+but neither runs on the training inputs. Anchors are fixed at preprocessing
+(``--windows-per-clip`` evenly spaced valid anchors per clip), where online training draws a new
+one each epoch.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from drivelaw.data.datamodules import DerivedShardDataModule
+from drivelaw.data.features import (
+    AnchoredPlanningView,
+    decode_planning_fields,
+    encode_planning_fields,
+    feature_key,
+)
+from drivelaw.data.pipeline import expand_shards
+from drivelaw.data.provenance import read_first_provenance
+from drivelaw.data.schema import SchemaError, decode_json, decode_npy, encode_json, encode_npy
+
+log = logging.getLogger("drivelaw.data")
+
+PLANNING_LATENT_SCHEMA = "drivelaw.planning-latents/1"
+SOURCE = "planlatents"
+"""The ``<source>`` part of the shard names: ``<split>-planlatents-%06d.tar``."""
+PROVENANCE_KEYS = ("schema", "vae", "text_encoder", "history_frames", "history_rate_hz", "future_poses",
+                   "future_rate_hz", "width", "height", "future_frames")  # fmt: skip
+"""Fields of ``json["planning_latents"]`` that all samples of a run share."""
+
+
+def planning_latent_provenance(meta: dict) -> dict:
+    """``json["planning_latents"]`` of a sample, checked; raises :class:`SchemaError` naming the problem."""
+    record = meta.get("planning_latents") if isinstance(meta, dict) else None
+    if not isinstance(record, dict):
+        raise SchemaError(
+            "json has no 'planning_latents' record: this is not a drivelaw.planning-latents/1 sample (a clip "
+            "shard? encode it with `drivelaw preprocess` and a stage-3 config, or read it with PlanningDataModule)"
+        )
+    missing = [k for k in PROVENANCE_KEYS if k not in record]
+    if missing:
+        raise SchemaError(f"json['planning_latents'] lacks {missing} (written by an older drivelaw preprocess?)")
+    if record["schema"] != PLANNING_LATENT_SCHEMA:
+        raise SchemaError(f"json['planning_latents'] schema is {record['schema']!r}, this reader understands {PLANNING_LATENT_SCHEMA!r}")
+    return record
+
+
+def check_same_provenance(found: dict, expected: dict) -> None:
+    other = [k for k in PROVENANCE_KEYS if found.get(k) != expected.get(k)]
+    if other:
+        differ = ", ".join(f"{k}={found.get(k)} (first shard: {expected.get(k)})" for k in other)
+        raise SchemaError(f"planning latents of another provenance: {differ}; shards of two preprocess runs are mixed")
+
+
+def check_planner_provenance(record: dict, planner: Any) -> None:
+    """Refuse planning-latent shards that a ``ChainedPlanner`` would misread, saying which field and the fix."""
+    from drivelaw.models.fingerprint import model_fingerprint
+
+    hp = planner.hparams
+    if hp.representation != "video":
+        raise ValueError(f"planning-latent shards feed the Video DiT; representation={hp.representation!r} reads clip shards")
+    source = planner.features
+    mine = {"vae": model_fingerprint(source.vae), "text_encoder": model_fingerprint(source.text),
+            "history_rate_hz": float(hp.history_rate_hz)}  # fmt: skip
+    differ = [name for name in mine if record.get(name) != mine[name]]
+    if differ:
+        wrong = "; ".join(f"{name} differs (shards: {record.get(name)}, this planner: {mine[name]})" for name in differ)
+        raise ValueError(
+            f"the planning-latent shards were made by another model: {wrong}. Fix: rerun `drivelaw preprocess` "
+            "with this run's config (model preset / pretrained folder)"
+        )
+    if hp.video_mode != "frozen" and not record.get("future_frames"):
+        raise ValueError(
+            f"video_mode={hp.video_mode!r} trains the Video DiT on future frames, and these shards have no "
+            "future_latent.npy: rerun `drivelaw preprocess` with --data.init_args.with_future_frames=true "
+            "(or use video_mode: frozen)"
+        )
+
+
+def read_provenance(urls: list[str]) -> dict:
+    return read_first_provenance(urls, planning_latent_provenance, PLANNING_LATENT_SCHEMA)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing (used by drivelaw preprocess)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MultiAnchorPlanningView(AnchoredPlanningView):
+    """The planning view at ``anchors_per_clip`` evenly spaced valid anchors (first to last); the
+    clip is decoded once. Returns ``{"key", "examples": [example with clip_meta, ...]}``."""
+
+    anchors_per_clip: int = 1
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        clip = self.parse(sample)
+        timestamps = clip.timestamps_us
+        valid = self.valid_anchors(timestamps)
+        if len(valid) == 0:
+            self.anchor_index(timestamps, clip.key, epoch)  # raises the view's "clip too short" error
+        picks = np.unique(np.linspace(0, len(valid) - 1, min(self.anchors_per_clip, len(valid))).round().astype(int))
+        meta = dict(clip.meta)
+        meta["source_schema"] = meta.pop("schema", None)
+        examples, decoded = [], clip.frames(stop_after=None) if len(picks) > 1 else None
+        for anchor in valid[picks]:
+            example = self.example(clip, int(anchor), decoded)
+            example["clip_meta"] = {**meta, "source_key": clip.key, "anchor_index": int(anchor),
+                                    "anchor_timestamp_us": int(timestamps[anchor])}  # fmt: skip
+            examples.append(example)
+        return {"key": clip.key, "examples": examples}
+
+
+def planning_latent_sample(
+    example: dict,
+    history_latent: np.ndarray,
+    future_latent: np.ndarray | None,
+    prompt: np.ndarray,
+    mask: np.ndarray,
+    provenance: dict,
+) -> dict:
+    """The WebDataset sample of one encoded planning example (layout in the module docstring)."""
+    meta = example["clip_meta"]
+    key = feature_key(meta["source_key"], meta["anchor_index"])
+    record = {**meta, "key": key, "prompt": str(example["prompt"]), "planning_latents": provenance}
+    sample = {
+        "__key__": key,
+        "history_latent.npy": encode_npy(history_latent.astype(np.float16)),
+        "prompt.npy": encode_npy(prompt.astype(np.float16)),
+        "prompt_mask.npy": encode_npy(mask.astype(np.uint8)),
+        **encode_planning_fields(example),
+        "json": encode_json(record),
+    }
+    if future_latent is not None:
+        sample["future_latent.npy"] = encode_npy(future_latent.astype(np.float16))
+    return sample
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+
+def _latent(sample: dict, name: str, dtype: type, ndim: int) -> np.ndarray:
+    if name not in sample:
+        raise SchemaError(f"sample is missing key {name!r} (required by {PLANNING_LATENT_SCHEMA})")
+    array = decode_npy(sample[name])
+    if array.dtype != dtype or array.ndim != ndim:
+        raise SchemaError(f"{name} is {array.dtype}{list(array.shape)}, expected a {ndim}-d {np.dtype(dtype).name} array")
+    return array
+
+
+@dataclass
+class PlanningLatentView:
+    """Turns a raw planning-latent sample into a planning example with ``history_latents``
+    ``(C, T, h, w)``, ``future_latents`` ``(C, F, h, w)`` (when stored), ``prompt_embeds`` ``(L, D)``
+    and ``prompt_mask`` ``(L,)`` in place of frames and text (no decoding, no model)."""
+
+    provenance: dict | None = None
+    train: bool = True
+    """Unused (anchors are fixed in the shards); kept so that ``ClipDataModule.make_view`` applies."""
+    seed: int = 0
+
+    def __call__(self, sample: dict, epoch: int = 0) -> dict:
+        if "json" not in sample:
+            raise SchemaError(f"sample is missing key 'json' (required by {PLANNING_LATENT_SCHEMA})")
+        meta = decode_json(sample["json"])
+        record = planning_latent_provenance(meta)
+        if self.provenance is not None:
+            check_same_provenance(record, self.provenance)
+        history = _latent(sample, "history_latent.npy", np.float16, 4)
+        if history.shape[1] != record["history_frames"]:
+            raise SchemaError(f"history_latent.npy has {history.shape[1]} frames, json says {record['history_frames']}")
+        prompt = _latent(sample, "prompt.npy", np.float16, 2)
+        mask = _latent(sample, "prompt_mask.npy", np.uint8, 1)
+        if mask.shape[0] != prompt.shape[0]:
+            raise SchemaError(f"prompt_mask.npy has {mask.shape[0]} tokens, prompt.npy {prompt.shape[0]}")
+        example = {
+            "key": sample["__key__"],
+            "history_latents": torch.from_numpy(history.astype(np.float32)),
+            "prompt_embeds": torch.from_numpy(prompt.astype(np.float32)),
+            "prompt_mask": torch.from_numpy(mask.astype(np.int64)),
+            **decode_planning_fields(sample),
+            "prompt": str(meta.get("prompt", "")),
+        }
+        if record["future_frames"]:
+            future = _latent(sample, "future_latent.npy", np.float16, 4)
+            if future.shape[1] != record["future_poses"] or future.shape[0] != history.shape[0]:
+                raise SchemaError(f"future_latent.npy is {list(future.shape)}, expected [{history.shape[0]}, {record['future_poses']}, h, w]")
+            example["future_latents"] = torch.from_numpy(future.astype(np.float32))
+        return example
+
+
+class PlanningLatentDataModule(DerivedShardDataModule):
+    """Stage 3 from ``drivelaw.planning-latents/1`` shards: a PlanningDataModule batch with
+    ``history_latents`` ``(B, C, T, h, w)``, optional ``future_latents`` ``(B, C, F, h, w)``,
+    ``prompt_embeds`` ``(B, L, D)`` and ``prompt_mask`` ``(B, L)`` instead of ``history`` / ``future``.
+
+    :meth:`setup` reads :attr:`provenance` from the first sample (train, else val, else test) and
+    checks the other splits against it; ``ChainedPlanner.setup`` checks it against the planner.
+    """
+
+    view_class = PlanningLatentView
+    made_by = "drivelaw preprocess (with a stage-3 config)"
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.provenance is None:
+            splits = self.splits_with_shards()
+            self.provenance = read_provenance(expand_shards(self.shards[splits[0]]))
+            for split in splits[1:]:
+                try:
+                    check_same_provenance(read_provenance(expand_shards(self.shards[split])), self.provenance)
+                except (ValueError, SchemaError) as error:
+                    raise ValueError(f"{split}_shards {self.shards[split]} do not match the {splits[0]}_shards: {error}") from None
+            log.info("planning-latent shards: %s", self.provenance)
+        self.view = PlanningLatentView(self.provenance)
+        super().setup(stage)

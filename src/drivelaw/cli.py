@@ -15,7 +15,7 @@ from collections.abc import Callable
 from drivelaw.data.schema import SPLITS
 
 # ---------------------------------------------------------------------------------------------
-# drivelaw data synth | inspect
+# drivelaw data synth | inspect | convert
 # ---------------------------------------------------------------------------------------------
 
 
@@ -45,6 +45,10 @@ def _data_parser() -> argparse.ArgumentParser:
         "inspect", help="validate shards", description="Validate every sample of the given shards; exit 1 if any is bad."
     )
     inspect.add_argument("shards", nargs="+", help="shard files, folders, globs or brace patterns")
+
+    from drivelaw.data.convert import add_convert_parser
+
+    add_convert_parser(commands)
     return parser
 
 
@@ -76,6 +80,10 @@ def data_main(argv: list[str]) -> int:
             return 2
         print(report.format())
         return 0 if report.ok else 1
+    if args.command == "convert":
+        from drivelaw.data.convert import convert_main
+
+        return convert_main(args)
     raise AssertionError(args.command)
 
 
@@ -113,7 +121,7 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 USAGE = """usage: drivelaw {{{commands}}} ...
 
   fit | validate | test | predict   LightningCLI: drivelaw fit --config configs/stage2.yaml [--config ...]
-  data                              make and check drivelaw.clip/1 shards (synth, inspect)
+  data                              make and check drivelaw.clip/1 shards (synth, inspect, convert)
   preprocess                        encode clip shards into latent shards (VAE latents + prompt embeddings)
   cache-features                    write the planner's Video DiT features at the denoise step to feature shards
   export                            write a trained video model as a diffusers folder"""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 
 from drivelaw.data.convert.common import Converter, ConvertReport, DatasetError, EncodeOptions, run_conversion
 from drivelaw.data.schema import SPLITS
@@ -37,7 +38,10 @@ def add_convert_parser(commands: argparse._SubParsersAction) -> None:
     datasets = convert.add_subparsers(dest="dataset", required=True)
     for name in CONVERTERS:
         cls = converter_class(name)
-        parser = datasets.add_parser(name, help=(cls.__doc__ or "").strip().splitlines()[0], description=cls.__doc__)
+        doc = inspect.cleandoc(cls.__doc__ or name)
+        parser = datasets.add_parser(
+            name, help=doc.splitlines()[0], description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+        )
         parser.add_argument("--root", required=True, help="dataset root folder")
         parser.add_argument("--out", required=True, help="output folder for the shards")
         parser.add_argument("--split", choices=SPLITS, help="convert only this split (default: all)")

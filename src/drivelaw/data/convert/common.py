@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -67,8 +67,8 @@ class RawClip:
     """One front-camera clip at the sensor's own rate, before resampling and encoding.
 
     ``frames`` is either a list of image files (read with OpenCV, in time order) or a callable
-    returning the selected frames: it receives the frame indices to keep and returns RGB
-    ``uint8 [len(indices), H, W, 3]`` (video sources decode only what they need).
+    that receives the frame indices to keep and yields their RGB ``uint8 [H, W, 3]`` frames in
+    order (video sources decode only what they need; a generator keeps one frame in memory).
     """
 
     key: str
@@ -77,7 +77,7 @@ class RawClip:
     split: str
     timestamps_us: np.ndarray
     """int64 ``[T]`` microseconds, strictly increasing."""
-    frames: list[Path] | Callable[[np.ndarray], np.ndarray]
+    frames: list[Path] | Callable[[np.ndarray], Iterable[np.ndarray]]
     camera: dict
     """``{"name": ..., "intrinsics": 3x3 list}`` (intrinsics of the stored resolution's source)."""
     poses: np.ndarray | None = None
@@ -183,13 +183,14 @@ def encode_raw_clip(raw: RawClip, options: EncodeOptions) -> dict:
     query = resample_times(timestamps, options.fps)
     if len(query) < options.min_frames:
         raise ValueError(f"{raw.key}: {len(query)} frames at {options.fps} Hz, need at least {options.min_frames}")
-    tolerance_us = 0.5e6 / min(options.fps, native_fps(timestamps))
+    native = native_fps(timestamps)
+    if options.fps > 1.1 * native:
+        raise ValueError(f"{raw.key}: --fps {options.fps:g} is above the camera's {native:.1f} Hz, frames would repeat; use --fps {native:.0f} or less")
+    tolerance_us = 0.5e6 / min(options.fps, native)
     index = nearest_frames(timestamps, query, tolerance_us=tolerance_us)
-    if callable(raw.frames):
-        frames = raw.frames(index)
-    else:
-        frames = np.stack([read_image(raw.frames[i]) for i in index])
-    frames = np.stack([fit_size(frame, options.width, options.height) for frame in frames])
+    # Each frame is resized as it arrives: a clip of full-size camera frames would not fit in memory.
+    loaded = raw.frames(index) if callable(raw.frames) else (read_image(raw.frames[i]) for i in index)
+    frames = np.stack([fit_size(frame, options.width, options.height) for frame in loaded])
     height, width = frames.shape[1:3]
 
     ego = commands = None
@@ -244,6 +245,8 @@ class Converter:
         if not self.root.is_dir():
             raise DatasetError(f"dataset root {self.root} does not exist or is not a folder (--root)")
         self.options = options
+        self.listing_skips: list[tuple[str, str]] = []
+        """(key, reason) of items :meth:`units` had to leave out (reported on every run, resumed or not)."""
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -341,7 +344,7 @@ def run_conversion(
     units = converter.units(split)
     if not units:
         raise DatasetError(f"no {converter.source} units found under {converter.root} for split {split or 'any'}")
-    report = ConvertReport()
+    report = ConvertReport(skipped=list(converter.listing_skips))
     jobs = []
     for shard_split, groups in plan_shards(units, units_per_shard or converter.units_per_shard).items():
         for index, group in groups:

@@ -3,13 +3,16 @@
 Both sides use the same decoder (``drivelaw.data.video_codec.decode_mp4``) and the same number of
 processes, in one run, so the ratio (loader / bare decode) says what the pipeline costs on top of
 decoding: tar reading, parsing, resampling, resizing, collating and shuffling. Target: >= 0.8.
+Frames leave the loader as uint8 and become float in ``on_after_batch_transfer``, on the GPU in
+a GPU run; the ``loader+convert`` rows also pay that conversion on the CPU, as a CPU-only run does.
 
-    python benchmarks/data_throughput.py --scenes 48 --workers 2
+    python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 3
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 import time
 from multiprocessing import get_context
@@ -36,21 +39,21 @@ def _decode_count(blob: bytes) -> int:
     return len(decode_mp4(blob))
 
 
-def loader_pass(dm: VideoClipDataModule, frames_per_clip: int) -> dict[str, tuple[int, int, float]]:
-    """(clips, decoded frames, seconds) for one epoch of the train loader: the whole epoch
-    (worker start-up included) and the steady state after the first batch."""
-    loader = dm.train_dataloader()
+def loader_pass(dm: VideoClipDataModule, frames_per_clip: int, convert: bool) -> tuple[float, float]:
+    """Clips/s of one epoch of the train loader: (whole epoch with worker start-up, steady state
+    after the first batch). ``convert`` also runs ``on_after_batch_transfer`` (uint8 -> float)
+    here in the main process, as a CPU-only run does; a GPU run converts on the device, so its
+    CPUs only pay for the loader itself."""
+    def finish(batch: dict) -> int:
+        return len((dm.on_after_batch_transfer(batch, 0) if convert else batch)["key"])
+
     start = time.perf_counter()
-    iterator = iter(loader)
-    # on_after_batch_transfer is where a training run gets its float frames (on the device there)
-    first = len(dm.on_after_batch_transfer(next(iterator), 0)["key"])
+    iterator = iter(dm.train_dataloader())
+    first = finish(next(iterator))
     steady_start = time.perf_counter()
-    rest = sum(len(dm.on_after_batch_transfer(batch, 0)["key"]) for batch in iterator)
+    rest = sum(finish(batch) for batch in iterator)
     end = time.perf_counter()
-    return {
-        "train loader": (first + rest, (first + rest) * frames_per_clip, end - start),
-        "  (steady)": (rest, rest * frames_per_clip, end - steady_start),
-    }
+    return (first + rest) / (end - start), rest / (end - steady_start)
 
 
 def main() -> None:
@@ -61,6 +64,7 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=128)
     parser.add_argument("--workers", type=int, default=2, help="DataLoader workers = bare-decode processes")
     parser.add_argument("--num-frames", type=int, default=25, help="frames per training example")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds; medians are printed (default 3)")
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--float-frames", action="store_true", help="send float frames through the loader (uint8_frames: false)")
     args = parser.parse_args()
@@ -75,17 +79,31 @@ def main() -> None:
     dm.setup("fit")
 
     bare_decode(shards[:1], 1)  # warm up the codec and the page cache
-    results = {"bare decode": bare_decode(shards, args.workers), **loader_pass(dm, args.frames)}
-    processes = max(1, args.workers)
-    frames = "float32" if args.float_frames else "uint8 (converted after the loader, as on_after_batch_transfer does)"
-    print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {processes} process(es), {frames} frames")
-    print(f"{'':>14} {'clips/s':>9} {'frames/s':>10}")
-    rates = {}
-    for name, (clips, frames, seconds) in results.items():
-        rates[name] = clips / seconds
-        print(f"{name:>14} {clips / seconds:9.2f} {frames / seconds:10.1f}")
-    print(f"ratio loader / bare decode: {rates['train loader'] / rates['bare decode']:.2f} whole epoch, "
-          f"{rates['  (steady)'] / rates['bare decode']:.2f} steady state (target >= 0.80)")
+    # Rounds alternate the sides, so a slow spell of a shared machine hits all of them alike.
+    rows: dict[str, list[float]] = {}
+    for _ in range(args.repeats):
+        clips, _, seconds = bare_decode(shards, args.workers)
+        rows.setdefault("bare decode", []).append(clips / seconds)
+        names = [("train loader", False)] + ([] if args.float_frames else [("loader+convert", True)])
+        for name, convert in names:
+            whole, steady = loader_pass(dm, args.frames, convert)
+            rows.setdefault(name, []).append(whole)
+            rows.setdefault(f"{name} (steady)", []).append(steady)
+    rates = {name: statistics.median(values) for name, values in rows.items()}
+
+    frames = "float32" if args.float_frames else "uint8 (loader+convert: also converted to float on the CPU)"
+    print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {max(1, args.workers)} "
+          f"process(es), {frames} frames; median of {args.repeats} interleaved rounds")
+    print(f"{'':>23} {'clips/s':>9} {'frames/s':>10}   rounds")
+    for name, rate in rates.items():
+        each = " ".join(f"{value:.0f}" for value in rows[name])
+        print(f"{name:>23} {rate:9.2f} {rate * args.frames:10.1f}   {each}")
+    bare = rates["bare decode"]
+    print(f"ratio loader / bare decode: {rates['train loader'] / bare:.2f} whole epoch, "
+          f"{rates['train loader (steady)'] / bare:.2f} steady state (target >= 0.80)")
+    if "loader+convert" in rates:
+        print(f"ratio loader+convert / bare decode (a CPU-only run): {rates['loader+convert'] / bare:.2f} whole epoch, "
+              f"{rates['loader+convert (steady)'] / bare:.2f} steady state")
 
 
 if __name__ == "__main__":

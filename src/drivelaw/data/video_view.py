@@ -43,13 +43,17 @@ def check_video_shape(num_frames: int, width: int, height: int) -> None:
 
 
 def resize_cover(frames: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Scale ``uint8 [T, h, w, 3]`` to cover ``width x height`` and center-crop: ``[T, height, width, 3]``."""
+    """Scale ``uint8 [T, h, w, 3]`` to cover ``width x height`` and center-crop: ``[T, height, width, 3]``
+    (a view of the scaled frames, or of ``frames`` when they have the size already)."""
     num_frames, src_h, src_w, _ = frames.shape
     scale = max(width / src_w, height / src_h)
     new_w, new_h = max(width, round(src_w * scale)), max(height, round(src_h * scale))
     if (new_w, new_h) != (src_w, src_h):
         interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-        frames = np.stack([cv2.resize(frame, (new_w, new_h), interpolation=interpolation) for frame in frames])
+        resized = np.empty((num_frames, new_h, new_w, frames.shape[3]), frames.dtype)
+        for frame, out in zip(frames, resized):
+            cv2.resize(frame, (new_w, new_h), dst=out, interpolation=interpolation)
+        frames = resized
     top, left = (new_h - height) // 2, (new_w - width) // 2
     if (new_w, new_h) != (width, height) and (src_w, src_h, width, height) not in _reported_crops:
         _reported_crops.add((src_w, src_h, width, height))
@@ -57,19 +61,36 @@ def resize_cover(frames: np.ndarray, width: int, height: int) -> np.ndarray:
             "clips of %dx%d are scaled to %dx%d and center-cropped to %dx%d (%d px cut horizontally, %d vertically)",
             src_w, src_h, new_w, new_h, width, height, new_w - width, new_h - height,
         )
-    return np.ascontiguousarray(frames[:, top : top + height, left : left + width])
+    return frames[:, top : top + height, left : left + width]  # a view: to_channels_first copies anyway
 
 
 def to_channels_first(frames: np.ndarray) -> torch.Tensor:
-    """``uint8 [T, H, W, 3]`` -> contiguous ``uint8 (3, T, H, W)``."""
+    """``uint8 [T, H, W, C]`` (any strides, e.g. a crop view) -> contiguous ``uint8 (C, T, H, W)``."""
     # Reorder while still uint8, so the tensor is contiguous: collating permuted views is several
-    # times slower than the conversion itself.
-    return torch.from_numpy(np.ascontiguousarray(frames)).permute(3, 0, 1, 2).contiguous()
+    # times slower than the conversion itself. cv2.split de-interleaves a frame into planes ~10x
+    # faster than torch's ``permute(3, 0, 1, 2).contiguous()`` and ~3x faster than numpy's copy.
+    num_frames, height, width, channels = frames.shape
+    out = np.empty((channels, num_frames, height, width), frames.dtype)
+    if frames.dtype == np.uint8 and 1 < channels <= 4 and frames.strides[2:] == (channels, 1):
+        for t in range(num_frames):
+            cv2.split(frames[t], [out[c, t] for c in range(channels)])
+    else:
+        out[...] = frames.transpose(3, 0, 1, 2)
+    return torch.from_numpy(out)
 
 
 def uint8_to_model(video: torch.Tensor) -> torch.Tensor:
     """``uint8`` video of any layout -> float in [-1, 1]."""
-    return video.float().mul_(1 / 127.5).sub_(1.0)
+    if video.device.type != "cpu":
+        return video.float().mul_(1 / 127.5).sub_(1.0)
+    # On the CPU (the training process itself, next to the DataLoader workers) numpy does it, bit
+    # for bit the same: a fresh float batch (tens of MB) costs more in page faults than in arithmetic,
+    # and numpy asks the kernel for huge pages for large arrays where torch's CPU allocator maps
+    # 4 KiB pages; and numpy stays on one thread, where torch's OpenMP threads keep spinning after
+    # each parallel op, on the cores the workers decode on. Batches of 4 x 3 x 25 x 128 x 256 with
+    # 2 workers on 2 cores: about 12 -> 5 ms of the training process's CPU per clip.
+    out = np.multiply(video.numpy(), np.float32(1 / 127.5), dtype=np.float32)
+    return torch.from_numpy(np.subtract(out, np.float32(1.0), out=out))
 
 
 def to_model_video(frames: np.ndarray) -> torch.Tensor:
@@ -120,11 +141,14 @@ class VideoView:
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
         clip = parse_clip(sample, with_scene=False)
         indices = self.frame_indices(clip.timestamps_us, clip.key, epoch)
-        frames = resize_cover(clip.frames(stop_after=int(indices[-1]) + 1)[indices], self.width, self.height)
+        if (clip.meta["width"], clip.meta["height"]) == (self.width, self.height):
+            video = torch.from_numpy(clip.frames(indices=indices, channels_first=True))  # no resize: decode to (3, T, H, W)
+        else:
+            video = to_channels_first(resize_cover(clip.frames(indices=indices), self.width, self.height))
         ego = clip.ego[indices] if clip.ego is not None else None
         return {
             "key": clip.key,
-            "video": frames_out(frames, self.uint8_frames),
+            "video": video if self.uint8_frames else uint8_to_model(video),
             "ego": torch.from_numpy(ego if ego is not None else np.zeros((self.num_frames, 8), np.float32)),
             "has_ego": ego is not None,
             "prompt": motion_prompt(ego, self.fps, self.history_frames, self.motion_window, self.prompt_bins, self.num_frames),

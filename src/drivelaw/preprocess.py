@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable
 from contextlib import nullcontext
@@ -149,20 +150,17 @@ def latent_sample(clip: dict, window: dict, latent: np.ndarray, embeds: np.ndarr
     }
 
 
-class WindowEncoder:
-    """Encodes windows in batches of ``batch_size`` with the VAE and the text encoder, then writes them."""
+class BatchedEncoder(ABC):
+    """Queues entries and encodes them ``batch_size`` at a time (``encode``, in subclasses), writing
+    every sample to ``sink``; ``written`` counts them."""
 
-    def __init__(self, vae, text, sink, provenance: dict, batch_size: int, device: torch.device, precision: str):
-        self.vae, self.text, self.sink = vae, text, sink
-        self.provenance = provenance
-        self.batch_size = batch_size
-        self.device = device
-        self.precision = precision
-        self.pending: list[tuple[dict, dict]] = []
+    def __init__(self, sink: ShardSink, provenance: dict, batch_size: int, device: torch.device, precision: str):
+        self.sink, self.provenance = sink, provenance
+        self.batch_size, self.device, self.precision = batch_size, device, precision
+        self.pending: list = []
         self.written = 0
 
-    def add(self, entry: tuple[dict, dict]) -> None:
-        """Queue one ``(clip, window)`` pair."""
+    def add(self, entry) -> None:
         self.pending.append(entry)
         if len(self.pending) >= self.batch_size:
             self.flush()
@@ -172,23 +170,43 @@ class WindowEncoder:
         if not self.pending:
             return
         batch, self.pending = self.pending, []
-        video = torch.stack([window["video"] for _, window in batch]).to(self.device)  # (B, 3, T, H, W)
-        autocast = (
-            torch.autocast(self.device.type, dtype=torch.bfloat16) if self.precision == "bf16-mixed" else nullcontext()
-        )
+        autocast = torch.autocast(self.device.type, dtype=torch.bfloat16) if self.precision == "bf16-mixed" else nullcontext()
         with autocast:
-            latents = self.vae.encode(video)  # (B, C, F, h, w)
-            embeds, masks = self.text([window["prompt"] for _, window in batch])  # (B, L, D), (B, L)
-        latents = latents.float().cpu().numpy().astype(np.float16)
-        embeds = embeds.float().cpu().numpy().astype(np.float16)
-        if not (np.isfinite(latents).all() and np.isfinite(embeds).all()):
-            raise RuntimeError(
-                "latents or prompt embeddings overflow float16 (or are NaN); check the model's weights and --precision"
-            )
-        masks = masks.cpu().numpy()
-        for row, (clip, window) in enumerate(batch):
-            self.sink.write(latent_sample(clip, window, latents[row], embeds[row], masks[row], self.provenance))
+            samples = self.encode(batch)
+        for sample in samples:
+            self.sink.write(sample)
             self.written += 1
+
+    @abstractmethod
+    def encode(self, batch: list) -> list[dict]:
+        """The samples of a batch of entries (runs under the precision's autocast)."""
+
+    @staticmethod
+    def float16(*tensors: torch.Tensor | None) -> list[np.ndarray | None]:
+        """The tensors as float16 numpy arrays (``None`` stays ``None``); raises when one overflows."""
+        arrays = [None if t is None else t.float().cpu().numpy().astype(np.float16) for t in tensors]
+        if not all(a is None or np.isfinite(a).all() for a in arrays):
+            raise RuntimeError("latents or prompt embeddings overflow float16 (or are NaN); check the model's weights and --precision")
+        return arrays
+
+
+class WindowEncoder(BatchedEncoder):
+    """Encodes ``(clip, window)`` pairs with the VAE and the text encoder into latent samples."""
+
+    def __init__(self, vae, text, *args) -> None:
+        super().__init__(*args)
+        self.vae, self.text = vae, text
+
+    def encode(self, batch: list[tuple[dict, dict]]) -> list[dict]:
+        video = torch.stack([window["video"] for _, window in batch]).to(self.device)  # (B, 3, T, H, W)
+        latents = self.vae.encode(video)  # (B, C, F, h, w)
+        embeds, masks = self.text([window["prompt"] for _, window in batch])  # (B, L, D), (B, L)
+        latents, embeds = self.float16(latents, embeds)
+        masks = masks.cpu().numpy()
+        return [
+            latent_sample(clip, window, latents[row], embeds[row], masks[row], self.provenance)
+            for row, (clip, window) in enumerate(batch)
+        ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,11 +252,28 @@ def _old_outputs(out: Path, split: str, source: str = SOURCE) -> list[Path]:
     return sorted(out.glob(f"{split}-{source}-*.tar")) + sorted(out.glob(f"{split}-{source}-*.tar.tmp"))
 
 
-def refuse_old_message(out: Path, split: str, source: str, old: list[Path]) -> str:
-    return (
-        f"{out} already holds {len(old)} {split}-{source} shard file(s) (from an earlier or interrupted "
-        "run); pass --overwrite to replace them, or choose another --out"
-    )
+class UsageError(Exception):
+    """A problem with the command's arguments or configs; the message says the fix."""
+
+
+def split_urls(args: argparse.Namespace, datamodule, out: Path, source: str) -> list[str]:
+    """The clip shards of ``args.split``, after refusing (or, with ``--overwrite``, deleting) this
+    split's ``source`` shards already in ``out``; raises :class:`UsageError`."""
+    old = _old_outputs(out, args.split, source)
+    if old and not args.overwrite:
+        raise UsageError(
+            f"{out} already holds {len(old)} {args.split}-{source} shard file(s) (from an earlier or interrupted "
+            "run); pass --overwrite to replace them, or choose another --out"
+        )
+    datamodule.prepare_data()
+    # Only the chosen split is resolved: setup("fit") would also insist on the val shards.
+    patterns = datamodule._shards(args.split)
+    if not patterns:
+        raise UsageError(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
+    urls = expand_shards(patterns)
+    for path in old:  # --overwrite, once the configs are known to work
+        path.unlink()
+    return urls
 
 
 def preprocess_main(argv: list[str]) -> int:
@@ -274,17 +309,10 @@ def preprocess_main(argv: list[str]) -> int:
             f"the config's data is {type(datamodule).__name__}; preprocess reads a drivelaw.data.VideoClipDataModule "
             "(clip shards or source: synthetic)"
         )
-    old = _old_outputs(out, args.split)
-    if old and not args.overwrite:
-        return _fail(refuse_old_message(out, args.split, SOURCE, old))
-    datamodule.prepare_data()
-    # Only the chosen split is resolved: setup("fit") would also insist on the val shards.
-    patterns = datamodule._shards(args.split)
-    if not patterns:
-        return _fail(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
-    urls = expand_shards(patterns)
-    for path in old:  # --overwrite, once the configs are known to work
-        path.unlink()
+    try:
+        urls = split_urls(args, datamodule, out, SOURCE)
+    except UsageError as error:
+        return _fail(str(error))
 
     # Fingerprints of the models as the config builds them, before any move or cast.
     provenance = {

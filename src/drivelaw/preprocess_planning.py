@@ -17,15 +17,12 @@ those of :mod:`drivelaw.preprocess`.
 from __future__ import annotations
 
 import argparse
-from contextlib import nullcontext
 from dataclasses import fields
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from drivelaw.data.datamodules import PlanningDataModule
-from drivelaw.data.pipeline import expand_shards
 from drivelaw.data.planning_latents import (
     PLANNING_LATENT_SCHEMA,
     SOURCE,
@@ -35,12 +32,13 @@ from drivelaw.data.planning_latents import (
 from drivelaw.data.video_view import uint8_to_model
 from drivelaw.data.writer import ShardSink
 from drivelaw.preprocess import (
+    BatchedEncoder,
     ReportingClipStream,
+    UsageError,
     _as_is,
     _fail,
-    _old_outputs,
-    refuse_old_message,
     run_encoding,
+    split_urls,
 )
 
 
@@ -49,44 +47,26 @@ def _model_frames(frames: torch.Tensor) -> torch.Tensor:
     return uint8_to_model(frames) if frames.dtype == torch.uint8 else frames
 
 
-class PlanningEncoder:
-    """Encodes planning examples in batches with the planner's VAE and text encoder, then writes them."""
+class PlanningEncoder(BatchedEncoder):
+    """Encodes planning examples with the planner's VAE (history and, when the provenance says so,
+    future frames) and text encoder into planning-latent samples."""
 
-    def __init__(self, source, sink: ShardSink, provenance: dict, batch_size: int, device: torch.device, precision: str):
-        self.source, self.sink, self.provenance = source, sink, provenance
-        self.batch_size, self.device, self.precision = batch_size, device, precision
-        self.pending: list[dict] = []
-        self.written = 0
+    def __init__(self, source, *args) -> None:
+        super().__init__(*args)
+        self.source = source
 
-    def add(self, example: dict) -> None:
-        self.pending.append(example)
-        if len(self.pending) >= self.batch_size:
-            self.flush()
+    def encode(self, batch: list[dict]) -> list[dict]:
+        def latents(name: str) -> torch.Tensor:  # (B, C, T, h, w), one latent frame per image
+            return self.source.encode_history(torch.stack([_model_frames(e[name]) for e in batch]).to(self.device))
 
-    @torch.no_grad()
-    def flush(self) -> None:
-        if not self.pending:
-            return
-        batch, self.pending = self.pending, []
-        autocast = torch.autocast(self.device.type, dtype=torch.bfloat16) if self.precision == "bf16-mixed" else nullcontext()
-        with autocast:
-            history = self.source.encode_history(torch.stack([_model_frames(e["history"]) for e in batch]).to(self.device))
-            future = None
-            if self.provenance["future_frames"]:
-                future = self.source.encode_history(torch.stack([_model_frames(e["future"]) for e in batch]).to(self.device))
-            embeds, masks = self.source.text([e["prompt"] for e in batch])  # (B, L, D), (B, L)
-        arrays = [history, embeds] + ([future] if future is not None else [])
-        history, embeds, *rest = [a.float().cpu().numpy().astype(np.float16) for a in arrays]
-        future = rest[0] if rest else None
-        if not all(np.isfinite(a).all() for a in [history, embeds, *rest]):
-            raise RuntimeError("latents or prompt embeddings overflow float16 (or are NaN); check the weights and --precision")
+        future = latents("future") if self.provenance["future_frames"] else None
+        embeds, masks = self.source.text([e["prompt"] for e in batch])  # (B, L, D), (B, L)
+        history, future, embeds = self.float16(latents("history"), future, embeds)
         masks = masks.cpu().numpy()
-        for row, example in enumerate(batch):
-            sample = planning_latent_sample(
-                example, history[row], None if future is None else future[row], embeds[row], masks[row], self.provenance
-            )
-            self.sink.write(sample)
-            self.written += 1
+        return [
+            planning_latent_sample(example, history[row], None if future is None else future[row], embeds[row], masks[row], self.provenance)
+            for row, example in enumerate(batch)
+        ]
 
 
 def preprocess_planning(args: argparse.Namespace, model, datamodule, out: Path) -> int:
@@ -100,16 +80,10 @@ def preprocess_planning(args: argparse.Namespace, model, datamodule, out: Path) 
         )
     if not isinstance(datamodule, PlanningDataModule):
         return _fail(f"the config's data is {type(datamodule).__name__}; stage-3 preprocess reads a drivelaw.data.PlanningDataModule")
-    old = _old_outputs(out, args.split, SOURCE)
-    if old and not args.overwrite:
-        return _fail(refuse_old_message(out, args.split, SOURCE, old))
-    datamodule.prepare_data()
-    patterns = datamodule._shards(args.split)
-    if not patterns:
-        return _fail(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
-    urls = expand_shards(patterns)
-    for path in old:
-        path.unlink()
+    try:
+        urls = split_urls(args, datamodule, out, SOURCE)
+    except UsageError as error:
+        return _fail(str(error))
 
     view = datamodule.view
     source = model.features

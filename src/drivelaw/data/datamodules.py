@@ -9,6 +9,7 @@ synthetic parameters, so ``drivelaw fit --config configs/tiny.yaml`` needs no da
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -16,9 +17,10 @@ import lightning as L
 import torch
 
 from drivelaw.data.collate import collate_clips
-from drivelaw.data.pipeline import ClipStream, EpochLoader, Transform
+from drivelaw.data.pipeline import ClipStream, EpochLoader, Transform, expand_shards
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
+from drivelaw.data.schema import SchemaError
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
 
@@ -312,3 +314,15 @@ class DerivedShardDataModule(ClipDataModule):
     def splits_with_shards(self) -> list[Stage]:
         """The splits that have shard patterns, train first."""
         return [split for split in ("train", "val", "test") if self.shards[split]]
+
+    def read_split_provenance(self, read: Callable[[list[str]], dict], check: Callable[[dict, dict], None]) -> dict:
+        """The provenance record (``read(urls)``) of the first split's shards, after ``check(other,
+        first)`` found every other split's the same; a mismatch names the split."""
+        splits = self.splits_with_shards()
+        first = read(expand_shards(self.shards[splits[0]]))
+        for split in splits[1:]:
+            try:
+                check(read(expand_shards(self.shards[split])), first)
+            except (ValueError, SchemaError) as error:
+                raise ValueError(f"{split}_shards {self.shards[split]} do not match the {splits[0]}_shards: {error}") from None
+        return first

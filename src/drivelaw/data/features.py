@@ -67,9 +67,8 @@ import numpy as np
 import torch
 
 from drivelaw.data.datamodules import DerivedShardDataModule
-from drivelaw.data.pipeline import expand_shards
 from drivelaw.data.planning_view import PlanningView
-from drivelaw.data.provenance import read_first_provenance
+from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, encode_json, encode_npy
 
 log = logging.getLogger("drivelaw.data")
@@ -180,17 +179,8 @@ def check_feature_provenance(provenance: dict | None, planner: Any) -> None:
 
 def feature_provenance(meta: dict) -> dict:
     """``json["features"]`` of a feature sample, checked; raises :class:`SchemaError` naming the problem."""
-    provenance = meta.get("features") if isinstance(meta, dict) else None
-    if not isinstance(provenance, dict):
-        raise SchemaError(
-            "json has no 'features' record: this is not a drivelaw.features/1 sample (a drivelaw.clip/1 shard? "
-            "cache it with `drivelaw cache-features`, or read it with PlanningDataModule)"
-        )
-    missing = [k for k in PROVENANCE_KEYS if k not in provenance]
-    if missing:
-        raise SchemaError(f"json['features'] lacks {missing} (written by an older drivelaw cache-features?)")
-    if provenance["schema"] != FEATURE_SCHEMA:
-        raise SchemaError(f"json['features'] schema is {provenance['schema']!r}, this reader understands {FEATURE_SCHEMA!r}")
+    instead = "a drivelaw.clip/1 shard? cache it with `drivelaw cache-features`, or read it with PlanningDataModule"
+    provenance = provenance_record(meta, "features", FEATURE_SCHEMA, PROVENANCE_KEYS, instead, "drivelaw cache-features")
     if provenance["dtype"] not in FEATURE_DTYPES:
         raise SchemaError(f"json['features'] dtype is {provenance['dtype']!r}, expected one of {list(FEATURE_DTYPES)}")
     return provenance
@@ -371,17 +361,9 @@ class FeatureDataModule(DerivedShardDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         if self.provenance is None:
-            splits = self.splits_with_shards()
-            self.provenance = read_provenance(expand_shards(self.shards[splits[0]]))
-            # Fail now, not at the first validation, when a split holds other shards (stage 3's clip
+            # Fails now, not at the first validation, when a split holds other shards (stage 3's clip
             # val_shards that survived the class change, or a cache of another run).
-            for split in splits[1:]:
-                try:
-                    check_same_provenance(read_provenance(expand_shards(self.shards[split])), self.provenance)
-                except (ValueError, SchemaError) as error:
-                    raise ValueError(
-                        f"{split}_shards {self.shards[split]} do not match the {splits[0]}_shards' features: {error}"
-                    ) from None
+            self.provenance = self.read_split_provenance(read_provenance, check_same_provenance)
             log.info("feature shards: %s", self.provenance)
         self.view = FeatureView(self.provenance)
         super().setup(stage)

@@ -53,7 +53,7 @@ import torch
 
 from drivelaw.data.datamodules import DerivedShardDataModule
 from drivelaw.data.pipeline import expand_shards
-from drivelaw.data.provenance import read_first_provenance
+from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, has_ego
 
 log = logging.getLogger("drivelaw.data")
@@ -66,18 +66,8 @@ PROVENANCE_KEYS = ("schema", "vae", "text_encoder", "num_frames", "width", "heig
 
 def latent_provenance(meta: dict) -> dict:
     """``json["latents"]`` of a latent sample, checked; raises :class:`SchemaError` naming the problem."""
-    provenance = meta.get("latents") if isinstance(meta, dict) else None
-    if not isinstance(provenance, dict):
-        raise SchemaError(
-            "json has no 'latents' record: this is not a drivelaw.latents/1 sample (a drivelaw.clip/1 shard? "
-            "encode it with `drivelaw preprocess`, or read it with VideoClipDataModule)"
-        )
-    missing = [k for k in PROVENANCE_KEYS if k not in provenance]
-    if missing:
-        raise SchemaError(f"json['latents'] lacks {missing} (written by an older drivelaw preprocess?)")
-    if provenance["schema"] != LATENT_SCHEMA:
-        raise SchemaError(f"json['latents'] schema is {provenance['schema']!r}, this reader understands {LATENT_SCHEMA!r}")
-    return provenance
+    instead = "a drivelaw.clip/1 shard? encode it with `drivelaw preprocess`, or read it with VideoClipDataModule"
+    return provenance_record(meta, "latents", LATENT_SCHEMA, PROVENANCE_KEYS, instead, "drivelaw preprocess")
 
 
 def check_same_provenance(found: dict, expected: dict) -> None:
@@ -99,7 +89,8 @@ def read_provenance(urls: list[str]) -> dict:
     return read_first_provenance(urls, latent_provenance, LATENT_SCHEMA)
 
 
-def _array(sample: dict, name: str, dtype: type, ndim: int) -> np.ndarray:
+def typed_array(sample: dict, name: str, dtype: type, ndim: int) -> np.ndarray:
+    """``sample[name]`` decoded; raises :class:`SchemaError` unless it is an ``ndim``-d ``dtype`` array."""
     array = decode_npy(sample[name])
     if array.dtype != dtype or array.ndim != ndim:
         raise SchemaError(f"{name} is {array.dtype}{list(array.shape)}, expected a {ndim}-d {np.dtype(dtype).name} array")
@@ -124,10 +115,10 @@ class LatentView:
         provenance = latent_provenance(meta)
         if self.provenance is not None:
             check_same_provenance(provenance, self.provenance)
-        latent = _array(sample, "latent.npy", np.float16, 4)  # (C, F, h, w)
-        prompt = _array(sample, "prompt.npy", np.float16, 2)  # (L, D)
-        mask = _array(sample, "prompt_mask.npy", np.uint8, 1)  # (L,)
-        ego = _array(sample, "ego.npy", np.float32, 2)  # (T, 8)
+        latent = typed_array(sample, "latent.npy", np.float16, 4)  # (C, F, h, w)
+        prompt = typed_array(sample, "prompt.npy", np.float16, 2)  # (L, D)
+        mask = typed_array(sample, "prompt_mask.npy", np.uint8, 1)  # (L,)
+        ego = typed_array(sample, "ego.npy", np.float32, 2)  # (T, 8)
         if mask.shape[0] != prompt.shape[0]:
             raise SchemaError(f"prompt_mask.npy has {mask.shape[0]} tokens, prompt.npy {prompt.shape[0]}")
         if ego.shape != (provenance["num_frames"], 8):

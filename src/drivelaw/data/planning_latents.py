@@ -52,9 +52,9 @@ from drivelaw.data.features import (
     encode_planning_fields,
     feature_key,
 )
-from drivelaw.data.pipeline import expand_shards
-from drivelaw.data.provenance import read_first_provenance
-from drivelaw.data.schema import SchemaError, decode_json, decode_npy, encode_json, encode_npy
+from drivelaw.data.latents import typed_array
+from drivelaw.data.provenance import provenance_record, read_first_provenance
+from drivelaw.data.schema import SchemaError, decode_json, encode_json, encode_npy
 
 log = logging.getLogger("drivelaw.data")
 
@@ -68,18 +68,8 @@ PROVENANCE_KEYS = ("schema", "vae", "text_encoder", "history_frames", "history_r
 
 def planning_latent_provenance(meta: dict) -> dict:
     """``json["planning_latents"]`` of a sample, checked; raises :class:`SchemaError` naming the problem."""
-    record = meta.get("planning_latents") if isinstance(meta, dict) else None
-    if not isinstance(record, dict):
-        raise SchemaError(
-            "json has no 'planning_latents' record: this is not a drivelaw.planning-latents/1 sample (a clip "
-            "shard? encode it with `drivelaw preprocess` and a stage-3 config, or read it with PlanningDataModule)"
-        )
-    missing = [k for k in PROVENANCE_KEYS if k not in record]
-    if missing:
-        raise SchemaError(f"json['planning_latents'] lacks {missing} (written by an older drivelaw preprocess?)")
-    if record["schema"] != PLANNING_LATENT_SCHEMA:
-        raise SchemaError(f"json['planning_latents'] schema is {record['schema']!r}, this reader understands {PLANNING_LATENT_SCHEMA!r}")
-    return record
+    instead = "a clip shard? encode it with `drivelaw preprocess` and a stage-3 config, or read it with PlanningDataModule"
+    return provenance_record(meta, "planning_latents", PLANNING_LATENT_SCHEMA, PROVENANCE_KEYS, instead, "drivelaw preprocess")
 
 
 def check_same_provenance(found: dict, expected: dict) -> None:
@@ -181,10 +171,7 @@ def planning_latent_sample(
 def _latent(sample: dict, name: str, dtype: type, ndim: int) -> np.ndarray:
     if name not in sample:
         raise SchemaError(f"sample is missing key {name!r} (required by {PLANNING_LATENT_SCHEMA})")
-    array = decode_npy(sample[name])
-    if array.dtype != dtype or array.ndim != ndim:
-        raise SchemaError(f"{name} is {array.dtype}{list(array.shape)}, expected a {ndim}-d {np.dtype(dtype).name} array")
-    return array
+    return typed_array(sample, name, dtype, ndim)
 
 
 @dataclass
@@ -242,13 +229,7 @@ class PlanningLatentDataModule(DerivedShardDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         if self.provenance is None:
-            splits = self.splits_with_shards()
-            self.provenance = read_provenance(expand_shards(self.shards[splits[0]]))
-            for split in splits[1:]:
-                try:
-                    check_same_provenance(read_provenance(expand_shards(self.shards[split])), self.provenance)
-                except (ValueError, SchemaError) as error:
-                    raise ValueError(f"{split}_shards {self.shards[split]} do not match the {splits[0]}_shards: {error}") from None
+            self.provenance = self.read_split_provenance(read_provenance, check_same_provenance)
             log.info("planning-latent shards: %s", self.provenance)
         self.view = PlanningLatentView(self.provenance)
         super().setup(stage)

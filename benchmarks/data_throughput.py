@@ -39,21 +39,13 @@ def _decode_count(blob: bytes) -> int:
     return len(decode_mp4(blob))
 
 
-def loader_pass(dm: VideoClipDataModule, frames_per_clip: int, convert: bool) -> tuple[float, float]:
-    """Clips/s of one epoch of the train loader: (whole epoch with worker start-up, steady state
-    after the first batch). ``convert`` also runs ``on_after_batch_transfer`` (uint8 -> float)
-    here in the main process, as a CPU-only run does; a GPU run converts on the device, so its
-    CPUs only pay for the loader itself."""
-    def finish(batch: dict) -> int:
-        return len((dm.on_after_batch_transfer(batch, 0) if convert else batch)["key"])
-
+def loader_pass(dm: VideoClipDataModule, loader, convert: bool) -> float:
+    """Clips/s of one epoch of ``loader``. ``convert`` also runs ``on_after_batch_transfer``
+    (uint8 -> float) here in the main process, as a CPU-only run does; a GPU run converts on the
+    device, so its CPUs only pay for the loader."""
     start = time.perf_counter()
-    iterator = iter(dm.train_dataloader())
-    first = finish(next(iterator))
-    steady_start = time.perf_counter()
-    rest = sum(finish(batch) for batch in iterator)
-    end = time.perf_counter()
-    return (first + rest) / (end - start), rest / (end - steady_start)
+    clips = sum(len((dm.on_after_batch_transfer(batch, 0) if convert else batch)["key"]) for batch in loader)
+    return clips / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -79,31 +71,30 @@ def main() -> None:
     dm.setup("fit")
 
     bare_decode(shards[:1], 1)  # warm up the codec and the page cache
-    # Rounds alternate the sides, so a slow spell of a shared machine hits all of them alike.
+    # One loader per side for the whole run, as a fit keeps its train loader: its persistent
+    # workers start in the first round only. Rounds alternate the sides, so a slow spell of a
+    # shared machine hits all of them alike.
+    sides = [("train loader", False)] + ([] if args.float_frames else [("loader+convert", True)])
+    loaders = {name: dm.train_dataloader() for name, _ in sides}
     rows: dict[str, list[float]] = {}
     for _ in range(args.repeats):
         clips, _, seconds = bare_decode(shards, args.workers)
         rows.setdefault("bare decode", []).append(clips / seconds)
-        names = [("train loader", False)] + ([] if args.float_frames else [("loader+convert", True)])
-        for name, convert in names:
-            whole, steady = loader_pass(dm, args.frames, convert)
-            rows.setdefault(name, []).append(whole)
-            rows.setdefault(f"{name} (steady)", []).append(steady)
+        for name, convert in sides:
+            rows.setdefault(name, []).append(loader_pass(dm, loaders[name], convert))
     rates = {name: statistics.median(values) for name, values in rows.items()}
 
     frames = "float32" if args.float_frames else "uint8 (loader+convert: also converted to float on the CPU)"
     print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {max(1, args.workers)} "
           f"process(es), {frames} frames; median of {args.repeats} interleaved rounds")
-    print(f"{'':>23} {'clips/s':>9} {'frames/s':>10}   rounds")
+    print(f"{'':>15} {'clips/s':>9} {'frames/s':>10}   rounds")
     for name, rate in rates.items():
         each = " ".join(f"{value:.0f}" for value in rows[name])
-        print(f"{name:>23} {rate:9.2f} {rate * args.frames:10.1f}   {each}")
+        print(f"{name:>15} {rate:9.2f} {rate * args.frames:10.1f}   {each}")
     bare = rates["bare decode"]
-    print(f"ratio loader / bare decode: {rates['train loader'] / bare:.2f} whole epoch, "
-          f"{rates['train loader (steady)'] / bare:.2f} steady state (target >= 0.80)")
+    print(f"ratio loader / bare decode: {rates['train loader'] / bare:.2f} (target >= 0.80)")
     if "loader+convert" in rates:
-        print(f"ratio loader+convert / bare decode (a CPU-only run): {rates['loader+convert'] / bare:.2f} whole epoch, "
-              f"{rates['loader+convert (steady)'] / bare:.2f} steady state")
+        print(f"ratio loader+convert / bare decode (a CPU-only run): {rates['loader+convert'] / bare:.2f}")
 
 
 if __name__ == "__main__":

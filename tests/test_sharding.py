@@ -60,3 +60,19 @@ def test_epoch_loader_passes_the_epoch_to_the_stream(shards):
 def test_rank_outside_world_is_refused(shards):
     with pytest.raises(ValueError, match="rank 2"):
         ClipStream(shards, key_only).set_distributed(2, 2)
+
+
+def test_persistent_workers_see_each_new_epoch(shards):
+    # (The shared epoch also reaches spawned workers; that variant takes ~30 s here, so it is not run.)
+    def epoch_keys(persistent: bool, epochs: list[int]) -> list[list[str]]:
+        stream = ClipStream(shards, key_only, shuffle=True, shuffle_buffer=4, seed=0)
+        source = iter(epochs)
+        loader = EpochLoader(
+            stream, batch_size=4, num_workers=2, collate_fn=collate_clips, epoch_source=lambda: next(source),
+            persistent_workers=persistent,
+        )  # fmt: skip
+        return [[k for batch in loader for k in batch["key"]] for _ in epochs]
+
+    persistent = epoch_keys(True, [0, 1, 2])
+    assert persistent == epoch_keys(False, [0, 1, 2])  # the same order as workers started per epoch
+    assert persistent[0] != persistent[1] != persistent[2]

@@ -165,7 +165,7 @@ class ClipDataModule(L.LightningDataModule):
             batch_size=self.batch_size,
             num_workers=self.num_workers,
             collate_fn=collate_clips,
-            persistent_workers=False,
+            persistent_workers=self.num_workers > 0,  # started once per run; the epoch reaches them (EpochLoader)
             pin_memory=False,
             epoch_source=lambda: self.trainer.current_epoch if self.trainer else 0,
         )

@@ -16,6 +16,7 @@ is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
 from __future__ import annotations
 
 import glob
+import multiprocessing
 import os
 import random
 from collections.abc import Callable, Iterator, Sequence
@@ -115,14 +116,27 @@ class ClipStream(IterableDataset):
         self.seed = seed
         self.max_skip_fraction = max_skip_fraction
         self.min_samples_before_check = min_samples_before_check
-        self.epoch = 0
+        self._epoch = 0
+        self._shared_epoch = None
         self.rank, self.world_size = default_rank()
         self.skips = SkipCounter(max_skip_fraction, min_samples_before_check)
 
     # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
 
+    @property
+    def epoch(self) -> int:
+        return self._epoch if self._shared_epoch is None else int(self._shared_epoch.value)
+
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        self._epoch = int(epoch)
+        if self._shared_epoch is not None:
+            self._shared_epoch.value = self._epoch
+
+    def share_epoch(self) -> None:
+        """Keep the epoch in shared memory, so persistent DataLoader workers (which hold their own
+        copy of this stream for the whole run) see each new epoch. Call before the workers start."""
+        if self._shared_epoch is None:
+            self._shared_epoch = multiprocessing.Value("q", self._epoch, lock=False)
 
     def set_distributed(self, rank: int, world_size: int) -> None:
         if not 0 <= rank < world_size:
@@ -181,11 +195,15 @@ class EpochLoader(DataLoader):
     """A DataLoader that tells its :class:`ClipStream` the epoch before each pass.
 
     Lightning calls ``set_epoch`` only on samplers, which an IterableDataset does not have; the
-    epoch comes from ``epoch_source`` (the trainer's current epoch) or counts passes.
+    epoch comes from ``epoch_source`` (the trainer's current epoch) or counts passes. With
+    ``persistent_workers`` the stream keeps its epoch in shared memory, so the workers, started
+    once per run, see it change.
     """
 
     def __init__(self, dataset: ClipStream, *args, epoch_source: Callable[[], int] | None = None, **kwargs) -> None:
         super().__init__(dataset, *args, **kwargs)
+        if self.persistent_workers:
+            dataset.share_epoch()
         self._epoch_source = epoch_source
         self._passes = 0
 

@@ -57,6 +57,30 @@ def training_steps_per_second(model: ChainedPlanner, data, steps: int) -> float:
     return steps / (time.perf_counter() - timer.start)
 
 
+TRAIN_SCENES, VAL_SCENES, FRAMES = 32, 4, 49
+"""The synthetic split that (b) and (c) train on, given to the configs and to the DataModules alike."""
+
+
+def synthetic_overrides(args, cache: str) -> list[str]:
+    """Config overrides that point stage3 + tiny at the benchmark's synthetic split."""
+    return [
+        f"--data.init_args.cache_dir={cache}",
+        f"--data.init_args.width={args.width}", f"--data.init_args.height={args.height}",
+        f"--data.init_args.synthetic.train_scenes={TRAIN_SCENES}", f"--data.init_args.synthetic.val_scenes={VAL_SCENES}",
+        f"--data.init_args.synthetic.frames={FRAMES}", f"--data.init_args.synthetic.width={args.width}",
+        f"--data.init_args.synthetic.height={args.height}",
+    ]  # fmt: skip
+
+
+def synthetic_planning_data(args, cache: str, with_future_frames: bool = False) -> PlanningDataModule:
+    """The same split read from clips, as an online stage-3 run reads it."""
+    return PlanningDataModule(
+        width=args.width, height=args.height, source="synthetic", cache_dir=cache, batch_size=args.batch, num_workers=0,
+        with_future_frames=with_future_frames,
+        synthetic=SyntheticData(train_scenes=TRAIN_SCENES, val_scenes=VAL_SCENES, frames=FRAMES, width=args.width, height=args.height),
+    )  # fmt: skip
+
+
 def feature_shard_training(args, cache: str) -> tuple[float, float]:
     """(steps/s from feature shards, steps/s with the DiT online) for the frozen tiny planner."""
     from pathlib import Path
@@ -65,13 +89,7 @@ def feature_shard_training(args, cache: str) -> tuple[float, float]:
     from drivelaw.data import FeatureDataModule
 
     configs = Path(__file__).parents[1] / "configs"
-    synthetic = [
-        f"--data.init_args.cache_dir={cache}", "--data.init_args.num_workers=0",
-        f"--data.init_args.width={args.width}", f"--data.init_args.height={args.height}",
-        "--data.init_args.synthetic.train_scenes=32", "--data.init_args.synthetic.val_scenes=4",
-        "--data.init_args.synthetic.frames=49", f"--data.init_args.synthetic.width={args.width}",
-        f"--data.init_args.synthetic.height={args.height}", f"--data.init_args.batch_size={args.batch}",
-    ]
+    synthetic = synthetic_overrides(args, cache) + ["--data.init_args.num_workers=0", f"--data.init_args.batch_size={args.batch}"]
     out = Path(cache) / "features"
     status = cache_features_main([
         "--config", str(configs / "stage3.yaml"), "--config", str(configs / "ablations" / "video_mode_frozen.yaml"),
@@ -79,10 +97,7 @@ def feature_shard_training(args, cache: str) -> tuple[float, float]:
     ])
     if status != 0:
         raise RuntimeError("drivelaw cache-features failed")
-    online_data = PlanningDataModule(
-        width=args.width, height=args.height, source="synthetic", cache_dir=cache, batch_size=args.batch, num_workers=0,
-        synthetic=SyntheticData(train_scenes=32, val_scenes=4, frames=49, width=args.width, height=args.height),
-    )
+    online_data = synthetic_planning_data(args, cache)
     shard_data = FeatureDataModule(train_shards=[str(out / "train-features-*.tar")], batch_size=args.batch, num_workers=0)
     rates = []
     for data in (shard_data, online_data):
@@ -102,18 +117,11 @@ def planning_latent_training(args, cache: str) -> tuple[float, float]:
     out = Path(cache) / "planlatents"
     status = preprocess_main([
         "--config", str(configs / "stage3.yaml"), "--config", str(configs / "tiny.yaml"), "--out", str(out),
-        "--split", "train", "--num-workers", "0", f"--data.init_args.cache_dir={cache}",
-        f"--data.init_args.width={args.width}", f"--data.init_args.height={args.height}",
-        "--data.init_args.synthetic.train_scenes=32", "--data.init_args.synthetic.val_scenes=4",
-        "--data.init_args.synthetic.frames=49", f"--data.init_args.synthetic.width={args.width}",
-        f"--data.init_args.synthetic.height={args.height}",
+        "--split", "train", "--num-workers", "0", *synthetic_overrides(args, cache),
     ])  # fmt: skip
     if status != 0:
         raise RuntimeError("drivelaw preprocess (stage 3) failed")
-    clip_data = PlanningDataModule(
-        width=args.width, height=args.height, source="synthetic", cache_dir=cache, batch_size=args.batch, num_workers=0,
-        with_future_frames=True, synthetic=SyntheticData(train_scenes=32, val_scenes=4, frames=49, width=args.width, height=args.height),
-    )
+    clip_data = synthetic_planning_data(args, cache, with_future_frames=True)
     latent_data = PlanningLatentDataModule(train_shards=[str(out / "train-planlatents-*.tar")], batch_size=args.batch, num_workers=0)
     rates = []
     for data in (latent_data, clip_data):

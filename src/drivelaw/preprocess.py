@@ -127,6 +127,14 @@ def _as_is(item):
     return item
 
 
+def clip_loader(urls: list[str], view, datamodule, args: argparse.Namespace) -> torch.utils.data.DataLoader:
+    """The clips of ``urls`` through ``view``, in order, decoded in ``--num-workers`` processes
+    (default: the data config's), one item per clip; skip summaries arrive as items too."""
+    stream = ReportingClipStream(urls, view, shuffle=False, max_skip_fraction=datamodule.max_skip_fraction)
+    num_workers = datamodule.num_workers if args.num_workers is None else args.num_workers
+    return torch.utils.data.DataLoader(stream, batch_size=None, num_workers=num_workers, collate_fn=_as_is)
+
+
 # ---------------------------------------------------------------------------------------------
 # Encoding and writing
 # ---------------------------------------------------------------------------------------------
@@ -327,9 +335,7 @@ def preprocess_main(argv: list[str]) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     vae, text = model.vae.to(device), model.text.to(device)
     view = WindowedVideoView(replace(datamodule.view, train=False), args.windows_per_clip)
-    stream = ReportingClipStream(urls, view, shuffle=False, max_skip_fraction=datamodule.max_skip_fraction)
-    num_workers = datamodule.num_workers if args.num_workers is None else args.num_workers
-    loader = torch.utils.data.DataLoader(stream, batch_size=None, num_workers=num_workers, collate_fn=_as_is)
+    loader = clip_loader(urls, view, datamodule, args)
     print(
         f"drivelaw preprocess: {len(urls)} {args.split} shard(s) -> {out}; vae {provenance['vae']}, "
         f"text_encoder {provenance['text_encoder']}; {provenance['num_frames']} frames at {provenance['width']}x"

@@ -33,10 +33,9 @@ from drivelaw.data.video_view import uint8_to_model
 from drivelaw.data.writer import ShardSink
 from drivelaw.preprocess import (
     BatchedEncoder,
-    ReportingClipStream,
     UsageError,
-    _as_is,
     _fail,
+    clip_loader,
     run_encoding,
     split_urls,
 )
@@ -109,9 +108,7 @@ def preprocess_planning(args: argparse.Namespace, model, datamodule, out: Path) 
     source.text.to(device)
     settings = {f.name: getattr(view, f.name) for f in fields(view)} | {"train": False}
     anchored = MultiAnchorPlanningView(**settings, anchors_per_clip=args.windows_per_clip)
-    stream = ReportingClipStream(urls, anchored, shuffle=False, max_skip_fraction=datamodule.max_skip_fraction)
-    num_workers = datamodule.num_workers if args.num_workers is None else args.num_workers
-    loader = torch.utils.data.DataLoader(stream, batch_size=None, num_workers=num_workers, collate_fn=_as_is)
+    loader = clip_loader(urls, anchored, datamodule, args)
     print(
         f"drivelaw preprocess (stage 3): {len(urls)} {args.split} shard(s) -> {out}; vae {provenance['vae']}, "
         f"text_encoder {provenance['text_encoder']}; {view.history_frames} history frames at {view.width}x{view.height}, "

@@ -266,14 +266,19 @@ class AnchoredPlanningView(PlanningView):
     ``schema``), ``source_key``, ``anchor_index`` and ``anchor_timestamp_us``, for the feature cache."""
 
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
-        example = super().__call__(sample, epoch)
-        meta = dict(decode_json(sample["json"]))
-        timestamps = np.asarray(meta["timestamps_us"], np.int64)
-        anchor = self.anchor_index(timestamps, example["key"], epoch)
-        meta["source_schema"] = meta.pop("schema", None)
-        example["clip_meta"] = {**meta, "source_key": example["key"], "anchor_index": anchor,
-                                "anchor_timestamp_us": int(timestamps[anchor])}  # fmt: skip
+        clip = self.parse(sample)
+        anchor = self.anchor_index(clip.timestamps_us, clip.key, epoch)
+        example = self.example(clip, anchor)
+        example["clip_meta"] = self.clip_meta(clip, anchor)
         return example
+
+    @staticmethod
+    def clip_meta(clip, anchor: int) -> dict:
+        """The source clip's meta tagged with the anchor (see the class docstring)."""
+        meta = dict(clip.meta)
+        meta["source_schema"] = meta.pop("schema", None)
+        return {**meta, "source_key": clip.key, "anchor_index": int(anchor),
+                "anchor_timestamp_us": int(clip.timestamps_us[anchor])}  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------

@@ -127,13 +127,13 @@ class MultiAnchorPlanningView(AnchoredPlanningView):
         if len(valid) == 0:
             self.anchor_index(timestamps, clip.key, epoch)  # raises the view's "clip too short" error
         picks = np.unique(np.linspace(0, len(valid) - 1, min(self.anchors_per_clip, len(valid))).round().astype(int))
-        meta = dict(clip.meta)
-        meta["source_schema"] = meta.pop("schema", None)
-        examples, decoded = [], clip.frames(stop_after=None) if len(picks) > 1 else None
-        for anchor in valid[picks]:
-            example = self.example(clip, int(anchor), decoded)
-            example["clip_meta"] = {**meta, "source_key": clip.key, "anchor_index": int(anchor),
-                                    "anchor_timestamp_us": int(timestamps[anchor])}  # fmt: skip
+        anchors = [int(a) for a in valid[picks]]
+        # One decode, up to the frames the last anchor needs, serves every anchor.
+        decoded = clip.frames(stop_after=self.frames_needed(timestamps, anchors[-1])) if len(anchors) > 1 else None
+        examples = []
+        for anchor in anchors:
+            example = self.example(clip, anchor, decoded)
+            example["clip_meta"] = self.clip_meta(clip, anchor)
             examples.append(example)
         return {"key": clip.key, "examples": examples}
 

@@ -95,22 +95,30 @@ class PlanningView:
             raise SchemaError("the planning view needs ego.npy; this clip is video-only")
         return clip
 
-    def example(self, clip: Clip, anchor: int, decoded: np.ndarray | None = None) -> dict:
-        """The planning example of ``clip`` at frame ``anchor``; ``decoded`` reuses frames decoded
-        for an earlier anchor (they must reach the frames this one needs)."""
-        timestamps = clip.timestamps_us
+    def _times(self, timestamps: np.ndarray, anchor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """History times and their nearest frames, future pose times and their nearest frames."""
         now = float(timestamps[anchor])
-        poses = clip.ego[:, [EGO["x"], EGO["y"], EGO["yaw"]]].astype(np.float64)
-        anchor_pose = poses[anchor]
-
         history_times = now - np.arange(self.history_frames)[::-1] * 1e6 / self.history_rate_hz
         history_index = nearest_frames(timestamps, history_times, tolerance_us=0.25e6 / self.history_rate_hz)
         future_times = now + np.arange(1, self.future_poses + 1) * 1e6 / self.future_rate_hz
         future_index = nearest_frames(timestamps, future_times, tolerance_us=0.25e6 / self.future_rate_hz)
+        return history_times, history_index, future_times, future_index
 
-        last_needed = max(history_index.max(), future_index.max() if self.with_future_frames else 0)
-        if decoded is None or len(decoded) <= last_needed:
-            decoded = clip.frames(stop_after=int(last_needed) + 1)  # the clip's tail is not needed
+    def frames_needed(self, timestamps: np.ndarray, anchor: int) -> int:
+        """How many frames from the clip's start the example at ``anchor`` decodes (not its tail)."""
+        _, history_index, _, future_index = self._times(timestamps, anchor)
+        return int(max(history_index.max(), future_index.max() if self.with_future_frames else 0)) + 1
+
+    def example(self, clip: Clip, anchor: int, decoded: np.ndarray | None = None) -> dict:
+        """The planning example of ``clip`` at frame ``anchor``; ``decoded`` reuses frames decoded
+        for an earlier anchor (they must reach the frames this one needs)."""
+        timestamps = clip.timestamps_us
+        poses = clip.ego[:, [EGO["x"], EGO["y"], EGO["yaw"]]].astype(np.float64)
+        anchor_pose = poses[anchor]
+        _, history_index, future_times, future_index = self._times(timestamps, anchor)
+        needed = self.frames_needed(timestamps, anchor)
+        if decoded is None or len(decoded) < needed:
+            decoded = clip.frames(stop_after=needed)  # the clip's tail is not needed
         frames = resize_cover(decoded[history_index], self.width, self.height)
         trajectory = to_ego_frame(interpolate_poses(timestamps, poses, future_times), anchor_pose)
         history_poses = to_ego_frame(poses[history_index], anchor_pose)

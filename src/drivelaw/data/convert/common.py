@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -232,8 +233,8 @@ def _interp_columns(timestamps: np.ndarray, values: np.ndarray, query: np.ndarra
 # ---------------------------------------------------------------------------------------------
 
 
-class Converter:
-    """Base of the dataset converters; subclasses set the class fields and override two methods."""
+class Converter(ABC):
+    """Base of the dataset converters; subclasses set the class fields and implement two methods."""
 
     source: str = ""
     """Source name in the shard names and ``json`` (``nuscenes``, ``nuplan``, ...)."""
@@ -250,15 +251,16 @@ class Converter:
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Converter-specific command-line options (``drivelaw data convert <name> --help``)."""
+        """Converter-specific command-line options (``drivelaw data convert <name> --help``); none by default."""
+        return None
 
+    @abstractmethod
     def units(self, split: str | None) -> list[Unit]:
         """Every unit of ``split`` (``None``: all splits), after checking the layout on disk."""
-        raise NotImplementedError
 
+    @abstractmethod
     def clips(self, unit: Unit) -> Iterator[RawClip | Skip]:
         """The clips of one unit (runs in a worker process)."""
-        raise NotImplementedError
 
 
 @dataclass

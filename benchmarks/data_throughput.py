@@ -1,12 +1,19 @@
 """Train-loader throughput of ``VideoClipDataModule`` next to a bare decode of the same mp4 bytes.
 
 Both sides use the same decoder (``drivelaw.data.video_codec.decode_mp4``) and the same number of
-processes, in one run, so the ratio (loader / bare decode) says what the pipeline costs on top of
-decoding: tar reading, parsing, resampling, resizing, collating and shuffling. Target: >= 0.8.
-Frames leave the loader as uint8 and become float in ``on_after_batch_transfer``, on the GPU in
-a GPU run; the ``loader+convert`` rows also pay that conversion on the CPU, as a CPU-only run does.
+processes, in one run. Two bare decodes are timed, of mp4 bytes already in memory:
 
-    python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 3
+- ``bare decode``: every frame of every clip, as a loader that decodes whole clips would;
+- ``bare, same frames``: the frames the train view picks (decoding stops after its window's last
+  frame), so loader / this ratio is what the pipeline costs on top of the decoding it must do:
+  tar reading, parsing, shuffling, collating and moving batches to the training process.
+
+Target: loader / bare decode >= 0.8. Frames leave the loader as uint8 and become float in
+``on_after_batch_transfer``, on the GPU in a GPU run; the ``loader+convert`` rows also pay that
+conversion on the CPU, as a CPU-only run does.
+
+    python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 5
+    python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 5 --num-frames 49  # whole clips
 """
 
 from __future__ import annotations
@@ -17,26 +24,42 @@ import tempfile
 import time
 from multiprocessing import get_context
 
+import numpy as np
+
 from drivelaw.data import VideoClipDataModule
+from drivelaw.data.clip import parse_clip
 from drivelaw.data.pipeline import read_shard
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_codec import decode_mp4
+from drivelaw.data.video_view import VideoView
 
 
-def bare_decode(shards: list[str], processes: int) -> tuple[int, int, float]:
-    """(clips, frames, seconds) to decode every mp4 of ``shards`` with ``processes`` processes."""
-    blobs = [sample["mp4"] for url in shards for sample, _ in read_shard(url) if sample is not None]
+def decode_jobs(shards: list[str], view: VideoView | None) -> list[tuple[bytes, np.ndarray | None]]:
+    """``(mp4 bytes, frame indices)`` of every clip: the indices ``view`` picks in epoch 0 (the
+    epoch of every pass here), or None for all frames."""
+    samples = [sample for url in shards for sample, _ in read_shard(url) if sample is not None]
+    if view is None:
+        return [(sample["mp4"], None) for sample in samples]
+    clips = [parse_clip(sample, with_scene=False) for sample in samples]
+    return [(clip.mp4, view.frame_indices(clip.timestamps_us, clip.key, 0)) for clip in clips]
+
+
+def bare_decode(jobs: list[tuple[bytes, np.ndarray | None]], processes: int) -> float:
+    """Clips/s to decode ``jobs`` with ``processes`` processes, as the view does (channels first,
+    stopping after the last index) when indices are given."""
     start = time.perf_counter()
     if processes > 1:
         with get_context("fork").Pool(processes) as pool:
-            frames = sum(pool.map(_decode_count, blobs, chunksize=1))
+            pool.map(_decode, jobs, chunksize=1)
     else:
-        frames = sum(_decode_count(blob) for blob in blobs)
-    return len(blobs), frames, time.perf_counter() - start
+        for job in jobs:
+            _decode(job)
+    return len(jobs) / (time.perf_counter() - start)
 
 
-def _decode_count(blob: bytes) -> int:
-    return len(decode_mp4(blob))
+def _decode(job: tuple[bytes, np.ndarray | None]) -> None:
+    blob, indices = job
+    decode_mp4(blob) if indices is None else decode_mp4(blob, indices=indices, channels_first=True)
 
 
 def loader_pass(dm: VideoClipDataModule, loader, convert: bool) -> float:
@@ -70,7 +93,11 @@ def main() -> None:
     )
     dm.setup("fit")
 
-    bare_decode(shards[:1], 1)  # warm up the codec and the page cache
+    view = dm.datasets["train"].transform
+    if (args.width, args.height) != (view.width, view.height):
+        raise SystemExit("the same-frames decode assumes clips at the view's size: pass equal sizes")
+    whole, same = decode_jobs(shards, None), decode_jobs(shards, view)
+    bare_decode(whole[:4], 1)  # warm up the codec and the page cache
     # One loader per side for the whole run, as a fit keeps its train loader: its persistent
     # workers start in the first round only. Rounds alternate the sides, so a slow spell of a
     # shared machine hits all of them alike.
@@ -78,23 +105,30 @@ def main() -> None:
     loaders = {name: dm.train_dataloader() for name, _ in sides}
     rows: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        clips, _, seconds = bare_decode(shards, args.workers)
-        rows.setdefault("bare decode", []).append(clips / seconds)
+        rows.setdefault("bare decode", []).append(bare_decode(whole, args.workers))
+        rows.setdefault("bare, same frames", []).append(bare_decode(same, args.workers))
         for name, convert in sides:
             rows.setdefault(name, []).append(loader_pass(dm, loaders[name], convert))
     rates = {name: statistics.median(values) for name, values in rows.items()}
 
     frames = "float32" if args.float_frames else "uint8 (loader+convert: also converted to float on the CPU)"
-    print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {max(1, args.workers)} "
-          f"process(es), {frames} frames; median of {args.repeats} interleaved rounds")
-    print(f"{'':>15} {'clips/s':>9} {'frames/s':>10}   rounds")
+    print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {args.num_frames}-frame "
+          f"training windows, {max(1, args.workers)} process(es), {frames} frames; median of {args.repeats} interleaved rounds")
+    decoded = {"bare decode": args.frames, "bare, same frames": np.mean([indices.max() + 1 for _, indices in same])}
+    print(f"{'':>17} {'clips/s':>9} {'decoded/clip':>13} {'frames out/s':>13}   rounds")
     for name, rate in rates.items():
         each = " ".join(f"{value:.0f}" for value in rows[name])
-        print(f"{name:>15} {rate:9.2f} {rate * args.frames:10.1f}   {each}")
-    bare = rates["bare decode"]
-    print(f"ratio loader / bare decode: {rates['train loader'] / bare:.2f} (target >= 0.80)")
+        out = args.frames if name == "bare decode" else args.num_frames
+        print(f"{name:>17} {rate:9.2f} {decoded.get(name, decoded['bare, same frames']):13.1f} {rate * out:13.1f}   {each}")
+    stats = [loader.collate_fn.stats() for loader in loaders.values() if hasattr(loader.collate_fn, "stats")]
+    if stats:
+        reused, fresh = sum(s["reused"] for s in stats), sum(s["fresh"] for s in stats)
+        print(f"frame batches received in a reused slot: {reused} of {reused + fresh}")
+    loader = rates["train loader"]
+    print(f"ratio loader / bare decode: {loader / rates['bare decode']:.2f} (target >= 0.80)")
+    print(f"ratio loader / bare decode of the same frames (the pipeline's own cost): {loader / rates['bare, same frames']:.2f}")
     if "loader+convert" in rates:
-        print(f"ratio loader+convert / bare decode (a CPU-only run): {rates['loader+convert'] / bare:.2f}")
+        print(f"ratio loader+convert / bare decode (a CPU-only run): {rates['loader+convert'] / rates['bare decode']:.2f}")
 
 
 if __name__ == "__main__":

@@ -7,12 +7,11 @@ import tarfile
 from pathlib import Path
 
 import numpy as np
-from webdataset import TarWriter
 
 from drivelaw.data.ego import driving_commands
 from drivelaw.data.schema import SCHEMA
 from drivelaw.data.video_codec import encode_mp4
-from drivelaw.data.writer import encode_clip_sample
+from drivelaw.data.writer import encode_clip_sample, tar_writer
 
 
 def arc_ego(num_frames: int, fps: float, speed: float, yaw_rate: float = 0.0, start=(10.0, -5.0, 0.3)) -> np.ndarray:
@@ -85,7 +84,7 @@ def make_clip_sample(
 
 
 def write_shard(path: Path, samples: list[dict]) -> Path:
-    with TarWriter(str(path), encoder=False, mtime=0.0) as writer:
+    with tar_writer(str(path)) as writer:
         for sample in samples:
             writer.write(sample)
     return path

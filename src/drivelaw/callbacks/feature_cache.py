@@ -35,7 +35,6 @@ from typing import Literal
 import torch
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
-from webdataset import TarWriter
 
 from drivelaw.data.features import (
     FEATURE_DTYPES,
@@ -47,7 +46,7 @@ from drivelaw.data.features import (
     noise_generator,
 )
 from drivelaw.data.schema import SPLITS
-from drivelaw.data.writer import ShardSink
+from drivelaw.data.writer import ShardSink, tar_writer
 
 log = logging.getLogger("drivelaw.callbacks")
 
@@ -65,7 +64,7 @@ def human_bytes(count: float) -> str:
 
 def sample_tar_bytes(sample: dict) -> int:
     """Bytes ``sample`` takes in a shard: its members' data and tar headers, written as ShardSink does."""
-    writer = TarWriter(io.BytesIO(), encoder=False, mtime=0.0)
+    writer = tar_writer(io.BytesIO())
     writer.write(sample)
     return writer.tarstream.offset
 

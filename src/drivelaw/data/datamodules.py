@@ -23,10 +23,13 @@ from drivelaw.data.prompts import MotionWindow
 from drivelaw.data.schema import SchemaError
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
+from drivelaw.data.worker_batches import WorkerCollate
 
 Stage = Literal["train", "val", "test"]
 FRAME_KEYS = ("video", "history", "future")
 """Batch entries that hold frames ``(B, 3, T, H, W)``."""
+PREFETCH_FACTOR = 2
+"""Batches each DataLoader worker prepares ahead (torch's default)."""
 
 
 @dataclass(frozen=True)
@@ -160,12 +163,16 @@ class ClipDataModule(L.LightningDataModule):
     def _loader(self, split: Stage) -> EpochLoader | list:
         if split not in self.datasets:
             return []
+        collate = collate_clips
+        if self.num_workers > 0:  # frames travel in reused slots: the batches in flight plus 2 held by the consumer
+            collate = WorkerCollate(collate_clips, FRAME_KEYS, self.num_workers, slots=PREFETCH_FACTOR + 2)
         return EpochLoader(
             self.datasets[split],
             batch_size=self.batch_size,
             num_workers=self.num_workers,
-            collate_fn=collate_clips,
+            collate_fn=collate,
             persistent_workers=self.num_workers > 0,  # started once per run; the epoch reaches them (EpochLoader)
+            prefetch_factor=PREFETCH_FACTOR if self.num_workers > 0 else None,
             pin_memory=False,
             epoch_source=lambda: self.trainer.current_epoch if self.trainer else 0,
         )

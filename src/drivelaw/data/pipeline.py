@@ -6,8 +6,8 @@
 1. shuffles the shard list with ``Random((seed, epoch))`` (the same order on every rank),
 2. gives shard ``i`` to global reader ``i % (world_size * num_workers)``, so the samples of
    different ranks and workers are disjoint,
-3. reads the shards, applies ``transform`` (decoding happens here, inside the DataLoader worker),
-4. shuffles samples through a buffer seeded by ``(seed, epoch, reader)``.
+3. reads the shards and shuffles their raw samples through a buffer seeded by ``(seed, epoch, reader)``,
+4. applies ``transform`` (decoding happens here, inside the DataLoader worker).
 
 A sample whose reading or transform raises a data error (see :data:`~drivelaw.data.skips.DATA_ERRORS`)
 is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
@@ -154,32 +154,41 @@ class ClipStream(IterableDataset):
         reader = self.rank * num_workers + worker
         return urls[reader::readers]
 
-    def _samples(self, urls: list[str]) -> Iterator[dict]:
+    def _raw_samples(self, urls: list[str]) -> Iterator[tuple[str, dict]]:
+        """``(url, raw sample)`` of ``urls`` in order; unreadable tar parts are skipped and counted."""
         for url in urls:
             for sample, failure in read_shard(url):
                 if failure is not None:
                     self.skips.skip(url, None, failure)
-                    continue
-                try:
-                    item = self.transform(sample, self.epoch)
-                except DATA_ERRORS as exn:
-                    self.skips.skip(url, sample.get("__key__"), _error_text(exn))
-                    continue
-                self.skips.ok()
-                yield item
+                else:
+                    yield url, sample
+
+    def _transformed(self, raw: Iterator[tuple[str, dict]]) -> Iterator[dict]:
+        for url, sample in raw:
+            try:
+                item = self.transform(sample, self.epoch)
+            except DATA_ERRORS as exn:
+                self.skips.skip(url, sample.get("__key__"), _error_text(exn))
+                continue
+            self.skips.ok()
+            yield item
 
     def __iter__(self) -> Iterator[dict]:
         worker, num_workers = reader_index()
         self.skips = SkipCounter(self.max_skip_fraction, self.min_samples_before_check)
-        stream = self._samples(self.shards_for_reader(worker, num_workers))
+        raw = self._raw_samples(self.shards_for_reader(worker, num_workers))
         if self.shuffle and self.shuffle_buffer > 1:
-            stream = _buffer_shuffle(stream, self.shuffle_buffer, random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}"))
-        yield from stream
+            # Shuffle the samples as they are stored, before the transform decodes them: a buffer
+            # of mp4 bytes is some 50x smaller than one of decoded clips (64 clips of 121 uint8 frames
+            # at 1280x704 would hold 21 GB per worker), and each clip is batched while its frames
+            # are still in the cache.
+            raw = _buffer_shuffle(raw, self.shuffle_buffer, random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}"))
+        yield from self._transformed(raw)
         self.skips.check()
 
 
-def _buffer_shuffle(stream: Iterator[dict], size: int, rng: random.Random) -> Iterator[dict]:
-    buffer: list[dict] = []
+def _buffer_shuffle(stream: Iterator, size: int, rng: random.Random) -> Iterator:
+    buffer: list = []
     for item in stream:
         if len(buffer) < size:
             buffer.append(item)

@@ -122,8 +122,8 @@ def main() -> None:
         print(f"{name:>17} {rate:9.2f} {decoded.get(name, decoded['bare, same frames']):13.1f} {rate * out:13.1f}   {each}")
     stats = [loader.collate_fn.stats() for loader in loaders.values() if hasattr(loader.collate_fn, "stats")]
     if stats:
-        reused, fresh = sum(s["reused"] for s in stats), sum(s["fresh"] for s in stats)
-        print(f"frame batches received in a reused slot: {reused} of {reused + fresh}")
+        counts = {arrival: sum(s[arrival] for s in stats) for arrival in stats[0]}
+        print("video batches received: " + ", ".join(f"{count} {arrival}" for arrival, count in counts.items()))
     loader = rates["train loader"]
     print(f"ratio loader / bare decode: {loader / rates['bare decode']:.2f} (target >= 0.80)")
     print(f"ratio loader / bare decode of the same frames (the pipeline's own cost): {loader / rates['bare, same frames']:.2f}")

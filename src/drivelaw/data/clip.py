@@ -43,13 +43,17 @@ class Clip:
         return np.asarray(self.meta["timestamps_us"], dtype=np.int64)
 
     def frames(
-        self, stop_after: int | None = None, indices: np.ndarray | None = None, channels_first: bool = False
+        self,
+        stop_after: int | None = None,
+        indices: np.ndarray | None = None,
+        channels_first: bool = False,
+        out: np.ndarray | None = None,
     ) -> np.ndarray:
         """Decoded RGB ``uint8 [T, H, W, 3]`` (``channels_first``: ``[3, T, H, W]``): the first
-        ``stop_after`` frames, or the frames at ``indices``, if given; raises if the count or size
-        disagrees with the json (see :func:`~drivelaw.data.video_codec.decode_mp4`)."""
+        ``stop_after`` frames, or the frames at ``indices`` (written into ``out`` if given); raises
+        if the count or size disagrees with the json (see :func:`~drivelaw.data.video_codec.decode_mp4`)."""
         frames = decode_mp4(
-            self.mp4, expected_frames=self.num_frames, stop_after=stop_after, indices=indices, channels_first=channels_first
+            self.mp4, expected_frames=self.num_frames, stop_after=stop_after, indices=indices, channels_first=channels_first, out=out
         )
         height, width = frames.shape[2:4] if channels_first else frames.shape[1:3]
         if (width, height) != (self.meta["width"], self.meta["height"]):

@@ -163,14 +163,16 @@ class ClipDataModule(L.LightningDataModule):
     def _loader(self, split: Stage) -> EpochLoader | list:
         if split not in self.datasets:
             return []
-        collate = collate_clips
+        collate, worker_init = collate_clips, None
         if self.num_workers > 0:  # frames travel in reused slots: the batches in flight plus 2 held by the consumer
-            collate = WorkerCollate(collate_clips, FRAME_KEYS, self.num_workers, slots=PREFETCH_FACTOR + 2)
+            collate = WorkerCollate(collate_clips, FRAME_KEYS, self.num_workers, PREFETCH_FACTOR + 2, self.batch_size)
+            worker_init = collate.activate
         return EpochLoader(
             self.datasets[split],
             batch_size=self.batch_size,
             num_workers=self.num_workers,
             collate_fn=collate,
+            worker_init_fn=worker_init,
             persistent_workers=self.num_workers > 0,  # started once per run; the epoch reaches them (EpochLoader)
             prefetch_factor=PREFETCH_FACTOR if self.num_workers > 0 else None,
             pin_memory=False,

@@ -54,6 +54,7 @@ def decode_mp4(
     stop_after: int | None = None,
     indices: np.ndarray | Sequence[int] | None = None,
     channels_first: bool = False,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Decode mp4 bytes to RGB ``uint8 [T, H, W, 3]`` (``channels_first``: ``[3, T, H, W]``).
 
@@ -70,6 +71,9 @@ def decode_mp4(
     ``channels_first`` writes each frame's planes straight into the ``[3, T, H, W]`` result (the
     BGR -> RGB swap comes free with it): much cheaper than decoding to ``[T, H, W, 3]`` and
     reordering afterwards, when the frames are needed at their stored size.
+
+    ``out`` (with ``indices``) is the uint8 array to write the result into, of the result's shape:
+    a batch's memory, say, so the frames need no copy.
     """
     if indices is not None:
         if stop_after is not None:
@@ -78,6 +82,8 @@ def decode_mp4(
         if indices.ndim != 1 or len(indices) == 0 or indices.min() < 0:
             raise ValueError(f"indices must be a non-empty 1-d array of frame numbers >= 0, got {indices!r}")
         stop_after = int(indices.max()) + 1
+    if out is not None and (indices is None or out.dtype != np.uint8 or out.shape[1 if channels_first else 0] != len(indices)):
+        raise ValueError(f"out must be a uint8 array with a frame per index (and indices given), got {out.dtype}{list(out.shape)}")
     # OpenCV does not keep the stream alive: hold it in a local for the capture's lifetime,
     # or the capture reads freed memory.
     stream = io.BytesIO(data)
@@ -91,7 +97,7 @@ def decode_mp4(
             capacity = min(hint, stop_after) if stop_after else hint
             frames, decoded = _decode_all(capture, capacity, stop_after, channels_first)
         else:
-            frames, decoded = _decode_picked(capture, indices, channels_first)
+            frames, decoded = _decode_picked(capture, indices, channels_first, out)
     finally:
         capture.release()
     if decoded == 0:
@@ -121,7 +127,7 @@ def _retrieve_rgb(
         out = np.empty((channels, slots, height, width) if channels_first else (slots, height, width, channels), np.uint8)
     size = out.shape[2:] if channels_first else out.shape[1:3]
     if bgr.shape[:2] != size or bgr.shape[2] != 3:
-        raise VideoDecodeError(f"mp4 frame size changes mid-stream: {bgr.shape} after {size}")
+        raise VideoDecodeError(f"mp4 frame is {bgr.shape[1]}x{bgr.shape[0]}x{bgr.shape[2]}, expected {size[1]}x{size[0]}x3")
     if channels_first:
         cv2.split(bgr, [out[2, slot], out[1, slot], out[0, slot]])
     else:
@@ -150,12 +156,12 @@ def _decode_all(
 
 
 def _decode_picked(
-    capture: cv2.VideoCapture, indices: np.ndarray, channels_first: bool
+    capture: cv2.VideoCapture, indices: np.ndarray, channels_first: bool, out: np.ndarray | None
 ) -> tuple[np.ndarray | None, int]:
-    """The frames at ``indices``: ``(frames, frames decoded)``, frames None unless all were found."""
+    """The frames at ``indices`` (into ``out`` if given): ``(frames, frames decoded)``, frames None
+    unless all were found."""
     order = np.argsort(indices, kind="stable")
     wanted, slots = indices[order].tolist(), order.tolist()
-    out: np.ndarray | None = None
     bgr = None
     count = k = 0
     while k < len(wanted) and capture.grab():

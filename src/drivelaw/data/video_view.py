@@ -21,6 +21,7 @@ import torch
 from drivelaw.data.clip import parse_clip
 from drivelaw.data.ego import nearest_frames
 from drivelaw.data.prompts import MotionWindow, PromptBins, motion_prompt
+from drivelaw.data.worker_batches import frame_destination
 
 log = logging.getLogger("drivelaw.data")
 _reported_crops: set[tuple[int, int, int, int]] = set()
@@ -64,13 +65,15 @@ def resize_cover(frames: np.ndarray, width: int, height: int) -> np.ndarray:
     return frames[:, top : top + height, left : left + width]  # a view: to_channels_first copies anyway
 
 
-def to_channels_first(frames: np.ndarray) -> torch.Tensor:
-    """``uint8 [T, H, W, C]`` (any strides, e.g. a crop view) -> contiguous ``uint8 (C, T, H, W)``."""
+def to_channels_first(frames: np.ndarray, out: np.ndarray | None = None) -> torch.Tensor:
+    """``uint8 [T, H, W, C]`` (any strides, e.g. a crop view) -> contiguous ``uint8 (C, T, H, W)``
+    (written into ``out`` if given)."""
     # Reorder while still uint8, so the tensor is contiguous: collating permuted views is several
     # times slower than the conversion itself. cv2.split de-interleaves a frame into planes ~10x
     # faster than torch's ``permute(3, 0, 1, 2).contiguous()`` and ~3x faster than numpy's copy.
     num_frames, height, width, channels = frames.shape
-    out = np.empty((channels, num_frames, height, width), frames.dtype)
+    if out is None:
+        out = np.empty((channels, num_frames, height, width), frames.dtype)
     if frames.dtype == np.uint8 and 1 < channels <= 4 and frames.strides[2:] == (channels, 1):
         for t in range(num_frames):
             cv2.split(frames[t], [out[c, t] for c in range(channels)])
@@ -141,10 +144,14 @@ class VideoView:
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
         clip = parse_clip(sample, with_scene=False)
         indices = self.frame_indices(clip.timestamps_us, clip.key, epoch)
+        # In a DataLoader worker, uint8 frames go straight into the batch's shared memory.
+        into = frame_destination("video", (3, self.num_frames, self.height, self.width)) if self.uint8_frames else None
+        out = into.numpy() if into is not None else None
         if (clip.meta["width"], clip.meta["height"]) == (self.width, self.height):
-            video = torch.from_numpy(clip.frames(indices=indices, channels_first=True))  # no resize: decode to (3, T, H, W)
+            video = torch.from_numpy(clip.frames(indices=indices, channels_first=True, out=out))  # no resize: (3, T, H, W)
         else:
-            video = to_channels_first(resize_cover(clip.frames(indices=indices), self.width, self.height))
+            video = to_channels_first(resize_cover(clip.frames(indices=indices), self.width, self.height), out=out)
+        video = into if into is not None else video  # the batch's row itself, which the collate recognizes
         ego = clip.ego[indices] if clip.ego is not None else None
         return {
             "key": clip.key,

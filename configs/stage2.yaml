@@ -72,3 +72,4 @@ data:
       - data/shards/val-nuscenes-*.tar
     batch_size: 4
     num_workers: 8
+    uint8_frames: true  # frames cross to the training process as uint8, decoded into reused buffers; floats on the GPU

@@ -66,3 +66,4 @@ data:
       - data/shards/test-navsim-*.tar
     batch_size: 192  # per rank: the paper's 192 in total is e.g. 24 on each of 8 GPUs
     num_workers: 8
+    uint8_frames: true  # frames cross to the training process as uint8, decoded into reused buffers; floats on the GPU

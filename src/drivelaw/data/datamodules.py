@@ -164,8 +164,11 @@ class ClipDataModule(L.LightningDataModule):
         if split not in self.datasets:
             return []
         collate, worker_init = collate_clips, None
-        if self.num_workers > 0:  # frames travel in reused slots: the batches in flight plus 2 held by the consumer
-            collate = WorkerCollate(collate_clips, FRAME_KEYS, self.num_workers, PREFETCH_FACTOR + 2, self.batch_size)
+        if self.num_workers > 0:
+            # Slots per worker: its batches in flight, plus those the consumer holds (the current one
+            # and the one Lightning fetched ahead, which come from two workers unless there is one).
+            slots = PREFETCH_FACTOR + (2 if self.num_workers == 1 else 1)
+            collate = WorkerCollate(collate_clips, FRAME_KEYS, self.num_workers, slots, self.batch_size)
             worker_init = collate.activate
         return EpochLoader(
             self.datasets[split],

@@ -68,8 +68,10 @@ class WorkerCollate:
 
     Build it in the main process, before the workers start, with the loader's ``num_workers`` and
     ``batch_size``. ``slots`` per worker should cover the loader's ``prefetch_factor`` (the batches
-    a worker has in flight) plus the batches the consumer holds at once, usually 2 (the current
-    one and the one Lightning fetched ahead). Pass :meth:`activate` as the loader's
+    a worker has in flight) plus the consumer's batches from that worker: Lightning holds the
+    current one and one fetched ahead, from two workers unless there is one. The slots stay
+    allocated for the loader's life: ``slots x num_workers`` batches of frames in shared memory,
+    about what torch's loader has in flight anyway. Pass :meth:`activate` as the loader's
     ``worker_init_fn`` to let views decode straight into the slots (:func:`frame_destination`).
     """
 

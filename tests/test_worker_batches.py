@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from drivelaw.data import VideoClipDataModule
+from drivelaw.data import PlanningDataModule, VideoClipDataModule
 from drivelaw.data.collate import collate_clips
 from drivelaw.data.worker_batches import INLINE_BYTES, WorkerCollate, frame_destination
 
@@ -142,6 +142,7 @@ def test_video_datamodule_batches_are_the_same_with_workers(tmp_path, size):
         loader = dm.train_dataloader()
         examples = {key: (batch["video"][row].clone(), batch["ego"][row].clone()) for batch in loader
                     for row, key in enumerate(batch["key"])}
+        loader.shutdown_workers()
         return examples, loader.collate_fn.stats() if workers else None
 
     (alone, _), (with_workers, stats) = batches(0), batches(2)
@@ -150,3 +151,25 @@ def test_video_datamodule_batches_are_the_same_with_workers(tmp_path, size):
         assert torch.equal(video, with_workers[key][0]) and torch.equal(ego, with_workers[key][1])
         assert video.dtype == torch.uint8 and np.ptp(video.numpy()) > 0
     assert stats == {"in place": 6, "copied": 0, "fresh": 0}
+
+
+def test_planning_datamodule_batches_are_the_same_with_workers(tmp_path):
+    shards = write_clip_shards(tmp_path / "shards", shards=4, per_shard=3, num_frames=49)
+
+    def batches(workers):
+        dm = PlanningDataModule(
+            width=32, height=32, with_future_frames=True, train_shards=shards, batch_size=2, num_workers=workers,
+            uint8_frames=True,
+        )
+        dm.setup("fit")
+        loader = dm.train_dataloader()
+        examples = {key: (batch["history"][row].clone(), batch["future"][row].clone(), batch["trajectory"][row].clone())
+                    for batch in loader for row, key in enumerate(batch["key"])}
+        loader.shutdown_workers()
+        return examples, loader.collate_fn.stats() if workers else None
+
+    (alone, _), (with_workers, stats) = batches(0), batches(2)
+    assert alone.keys() == with_workers.keys() and len(alone) == 12
+    for key, values in alone.items():
+        assert all(torch.equal(a, b) for a, b in zip(values, with_workers[key]))
+    assert stats == {"in place": 12, "copied": 0, "fresh": 0}  # 6 batches x (history, future)

@@ -221,3 +221,13 @@ class EpochLoader(DataLoader):
         self.dataset.set_epoch(epoch)
         self._passes += 1
         return super().__iter__()
+
+    def shutdown_workers(self) -> None:
+        """Stop the persistent workers now; the next pass starts new ones. Lightning does this at
+        the end of each loop. Outside it (a notebook, a script) call it when done with the loader:
+        a loader left to the cyclic garbage collector keeps each worker ~5 s (torch's worker status
+        interval) before it exits, because its index queues are closed before the stop signal."""
+        iterator = getattr(self, "_iterator", None)
+        if iterator is not None and hasattr(iterator, "_shutdown_workers"):
+            iterator._shutdown_workers()
+        self._iterator = None

@@ -130,7 +130,7 @@ class PlanningView:
         history_ego = clip.ego[history_index]
         example = {
             "key": clip.key,
-            "history": frames_out(frames, self.uint8_frames),  # (3, history_frames, H, W)
+            "history": frames_out(frames, self.uint8_frames, "history"),  # (3, history_frames, H, W)
             "history_poses": torch.from_numpy(history_poses.astype(np.float32)),  # (history_frames, 3)
             "velocity": torch.from_numpy(velocity.copy()),  # (2,)
             "acceleration": torch.from_numpy(acceleration.copy()),  # (2,)
@@ -143,7 +143,7 @@ class PlanningView:
         }
         if self.with_future_frames:
             future = resize_cover(decoded[future_index], self.width, self.height)
-            example["future"] = frames_out(future, self.uint8_frames)  # (3, future_poses, H, W)
+            example["future"] = frames_out(future, self.uint8_frames, "future")  # (3, future_poses, H, W)
         return example
 
     @staticmethod

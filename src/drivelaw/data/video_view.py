@@ -101,9 +101,16 @@ def to_model_video(frames: np.ndarray) -> torch.Tensor:
     return uint8_to_model(to_channels_first(frames))
 
 
-def frames_out(frames: np.ndarray, uint8_frames: bool) -> torch.Tensor:
-    """The view's video tensor ``(3, T, H, W)``: uint8 to be converted after transfer, or float in [-1, 1]."""
-    return to_channels_first(frames) if uint8_frames else to_model_video(frames)
+def frames_out(frames: np.ndarray, uint8_frames: bool, key: str) -> torch.Tensor:
+    """The view's ``key`` frames ``uint8 [T, H, W, 3]`` as a ``(3, T, H, W)`` tensor: uint8 to be
+    converted after transfer (in a DataLoader worker, written into the batch's shared memory), or
+    float in [-1, 1]."""
+    if not uint8_frames:
+        return to_model_video(frames)
+    num_frames, height, width, channels = frames.shape
+    into = frame_destination(key, (channels, num_frames, height, width))
+    video = to_channels_first(frames, out=into.numpy() if into is not None else None)
+    return into if into is not None else video  # the batch's row itself, which the collate recognizes
 
 
 @dataclass

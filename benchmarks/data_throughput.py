@@ -93,10 +93,8 @@ def main() -> None:
     )
     dm.setup("fit")
 
-    view = dm.datasets["train"].transform
-    if (args.width, args.height) != (view.width, view.height):
-        raise SystemExit("the same-frames decode assumes clips at the view's size: pass equal sizes")
-    whole, same = decode_jobs(shards, None), decode_jobs(shards, view)
+    # The clips are rendered at the view's size, so the view decodes them as the same-frames side does.
+    whole, same = decode_jobs(shards, None), decode_jobs(shards, dm.datasets["train"].transform)
     bare_decode(whole[:4], 1)  # warm up the codec and the page cache
     # One loader per side for the whole run, as a fit keeps its train loader: its persistent
     # workers start in the first round only. Rounds alternate the sides, so a slow spell of a
@@ -109,6 +107,8 @@ def main() -> None:
         rows.setdefault("bare, same frames", []).append(bare_decode(same, args.workers))
         for name, convert in sides:
             rows.setdefault(name, []).append(loader_pass(dm, loaders[name], convert))
+    for loader in loaders.values():
+        loader.shutdown_workers()
     rates = {name: statistics.median(values) for name, values in rows.items()}
 
     frames = "float32" if args.float_frames else "uint8 (loader+convert: also converted to float on the CPU)"

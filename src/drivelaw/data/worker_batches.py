@@ -2,7 +2,7 @@
 
 torch's DataLoader collates each batch in the worker into newly allocated shared memory, one
 segment per tensor, and passes each segment's file descriptor to the training process, which
-maps it. For uint8 video batches (10 MB at 4 x 25 x 256 x 128, 1 GB at 4 x 121 x 1280 x 704)
+maps it. For uint8 video batches (10 MB at 4 x 25 x 256 x 128, 1.3 GB at 4 x 121 x 1280 x 704)
 the kernel zeroes and maps every page anew, and the small tensors (ego rows, commands) pay the
 same fixed costs: together a fifth of a worker's time per clip on 2 cores. :class:`WorkerCollate`
 instead

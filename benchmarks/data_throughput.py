@@ -33,18 +33,19 @@ from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_codec import decode_mp4
 from drivelaw.data.video_view import VideoView
 
-
-def decode_jobs(shards: list[str], view: VideoView | None) -> list[tuple[bytes, np.ndarray | None]]:
-    """``(mp4 bytes, frame indices)`` of every clip: the indices ``view`` picks in epoch 0 (the
-    epoch of every pass here), or None for all frames."""
-    samples = [sample for url in shards for sample, _ in read_shard(url) if sample is not None]
-    if view is None:
-        return [(sample["mp4"], None) for sample in samples]
-    clips = [parse_clip(sample, with_scene=False) for sample in samples]
-    return [(clip.mp4, view.frame_indices(clip.timestamps_us, clip.key, 0)) for clip in clips]
+Job = tuple[bytes, np.ndarray | None]
+"""``(mp4 bytes, frame indices)``; None decodes every frame."""
 
 
-def bare_decode(jobs: list[tuple[bytes, np.ndarray | None]], processes: int) -> float:
+def decode_jobs(shards: list[str], view: VideoView) -> tuple[list[Job], list[Job]]:
+    """The jobs of every clip of ``shards``, read once: whole clips, and the frames ``view`` picks
+    in epoch 0 (the epoch of every pass here)."""
+    clips = [parse_clip(sample, with_scene=False) for url in shards for sample, _ in read_shard(url) if sample is not None]
+    whole = [(clip.mp4, None) for clip in clips]
+    return whole, [(clip.mp4, view.frame_indices(clip.timestamps_us, clip.key, 0)) for clip in clips]
+
+
+def bare_decode(jobs: list[Job], processes: int) -> float:
     """Clips/s to decode ``jobs`` with ``processes`` processes, as the view does (channels first,
     stopping after the last index) when indices are given."""
     start = time.perf_counter()
@@ -57,7 +58,7 @@ def bare_decode(jobs: list[tuple[bytes, np.ndarray | None]], processes: int) -> 
     return len(jobs) / (time.perf_counter() - start)
 
 
-def _decode(job: tuple[bytes, np.ndarray | None]) -> None:
+def _decode(job: Job) -> None:
     blob, indices = job
     decode_mp4(blob) if indices is None else decode_mp4(blob, indices=indices, channels_first=True)
 
@@ -94,7 +95,7 @@ def main() -> None:
     dm.setup("fit")
 
     # The clips are rendered at the view's size, so the view decodes them as the same-frames side does.
-    whole, same = decode_jobs(shards, None), decode_jobs(shards, dm.datasets["train"].transform)
+    whole, same = decode_jobs(shards, dm.datasets["train"].transform)
     bare_decode(whole[:4], 1)  # warm up the codec and the page cache
     # One loader per side for the whole run, as a fit keeps its train loader: its persistent
     # workers start in the first round only. Rounds alternate the sides, so a slow spell of a

@@ -61,6 +61,14 @@ TRAIN_SCENES, VAL_SCENES, FRAMES = 32, 4, 49
 """The synthetic split that (b) and (c) train on, given to the configs and to the DataModules alike."""
 
 
+def tiny_training_rates(video_mode: str, datas: tuple, steps: int) -> tuple[float, ...]:
+    """Training steps/s of a fresh tiny ``ChainedPlanner`` in ``video_mode`` on each data module."""
+    return tuple(
+        training_steps_per_second(ChainedPlanner(preset="tiny", video_mode=video_mode, sampling_steps=10, normalizer_batches=1), data, steps)
+        for data in datas
+    )
+
+
 def synthetic_overrides(args, cache: str) -> list[str]:
     """Config overrides that point stage3 + tiny at the benchmark's synthetic split."""
     return [
@@ -99,11 +107,7 @@ def feature_shard_training(args, cache: str) -> tuple[float, float]:
         raise RuntimeError("drivelaw cache-features failed")
     online_data = synthetic_planning_data(args, cache)
     shard_data = FeatureDataModule(train_shards=[str(out / "train-features-*.tar")], batch_size=args.batch, num_workers=0)
-    rates = []
-    for data in (shard_data, online_data):
-        model = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10, normalizer_batches=1)
-        rates.append(training_steps_per_second(model, data, args.train_steps))
-    return rates[0], rates[1]
+    return tiny_training_rates("frozen", (shard_data, online_data), args.train_steps)
 
 
 def planning_latent_training(args, cache: str) -> tuple[float, float]:
@@ -123,11 +127,7 @@ def planning_latent_training(args, cache: str) -> tuple[float, float]:
         raise RuntimeError("drivelaw preprocess (stage 3) failed")
     clip_data = synthetic_planning_data(args, cache, with_future_frames=True)
     latent_data = PlanningLatentDataModule(train_shards=[str(out / "train-planlatents-*.tar")], batch_size=args.batch, num_workers=0)
-    rates = []
-    for data in (latent_data, clip_data):
-        model = ChainedPlanner(preset="tiny", video_mode="isolated", sampling_steps=10, normalizer_batches=1)
-        rates.append(training_steps_per_second(model, data, args.train_steps))
-    return rates[0], rates[1]
+    return tiny_training_rates("isolated", (latent_data, clip_data), args.train_steps)
 
 
 def main() -> None:

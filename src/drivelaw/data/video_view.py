@@ -151,18 +151,18 @@ class VideoView:
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
         clip = parse_clip(sample, with_scene=False)
         indices = self.frame_indices(clip.timestamps_us, clip.key, epoch)
-        # In a DataLoader worker, uint8 frames go straight into the batch's shared memory.
-        into = frame_destination("video", (3, self.num_frames, self.height, self.width)) if self.uint8_frames else None
-        out = into.numpy() if into is not None else None
         if (clip.meta["width"], clip.meta["height"]) == (self.width, self.height):
-            video = torch.from_numpy(clip.frames(indices=indices, channels_first=True, out=out))  # no resize: (3, T, H, W)
+            # No resize: decode to (3, T, H, W), in a DataLoader worker straight into the batch's shared memory.
+            into = frame_destination("video", (3, self.num_frames, self.height, self.width)) if self.uint8_frames else None
+            frames = clip.frames(indices=indices, channels_first=True, out=into.numpy() if into is not None else None)
+            video = into if into is not None else torch.from_numpy(frames)  # the batch's row, which the collate recognizes
+            video = video if self.uint8_frames else uint8_to_model(video)
         else:
-            video = to_channels_first(resize_cover(clip.frames(indices=indices), self.width, self.height), out=out)
-        video = into if into is not None else video  # the batch's row itself, which the collate recognizes
+            video = frames_out(resize_cover(clip.frames(indices=indices), self.width, self.height), self.uint8_frames, "video")
         ego = clip.ego[indices] if clip.ego is not None else None
         return {
             "key": clip.key,
-            "video": video if self.uint8_frames else uint8_to_model(video),
+            "video": video,
             "ego": torch.from_numpy(ego if ego is not None else np.zeros((self.num_frames, 8), np.float32)),
             "has_ego": ego is not None,
             "prompt": motion_prompt(ego, self.fps, self.history_frames, self.motion_window, self.prompt_bins, self.num_frames),

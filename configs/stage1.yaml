@@ -2,8 +2,11 @@
 # The paper's 740x352x121 becomes 736x352x121: the VAE compresses 32x in space, so both sizes
 # must be multiples of 32 (clips are scaled to cover 736x352 and center-cropped).
 # 30k iterations, batch 4, AdamW lr 1e-5, weight decay 5e-2, bf16. Stage 2 starts from this run's
-# checkpoint (its model.init_args.init_checkpoint). CPU try-out: add --config configs/tiny.yaml.
+# checkpoint (its model.init_args.init_checkpoint: auto). Outputs: <default_root_dir>/stage1.
+# Val/test/predict decode hybridly as LTX-Video 0.9.1 does (hybrid_t1 0.05, noise 0.025).
+# CPU try-out: add --config configs/tiny.yaml.
 seed_everything: 0
+stage: stage1
 trainer:
   max_steps: 30000
   precision: bf16-mixed
@@ -12,7 +15,7 @@ trainer:
   val_check_interval: 2000
   check_val_every_n_epoch: null
   limit_val_batches: 8
-  default_root_dir: outputs/stage1
+  default_root_dir: outputs
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args:
@@ -57,6 +60,8 @@ model:
         weight_decay: 0.05
     gradient_checkpointing: true
     sampling_steps: 30
+    hybrid_t1: 0.05           # LTX-Video 0.9.1 decode_timestep: the decoder takes the last step
+    hybrid_noise_scale: 0.025  # LTX-Video 0.9.1 decode_noise_scale
 data:
   class_path: drivelaw.data.VideoClipDataModule
   init_args:

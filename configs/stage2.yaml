@@ -1,8 +1,12 @@
 # DriveLaW stage 2: Video DiT on high-resolution, short clips (paper sec. 3.5 / 4.1).
 # 1280x704x25 at 8 Hz, 30k iterations, batch 4, AdamW lr 1e-5, weight decay 5e-2, bf16.
-# Set model.init_args.pretrained to your local LTX-Video folder and init_checkpoint to the
-# stage-1 checkpoint (null: the "w/o stage 1" ablation). CPU try-out: add --config configs/tiny.yaml.
+# Set model.init_args.pretrained to your local LTX-Video folder. init_checkpoint: auto takes the
+# newest stage-1 checkpoint under the same output root (<default_root_dir>/stage1) and stops if
+# there is none; give a path instead, or none for the "w/o stage 1" ablation. Outputs go to
+# <default_root_dir>/stage2. Val/test/predict decode hybridly as LTX-Video 0.9.1 does
+# (hybrid_t1 0.05, noise 0.025). CPU try-out: add --config configs/tiny.yaml.
 seed_everything: 0
+stage: stage2
 trainer:
   max_steps: 30000
   precision: bf16-mixed
@@ -11,7 +15,7 @@ trainer:
   val_check_interval: 2000
   check_val_every_n_epoch: null
   limit_val_batches: 8
-  default_root_dir: outputs/stage2
+  default_root_dir: outputs
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args:
@@ -48,7 +52,7 @@ model:
   init_args:
     preset: paper
     pretrained: checkpoints/LTX-Video-0.9.1
-    init_checkpoint: null
+    init_checkpoint: auto
     history_frames: 9
     optimizer:
       class_path: torch.optim.AdamW
@@ -57,6 +61,8 @@ model:
         weight_decay: 0.05
     gradient_checkpointing: true
     sampling_steps: 30
+    hybrid_t1: 0.05           # LTX-Video 0.9.1 decode_timestep: the decoder takes the last step
+    hybrid_noise_scale: 0.025  # LTX-Video 0.9.1 decode_noise_scale
 data:
   class_path: drivelaw.data.VideoClipDataModule
   init_args:

@@ -2,9 +2,12 @@
 # (paper sec. 3.4 / 4.1): 4 history frames at 2 Hz, 8 poses at 0.5 s over 4 s, batch 192,
 # 44k steps, AdamW lr 3e-5 (fixed), weight decay 1e-5, 5 action steps, features of the first
 # video denoise step, gradient isolation (the Video DiT keeps its own video loss).
-# Set model.init_args.pretrained (LTX-Video folder) and video_checkpoint (the stage-2 checkpoint).
+# Set model.init_args.pretrained (LTX-Video folder). video_checkpoint: auto takes the newest stage-2
+# checkpoint under the same output root (<default_root_dir>/stage2) and stops if there is none;
+# give a path instead, or none. Outputs go to <default_root_dir>/stage3.
 # CPU try-out: add --config configs/tiny.yaml. Ablations: --config configs/ablations/<name>.yaml.
 seed_everything: 0
+stage: stage3
 trainer:
   max_steps: 44000
   precision: bf16-mixed
@@ -13,7 +16,7 @@ trainer:
   val_check_interval: 2000
   check_val_every_n_epoch: null
   limit_val_batches: 32
-  default_root_dir: outputs/stage3
+  default_root_dir: outputs
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args:
@@ -41,7 +44,7 @@ model:
     video_mode: isolated
     preset: paper
     pretrained: checkpoints/LTX-Video-0.9.1
-    video_checkpoint: null
+    video_checkpoint: auto
     denoise_step: 1
     sampling_steps: 30
     action_steps: 5

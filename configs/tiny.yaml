@@ -1,7 +1,9 @@
-# CPU overlay for any stage: tiny random models, synthetic shards generated on first use
-# (cached under $DRIVELAW_CACHE or ~/.cache/drivelaw), a few hundred steps, W&B offline.
+# CPU overlay for any stage: tiny models, synthetic shards generated on first use (cached under
+# $DRIVELAW_CACHE or ~/.cache/drivelaw), a tiny VAE trained once on synthetic clips on first use
+# (vae: synthetic; about 3 minutes, cached beside the shards), a few hundred steps, W&B offline.
 #   drivelaw fit --config configs/stage2.yaml --config configs/tiny.yaml
-# Only fields every stage shares are set here, so the same file overlays stages 1, 2 and 3.
+# Outputs go to outputs/tiny/<stage>, so the stages of a tiny chain find each other's checkpoints.
+# Only fields every stage shares are set here, so the same file overlays stages 0, 1, 2 and 3.
 trainer:
   accelerator: cpu
   devices: 1
@@ -22,7 +24,7 @@ model:
   init_args:
     preset: tiny
     pretrained: null
-    sampling_steps: 10
+    vae: synthetic
     optimizer:  # tiny random models learn visibly in 200 steps at this rate (the stages' 1e-5 / 3e-5 suit pretrained ones)
       class_path: torch.optim.AdamW
       init_args:

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from drivelaw.cli import main
+from drivelaw.lightning_cli import DriveLawCLI
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 SHRINK = [
@@ -23,6 +24,7 @@ SHRINK = [
     "--data.init_args.synthetic.height=32",
     "--data.init_args.synthetic.scenes_per_shard=2",
     "--model.init_args.sampling_steps=2",
+    "--model.init_args.vae=null",  # a random VAE: these check the plumbing (tests/test_video_fidelity_slow.py the pictures)
 ]
 
 
@@ -42,27 +44,91 @@ def test_fit_writes_a_checkpoint_under_the_root_dir(run):
     assert list(root.rglob("wandb/offline-run-*")), "W&B must log offline on the tiny overlay"
 
 
-def test_predict_writes_side_by_side_mp4s_and_a_json(run):
+def test_fit_writes_under_the_stage_folder_and_prints_the_checkpoint(run, capsys):
+    root, _ = run
+    checkpoints = list(root.rglob("last.ckpt"))
+    assert checkpoints and all(path.is_relative_to(root / "stage2") for path in checkpoints)
+
+
+def test_predict_writes_side_by_side_mp4s_and_a_json(run, capsys):
     root, base = run
     checkpoint = next(root.rglob("last.ckpt"))
     assert main(["predict", *base, f"--ckpt_path={checkpoint}", "--trainer.logger=false"]) == 0
-    record = json.loads((root / "predictions" / "predictions.json").read_text())
+    folder = root / "stage2" / "predictions"
+    assert f"predictions: {folder}" in capsys.readouterr().out
+    record = json.loads((folder / "predictions.json").read_text())
     assert len(record["clips"]) == 2
     clip = record["clips"][0]
-    assert (root / "predictions" / clip["mp4"]).stat().st_size > 0
-    assert (root / "predictions" / clip["png"]).is_file()
+    assert (folder / clip["mp4"]).stat().st_size > 0
+    assert (folder / clip["png"]).is_file()
     assert clip["layout"] == "ground truth | generated" and clip["history_frames"] == 9 and "Technical" in clip["prompt"]
+    assert {"psnr_history_db", "psnr_generated_db", "psnr_repeat_last_db", "psnr_noise_db"} <= set(record["summary"])
 
 
-def test_export_writes_a_diffusers_folder(run, tmp_path):
+def test_export_writes_a_diffusers_pipeline_folder(run, tmp_path):
     root, _ = run
     checkpoint = next(root.rglob("last.ckpt"))
     assert main(["export", "--ckpt", str(checkpoint), "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "model_index.json").is_file()
     assert (tmp_path / "out" / "transformer" / "diffusion_pytorch_model.safetensors").is_file()
-    assert (tmp_path / "out" / "vae" / "config.json").is_file()
+    assert (tmp_path / "out" / "scheduler" / "scheduler_config.json").is_file()
 
 
-def test_stage_config_without_the_ltx_weights_stops_at_start_up(tmp_path):
-    # jsonargparse wraps the error of the failed instantiation; the message names the folder
-    with pytest.raises((FileNotFoundError, ValueError), match="LTX-Video-0.9.1.*does not exist"):
-        main(["fit", "--config", str(CONFIGS / "stage2.yaml"), f"--trainer.default_root_dir={tmp_path}", "--trainer.logger=false"])
+class ResolveOnly(DriveLawCLI):
+    def instantiate_classes(self) -> None:  # parse and resolve `auto`, build nothing
+        self.resolve_parent_checkpoint()
+
+
+def resolved_model_args(*argv) -> dict:
+    return ResolveOnly(args=list(argv), run=False).config["model"]["init_args"]
+
+
+def test_stage3_auto_finds_the_stage2_checkpoint_of_the_same_root(run):
+    root, _ = run
+    newest = max(root.rglob("last*.ckpt"), key=lambda p: p.stat().st_mtime)
+    args = resolved_model_args("--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                               f"--trainer.default_root_dir={root}")
+    assert args["video_checkpoint"] == str(newest)
+
+
+def test_tiny_stage3_without_stage2_says_it_plans_on_an_untrained_dit(tmp_path, caplog):
+    args = resolved_model_args("--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                               f"--trainer.default_root_dir={tmp_path}")
+    assert args["video_checkpoint"] == "none"
+    assert "UNTRAINED Video DiT" in caplog.text and "stage2" in caplog.text
+
+
+def one_line_error(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_stage_config_without_the_ltx_weights_stops_at_start_up_in_one_line(tmp_path, capsys):
+    err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage1.yaml"), f"--trainer.default_root_dir={tmp_path}",
+                                  "--trainer.logger=false"])
+    assert "drivelaw fit: error: pretrained folder 'checkpoints/LTX-Video-0.9.1' does not exist" in err
+
+
+def test_stage2_without_a_stage1_checkpoint_names_the_parameter(tmp_path, capsys):
+    err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage2.yaml"), f"--trainer.default_root_dir={tmp_path}",
+                                  "--model.init_args.pretrained=null", "--trainer.logger=false"])
+    assert "model.init_args.init_checkpoint: auto found no stage1 checkpoint" in err and "none" in err
+
+
+@pytest.mark.parametrize("what", ["missing", "planner", "garbage"])
+def test_wrong_video_checkpoint_names_video_checkpoint(tmp_path, capsys, what):
+    import torch
+
+    path = tmp_path / "x.ckpt"
+    if what == "planner":
+        torch.save({"hyper_parameters": {"video_mode": "isolated"}, "state_dict": {}}, path)
+    elif what == "garbage":
+        path.write_bytes(b"not a checkpoint")
+    err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                                  f"--trainer.default_root_dir={tmp_path}", "--model.init_args.vae=null",
+                                  f"--model.init_args.video_checkpoint={path}", "--trainer.logger=false"])
+    assert f"video_checkpoint '{path}'" in err and "stage-2 checkpoint" in err
+    if what == "planner":
+        assert "stage-3 planner checkpoint" in err

@@ -1,4 +1,4 @@
-"""Flow math, schedules, the Euler sampler, hybrid decoding and noise reinjection (CPU, fast)."""
+"""Flow math, schedules, the Euler sampler and noise reinjection (CPU, fast)."""
 
 from __future__ import annotations
 
@@ -9,18 +9,18 @@ import pytest
 import torch
 
 from drivelaw.diffusion import (
+    LTX_VIDEO_091,
+    PLAIN,
     FlowEulerSampler,
+    FlowSchedule,
     ReinjectionHook,
     StepState,
     add_noise,
     flow_matching_loss,
     guided,
     high_frequency_mask,
-    hybrid_decode,
     noise_from_velocity,
-    resolution_shift,
     sample_token_sigmas,
-    shifted_sigmas,
     to_latent_mask,
     velocity_target,
     x0_from_velocity,
@@ -109,36 +109,53 @@ def test_loss_ignores_masked_tokens():
 # --------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("shift,end", [(1.0, 0.0), (3.0, 0.0), (2.0, 0.05)])
-def test_schedule_runs_from_one_to_end_monotone(shift, end):
-    sigmas = shifted_sigmas(10, shift=shift, end=end)
+@pytest.mark.parametrize("schedule", [PLAIN, LTX_VIDEO_091, FlowSchedule(use_dynamic_shifting=False, shift=3.0)])
+@pytest.mark.parametrize("num_tokens", [64, 4400])
+def test_schedule_runs_from_one_to_zero_monotone(schedule, num_tokens):
+    sigmas = schedule.sigmas(10, num_tokens)
     assert sigmas.shape == (11,)
-    assert sigmas[0].item() == 1.0
-    assert sigmas[-1].item() == pytest.approx(end, abs=1e-7)
+    assert sigmas[0].item() == 1.0 and sigmas[-1].item() == 0.0
     assert torch.all(sigmas[1:] < sigmas[:-1])
+    if schedule.shift_terminal is not None:
+        assert sigmas[-2].item() == pytest.approx(schedule.shift_terminal)
 
 
 def test_shift_keeps_more_steps_at_high_noise():
-    plain, shifted = shifted_sigmas(20, shift=1.0), shifted_sigmas(20, shift=3.0)
+    plain = PLAIN.sigmas(20, 1024)
+    shifted = FlowSchedule(use_dynamic_shifting=False, shift=3.0, shift_terminal=None).sigmas(20, 1024)
     assert (shifted > 0.5).sum() > (plain > 0.5).sum()
     assert torch.all(shifted[1:-1] > plain[1:-1])
 
 
-def test_schedule_and_resolution_shift_match_diffusers_ltx_rule():
+@pytest.mark.parametrize("num_tokens, num_steps", [(40 * 22 * 5, 30), (4 * 2 * 4, 10), (1024, 8)])
+def test_schedule_matches_diffusers_scheduler_with_ltx_091_config(num_tokens, num_steps):
     from diffusers import FlowMatchEulerDiscreteScheduler
     from diffusers.pipelines.ltx.pipeline_ltx import calculate_shift
 
-    num_tokens, num_steps = 40 * 22 * 5, 8
+    # LTX-Video 0.9.1's scheduler/scheduler_config.json, as diffusers' conversion script writes it.
+    config = dict(use_dynamic_shifting=True, base_shift=0.95, max_shift=2.05, base_image_seq_len=1024,
+                  max_image_seq_len=4096, shift_terminal=0.1)
+    scheduler = FlowMatchEulerDiscreteScheduler(**config)
     mu = calculate_shift(num_tokens, 1024, 4096, 0.95, 2.05)
-    assert resolution_shift(num_tokens) == pytest.approx(math.exp(mu))
-    assert resolution_shift(1024) == pytest.approx(math.exp(0.95))
-    assert resolution_shift(4096) == pytest.approx(math.exp(2.05))
-
-    scheduler = FlowMatchEulerDiscreteScheduler(use_dynamic_shifting=True)
     scheduler.set_timesteps(sigmas=np.linspace(1.0, 1.0 / num_steps, num_steps), mu=mu)
-    torch.testing.assert_close(
-        shifted_sigmas(num_steps, shift=resolution_shift(num_tokens)), scheduler.sigmas
-    )
+    assert FlowSchedule.from_config(dict(scheduler.config)) == LTX_VIDEO_091
+    torch.testing.assert_close(LTX_VIDEO_091.sigmas(num_steps, num_tokens), scheduler.sigmas, atol=1e-6, rtol=0)
+    assert LTX_VIDEO_091.shift_for(num_tokens) == pytest.approx(math.exp(mu))
+
+
+def test_schedule_is_read_from_the_model_folder(tmp_path):
+    import json
+
+    assert FlowSchedule.from_folder(None) == LTX_VIDEO_091
+    assert FlowSchedule.from_folder(tmp_path) == LTX_VIDEO_091  # no scheduler/: LTX-Video 0.9.1's values
+    (tmp_path / "scheduler").mkdir()
+    (tmp_path / "scheduler" / "scheduler_config.json").write_text(json.dumps(
+        {"_class_name": "FlowMatchEulerDiscreteScheduler", "use_dynamic_shifting": False, "shift": 3.0, "shift_terminal": None}
+    ))
+    assert FlowSchedule.from_folder(tmp_path) == FlowSchedule(use_dynamic_shifting=False, shift=3.0, shift_terminal=None)
+    (tmp_path / "scheduler" / "scheduler_config.json").write_text(json.dumps({"use_karras_sigmas": True}))
+    with pytest.raises(ValueError, match="use_karras_sigmas"):
+        FlowSchedule.from_folder(tmp_path)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -157,7 +174,6 @@ def test_sampler_recovers_x0_and_keeps_conditioning_bit_exact():
 
     torch.testing.assert_close(result.latents, x0, atol=1e-5, rtol=1e-5)
     assert torch.equal(result.latents[:, :, 0], x0[:, :, 0])
-    assert result.sigma_end == 0.0
     assert result.velocities_evaluated == 6 == len(calls)
     # The denoiser sees sigma 0 on conditioning tokens and the schedule's level elsewhere.
     for sigma_seen, level in zip(calls, sampler.sigmas[:-1]):
@@ -233,29 +249,6 @@ def test_guided_scales():
     assert guided(cond, uncond, 1.0) is cond
     torch.testing.assert_close(guided(cond, uncond, 0.0)(latents, sigma), uncond(latents, sigma))
     torch.testing.assert_close(guided(cond, uncond, 3.0)(latents, sigma), latents + 5.0)
-
-
-def test_hybrid_decoding_stops_at_t1_and_decodes_with_t1():
-    t1 = 0.3
-    g = make_generator()
-    x0 = torch.randn(LATENT_SHAPE, generator=g)
-    eps = torch.randn(LATENT_SHAPE, generator=g)
-    sampler = FlowEulerSampler()
-    sampler.set_timesteps(5, shift=2.0, end=t1)
-    result = sampler.sample(oracle_denoiser(x0), eps)
-    assert result.sigma_end == t1
-    torch.testing.assert_close(result.latents, add_noise(x0, eps, t1), atol=1e-5, rtol=1e-5)
-
-    decoder_calls: list[tuple[torch.Tensor, float]] = []
-
-    def decoder(latents, timestep):
-        decoder_calls.append((latents, timestep))
-        return torch.zeros(BATCH, 3, PIXEL_FRAMES, PIXEL_SIZE, PIXEL_SIZE)
-
-    frames = hybrid_decode(decoder, result.latents, result.sigma_end)
-    assert frames.shape == (BATCH, 3, PIXEL_FRAMES, PIXEL_SIZE, PIXEL_SIZE)
-    assert len(decoder_calls) == 1
-    assert decoder_calls[0][0] is result.latents and decoder_calls[0][1] == t1
 
 
 # --------------------------------------------------------------------------------------------------

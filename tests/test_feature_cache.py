@@ -217,7 +217,7 @@ def test_cli_caches_and_its_printed_fit_command_trains(workdir, tmp_path, monkey
     monkeypatch.setenv("DRIVELAW_CACHE", str(tmp_path / "cache"))
     out, clips = tmp_path / "features", workdir["clip_shards"]
     base = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "ablations" / "video_mode_frozen.yaml"),
-            "--config", str(CONFIGS / "tiny.yaml"), "--out", str(out), "--blocks", "0,2", "--pool", "2", "--dtype", "bfloat16",
+            "--config", str(CONFIGS / "tiny.yaml"), "--model.init_args.vae=null", "--out", str(out), "--blocks", "0,2", "--pool", "2", "--dtype", "bfloat16",
             "--data.init_args.source=shards", f"--data.init_args.train_shards=[{','.join(clips)}]",
             f"--data.init_args.val_shards=[{clips[0]}]", f"--data.init_args.width={WIDTH}",
             f"--data.init_args.height={HEIGHT}", "--data.init_args.num_workers=0", f"--trainer.default_root_dir={tmp_path}"]  # fmt: skip

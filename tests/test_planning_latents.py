@@ -30,7 +30,7 @@ WIDTH, HEIGHT = 64, 32
 
 def run_preprocess(out: Path, shards: list[str], *extra: str) -> tuple[int, str]:
     argv = [
-        "--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+        "--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"), "--model.init_args.vae=null",
         "--out", str(out), "--num-workers", "0",
         "--data.init_args.source=shards", f"--data.init_args.train_shards=[{','.join(shards)}]",
         f"--data.init_args.width={WIDTH}", f"--data.init_args.height={HEIGHT}",

@@ -33,6 +33,7 @@ def preprocess_args(out: Path, train_shards: list[str], *extra: str) -> list[str
     return [
         "--config", str(CONFIGS / "stage2.yaml"),
         "--config", str(CONFIGS / "tiny.yaml"),
+        "--model.init_args.vae=null",
         "--out", str(out),
         "--data.init_args.source=shards",
         f"--data.init_args.train_shards=[{','.join(train_shards)}]",
@@ -138,7 +139,7 @@ def test_latent_batches_train_without_vae_or_text_encoder(workdir, model, monkey
     dm.setup("fit")
     assert dm.provenance["vae"] == model_fingerprint(model.vae) and "source_key" not in dm.provenance
     batch = next(iter(dm.train_dataloader()))
-    assert batch["latents"].shape == (3, 16, 3, 2, 4) and batch["latents"].dtype == torch.float32
+    assert batch["latents"].shape == (3, 64, 3, 2, 4) and batch["latents"].dtype == torch.float32
     assert batch["prompt_embeds"].shape == (3, 128, 32) and batch["prompt_embeds"].dtype == torch.float32
     assert batch["prompt_mask"].shape == (3, 128) and batch["prompt_mask"].dtype == torch.long
     assert batch["ego"].shape == (3, NUM_FRAMES, 8)

@@ -6,7 +6,7 @@ import torch
 from diffusers import AutoencoderKLLTXVideo, LTXVideoTransformer3DModel
 
 from drivelaw.callbacks import NoiseReinjection
-from drivelaw.export import export_video_model
+from drivelaw.export import export_checkpoint
 from drivelaw.lit.video import VideoWorldModel
 from drivelaw.models.build import build_video_models
 from drivelaw.models.video_dit import VideoDiT
@@ -34,7 +34,7 @@ def model():
 def test_shapes_through_vae_dit_sampler_decoder(model):
     batch = video_batch()
     latents = model.vae.encode(batch["video"])
-    assert latents.shape == (2, 16, 3, 2, 4)  # 17 frames -> 1 + 16/8 latent frames, 32x spatial
+    assert latents.shape == (2, 64, 3, 2, 4)  # 17 frames -> 1 + 16/8 latent frames, 32x spatial
     out = model.generate(batch, generator=torch.Generator().manual_seed(0))
     assert out["latents"].shape == latents.shape
     assert out["video"].shape == batch["video"].shape
@@ -71,20 +71,40 @@ def test_prompt_embeddings_are_cached_per_prompt(model):
     assert model.text.encoder_calls == calls + 1
 
 
-def test_hybrid_decoding_calls_the_decoder_with_t1():
-    model = tiny_model(hybrid_t1=0.05).eval()
+def test_hybrid_decoding_noises_raw_latents_and_conditions_diffusers_decoder_on_t1():
+    model = tiny_model(hybrid_t1=0.05, hybrid_noise_scale=0.025).eval()
     seen = []
-    original = model.vae.decode
-
-    def recording_decode(latents, timestep=None):
-        seen.append(timestep)
-        return original(latents, timestep)
-
-    model.vae.decode = recording_decode
-    out = model.generate(video_batch(batch_size=1), generator=torch.Generator().manual_seed(0))
-    assert seen == [0.05]
-    assert out["sigma_end"] == 0.05
+    # Record what reaches diffusers' decoder itself (no drivelaw wrapper replaced).
+    handle = model.vae.vae.decoder.register_forward_pre_hook(lambda _m, args: seen.append((args[0].clone(), args[1])))
+    batch = video_batch(batch_size=1)
+    out = model.generate(batch, generator=torch.Generator().manual_seed(0))
+    handle.remove()
     assert out["video"].shape == (1, 3, 17, 64, 128)
+    (raw_noised, temb), = seen
+    assert temb is not None and torch.allclose(temb, torch.full((1,), 0.05))
+    # All latent frames, the clean conditioning ones too, are mixed with 2.5 % noise in raw space.
+    raw_clean = model.vae.denormalize(out["latents"])
+    difference = (raw_noised - 0.975 * raw_clean)
+    assert difference.abs().mean() > 1e-3 and torch.all(difference[:, :, :2].abs().flatten(1).mean(1) > 1e-3)
+    torch.testing.assert_close(difference.std(), torch.tensor(0.025), rtol=0.2, atol=0.0)
+
+
+def test_plain_decoding_is_clean_at_timestep_zero(model):
+    latents = model.vae.encode(video_batch(batch_size=1)["video"])
+    expected = model.vae.vae.decode(model.vae.denormalize(latents), temb=torch.zeros(1)).sample.clamp(-1, 1)
+    assert torch.equal(model.vae.decode(latents), expected)
+
+
+def test_hybrid_decoding_is_refused_without_a_timestep_conditioned_vae(tmp_path):
+    from drivelaw.models.presets import video_preset
+
+    config = {**video_preset("tiny").vae, "timestep_conditioning": False}
+    AutoencoderKLLTXVideo(**config).save_pretrained(tmp_path / "vae")
+    with pytest.raises(ValueError, match="hybrid_t1=0.05 needs a timestep-conditioned VAE.*hybrid_t1: null"):
+        tiny_model(vae=str(tmp_path / "vae"), hybrid_t1=0.05)
+    plain = tiny_model(vae=str(tmp_path / "vae")).eval()
+    with pytest.raises(ValueError, match="timestep-conditioned"):
+        plain.vae.decode(plain.vae.encode(video_batch(batch_size=1)["video"]), timestep=0.05)
 
 
 @pytest.mark.parametrize("x0_from, extra_calls", [("extra_pass", 3), ("previous_step", 1)])
@@ -100,33 +120,100 @@ def test_noise_reinjection_callback_installs_a_hook_that_costs_what_it_says(x0_f
     assert model.sampling_hooks == []
 
 
-def test_export_round_trip_matches_the_lightning_module(tmp_path):
+def saved_checkpoint(model, path):
     import lightning as L
 
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(model)
+    trainer.save_checkpoint(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A tiny model with "trained" DiT weights, its checkpoint and its export folder."""
+    folder = tmp_path_factory.mktemp("export")
     model = tiny_model(seed=3)
     with torch.no_grad():
         for parameter in model.dit.parameters():
             parameter.add_(0.01 * torch.randn_like(parameter))  # "trained" weights, not the init
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
-    trainer.strategy.connect(model)
-    checkpoint_path = tmp_path / "model.ckpt"
-    trainer.save_checkpoint(checkpoint_path)
-    assert not [k for k in torch.load(checkpoint_path, weights_only=True)["state_dict"] if k.startswith("vae.")]
+    checkpoint = saved_checkpoint(model, folder / "model.ckpt")
+    assert not [k for k in torch.load(checkpoint, weights_only=True)["state_dict"] if k.startswith("vae.")]
+    export_checkpoint(checkpoint, folder / "pipeline")
+    return model.eval(), folder / "pipeline"
 
-    export_video_model(checkpoint_path, tmp_path / "export")
-    transformer = LTXVideoTransformer3DModel.from_pretrained(tmp_path / "export" / "transformer")
-    vae = AutoencoderKLLTXVideo.from_pretrained(tmp_path / "export" / "vae")
-    exported = VideoDiT(transformer).eval()
-    model.eval()
 
+def test_export_is_a_complete_ltx_pipeline_folder(exported):
+    _, out = exported
+    index = (out / "model_index.json").read_text()
+    for part in ("scheduler", "transformer", "vae", "text_encoder", "tokenizer"):
+        assert f'"{part}"' in index and (out / part).is_dir()
+    assert (out / "transformer" / "diffusion_pytorch_model.safetensors").is_file()
+
+
+def test_export_round_trip_matches_the_lightning_module(exported):
+    model, out = exported
+    transformer = LTXVideoTransformer3DModel.from_pretrained(out / "transformer")
+    vae = AutoencoderKLLTXVideo.from_pretrained(out / "vae")
+    exported_dit = VideoDiT(transformer).eval()
     batch = video_batch(batch_size=1)
     latents = model.vae.encode(batch["video"])
     sigma = torch.rand(1, *latents.shape[2:], generator=torch.Generator().manual_seed(0))
     embeds, mask = model.text(batch["prompt"])
     with torch.no_grad():
         expected = model.dit(latents, sigma, embeds, mask, 8.0)
-        assert torch.equal(exported(latents, sigma, embeds, mask, 8.0), expected)
-        assert torch.equal(vae.decode(latents, temb=torch.zeros(1)).sample.clamp(-1, 1), model.vae.decode(latents))
+        assert torch.equal(exported_dit(latents, sigma, embeds, mask, 8.0), expected)
+        raw = model.vae.denormalize(latents)
+        assert torch.equal(vae.decode(raw, temb=torch.zeros(1)).sample.clamp(-1, 1), model.vae.decode(latents))
+
+
+def test_export_loads_and_runs_in_ltx_pipeline(exported):
+    from diffusers import LTXPipeline
+
+    _, out = exported
+    pipeline = LTXPipeline.from_pretrained(out)
+    video = pipeline(
+        prompt="moving at low speed", num_inference_steps=2, height=64, width=128, num_frames=9,
+        output_type="pt", generator=torch.Generator().manual_seed(0),
+    ).frames
+    assert video.shape == (1, 9, 3, 64, 128) and torch.isfinite(video).all()
+
+
+def test_export_works_as_a_pretrained_folder(exported):
+    model, out = exported
+    again = VideoWorldModel(preset="tiny", pretrained=str(out), history_frames=9, sampling_steps=4).eval()
+    batch = video_batch(batch_size=1)
+    first = model.generate(batch, decode=False, generator=torch.Generator().manual_seed(0))["latents"]
+    second = again.generate(batch, decode=False, generator=torch.Generator().manual_seed(0))["latents"]
+    torch.testing.assert_close(first, second)
+    assert again.schedule == model.schedule
+
+
+def test_sampler_and_dit_match_ltx_pipeline_latents_with_the_091_scheduler(exported):
+    """Text-to-video with no conditioning frames: our sampler + DiT against LTXPipeline(output_type="latent")."""
+    from diffusers import FlowMatchEulerDiscreteScheduler, LTXPipeline
+
+    from drivelaw.diffusion.flow import conditioning_frame_mask  # noqa: F401 (documents what is absent here)
+    from drivelaw.models.video_dit import latents_to_tokens, tokens_to_latents
+
+    model, out = exported
+    pipeline = LTXPipeline.from_pretrained(out)
+    # LTX-Video 0.9.1's scheduler_config.json (diffusers' conversion script).
+    pipeline.scheduler = FlowMatchEulerDiscreteScheduler(
+        use_dynamic_shifting=True, base_shift=0.95, max_shift=2.05, base_image_seq_len=1024, max_image_seq_len=4096,
+        shift_terminal=0.1,
+    )
+    frames, height, width, steps = 17, 64, 128, 6
+    noise = torch.randn(1, 64, 3, 2, 4, generator=torch.Generator().manual_seed(1))
+    prompt = "moving at low speed"
+    theirs = pipeline(
+        prompt=prompt, num_inference_steps=steps, height=height, width=width, num_frames=frames, frame_rate=8,
+        guidance_scale=1.0, latents=latents_to_tokens(noise), output_type="latent",
+    ).frames  # (1, N, C)
+    embeds, mask = model.text([prompt])
+    model.sampler.set_timesteps(steps, num_tokens=noise[0, 0].numel())
+    ours = model.sampler.sample(lambda x, s: model.dit(x, s, embeds, mask, 8.0), noise.clone()).latents
+    torch.testing.assert_close(ours, tokens_to_latents(theirs, 3, 2, 4), atol=1e-5, rtol=1e-5)
 
 
 def test_missing_pretrained_folder_names_the_path_and_the_layout(tmp_path):

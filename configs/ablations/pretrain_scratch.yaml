@@ -5,4 +5,4 @@
 # run's data with its train_shards or trainer.max_steps).
 model:
   init_args:
-    video_checkpoint: null
+    video_checkpoint: none

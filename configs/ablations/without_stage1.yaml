@@ -3,4 +3,4 @@
 # LTX-Video weights instead of the stage-1 checkpoint. Overlay on configs/stage2.yaml.
 model:
   init_args:
-    init_checkpoint: null
+    init_checkpoint: none

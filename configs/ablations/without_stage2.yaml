@@ -1,7 +1,7 @@
 # overlays: stage3
 # Training-strategy ablation (paper Table 7, "w/o Second Stage Training"): evaluate (or feed the
-# planner with) the stage-1 checkpoint directly. Overlay on configs/stage3.yaml and set
-# video_checkpoint to the stage-1 run's checkpoint.
+# planner with) the stage-1 checkpoint directly: the newest stage-1 checkpoint under the same
+# output root (or set video_checkpoint to a path). Overlay on configs/stage3.yaml.
 model:
   init_args:
-    video_checkpoint: outputs/stage1/checkpoints/last.ckpt
+    video_checkpoint: auto:stage1

@@ -1,10 +1,12 @@
-"""``drivelaw export --ckpt CKPT --out DIR``: a trained video model as a diffusers folder.
+"""``drivelaw export --ckpt CKPT --out DIR``: a trained model as diffusers folders.
 
-Writes ``DIR/transformer`` (the Video DiT; its EMA weights when the run kept an EMA, unless
-``--weights raw``) and ``DIR/vae`` with ``save_pretrained`` (safetensors), which diffusers' own
-``LTXVideoTransformer3DModel`` / ``AutoencoderKLLTXVideo`` load back unchanged; ``--full`` also
-writes ``text_encoder/`` and ``tokenizer/`` so that ``DIR`` can serve as a ``pretrained`` folder.
-The checkpoint is read with ``weights_only=True``.
+A video-model checkpoint (stages 1-2) becomes a complete diffusers ``LTXPipeline`` folder:
+``model_index.json``, ``scheduler/`` (the schedule the run sampled with), ``transformer/`` (the
+Video DiT; its EMA weights when the run kept an EMA, unless ``--weights raw``), ``vae/``,
+``text_encoder/`` and ``tokenizer/``, all written by ``save_pretrained`` (safetensors). So
+``LTXPipeline.from_pretrained(DIR)`` loads and runs it, and ``DIR`` works as a ``pretrained``
+folder of any drivelaw stage. A stage-0 checkpoint (``VideoAutoencoder``) becomes ``DIR/vae``,
+which any stage takes as ``model.init_args.vae``. Checkpoints are read with ``weights_only=True``.
 """
 
 from __future__ import annotations
@@ -18,59 +20,99 @@ from pathlib import Path
 import torch
 
 
-def load_video_model(checkpoint_path: str | Path):
-    """Rebuild the ``VideoWorldModel`` of a drivelaw checkpoint (frozen parts from its preset/pretrained)."""
-    from drivelaw.lit.video import FROZEN_PREFIXES, VideoWorldModel
-
+def read_checkpoint(checkpoint_path: str | Path) -> dict:
     path = Path(checkpoint_path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    hparams = dict(checkpoint.get("hyper_parameters", {}))
-    if "history_frames" not in hparams or "preset" not in hparams:
-        raise ValueError(f"{str(path)!r} is not a drivelaw video-model checkpoint (no VideoWorldModel hyper-parameters)")
-    accepted = inspect.signature(VideoWorldModel.__init__).parameters
-    hparams = {k: v for k, v in hparams.items() if k in accepted}  # LightningCLI adds e.g. _class_path
-    hparams["init_checkpoint"] = None  # the weights come from this checkpoint
-    model = VideoWorldModel(**hparams)
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def rebuild(module_class, checkpoint: dict, path: str | Path, **overrides):
+    """``module_class(**hyper_parameters)`` of ``checkpoint`` with its state dict loaded (frozen parts rebuilt)."""
+    accepted = inspect.signature(module_class.__init__).parameters
+    hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if k in accepted}  # LightningCLI adds e.g. _class_path
+    model = module_class(**{**hparams, **overrides})
     missing, unexpected = model.load_state_dict(checkpoint["state_dict"], strict=False)
-    missing = [k for k in missing if not k.startswith(FROZEN_PREFIXES)]
+    frozen = getattr(module_class, "FROZEN_PREFIXES", ())
+    missing = [k for k in missing if not k.startswith(frozen)] if frozen else missing
     if missing or unexpected:
-        raise ValueError(f"checkpoint does not fit its own model: missing {missing[:3]}, unexpected {unexpected[:3]}")
+        raise ValueError(f"{str(path)!r} does not fit its own model: missing {missing[:3]}, unexpected {unexpected[:3]}")
     return model.eval()
 
 
-def export_video_model(checkpoint_path: str | Path, out_dir: str | Path, weights: str = "auto", full: bool = False) -> dict:
-    model = load_video_model(checkpoint_path)
-    out = Path(out_dir)
+def checkpoint_kind(checkpoint: dict) -> str:
+    """``video`` (VideoWorldModel), ``vae`` (VideoAutoencoder) or ``planner`` (ChainedPlanner), from its hyper-parameters."""
+    hparams = checkpoint.get("hyper_parameters", {})
+    if "history_frames" in hparams and "init_checkpoint" in hparams:
+        return "video"
+    if "kl_weight" in hparams:
+        return "vae"
+    if "video_mode" in hparams:
+        return "planner"
+    return "unknown"
+
+
+def load_video_model(checkpoint_path: str | Path):
+    """Rebuild the ``VideoWorldModel`` of a drivelaw checkpoint (frozen parts from its preset/pretrained)."""
+    from drivelaw.lit.video import VideoWorldModel
+
+    checkpoint = read_checkpoint(checkpoint_path)
+    if checkpoint_kind(checkpoint) != "video":
+        raise ValueError(f"{str(checkpoint_path)!r} is not a drivelaw video-model checkpoint (no VideoWorldModel hyper-parameters)")
+    return rebuild(VideoWorldModel, checkpoint, checkpoint_path, init_checkpoint="none")  # the weights come from this checkpoint
+
+
+def export_pipeline(model, out: Path, weights: str = "auto") -> dict:
+    """Write ``model`` (a ``VideoWorldModel``) as an ``LTXPipeline`` folder."""
+    from diffusers import FlowMatchEulerDiscreteScheduler, LTXPipeline
+
     use_ema = model.ema is not None and weights in ("auto", "ema")
     if weights == "ema" and model.ema is None:
         raise ValueError("--weights ema: this run kept no EMA (ema_decay was null)")
     dit = model.ema.module if use_ema else model.dit
-    dit.transformer.save_pretrained(out / "transformer", safe_serialization=True)
-    model.vae.vae.save_pretrained(out / "vae", safe_serialization=True)
-    if full:
-        model.text.encoder.save_pretrained(out / "text_encoder", safe_serialization=True)
-        model.text.tokenizer.save_pretrained(out / "tokenizer")
-    record = {
-        "checkpoint": str(checkpoint_path),
-        "weights": "ema" if use_ema else "raw",
-        "parts": ["transformer", "vae"] + (["text_encoder", "tokenizer"] if full else []),
-        "hyper_parameters": {k: v for k, v in model.hparams.items()},
-    }
+    pipeline = LTXPipeline(
+        scheduler=FlowMatchEulerDiscreteScheduler(**model.schedule.to_config()),
+        vae=model.vae.vae,
+        text_encoder=model.text.encoder,
+        tokenizer=model.text.tokenizer,
+        transformer=dit.transformer,
+    )
+    pipeline.save_pretrained(out, safe_serialization=True)
+    return {"weights": "ema" if use_ema else "raw", "parts": ["scheduler", "transformer", "vae", "text_encoder", "tokenizer"]}
+
+
+def export_checkpoint(checkpoint_path: str | Path, out_dir: str | Path, weights: str = "auto") -> dict:
+    """Export a video-model checkpoint as a pipeline folder, or a stage-0 checkpoint as ``out/vae``."""
+    out = Path(out_dir)
+    checkpoint = read_checkpoint(checkpoint_path)
+    kind = checkpoint_kind(checkpoint)
+    if kind == "video":
+        model = load_video_model(checkpoint_path)
+        record = export_pipeline(model, out, weights)
+    elif kind == "vae":
+        from drivelaw.lit.vae import VideoAutoencoder
+
+        model = rebuild(VideoAutoencoder, checkpoint, checkpoint_path)
+        model.vae.save_pretrained(out / "vae", safe_serialization=True)
+        record = {"weights": "raw", "parts": ["vae"]}
+    else:
+        raise ValueError(
+            f"{str(checkpoint_path)!r} is a {kind} checkpoint; drivelaw export takes a video-model (stage 1-2) "
+            "or VAE (stage 0) checkpoint"
+        )
+    record = {"checkpoint": str(checkpoint_path), "kind": kind, **record, "hyper_parameters": dict(model.hparams)}
     (out / "drivelaw_export.json").write_text(json.dumps(record, indent=1, default=str))
     return record
 
 
 def export_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="drivelaw export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ckpt", required=True, help="a drivelaw video-model checkpoint (.ckpt)")
+    parser.add_argument("--ckpt", required=True, help="a drivelaw video-model (stage 1-2) or VAE (stage 0) checkpoint (.ckpt)")
     parser.add_argument("--out", required=True, help="output folder (diffusers layout)")
     parser.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto", help="auto: EMA if the run kept one")
-    parser.add_argument("--full", action="store_true", help="also write text_encoder/ and tokenizer/")
     args = parser.parse_args(argv)
     try:
-        record = export_video_model(args.ckpt, args.out, args.weights, args.full)
+        record = export_checkpoint(args.ckpt, args.out, args.weights)
     except (FileNotFoundError, ValueError) as error:
         print(f"drivelaw export: {error}", file=sys.stderr)
         return 2

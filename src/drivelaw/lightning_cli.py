@@ -4,14 +4,58 @@ Configs compose by stacking (``--config configs/stage2.yaml --config configs/tin
 later file wins), ``--print_config`` shows the merged result, and W&B sweep agents'
 ``--model.init_args.x=value`` arguments parse like any other override. Model and data are given
 by ``class_path`` in the YAML (subclass mode), so one entry point serves every stage.
+
+What this subclass adds to LightningCLI:
+
+- ``stage`` (top-level key, set by each stage config): a run writes under
+  ``<trainer.default_root_dir>/<stage>`` (``outputs/stage2``; ``outputs/tiny/stage2`` under the
+  tiny overlay), so the stages of one chain never overwrite each other;
+- ``init_checkpoint: auto`` (stage 2) / ``video_checkpoint: auto`` (stage 3) name the newest
+  ``last*.ckpt`` of the previous stage under the same root (see :data:`PREVIOUS_STAGE`);
+  ``auto:<stage>`` names another stage's (``video_checkpoint: auto:stage1``, the "w/o stage 2"
+  ablation). When there is none, a run with the ``tiny`` preset says plainly that it starts from
+  an untrained Video DiT; any other run stops and names the parameter to set (a path, or ``none``
+  for the ablations);
+- errors a user makes at start-up (paths, checkpoints, values) print as one line, not a traceback;
+- the checkpoint (fit) and the prediction folder (predict) are printed at the end.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import re
+import sys
+import warnings
+from pathlib import Path
 
 import lightning as L
 from lightning.pytorch.cli import LightningCLI
+
+from drivelaw.errors import ConfigError
+
+log = logging.getLogger("drivelaw")
+
+AUTO = "auto"
+PREVIOUS_STAGE = {"stage2": ("init_checkpoint", "stage1"), "stage3": ("video_checkpoint", "stage2")}
+"""Stage -> (the model parameter that names its parent checkpoint, the parent stage)."""
+
+
+class StartupError(ConfigError):
+    """A configuration error found while the CLI builds the run; printed as one line."""
+
+
+def newest_checkpoint(folder: Path) -> Path | None:
+    candidates = [p for p in folder.rglob("last*.ckpt") if p.is_file()] if folder.is_dir() else []
+    return max(candidates, key=lambda p: p.stat().st_mtime) if candidates else None
+
+
+def root_cause(error: BaseException) -> str:
+    """The message a user needs from an instantiation error jsonargparse wrapped in a union report."""
+    text = str(error)
+    reasons = [line.strip()[2:] for line in text.splitlines() if line.strip().startswith("- ")]
+    reasons = [r for r in reasons if not r.startswith("Expected a <class 'NoneType'>")]
+    return reasons[0] if reasons else text.splitlines()[0]
 
 
 class DriveLawCLI(LightningCLI):
@@ -19,29 +63,104 @@ class DriveLawCLI(LightningCLI):
         # Nothing may wait for a W&B login: without an API key, log offline.
         if not os.environ.get("WANDB_API_KEY") and not os.environ.get("WANDB_MODE"):
             os.environ["WANDB_MODE"] = "offline"
-        super().__init__(
-            model_class=L.LightningModule,
-            datamodule_class=L.LightningDataModule,
-            subclass_mode_model=True,
-            subclass_mode_data=True,
-            save_config_kwargs={"overwrite": True},
-            args=args,
-            run=run,
-            **kwargs,
+        with warnings.catch_warnings():
+            # LightningCLI warns whenever `args` is given, which is how drivelaw always calls it.
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter", category=UserWarning)
+            super().__init__(
+                model_class=L.LightningModule,
+                datamodule_class=L.LightningDataModule,
+                subclass_mode_model=True,
+                subclass_mode_data=True,
+                save_config_kwargs={"overwrite": True},
+                args=args,
+                run=run,
+                **kwargs,
+            )
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.add_argument(
+            "--stage", type=str | None, default=None,
+            help="Name of the stage (set by the stage configs): outputs go to <trainer.default_root_dir>/<stage>",
         )
 
+    # -- before the classes exist ----------------------------------------------------------------
 
     def before_instantiate_classes(self) -> None:
-        """Loggers without a ``save_dir`` write under ``trainer.default_root_dir``, and so do checkpoints."""
         config = self.config[self.subcommand] if self.subcommand else self.config
         trainer = config["trainer"]
+        stage = config.get("stage")
+        root = Path(trainer.get("default_root_dir") or ".")
+        if stage and root.name != stage:
+            root = root / stage
+        trainer["default_root_dir"] = str(root)
+        # Loggers without a ``save_dir`` write under the run's root, and so do checkpoints.
         loggers = trainer.get("logger")
         for logger in loggers if isinstance(loggers, list) else [loggers]:
             init_args = getattr(logger, "init_args", None)
             if init_args is not None and "save_dir" in init_args and init_args["save_dir"] in (None, "."):
-                init_args["save_dir"] = trainer.get("default_root_dir") or "."
+                init_args["save_dir"] = str(root)
+
+    def resolve_parent_checkpoint(self) -> None:
+        """Turn ``auto`` / ``auto:<stage>`` into a checkpoint path (or ``none`` on tiny runs); see the module docstring."""
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        stage, root = config.get("stage"), Path(config["trainer"]["default_root_dir"])
+        init_args = getattr(config.get("model"), "init_args", None)
+        if init_args is None or stage not in PREVIOUS_STAGE:
+            return
+        parameter, parent = PREVIOUS_STAGE[stage]
+        value = init_args.get(parameter)
+        if not isinstance(value, str) or not (value == AUTO or value.startswith(AUTO + ":")):
+            return
+        parent = value.split(":", 1)[1] if ":" in value else parent
+        folder = root.parent / parent
+        found = newest_checkpoint(folder)
+        if found is not None:
+            log.info("%s: auto -> %s (the newest %s checkpoint under %s)", parameter, found, parent, folder)
+            init_args[parameter] = str(found)
+        elif init_args.get("preset") == "tiny":
+            log.warning(
+                "%s: auto found no %s checkpoint under %s, so %s starts from an UNTRAINED Video DiT. Run %s first "
+                "(drivelaw fit --config configs/%s.yaml --config configs/tiny.yaml) or set "
+                "--model.init_args.%s=none to say that this is meant.", parameter, parent, folder, stage, parent, parent, parameter,
+            )
+            init_args[parameter] = "none"
+        else:
+            raise StartupError(
+                f"model.init_args.{parameter}: auto found no {parent} checkpoint under {folder}; set it to the {parent} "
+                f"checkpoint (--model.init_args.{parameter}=PATH), or to none for an ablation without {parent}"
+            )
+
+    def instantiate_classes(self) -> None:
+        self.resolve_parent_checkpoint()
+        try:
+            super().instantiate_classes()
+        except (FileNotFoundError, ValueError) as error:
+            raise StartupError(root_cause(error)) from error
+
+    # -- after the run ---------------------------------------------------------------------------
+
+    def after_fit(self) -> None:
+        callback = self.trainer.checkpoint_callback
+        if self.trainer.is_global_zero and callback is not None:
+            path = callback.last_model_path or callback.best_model_path
+            if path:
+                print(f"checkpoint: {path}", flush=True)
+
+    def after_predict(self) -> None:
+        if not self.trainer.is_global_zero:
+            return
+        for callback in self.trainer.callbacks:
+            folder = getattr(callback, "last_output_dir", None)
+            if folder:
+                print(f"predictions: {folder}", flush=True)
 
 
 def lightning_main(args: list[str]) -> int:
-    DriveLawCLI(args=args)
+    try:
+        DriveLawCLI(args=args)
+    except ConfigError as error:
+        command = args[0] if args else "fit"
+        message = re.sub(r"\s+", " ", str(error)).strip()
+        print(f"drivelaw {command}: error: {message}", file=sys.stderr)
+        return 2
     return 0

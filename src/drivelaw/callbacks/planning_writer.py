@@ -91,10 +91,12 @@ class PlanningPredictionWriter(BasePredictionWriter):
         """
         super().__init__(write_interval="batch")
         self.output_dir, self.plots = output_dir, plots
+        self.last_output_dir: Path | None = None
         self.records: dict[str, dict] = {}
 
     def folder(self, trainer) -> Path:
         folder = Path(self.output_dir or Path(trainer.default_root_dir) / "predictions")
+        self.last_output_dir = folder
         folder.mkdir(parents=True, exist_ok=True)
         return folder
 

@@ -4,6 +4,12 @@ For each generated clip it writes ``<key>.mp4`` with ground truth (left) and gen
 side by side (the first ``history_frames`` frames are the conditioning past on both sides; a red
 bar marks generated frames), ``<key>.png`` with a few frames of both, and one
 ``predictions.json`` listing what was generated from which prompt.
+
+With ground truth, each clip also gets PSNR figures (dB, on the [-1, 1] frames before mp4
+encoding): ``psnr_history_db`` (decoded conditioning frames: what the VAE keeps),
+``psnr_generated_db`` (generated frames), and two references for the generated frames,
+``psnr_repeat_last_db`` (the last conditioning frame held still) and ``psnr_noise_db`` (uniform
+noise); ``predictions.json`` holds their means under ``summary`` and the folder is printed.
 """
 
 from __future__ import annotations
@@ -23,6 +29,29 @@ def to_uint8_frames(video: torch.Tensor) -> np.ndarray:
     """``(3, T, H, W)`` in [-1, 1] -> ``uint8 [T, H, W, 3]``."""
     frames = ((video.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
     return frames.permute(1, 2, 3, 0).cpu().numpy()
+
+
+def psnr_db(a: torch.Tensor, b: torch.Tensor) -> float:
+    """PSNR in dB of two videos in [-1, 1] (peak-to-peak 2)."""
+    mse = (a.float().clamp(-1, 1) - b.float().clamp(-1, 1)).pow(2).mean().clamp_min(1e-10)
+    return float(10.0 * torch.log10(4.0 / mse))
+
+
+def clip_psnr(truth: torch.Tensor, generated: torch.Tensor, history_frames: int, generator: torch.Generator) -> dict:
+    """PSNR figures of one clip ``(3, T, H, W)`` (see the module docstring)."""
+    length = min(truth.shape[1], generated.shape[1])
+    truth, generated = truth[:, :length].cpu(), generated[:, :length].cpu()
+    out = {}
+    if history_frames > 0:
+        out["psnr_history_db"] = psnr_db(generated[:, :history_frames], truth[:, :history_frames])
+    if history_frames < length:
+        future = truth[:, history_frames:]
+        out["psnr_generated_db"] = psnr_db(generated[:, history_frames:], future)
+        if history_frames > 0:
+            out["psnr_repeat_last_db"] = psnr_db(truth[:, history_frames - 1 : history_frames].expand_as(future), future)
+        noise = torch.rand(future.shape, generator=generator) * 2 - 1
+        out["psnr_noise_db"] = psnr_db(noise, future)
+    return out
 
 
 def side_by_side(truth: np.ndarray | None, generated: np.ndarray, history_frames: int) -> np.ndarray:
@@ -48,10 +77,12 @@ class VideoPredictionWriter(BasePredictionWriter):
         self.output_dir = output_dir
         self.frames_in_png = frames_in_png
         self.records: list[dict] = []
+        self.last_output_dir: Path | None = None
 
     def folder(self, trainer) -> Path:
         folder = Path(self.output_dir or Path(trainer.default_root_dir) / "predictions")
         folder.mkdir(parents=True, exist_ok=True)
+        self.last_output_dir = folder
         return folder
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
@@ -68,8 +99,13 @@ class VideoPredictionWriter(BasePredictionWriter):
             picks = np.linspace(0, len(frames) - 1, self.frames_in_png).round().astype(int)
             sheet = np.concatenate(list(frames[picks]), axis=0)
             cv2.imwrite(str(folder / f"{name}.png"), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+            figures = {}
+            if truths is not None:
+                generator = torch.Generator().manual_seed(len(self.records))
+                figures = clip_psnr(truths[row], prediction["generated"][row], prediction["history_frames"], generator)
             self.records.append(
                 {
+                    **{k: round(v, 2) for k, v in figures.items()},
                     "key": key,
                     "prompt": prediction["prompt"][row],
                     "mp4": f"{name}.mp4",
@@ -85,5 +121,9 @@ class VideoPredictionWriter(BasePredictionWriter):
     def on_predict_epoch_end(self, trainer, pl_module) -> None:
         if trainer.is_global_zero and self.records:
             path = self.folder(trainer) / "predictions.json"
-            path.write_text(json.dumps({"clips": self.records}, indent=1))
+            names = sorted({k for record in self.records for k in record if k.startswith("psnr_")})
+            summary = {k: round(float(np.mean([r[k] for r in self.records if k in r])), 2) for k in names}
+            path.write_text(json.dumps({"summary": summary, "clips": self.records}, indent=1))
+            if summary:
+                print("mean PSNR (dB): " + ", ".join(f"{k[5:-3]} {v:.1f}" for k, v in summary.items()), flush=True)
             self.records = []

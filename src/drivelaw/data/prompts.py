@@ -109,23 +109,31 @@ def motion_prompt(
     if ego is None:
         return TEMPLATE_NO_MOTION.format(past_s=_seconds(past_s), future_s=_seconds(future_s))
     if motion_window == "past":
-        window = ego[: max(history_frames, 2)]
+        window = ego[:history_frames]  # never a frame after the conditioning ones
     elif motion_window == "future":
         window = ego[max(history_frames - 1, 0) :]
     else:
         raise ValueError(f"motion_window must be 'past' or 'future', got {motion_window!r}")
     start, end = window[0], window[-1]
-    poses = window[:, [EGO["x"], EGO["y"], EGO["yaw"]]]
-    dx, dy, dyaw = to_ego_frame(poses[-1], poses[0])
-    duration = max((len(window) - 1) / fps, 1e-6)
     speed = float(math.hypot(end[EGO["vx"]], end[EGO["vy"]]))
-    mean_accel = (math.hypot(end[EGO["vx"]], end[EGO["vy"]]) - math.hypot(start[EGO["vx"]], start[EGO["vy"]])) / duration
-    dyaw_deg = math.degrees(dyaw)
+    if len(window) == 1:
+        # One frame: no displacement to measure; the frame's own state says how it moves
+        # (longitudinal acceleration, and the heading change its yaw rate makes in one second).
+        dx = dy = 0.0
+        mean_accel = float(end[EGO["ax"]])
+        turn_deg = math.degrees(float(end[EGO["yaw_rate"]]))
+        dyaw_deg = 0.0
+    else:
+        poses = window[:, [EGO["x"], EGO["y"], EGO["yaw"]]]
+        dx, dy, dyaw = to_ego_frame(poses[-1], poses[0])
+        duration = (len(window) - 1) / fps
+        mean_accel = (speed - math.hypot(start[EGO["vx"]], start[EGO["vy"]])) / duration
+        dyaw_deg = turn_deg = math.degrees(dyaw)
     return TEMPLATE.format(
         past_s=_seconds(past_s),
         future_s=_seconds(future_s),
         speed_bin=speed_bin(speed, bins),
-        motion=motion_descriptor(dyaw_deg, mean_accel, speed, bins),
+        motion=motion_descriptor(turn_deg, mean_accel, speed, bins),
         dx=_no_negative_zero(dx),
         dy=_no_negative_zero(dy),
         dyaw=_no_negative_zero(dyaw_deg),

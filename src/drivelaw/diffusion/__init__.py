@@ -17,11 +17,14 @@ from drivelaw.diffusion.flow import (
     x0_from_velocity,
 )
 from drivelaw.diffusion.reinjection import ReinjectionHook, high_frequency_mask, to_latent_mask
-from drivelaw.diffusion.sampler import FlowEulerSampler, SampleResult, StepState, guided, hybrid_decode
-from drivelaw.diffusion.schedules import resolution_shift, shifted_sigmas, time_shift
+from drivelaw.diffusion.sampler import FlowEulerSampler, SampleResult, StepState, guided
+from drivelaw.diffusion.schedules import LTX_VIDEO_091, PLAIN, FlowSchedule, time_shift
 
 __all__ = [
+    "LTX_VIDEO_091",
+    "PLAIN",
     "FlowEulerSampler",
+    "FlowSchedule",
     "ReinjectionHook",
     "SampleResult",
     "StepState",
@@ -32,11 +35,8 @@ __all__ = [
     "flow_matching_loss",
     "guided",
     "high_frequency_mask",
-    "hybrid_decode",
     "noise_from_velocity",
-    "resolution_shift",
     "sample_token_sigmas",
-    "shifted_sigmas",
     "time_shift",
     "to_latent_mask",
     "velocity_target",

@@ -1,4 +1,4 @@
-"""Euler sampler for the flow-matching video model, with step hooks and hybrid decoding.
+"""Euler sampler for the flow-matching video model, with step hooks.
 
 Conventions are those of ``flow.py``: ``x_s = (1 - s) x0 + s eps``, the denoiser returns
 ``v = eps - x0`` and one Euler step is ``x <- x + (s_next - s) v``.
@@ -11,9 +11,10 @@ Conditioning tokens (the encoded past frames) are marked by ``clean_mask``: they
 denoiser with sigma 0, and reset to ``clean_latents`` before every step, after the hooks and at
 the end, so sampling returns them bit-exact.
 
-Hybrid decoding (paper sec. 3.2): ``set_timesteps(..., end=t1)`` stops the latent schedule at
-``t1`` and :func:`hybrid_decode` lets a timestep-conditioned decoder take the last step in pixel
-space, ``x0 = D(z_t1, t1)``.
+The schedule is a :class:`~drivelaw.diffusion.schedules.FlowSchedule` (LTX-Video's, read from the
+model folder): ``set_timesteps(num_steps, num_tokens)`` fills the levels from 1 down to 0.
+Hybrid decoding (the decoder takes the last step in pixel space) lives in
+:meth:`drivelaw.models.vae.VideoVAE.decode`.
 """
 
 from __future__ import annotations
@@ -25,14 +26,10 @@ import torch
 from torch import Tensor
 
 from drivelaw.diffusion.flow import SigmaLike, expand_sigma
-from drivelaw.diffusion.schedules import shifted_sigmas
+from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule
 
 Denoiser = Callable[[Tensor, Tensor], Tensor]
 """``denoise(latents (B, C, F, h, w), sigma (B, F, h, w)) -> velocity (B, C, F, h, w)``."""
-
-Decoder = Callable[[Tensor, float], Tensor]
-"""``decoder(latents (B, C, F, h, w), timestep) -> frames (B, 3, T, H, W)``."""
-
 
 @dataclass
 class StepState:
@@ -69,9 +66,7 @@ class SampleResult:
     """Output of :meth:`FlowEulerSampler.sample`."""
 
     latents: Tensor
-    """``(B, C, F, h, w)`` at noise level ``sigma_end``."""
-    sigma_end: float
-    """Where the schedule stopped: 0, or ``t1`` for hybrid decoding."""
+    """``(B, C, F, h, w)``, denoised (the schedule ends at 0)."""
     velocities_evaluated: int
     """Calls of ``denoise``, hooks' calls included (a guided denoiser counts once per call)."""
 
@@ -122,39 +117,31 @@ def guided(denoise_cond: Denoiser, denoise_uncond: Denoiser, scale: float) -> De
     return denoise
 
 
-def hybrid_decode(decoder: Decoder, latents: Tensor, t1: float) -> Tensor:
-    """Final step of hybrid decoding: ``x0 = D(z_t1, t1)`` with a timestep-conditioned decoder.
-
-    ``latents`` ``(B, C, F, h, w)`` are at noise level ``t1`` (a sampler run with ``end=t1``);
-    returns the decoder's frames, for example ``(B, 3, T, H, W)`` in [-1, 1].
-    """
-    return decoder(latents, float(t1))
-
-
 # --------------------------------------------------------------------------------------------------
 # Sampler
 # --------------------------------------------------------------------------------------------------
 
 
 class FlowEulerSampler:
-    """Euler integration of ``dx/ds = v`` from s = 1 to ``end`` on a shifted schedule.
+    """Euler integration of ``dx/ds = v`` from s = 1 to 0 on a :class:`FlowSchedule`.
 
-    Usage mirrors a diffusers scheduler: ``set_timesteps(num_steps, shift, end)`` fills
-    ``self.sigmas`` (``[num_steps + 1]``, from 1 to ``end``), then either call :meth:`step` yourself
-    or run the whole loop with :meth:`sample`.
+    Usage mirrors a diffusers scheduler: ``set_timesteps(num_steps, num_tokens)`` fills
+    ``self.sigmas`` (``[num_steps + 1]``, from 1 to 0), then either call :meth:`step` yourself or
+    run the whole loop with :meth:`sample`.
     """
 
-    def __init__(self, num_steps: int = 30, shift: float = 1.0, end: float = 0.0):
-        self.set_timesteps(num_steps, shift=shift, end=end)
+    def __init__(self, num_steps: int = 30, schedule: FlowSchedule = LTX_VIDEO_091, num_tokens: int | None = None, shift: float | None = None):
+        self.schedule = schedule
+        self.set_timesteps(num_steps, num_tokens, shift)
 
-    def set_timesteps(self, num_steps: int, shift: float = 1.0, end: float = 0.0) -> None:
-        """Set the schedule; ``end > 0`` stops at that level (hybrid decoding's ``t1``)."""
+    def set_timesteps(self, num_steps: int, num_tokens: int | None = None, shift: float | None = None) -> None:
+        """Levels for ``num_steps`` steps over ``num_tokens`` latent tokens (the shift depends on it
+        unless ``shift`` is given; default: the schedule's base token count)."""
         self.num_steps = num_steps
-        self.shift = shift
-        self.end = end
-        exact = shifted_sigmas(num_steps, shift=shift, end=end, dtype=torch.float64)  # (N + 1,)
+        self.num_tokens = self.schedule.base_image_seq_len if num_tokens is None else num_tokens
+        exact = self.schedule.sigmas(num_steps, self.num_tokens, shift=shift, dtype=torch.float64)  # (N + 1,)
         self.sigmas = exact.float()
-        # Python floats for hooks and the loop, so ``sigma_end`` is exactly ``end``.
+        # Python floats for hooks and the loop.
         self.sigma_values: list[float] = exact.tolist()
 
     def step(self, velocity: Tensor, sigma: SigmaLike, sigma_next: SigmaLike, latents: Tensor) -> Tensor:
@@ -231,4 +218,4 @@ class FlowEulerSampler:
             latents = reset_clean(self.step(velocity, token_sigma, token_sigma_next, latents))
             previous_velocity = velocity
 
-        return SampleResult(latents=latents, sigma_end=sigmas[-1], velocities_evaluated=evaluations)
+        return SampleResult(latents=latents, velocities_evaluated=evaluations)

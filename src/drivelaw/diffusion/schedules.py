@@ -1,31 +1,34 @@
 """Noise-level schedules for Euler sampling (conventions in ``flow.py``: s = 1 noise, s = 0 clean).
 
-Time shift. A shift ``k`` maps a noise level ``s`` to
+The schedule is LTX-Video's, read from the model folder's ``scheduler/scheduler_config.json``
+(diffusers ``FlowMatchEulerDiscreteScheduler``) by :meth:`FlowSchedule.from_folder`:
 
-    s' = k s / (1 + (k - 1) s),
+1. ``N`` levels uniform in time, ``1, 1 - 1/N, ..., 1/N``;
+2. time shift. A shift ``k`` maps a level ``s`` to ``s' = k s / (1 + (k - 1) s)``, which fixes 0
+   and 1 and for ``k > 1`` spends more steps at high noise. With ``use_dynamic_shifting`` the
+   shift depends on the number of latent tokens: ``k = exp(mu)``, ``mu`` linear in the token
+   count through ``(base_image_seq_len, base_shift)`` and ``(max_image_seq_len, max_shift)``
+   (extrapolated outside, as diffusers does); otherwise ``k`` is the config's ``shift``;
+3. terminal stretch (``shift_terminal``): ``1 - s`` is rescaled so that the last level before
+   the final step is exactly ``shift_terminal`` (LTX-Video 0.9.1: 0.1), instead of whatever the
+   shift left there (0.23 at 30 steps and 4400 tokens);
+4. a final 0.
 
-which fixes 0 and 1, is monotone, and for ``k > 1`` pushes levels towards 1, so more of a fixed
-number of steps are spent at high noise (where large video latents need them). ``k = 1`` is the
-identity. This is the shift of SD3 / Flux / LTX-Video (with ``k = exp(mu)``).
-
-Resolution-dependent shift. LTX-Video's scheduler config (``use_dynamic_shifting``) picks ``mu``
-by linear interpolation in the number of latent tokens between ``(base_image_seq_len=1024,
-base_shift=0.95)`` and ``(max_image_seq_len=4096, max_shift=2.05)`` and shifts with ``exp(mu)``;
-:func:`resolution_shift` reproduces that rule (the defaults below are those config values).
+:data:`LTX_VIDEO_091` holds LTX-Video 0.9.1's values, used when a run has no model folder.
 """
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 
 import torch
 from torch import Tensor
 
-# LTX-Video scheduler config (scheduler/scheduler_config.json): dynamic-shift interpolation points.
-LTX_BASE_TOKENS = 1024
-LTX_MAX_TOKENS = 4096
-LTX_BASE_SHIFT = 0.95
-LTX_MAX_SHIFT = 2.05
+SCHEDULER_CONFIG = Path("scheduler") / "scheduler_config.json"
+"""Where a diffusers pipeline folder keeps its scheduler config."""
 
 
 def time_shift(sigma: Tensor, shift: float) -> Tensor:
@@ -33,48 +36,90 @@ def time_shift(sigma: Tensor, shift: float) -> Tensor:
     return shift * sigma / (1 + (shift - 1) * sigma)
 
 
-def inverse_time_shift(sigma: Tensor, shift: float) -> Tensor:
-    """Inverse of :func:`time_shift`: ``s = s' / (k - (k - 1) s')``."""
-    return sigma / (shift - (shift - 1) * sigma)
+def stretch_to_terminal(sigmas: Tensor, terminal: float) -> Tensor:
+    """Rescale ``1 - s`` so that the last entry of ``sigmas`` becomes ``terminal`` (first stays 1)."""
+    one_minus = 1.0 - sigmas
+    scale = one_minus[-1] / (1.0 - terminal)
+    return 1.0 - one_minus / scale
 
 
-def shifted_sigmas(
-    num_steps: int, shift: float = 1.0, end: float = 0.0, dtype: torch.dtype = torch.float32
-) -> Tensor:
-    """Noise levels for ``num_steps`` Euler steps: a tensor ``[num_steps + 1]`` (computed in float64).
+@dataclass(frozen=True)
+class FlowSchedule:
+    """The fields of a diffusers ``FlowMatchEulerDiscreteScheduler`` config that shape the levels."""
 
-    The levels are uniform in *unshifted* time between 1 and the unshifted image of ``end``, then
-    shifted (see the module docstring), so they run exactly from 1 to ``end``, strictly decreasing.
-    ``end = 0`` is ordinary sampling down to clean latents; ``end = t1 > 0`` stops the latent
-    schedule at ``t1`` for hybrid decoding (the decoder takes the last step in pixel space).
-    """
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-    if shift <= 0:
-        raise ValueError(f"shift must be > 0, got {shift}")
-    if not 0.0 <= end < 1.0:
-        raise ValueError(f"end must be in [0, 1), got {end}")
-    unshifted_end = inverse_time_shift(torch.tensor(end, dtype=torch.float64), shift)
-    grid = torch.linspace(1.0, 0.0, num_steps + 1, dtype=torch.float64)  # (N + 1,)
-    unshifted = unshifted_end + (1.0 - unshifted_end) * grid
-    sigmas = time_shift(unshifted, shift)
-    sigmas[0], sigmas[-1] = 1.0, end  # exact endpoints despite rounding
-    return sigmas.to(dtype)
+    use_dynamic_shifting: bool = True
+    """Shift by ``exp(mu)`` from the token count (LTX) instead of the fixed ``shift``."""
+    base_image_seq_len: int = 1024
+    base_shift: float = 0.95
+    max_image_seq_len: int = 4096
+    max_shift: float = 2.05
+    shift: float = 1.0
+    """Fixed shift, used when ``use_dynamic_shifting`` is false."""
+    shift_terminal: float | None = 0.1
+    """Last level before the final step (null: no stretch)."""
+
+    def __post_init__(self) -> None:
+        if self.shift <= 0:
+            raise ValueError(f"scheduler shift must be > 0, got {self.shift}")
+        if self.shift_terminal is not None and not 0.0 < self.shift_terminal < 1.0:
+            raise ValueError(f"scheduler shift_terminal must be in (0, 1) or null, got {self.shift_terminal}")
+        if self.max_image_seq_len <= self.base_image_seq_len:
+            raise ValueError(
+                f"scheduler max_image_seq_len={self.max_image_seq_len} must exceed base_image_seq_len={self.base_image_seq_len}"
+            )
+
+    @classmethod
+    def from_config(cls, config: dict) -> FlowSchedule:
+        """From a ``scheduler_config.json`` dict; refuses sigma families drivelaw does not implement."""
+        for unsupported in ("use_karras_sigmas", "use_exponential_sigmas", "use_beta_sigmas", "invert_sigmas"):
+            if config.get(unsupported):
+                raise ValueError(f"scheduler config sets {unsupported}: drivelaw's sampler follows LTX-Video's schedule only")
+        if config.get("time_shift_type", "exponential") != "exponential":
+            raise ValueError(f"scheduler time_shift_type {config['time_shift_type']!r}: only 'exponential' (LTX) is supported")
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in config.items() if k in known})
+
+    @classmethod
+    def from_folder(cls, pretrained: str | Path | None) -> FlowSchedule:
+        """``<pretrained>/scheduler/scheduler_config.json`` when there is one, else LTX-Video 0.9.1's."""
+        if pretrained:
+            path = Path(pretrained).expanduser() / SCHEDULER_CONFIG
+            if path.is_file():
+                return cls.from_config(json.loads(path.read_text()))
+        return LTX_VIDEO_091
+
+    def to_config(self) -> dict:
+        """A ``FlowMatchEulerDiscreteScheduler`` config with these values."""
+        return {**asdict(self), "num_train_timesteps": 1000, "time_shift_type": "exponential"}
+
+    def shift_for(self, num_tokens: int) -> float:
+        """The time shift for ``num_tokens`` latent tokens (``exp(mu)`` or the fixed ``shift``)."""
+        if not self.use_dynamic_shifting:
+            return self.shift
+        slope = (self.max_shift - self.base_shift) / (self.max_image_seq_len - self.base_image_seq_len)
+        mu = self.base_shift + slope * (num_tokens - self.base_image_seq_len)
+        return math.exp(mu)
+
+    def sigmas(self, num_steps: int, num_tokens: int, shift: float | None = None, dtype: torch.dtype = torch.float32) -> Tensor:
+        """Levels ``[num_steps + 1]`` from 1 down to 0, strictly decreasing (computed in float64).
+
+        ``shift`` overrides the token-count rule (a run's ``sampling_shift``); the terminal stretch
+        still applies.
+        """
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        shift = self.shift_for(num_tokens) if shift is None else shift
+        if shift <= 0:
+            raise ValueError(f"shift must be > 0, got {shift}")
+        levels = torch.linspace(1.0, 1.0 / num_steps, num_steps, dtype=torch.float64)  # (N,)
+        levels = time_shift(levels, shift)
+        if self.shift_terminal is not None and num_steps > 1:  # one step: the only level is 1
+            levels = stretch_to_terminal(levels, self.shift_terminal)
+        return torch.cat([levels, levels.new_zeros(1)]).to(dtype)
 
 
-def resolution_shift(
-    num_tokens: int,
-    base_tokens: int = LTX_BASE_TOKENS,
-    max_tokens: int = LTX_MAX_TOKENS,
-    base_shift: float = LTX_BASE_SHIFT,
-    max_shift: float = LTX_MAX_SHIFT,
-) -> float:
-    """LTX-Video's resolution-dependent time shift ``exp(mu)`` for ``num_tokens`` latent tokens.
+LTX_VIDEO_091 = FlowSchedule()
+"""LTX-Video 0.9.1's ``scheduler_config.json`` (diffusers' conversion script writes these values)."""
 
-    ``mu`` is linear in ``num_tokens`` through ``(base_tokens, base_shift)`` and
-    ``(max_tokens, max_shift)``; like the LTX/diffusers rule it extrapolates outside that range
-    (for example 1280x704 with 33 frames is 40 * 22 * 5 = 4400 tokens, a little past 4096).
-    """
-    slope = (max_shift - base_shift) / (max_tokens - base_tokens)
-    mu = base_shift + slope * (num_tokens - base_tokens)
-    return math.exp(mu)
+PLAIN = FlowSchedule(use_dynamic_shifting=False, shift=1.0, shift_terminal=None)
+"""Uniform levels ``1, 1 - 1/N, ..., 0`` (no shift, no stretch)."""

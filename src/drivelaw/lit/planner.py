@@ -30,6 +30,7 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
+from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.trajectory_norm import TrajectoryNormalizer
 from drivelaw.models.video_features import VideoDiTFeatures
@@ -53,9 +54,11 @@ class ChainedPlanner(L.LightningModule):
         video_mode: VideoMode = "isolated",
         preset: Literal["tiny", "paper"] = "paper",
         pretrained: str | None = None,
+        vae: str | None = None,
         video_checkpoint: str | None = None,
         denoise_step: int = 1,
         sampling_steps: int = 30,
+        sampling_shift: float | None = None,
         feature_blocks: list[int] | None = None,
         feature_pool: int = 1,
         future_latent_frames: int = 8,
@@ -79,9 +82,15 @@ class ChainedPlanner(L.LightningModule):
             preset: Sizes of the video model (when ``pretrained`` is null) and, unless
                 ``action_preset`` says otherwise, of the Action DiT: ``tiny`` or ``paper``.
             pretrained: Local diffusers LTX-Video folder (VAE, DiT, T5).
-            video_checkpoint: Stage-2 drivelaw checkpoint whose Video DiT weights are loaded.
+            vae: A diffusers VAE folder replacing the preset's / pretrained folder's VAE, or
+                ``synthetic`` (trained on synthetic clips on first use; see ``VideoWorldModel``).
+            video_checkpoint: Stage-2 drivelaw checkpoint whose Video DiT weights are loaded; ``none``
+                (or null) plans on the ``preset`` / ``pretrained`` DiT; ``auto`` (the stage-3 config) is
+                resolved by the CLI to the newest stage-2 checkpoint of the same output root.
             denoise_step: Video denoise step whose block features feed the planner (1 = first step).
             sampling_steps: Length of the video schedule the denoise step belongs to.
+            sampling_shift: That schedule's time shift; null: the scheduler config's rule, as video
+                generation uses (LTX: from the token count), so step k sits where generation has it.
             feature_blocks: Video DiT blocks to read (null: all).
             feature_pool: Average-pool video tokens spatially by this factor.
             future_latent_frames: Noise latent frames after the history (one per future pose).
@@ -115,15 +124,19 @@ class ChainedPlanner(L.LightningModule):
     def _build_features(self):
         hp = self.hparams
         if hp.representation == "video":
-            from drivelaw.lit.video import load_dit_weights
+            from drivelaw.lit.vae_cache import resolve_vae
+            from drivelaw.lit.video import check_same_vae, checkpoint_path_or_none, load_dit_weights
             from drivelaw.models.build import build_video_models
 
-            models = build_video_models(hp.preset, hp.pretrained, seed=hp.seed)
-            if hp.video_checkpoint:
-                load_dit_weights(models.dit, hp.video_checkpoint)
+            models = build_video_models(hp.preset, hp.pretrained, seed=hp.seed, vae=resolve_vae(hp.vae, hp.preset))
+            video_checkpoint = checkpoint_path_or_none(hp.video_checkpoint, "video_checkpoint")
+            if video_checkpoint:
+                record = load_dit_weights(models.dit, video_checkpoint, "video_checkpoint")
+                check_same_vae(record, models.vae, "video_checkpoint")
             return VideoDiTFeatures(
                 models.vae, models.dit, models.text, hp.feature_blocks, hp.denoise_step, hp.sampling_steps,
                 future_frames=hp.future_latent_frames, history_rate_hz=hp.history_rate_hz, pool=hp.feature_pool,
+                schedule=FlowSchedule.from_folder(hp.pretrained), sampling_shift=hp.sampling_shift,
             )
         if hp.representation == "image":
             from drivelaw.models.image_features import ImageBackboneFeatures

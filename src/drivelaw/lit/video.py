@@ -7,9 +7,11 @@ and never saved in checkpoints (they are rebuilt from ``preset`` / ``pretrained`
 carry precomputed ``latents`` and ``prompt_embeds`` (``drivelaw preprocess``), in which case
 neither runs in the loop.
 
-Generation: Euler over ``sampling_steps`` on a shifted schedule with the conditioning tokens
-kept clean, optional classifier-free guidance, step hooks (``self.sampling_hooks``, where the
-``NoiseReinjection`` callback installs its hook) and hybrid decoding at ``hybrid_t1``.
+Generation: Euler over ``sampling_steps`` on LTX-Video's schedule (read from the ``pretrained``
+folder's ``scheduler/``, LTX-Video 0.9.1's otherwise) with the conditioning tokens kept clean,
+optional classifier-free guidance, step hooks (``self.sampling_hooks``, where the
+``NoiseReinjection`` callback installs its hook) and hybrid decoding (``hybrid_t1``: the
+timestep-conditioned decoder takes the last step in pixel space, as LTX-Video's pipeline does).
 """
 
 from __future__ import annotations
@@ -28,20 +30,26 @@ from drivelaw.diffusion.flow import (
     sample_token_sigmas,
     velocity_target,
 )
-from drivelaw.diffusion.sampler import FlowEulerSampler, guided, hybrid_decode
-from drivelaw.diffusion.schedules import resolution_shift
+from drivelaw.diffusion.sampler import FlowEulerSampler, guided
+from drivelaw.diffusion.schedules import FlowSchedule
+from drivelaw.errors import ConfigError
+from drivelaw.lit.vae_cache import resolve_vae
 from drivelaw.models.build import build_video_models
-from drivelaw.models.fingerprint import check_latent_provenance
+from drivelaw.models.fingerprint import check_latent_provenance, model_fingerprint
 from drivelaw.models.presets import PresetName
 
 FROZEN_PREFIXES = ("vae.", "text.")
 
 
 class VideoWorldModel(L.LightningModule):
+    FROZEN_PREFIXES = FROZEN_PREFIXES
+    """State-dict prefixes of the frozen VAE and T5: rebuilt from the config, never saved."""
+
     def __init__(
         self,
         preset: PresetName = "paper",
         pretrained: str | None = None,
+        vae: str | None = None,
         init_checkpoint: str | None = None,
         history_frames: int = 9,
         optimizer: OptimizerCallable = torch.optim.AdamW,
@@ -53,13 +61,19 @@ class VideoWorldModel(L.LightningModule):
         sampling_shift: float | None = None,
         guidance_scale: float = 1.0,
         hybrid_t1: float | None = None,
+        hybrid_noise_scale: float | None = None,
         seed: int = 0,
     ) -> None:
         """
         Args:
             preset: Model sizes when ``pretrained`` is null: ``tiny`` (CPU) or ``paper``.
             pretrained: Local diffusers LTX-Video folder (vae/, transformer/, text_encoder/, tokenizer/).
-            init_checkpoint: A drivelaw checkpoint whose Video DiT initializes this one (stage 1 -> 2).
+            vae: A diffusers VAE folder that replaces the VAE of ``preset`` / ``pretrained`` (a stage-0
+                export), or ``synthetic``: one trained on synthetic clips on first use and cached
+                (``drivelaw.lit.vae_cache``; the tiny overlay's choice).
+            init_checkpoint: A drivelaw checkpoint whose Video DiT initializes this one (stage 1 -> 2);
+                ``none`` (or null) starts from ``preset`` / ``pretrained``; ``auto`` (the stage-2 config)
+                is resolved by the CLI to the newest stage-1 checkpoint of the same output root.
             history_frames: Conditioning (past) pixel frames; 1 + 8k aligns them with whole latent frames.
             optimizer: Optimizer of the Video DiT (paper: AdamW, lr 1e-5, weight decay 5e-2).
             lr_scheduler: Optional learning-rate scheduler, stepped every optimizer step.
@@ -67,9 +81,13 @@ class VideoWorldModel(L.LightningModule):
             gradient_checkpointing: Recompute DiT block activations in the backward pass.
             prompt_dropout: Probability of training on the empty prompt (enables guidance).
             sampling_steps: Euler steps at generation (paper: 30).
-            sampling_shift: Time shift of the schedule; null uses LTX's resolution-dependent rule.
+            sampling_shift: Time shift of the schedule; null uses the scheduler config's rule (LTX:
+                resolution-dependent).
             guidance_scale: Classifier-free guidance scale (1: off).
-            hybrid_t1: Stop the latent schedule at this noise level and decode D(z_t1, t1) (null: off).
+            hybrid_t1: Hybrid decoding's timestep: decode D(z_t1, t1) with the timestep-conditioned
+                decoder (LTX-Video 0.9.1's ``decode_timestep``: 0.05; null: plain decoding).
+            hybrid_noise_scale: Noise mixed into the raw latents before that decode (LTX-Video 0.9.1's
+                ``decode_noise_scale``: 0.025; null: ``hybrid_t1``).
             seed: Seed of the random initialization when ``pretrained`` is null.
         """
         super().__init__()
@@ -80,10 +98,19 @@ class VideoWorldModel(L.LightningModule):
             raise ValueError(f"prompt_dropout must be in [0, 1), got {prompt_dropout}")
         if hybrid_t1 is not None and not 0.0 < hybrid_t1 < 1.0:
             raise ValueError(f"hybrid_t1 must be in (0, 1), got {hybrid_t1}")
-        models = build_video_models(preset, pretrained, seed=seed)
+        if hybrid_noise_scale is not None and not 0.0 <= hybrid_noise_scale < 1.0:
+            raise ValueError(f"hybrid_noise_scale must be in [0, 1), got {hybrid_noise_scale}")
+        models = build_video_models(preset, pretrained, seed=seed, vae=resolve_vae(vae, preset))
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
+        if hybrid_t1 is not None and not self.vae.timestep_conditioning:
+            raise ValueError(
+                f"hybrid_t1={hybrid_t1} needs a timestep-conditioned VAE decoder, and this VAE has "
+                "timestep_conditioning: false; set model.init_args.hybrid_t1: null, or use an LTX-Video >= 0.9.1 VAE"
+            )
+        self.schedule = FlowSchedule.from_folder(pretrained)
+        init_checkpoint = checkpoint_path_or_none(init_checkpoint, "init_checkpoint")
         if init_checkpoint:
-            load_dit_weights(self.dit, init_checkpoint)
+            check_same_vae(load_dit_weights(self.dit, init_checkpoint, "init_checkpoint"), self.vae, "init_checkpoint")
         self.dit.set_gradient_checkpointing(gradient_checkpointing)
         self.ema = None
         if ema_decay is not None:
@@ -93,12 +120,18 @@ class VideoWorldModel(L.LightningModule):
             self.ema.requires_grad_(False)
         self.optimizer = optimizer
         self.lr_scheduler = lr_scheduler
-        self.sampler = FlowEulerSampler(sampling_steps)
+        self.sampler = FlowEulerSampler(sampling_steps, self.schedule)
         self.sampling_hooks: list[Callable] = []
 
     def setup(self, stage: str) -> None:
         # Latent shards (LatentDataModule) must come from this model's frozen VAE and text encoder.
         datamodule = getattr(self._trainer, "datamodule", None)
+        data_history = getattr(getattr(datamodule, "view", None), "history_frames", None)
+        if data_history is not None and data_history != self.hparams.history_frames:
+            raise ConfigError(
+                f"model.init_args.history_frames={self.hparams.history_frames} but data.init_args.history_frames="
+                f"{data_history}: the prompt would describe other frames than the model conditions on; set both to one value"
+            )
         check_latent_provenance(getattr(datamodule, "provenance", None), vae=self.vae, text_encoder=self.text)
 
     # -- geometry ------------------------------------------------------------------------------
@@ -192,7 +225,7 @@ class VideoWorldModel(L.LightningModule):
     ) -> dict:
         """Predict the frames after the conditioning frames of ``batch``.
 
-        Returns ``latents`` (normalized, ``(B, C, F, h, w)``), ``sigma_end``, ``dit_calls`` and, with
+        Returns ``latents`` (normalized, ``(B, C, F, h, w)``), ``dit_calls`` and, with
         ``decode``, ``video`` ``(B, 3, T, H, W)`` in [-1, 1] whose first ``history_frames`` frames are
         the decoded conditioning frames.
         """
@@ -209,9 +242,9 @@ class VideoWorldModel(L.LightningModule):
         if self.hparams.guidance_scale != 1.0:
             empty_embeds, empty_mask = self.text([""] * batch_size)
             denoise = guided(denoise, denoise_with(empty_embeds.to(embeds.dtype), empty_mask), self.hparams.guidance_scale)
-        shift = self.hparams.sampling_shift or resolution_shift(frames * height * width)
-        t1 = self.hparams.hybrid_t1 or 0.0
-        self.sampler.set_timesteps(steps or self.hparams.sampling_steps, shift=shift, end=t1)
+        self.sampler.set_timesteps(
+            steps or self.hparams.sampling_steps, num_tokens=frames * height * width, shift=self.hparams.sampling_shift
+        )
         noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
         result = self.sampler.sample(
             denoise,
@@ -221,13 +254,16 @@ class VideoWorldModel(L.LightningModule):
             hooks=self.sampling_hooks if hooks is None else hooks,
             generator=generator,
         )
-        out = {"latents": result.latents, "sigma_end": result.sigma_end, "dit_calls": result.velocities_evaluated}
+        out = {"latents": result.latents, "dit_calls": result.velocities_evaluated}
         if decode:
-            if t1 > 0:
-                out["video"] = hybrid_decode(self.vae.decode, result.latents, t1)
-            else:
-                out["video"] = self.vae.decode(result.latents)
+            out["video"] = self.decode(result.latents, generator)
         return out
+
+    def decode(self, latents: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Normalized latents -> frames ``(B, 3, T, H, W)`` in [-1, 1], with hybrid decoding if set."""
+        return self.vae.decode(
+            latents, timestep=self.hparams.hybrid_t1, noise_scale=self.hparams.hybrid_noise_scale, generator=generator
+        )
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         generator = torch.Generator(self.device).manual_seed(30_000 + batch_idx)
@@ -245,6 +281,7 @@ class VideoWorldModel(L.LightningModule):
     # -- checkpoints: the frozen VAE and T5 are rebuilt, not saved -----------------------------
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["drivelaw"] = {"vae_fingerprint": model_fingerprint(self.vae)}
         state = checkpoint["state_dict"]
         for key in [k for k in state if k.startswith(FROZEN_PREFIXES)]:
             del state[key]
@@ -256,20 +293,63 @@ class VideoWorldModel(L.LightningModule):
                 state.setdefault(key, value)
 
 
-def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str) -> None:
-    """Copy the Video DiT weights of a drivelaw checkpoint into ``dit`` (shapes must match)."""
+def checkpoint_path_or_none(value: str | None, parameter: str) -> str | None:
+    """``none`` / null -> None; ``auto`` must have been resolved by the ``drivelaw`` CLI."""
+    if value is None or str(value).lower() == "none":
+        return None
+    if value == "auto":
+        raise ValueError(
+            f"{parameter}: auto is resolved by the drivelaw CLI from the previous stage's outputs; outside it, "
+            f"pass the checkpoint path or none"
+        )
+    return value
+
+
+def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str, parameter: str = "init_checkpoint") -> dict:
+    """Copy the Video DiT weights of a drivelaw video-model checkpoint (stage 1 or 2) into ``dit``.
+
+    ``parameter`` is the setting that named the file, for the error messages. Returns the
+    checkpoint's ``drivelaw`` record (the fingerprint of the VAE it was trained with, if saved).
+    """
     import os
 
+    from drivelaw.export import checkpoint_kind
+
+    expected = "a stage-1 checkpoint" if parameter == "init_checkpoint" else "a stage-2 checkpoint"
     if not os.path.isfile(checkpoint_path):
-        raise FileNotFoundError(f"init_checkpoint {checkpoint_path!r} does not exist (a stage-1 drivelaw .ckpt)")
-    checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+        raise FileNotFoundError(
+            f"{parameter} {checkpoint_path!r} does not exist; set it to {expected} (a drivelaw VideoWorldModel .ckpt) "
+            "or to none"
+        )
+    try:
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line answer
+        reason = f"{type(error).__name__}: {str(error).splitlines()[0][:80]}"
+        raise ValueError(
+            f"{parameter} {checkpoint_path!r} is not a readable checkpoint ({reason}); set it to {expected} or to none"
+        ) from None
+    kind = checkpoint_kind(checkpoint) if isinstance(checkpoint, dict) else "unknown"
+    if kind != "video":
+        what = {"vae": "a stage-0 VAE checkpoint (give it as `vae` after `drivelaw export`)",
+                "planner": "a stage-3 planner checkpoint"}.get(kind, "not a drivelaw checkpoint")
+        raise ValueError(f"{parameter} {checkpoint_path!r} is {what}; set it to {expected} (a VideoWorldModel .ckpt) or to none")
     prefix = "dit."
     state = {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
-    if not state:
-        raise ValueError(f"init_checkpoint {checkpoint_path!r} holds no Video DiT weights (no 'dit.' keys)")
     missing, unexpected = dit.load_state_dict(state, strict=False)
     if missing or unexpected:
+        preset = checkpoint.get("hyper_parameters", {}).get("preset")
         raise ValueError(
-            f"init_checkpoint {checkpoint_path!r} does not fit this Video DiT: missing {missing[:3]}, "
-            f"unexpected {unexpected[:3]}; was it trained with another preset?"
+            f"{parameter} {checkpoint_path!r} does not fit this Video DiT (missing {missing[:2]}, unexpected "
+            f"{unexpected[:2]}); it was trained with preset {preset!r}: use the same preset / pretrained folder"
+        )
+    return checkpoint.get("drivelaw", {})
+
+
+def check_same_vae(record: dict, vae: torch.nn.Module, parameter: str) -> None:
+    """Refuse a parent checkpoint whose Video DiT learned another VAE's latents."""
+    theirs = record.get("vae_fingerprint")
+    if theirs is not None and theirs != model_fingerprint(vae):
+        raise ValueError(
+            f"{parameter}: that checkpoint's Video DiT was trained on another VAE's latents (VAE {theirs}, this run's "
+            f"{model_fingerprint(vae)}); set the same `vae` / `pretrained` / `preset` as the run that wrote it"
         )

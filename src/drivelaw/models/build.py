@@ -8,6 +8,8 @@ A pretrained folder has the diffusers pipeline layout::
     <folder>/tokenizer/     the T5 tokenizer
 
 Nothing is ever downloaded (``local_files_only=True``); a missing piece is named in the error.
+A separate ``vae`` folder (one diffusers ``vae/`` folder: ``config.json`` + weights, such as a
+stage-0 export) replaces the VAE of the preset or of the pretrained folder.
 """
 
 from __future__ import annotations
@@ -48,9 +50,23 @@ def check_pretrained_folder(folder: str | Path, parts: tuple[str, ...] = PRETRAI
     return path
 
 
-def build_vae(preset: VideoModelPreset, pretrained: str | None = None) -> VideoVAE:
+def check_vae_folder(folder: str | Path) -> Path:
+    path = Path(folder).expanduser()
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(
+            f"vae {str(path)!r} is not a diffusers VAE folder (no config.json); point `vae` at a folder that "
+            "`AutoencoderKLLTXVideo.save_pretrained` wrote (e.g. `drivelaw export` of a stage-0 checkpoint, or "
+            "<LTX-Video folder>/vae), or set it to null"
+        )
+    return path
+
+
+def build_vae(preset: VideoModelPreset, pretrained: str | None = None, vae: str | Path | None = None) -> VideoVAE:
+    """The VAE of the ``vae`` folder if given, else of ``pretrained``, else random ``preset`` weights."""
     from diffusers import AutoencoderKLLTXVideo
 
+    if vae:
+        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(check_vae_folder(vae), local_files_only=True))
     if pretrained:
         folder = check_pretrained_folder(pretrained, ("vae",))
         return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder / "vae", local_files_only=True))
@@ -83,24 +99,28 @@ def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None) 
     return PromptEncoder(encoder, tokenizer, max_tokens=preset.max_prompt_tokens)
 
 
-def build_video_models(preset: str = "tiny", pretrained: str | None = None, seed: int | None = 0) -> VideoModels:
-    """The VAE, Video DiT and prompt encoder: random ``preset`` weights (seeded) or ``pretrained``."""
+def build_video_models(
+    preset: str = "tiny", pretrained: str | None = None, seed: int | None = 0, vae: str | Path | None = None
+) -> VideoModels:
+    """The VAE, Video DiT and prompt encoder: random ``preset`` weights (seeded) or ``pretrained``;
+    ``vae`` (a diffusers VAE folder) replaces the VAE."""
     spec = video_preset(preset)
     if pretrained:
         check_pretrained_folder(pretrained)
     with torch.random.fork_rng(enabled=seed is not None):
         if seed is not None:
             torch.manual_seed(seed)
-        vae = build_vae(spec, pretrained)
-        dit = build_dit(spec, pretrained, vae)
+        autoencoder = build_vae(spec, pretrained, vae)
+        dit = build_dit(spec, pretrained, autoencoder)
         text = build_text_encoder(spec, pretrained)
-    if dit.transformer.config.in_channels != vae.latent_channels:
+    if dit.transformer.config.in_channels != autoencoder.latent_channels:
         raise ValueError(
-            f"the transformer takes {dit.transformer.config.in_channels} latent channels, the VAE makes {vae.latent_channels}"
+            f"the transformer takes {dit.transformer.config.in_channels} latent channels, the VAE makes "
+            f"{autoencoder.latent_channels}" + (f" (vae {str(vae)!r}: was it trained for another preset?)" if vae else "")
         )
     if dit.transformer.config.caption_channels != text.hidden_size:
         raise ValueError(
             f"the transformer expects {dit.transformer.config.caption_channels}-d prompt embeddings, "
             f"the text encoder gives {text.hidden_size}"
         )
-    return VideoModels(vae, dit, text)
+    return VideoModels(autoencoder, dit, text)

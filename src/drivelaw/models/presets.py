@@ -1,10 +1,12 @@
 """Model sizes in one place: ``tiny`` (CPU, seconds) beside ``paper`` (DriveLaW's sizes).
 
-``paper`` follows the public LTX-Video 0.9.1 layout (the one the DriveLaW paper builds on): a
-128-channel causal VAE with 32x32 spatial and 8x temporal compression and a timestep-conditioned
-decoder, a 28-block Video DiT of width 2048 (32 heads x 64) with 1x1x1 patches, and T5-XXL
-(4096-d) prompt embeddings. ``tiny`` keeps every structural choice (compression ratios, causal
-encoder, timestep conditioning, per-token timesteps) at a width that trains on a laptop CPU.
+``paper`` is the public LTX-Video 0.9.1 configuration (the one the DriveLaW paper builds on),
+key for key as its ``vae/``, ``transformer/`` and ``text_encoder/`` configs: a 128-channel causal
+VAE with 32x32 spatial and 8x temporal compression and a timestep-conditioned decoder, a 28-block
+Video DiT of width 2048 (32 heads x 64) with 1x1x1 patches, and T5-XXL (4096-d) prompt
+embeddings, so 0.9.1 weights load into ``pretrained: null`` + ``preset: paper`` shapes.
+``tiny`` keeps every structural choice (compression ratios, causal encoder, timestep
+conditioning, per-token timesteps) at a width that trains on a laptop CPU.
 Real runs load weights from a local diffusers folder and take the sizes from it instead.
 """
 
@@ -31,9 +33,18 @@ class VideoModelPreset:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-# The decoder layout that supports timestep conditioning in diffusers 0.43 (LTX 0.9.1's):
-# width-changing up-blocks fail with temb, these residual 2x up-blocks do not.
-_DECODER_LAYOUT = dict(
+# LTX-Video 0.9.1's VAE (diffusers' ``scripts/convert_ltx_to_diffusers.py``, ``get_vae_config("0.9.1")``):
+# causal encoder, 4x4 patches then three 2x spatio-temporal downsamplings (32x32x8), residual 2x
+# up-blocks, noise injection in the three outer decoder blocks, timestep-conditioned decoder.
+LTX_091_VAE: dict[str, Any] = dict(
+    in_channels=3,
+    out_channels=3,
+    latent_channels=128,
+    block_out_channels=(128, 256, 512, 512),
+    decoder_block_out_channels=(256, 512, 1024),
+    layers_per_block=(4, 3, 3, 3, 4),
+    decoder_layers_per_block=(5, 6, 7, 8),
+    spatio_temporal_scaling=(True, True, True, False),
     decoder_spatio_temporal_scaling=(True, True, True),
     decoder_inject_noise=(True, True, True, False),
     upsample_residual=(True, True, True),
@@ -41,55 +52,73 @@ _DECODER_LAYOUT = dict(
     timestep_conditioning=True,
     patch_size=4,
     patch_size_t=1,
+    resnet_norm_eps=1e-6,
+    scaling_factor=1.0,
     encoder_causal=True,
     decoder_causal=False,
-    spatio_temporal_scaling=(True, True, True, False),
+)
+
+# LTX-Video 0.9.x's transformer (diffusers' ``LTXVideoTransformer3DModel`` defaults, which the
+# conversion script instantiates): 28 blocks of width 2048 (32 heads x 64), 1x1x1 patches.
+LTX_091_TRANSFORMER: dict[str, Any] = dict(
+    in_channels=128,
+    out_channels=128,
+    patch_size=1,
+    patch_size_t=1,
+    num_attention_heads=32,
+    attention_head_dim=64,
+    cross_attention_dim=2048,
+    num_layers=28,
+    activation_fn="gelu-approximate",
+    qk_norm="rms_norm_across_heads",
+    norm_elementwise_affine=False,
+    norm_eps=1e-6,
+    caption_channels=4096,
+    attention_bias=True,
+    attention_out_bias=True,
+)
+
+# google/t5-v1_1-xxl's encoder (LTX-Video's text encoder).
+T5_V1_1_XXL: dict[str, Any] = dict(
+    d_model=4096,
+    d_kv=64,
+    d_ff=10240,
+    num_layers=24,
+    num_heads=64,
+    relative_attention_num_buckets=32,
+    relative_attention_max_distance=128,
+    dropout_rate=0.1,
+    layer_norm_epsilon=1e-6,
+    feed_forward_proj="gated-gelu",
 )
 
 VIDEO_PRESETS: dict[str, VideoModelPreset] = {
+    # The 0.9.1 layout at a CPU width: same blocks, compression, noise injection and timestep
+    # conditioning; 64 latent channels (1:384 at 32x32x8, twice LTX's ratio) keep 128x64 clips
+    # reconstructable after a few minutes of training (drivelaw.lit.vae_cache).
     "tiny": VideoModelPreset(
-        vae=dict(
-            latent_channels=16,
-            block_out_channels=(16, 32, 64, 64),
-            decoder_block_out_channels=(16, 32, 64),
-            layers_per_block=(1, 1, 1, 1, 1),
-            decoder_layers_per_block=(1, 1, 1, 1),
-            **_DECODER_LAYOUT,
-        ),
-        transformer=dict(
-            in_channels=16,
-            out_channels=16,
-            num_attention_heads=4,
-            attention_head_dim=16,
-            cross_attention_dim=64,
-            num_layers=4,
-            caption_channels=32,
-        ),
-        text_encoder=dict(d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4, feed_forward_proj="gated-gelu"),
+        vae={
+            **LTX_091_VAE,
+            "latent_channels": 64,
+            "block_out_channels": (32, 64, 128, 128),
+            "decoder_block_out_channels": (32, 64, 128),
+            "layers_per_block": (1, 1, 1, 1, 1),
+            "decoder_layers_per_block": (1, 1, 1, 1),
+        },
+        transformer={
+            **LTX_091_TRANSFORMER,
+            "in_channels": 64,
+            "out_channels": 64,
+            "num_attention_heads": 4,
+            "attention_head_dim": 16,
+            "cross_attention_dim": 64,
+            "num_layers": 4,
+            "caption_channels": 32,
+        },
+        text_encoder={**T5_V1_1_XXL, "d_model": 32, "d_kv": 8, "d_ff": 64, "num_layers": 2, "num_heads": 4},
         max_prompt_tokens=128,
     ),
-    "paper": VideoModelPreset(
-        vae=dict(
-            latent_channels=128,
-            block_out_channels=(128, 256, 512, 512),
-            decoder_block_out_channels=(128, 256, 512),
-            layers_per_block=(4, 3, 3, 3, 4),
-            decoder_layers_per_block=(5, 6, 7, 8),
-            **_DECODER_LAYOUT,
-        ),
-        transformer=dict(
-            in_channels=128,
-            out_channels=128,
-            num_attention_heads=32,
-            attention_head_dim=64,
-            cross_attention_dim=2048,
-            num_layers=28,
-            caption_channels=4096,
-        ),
-        # T5-XXL v1.1 encoder.
-        text_encoder=dict(d_model=4096, d_kv=64, d_ff=10240, num_layers=24, num_heads=64, feed_forward_proj="gated-gelu"),
-        max_prompt_tokens=128,
-    ),
+    "paper": VideoModelPreset(vae=LTX_091_VAE, transformer=LTX_091_TRANSFORMER, text_encoder=T5_V1_1_XXL, max_prompt_tokens=128),
 }
 
 

@@ -10,6 +10,7 @@ digits), deterministically and offline.
 
 from __future__ import annotations
 
+import logging
 from collections import OrderedDict
 
 import torch
@@ -18,6 +19,7 @@ from torch import nn
 from drivelaw.data import prompts as prompt_templates
 
 SPECIAL_TOKENS = ("<pad>", "</s>", "<unk>")
+log = logging.getLogger(__name__)
 
 
 def prompt_vocabulary() -> list[str]:
@@ -64,15 +66,28 @@ class PromptEncoder(nn.Module):
     def hidden_size(self) -> int:
         return self.encoder.config.d_model
 
+    def warn_if_truncated(self, texts: list[str]) -> None:
+        """Say which prompts are longer than ``max_tokens`` (they are cut, as LTX-Video cuts them)."""
+        lengths = [len(ids) for ids in self.tokenizer(texts, truncation=False).input_ids]
+        for text, length in zip(texts, lengths):
+            if length > self.max_tokens:
+                log.warning(
+                    "prompt of %d tokens cut to the text encoder's %d (max_prompt_tokens); the end is lost: ...%s",
+                    length, self.max_tokens, text[-60:],
+                )
+
     @torch.no_grad()
     def _run(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        self.warn_if_truncated(texts)
         tokens = self.tokenizer(
             texts, padding="max_length", max_length=self.max_tokens, truncation=True, return_tensors="pt"
         )
         device = next(self.encoder.parameters()).device
         ids, mask = tokens.input_ids.to(device), tokens.attention_mask.to(device)
         self.encoder_calls += 1
-        return self.encoder(input_ids=ids, attention_mask=mask).last_hidden_state, mask
+        # As LTX-Video's pipeline: T5 runs over the padded ids without an attention mask (its DiT was
+        # trained on those states); the mask goes to the DiT's cross-attention instead.
+        return self.encoder(input_ids=ids).last_hidden_state, mask
 
     @torch.no_grad()
     def forward(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -65,17 +65,41 @@ class VideoVAE(nn.Module):
         mean, std = self._stats(latents)
         return (latents - mean) / std
 
+    def denormalize(self, latents: torch.Tensor) -> torch.Tensor:
+        """Normalized latents -> the VAE's raw latent space (LTX's ``_denormalize_latents``)."""
+        mean, std = self._stats(latents)
+        return latents.to(self.vae.dtype) * std + mean
+
     @torch.no_grad()
-    def decode(self, latents: torch.Tensor, timestep: float | torch.Tensor | None = None) -> torch.Tensor:
+    def decode(
+        self,
+        latents: torch.Tensor,
+        timestep: float | None = None,
+        noise_scale: float | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Normalized latents ``(B, C, F, h, w)`` -> video ``(B, 3, T, H, W)`` clamped to [-1, 1].
 
-        ``timestep`` is the noise level of ``latents`` for the timestep-conditioned decoder
-        (hybrid decoding: D(z_t1, t1)); ``None`` decodes as clean (t = 0).
+        Hybrid decoding (paper sec. 3.2, as LTX-Video's pipeline does it): with a ``timestep``, the
+        raw latents of every frame (conditioning frames too) are noised,
+        ``z = (1 - s) z + s eps`` with ``s = noise_scale`` (default: ``timestep``), and the
+        timestep-conditioned decoder maps them to pixels at ``temb = timestep``: the last
+        denoising step happens in pixel space. ``None`` decodes as clean (``temb = 0`` when the
+        decoder is timestep-conditioned). A decoder without timestep conditioning refuses a
+        timestep rather than silently ignoring it.
         """
-        mean, std = self._stats(latents)
-        raw = latents.to(self.vae.dtype) * std + mean
+        raw = self.denormalize(latents)
         temb = None
-        if self.timestep_conditioning:
-            value = 0.0 if timestep is None else timestep
-            temb = torch.as_tensor(value, dtype=raw.dtype, device=raw.device).expand(raw.shape[0]).contiguous()
+        if timestep is not None:
+            if not self.timestep_conditioning:
+                raise ValueError(
+                    f"hybrid decoding at timestep {timestep} needs a timestep-conditioned VAE decoder, and this "
+                    "VAE has timestep_conditioning: false; set hybrid_t1: null (or use an LTX-Video >= 0.9.1 VAE)"
+                )
+            scale = timestep if noise_scale is None else noise_scale
+            noise = torch.randn(raw.shape, generator=generator, device=raw.device, dtype=raw.dtype)
+            raw = (1.0 - scale) * raw + scale * noise
+            temb = torch.full((raw.shape[0],), float(timestep), dtype=raw.dtype, device=raw.device)
+        elif self.timestep_conditioning:
+            temb = torch.zeros(raw.shape[0], dtype=raw.dtype, device=raw.device)
         return self.vae.decode(raw, temb=temb).sample.clamp(-1.0, 1.0)  # (B, 3, T, H, W)

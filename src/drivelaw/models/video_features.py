@@ -7,7 +7,9 @@ one per future pose, 0.5 s apart). RoPE sees the latent frames ``1 / history_rat
 since the DiT is told a frame rate of ``temporal_compression x history_rate_hz``.
 
 At denoise step ``k`` (1 = the first step, the paper's default) the sampler first runs ``k - 1``
-Euler steps of an ``sampling_steps``-step schedule, then one DiT pass whose per-block hidden
+Euler steps of the ``sampling_steps``-step schedule that video generation uses (the same
+:class:`~drivelaw.diffusion.schedules.FlowSchedule`, the same token-count shift, or the same
+``sampling_shift`` override), then one DiT pass whose per-block hidden
 states ``(B, N, D)`` are captured by forward hooks on ``transformer_blocks[i]``. Tokens are
 ordered (frame, row, column); ``pool`` averages ``pool x pool`` spatial neighbourhoods per frame.
 """
@@ -23,6 +25,7 @@ from torch import nn
 
 from drivelaw.diffusion.flow import conditioning_frame_mask
 from drivelaw.diffusion.sampler import FlowEulerSampler
+from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule
 from drivelaw.models.text import PromptEncoder
 from drivelaw.models.vae import VideoVAE
 from drivelaw.models.video_dit import VideoDiT
@@ -64,10 +67,11 @@ class VideoDiTFeatures(nn.Module):
         blocks: Sequence[int] | None = None,
         denoise_step: int = 1,
         sampling_steps: int = 30,
-        sampling_shift: float = 1.0,
+        sampling_shift: float | None = None,
         future_frames: int = 8,
         history_rate_hz: float = 2.0,
         pool: int = 1,
+        schedule: FlowSchedule = LTX_VIDEO_091,
     ) -> None:
         super().__init__()
         self.vae, self.dit, self.text = vae, dit, text
@@ -81,7 +85,9 @@ class VideoDiTFeatures(nn.Module):
         if pool < 1 or future_frames < 1:
             raise ValueError(f"pool={pool} and future_frames={future_frames} must be >= 1")
         self.denoise_step = denoise_step
-        self.sampler = FlowEulerSampler(sampling_steps, shift=sampling_shift)
+        self.sampler = FlowEulerSampler(sampling_steps, schedule)
+        self.sampling_steps = sampling_steps
+        self.sampling_shift = sampling_shift
         self.future_frames = future_frames
         self.history_rate_hz = history_rate_hz
         self.pool = pool
@@ -97,6 +103,16 @@ class VideoDiTFeatures(nn.Module):
     @property
     def fps(self) -> float:
         return self.vae.temporal_compression * self.history_rate_hz
+
+    def step_sigmas(self, num_tokens: int) -> list[float]:
+        """The generation schedule's levels ``[sampling_steps + 1]`` for ``num_tokens`` latent tokens."""
+        self.sampler.set_timesteps(self.sampling_steps, num_tokens=num_tokens, shift=self.sampling_shift)
+        return self.sampler.sigma_values
+
+    def feature_sigma(self, latent_shape: tuple[int, int, int]) -> float:
+        """Noise level of the generated tokens at the denoise step, for latents ``(F, h, w)`` (history + future)."""
+        frames, height, width = latent_shape
+        return self.step_sigmas(frames * height * width)[self.denoise_step - 1]
 
     def encode_history(self, history: torch.Tensor) -> torch.Tensor:
         """``(B, 3, T, H, W)`` -> normalized latents ``(B, C, T, h, w)``, one latent frame per image."""
@@ -137,7 +153,7 @@ class VideoDiTFeatures(nn.Module):
         def denoise(x, sigma):
             return self.dit(x, sigma.to(dtype), prompt_embeds, prompt_mask, self.fps)
 
-        sigmas = self.sampler.sigma_values
+        sigmas = self.step_sigmas(frames * height * width)
         for index in range(self.denoise_step - 1):
             sigma = torch.where(clean, 0.0, sigmas[index]).to(dtype)
             sigma_next = torch.where(clean, 0.0, sigmas[index + 1]).to(dtype)

@@ -1,0 +1,122 @@
+"""A trained VAE for the embedded default: ``vae: synthetic`` trains one on synthetic clips on
+first use and caches it, the way ``source: synthetic`` caches shards.
+
+A random frozen VAE makes every generated frame static, whatever the Video DiT learns, so the
+tiny overlay points ``model.init_args.vae`` here. :func:`synthetic_vae_folder` runs stage 0
+(:class:`~drivelaw.lit.vae.VideoAutoencoder` on :class:`~drivelaw.data.VideoClipDataModule` with
+``source: synthetic``) with :class:`SyntheticVAE`'s recipe, with a progress bar, and saves the
+VAE with ``save_pretrained`` into ``<cache>/vae/<preset>-<digest>/`` (a diffusers ``vae/`` folder;
+the digest covers the recipe, the preset's VAE config and the synthetic data spec), plus
+``drivelaw_vae.json`` with the recipe and the held-out reconstruction PSNR. The folder is
+written under a temporary name and renamed when complete, so an interrupted run leaves nothing
+that a later run would trust.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from drivelaw.data.datamodules import SyntheticData
+from drivelaw.data.synthetic import default_cache_dir
+
+log = logging.getLogger(__name__)
+
+SYNTHETIC = "synthetic"
+"""The ``vae`` value that asks for this cache."""
+RECORD = "drivelaw_vae.json"
+
+
+@dataclass(frozen=True)
+class SyntheticVAE:
+    """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 3 minutes on 2 CPU cores)."""
+
+    steps: int = 1500
+    batch_size: int = 4
+    num_frames: int = 9
+    """Frames per training clip (1 + 8: one causal first frame and one 8-frame latent group)."""
+    width: int = 128
+    height: int = 64
+    lr: float = 5e-4
+    dwt_weight: float = 0.1
+    sample_posterior: bool = False
+    """Decode the posterior mean in training: at this scale a sampled posterior only slows learning."""
+    data: SyntheticData = field(
+        default_factory=lambda: SyntheticData(
+            train_scenes=32, val_scenes=8, frames=49, width=128, height=64, seed=7, scenes_per_shard=8
+        )
+    )
+    """Synthetic clips the VAE learns from (their own world seed: the DiT's data is not reused)."""
+    val_batches: int = 4
+    seed: int = 0
+
+    def digest(self, preset: str) -> str:
+        from drivelaw.models.presets import video_preset
+
+        payload = json.dumps({"recipe": asdict(self), "preset": preset, "vae": video_preset(preset).vae}, sort_keys=True, default=str)
+        return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = None, cache_dir: str | os.PathLike | None = None) -> Path:
+    """The cached VAE folder for ``preset`` trained with ``recipe``; trains it first if missing."""
+    recipe = recipe or SyntheticVAE()
+    root = Path(cache_dir or default_cache_dir()) / "vae"
+    folder = root / f"{preset}-{recipe.digest(preset)}"
+    if (folder / RECORD).is_file():
+        return folder
+    log.warning(
+        "vae: synthetic: training the %s VAE once on synthetic clips (%d steps, a few minutes on a CPU); "
+        "it is cached in %s", preset, recipe.steps, folder,
+    )
+    partial = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
+    record = train_synthetic_vae(preset, recipe, partial)
+    if (folder / RECORD).is_file():  # another process finished first: keep its folder
+        shutil.rmtree(partial, ignore_errors=True)
+        return folder
+    shutil.rmtree(folder, ignore_errors=True)  # a folder without its record is incomplete
+    partial.rename(folder)
+    log.warning("vae: synthetic: held-out reconstruction PSNR %.1f dB; saved to %s", record["val_psnr_db"], folder)
+    return folder
+
+
+def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
+    """Run stage 0 with ``recipe`` and save the VAE and its record into ``out``; returns the record."""
+    import lightning as L
+    import torch
+
+    from drivelaw.data.datamodules import VideoClipDataModule
+    from drivelaw.lit.vae import VideoAutoencoder
+
+    data = VideoClipDataModule(
+        num_frames=recipe.num_frames, width=recipe.width, height=recipe.height, history_frames=1,
+        source="synthetic", synthetic=recipe.data, batch_size=recipe.batch_size, num_workers=1, seed=recipe.seed,
+    )
+    model = VideoAutoencoder(
+        preset=preset, optimizer=lambda params: torch.optim.AdamW(params, lr=recipe.lr, weight_decay=0.0),
+        dwt_weight=recipe.dwt_weight, sample_posterior=recipe.sample_posterior, seed=recipe.seed,
+    )
+    common = dict(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_model_summary=False, default_root_dir=str(out))
+    trainer = L.Trainer(max_steps=recipe.steps, limit_val_batches=0, **common)
+    with torch.random.fork_rng():
+        torch.manual_seed(recipe.seed)
+        trainer.fit(model, datamodule=data)
+    metrics = L.Trainer(limit_val_batches=recipe.val_batches, enable_progress_bar=False, **common).validate(
+        model, datamodule=data, verbose=False
+    )[0]
+    out.mkdir(parents=True, exist_ok=True)
+    model.vae.save_pretrained(out, safe_serialization=True)
+    record = {"recipe": asdict(recipe), "preset": preset, "val_psnr_db": float(metrics["val/psnr"]), "steps": trainer.global_step}
+    (out / RECORD).write_text(json.dumps(record, indent=1, default=str))
+    return record
+
+
+def resolve_vae(vae: str | None, preset: str) -> str | None:
+    """A ``vae`` value as a folder: ``synthetic`` becomes :func:`synthetic_vae_folder` of ``preset``."""
+    if vae == SYNTHETIC:
+        return str(synthetic_vae_folder(preset))
+    return vae

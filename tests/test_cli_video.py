@@ -99,10 +99,13 @@ def test_tiny_stage3_without_stage2_says_it_plans_on_an_untrained_dit(tmp_path, 
 
 
 def one_line_error(capsys, argv) -> str:
+    """Run a command that must fail: exit 2, no traceback, the error on one line (progress bars aside)."""
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    return err
+    assert "Traceback" not in err, err
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and errors[0].startswith(f"drivelaw {argv[0]}: error: "), err
+    return errors[0]
 
 
 def test_stage_config_without_the_ltx_weights_stops_at_start_up_in_one_line(tmp_path, capsys):
@@ -132,3 +135,10 @@ def test_wrong_video_checkpoint_names_video_checkpoint(tmp_path, capsys, what):
     assert f"video_checkpoint '{path}'" in err and "stage-2 checkpoint" in err
     if what == "planner":
         assert "stage-3 planner checkpoint" in err
+
+
+def test_model_and_data_history_frames_must_agree(tmp_path, capsys):
+    err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                                  *SHRINK, f"--trainer.default_root_dir={tmp_path}", f"--data.init_args.cache_dir={tmp_path}",
+                                  "--data.init_args.history_frames=1", "--trainer.logger=false"])
+    assert "model.init_args.history_frames=9 but data.init_args.history_frames=1" in err

@@ -52,3 +52,25 @@ def test_video_only_clip_gets_the_template_without_motion_terms():
 
 def test_bins_are_configurable():
     assert "low speed" in motion_prompt(arc_ego(17, 8.0, speed=8.0), 8.0, 9, bins=PromptBins(low_speed=9.0))
+
+
+def test_one_frame_past_reads_frame_zero_only():
+    ego = arc_ego(17, 8.0, speed=6.0)
+    other_future = ego.copy()
+    other_future[1:, :2] += 5.0  # a jump right after the one conditioning frame
+    other_future[1:, 3] = 20.0
+    assert motion_prompt(ego, 8.0, history_frames=1) == motion_prompt(other_future, 8.0, history_frames=1)
+    turning = arc_ego(17, 8.0, speed=6.0, yaw_rate=0.5)
+    assert "turning left" in motion_prompt(turning, 8.0, history_frames=1)  # from frame 0's own yaw rate
+    assert "forward 0.0 m" in motion_prompt(turning, 8.0, history_frames=1)
+
+
+def test_prompt_longer_than_the_text_encoder_warns_with_its_token_count(caplog):
+    from drivelaw.models.build import build_text_encoder
+    from drivelaw.models.presets import video_preset
+
+    encoder = build_text_encoder(video_preset("tiny"))
+    encoder(["moving at low speed"])
+    assert "cut to" not in caplog.text
+    encoder([" ".join(["moving at low speed"] * 60)])
+    assert "prompt of 241 tokens cut to the text encoder's 128" in caplog.text

@@ -11,10 +11,17 @@ Losses (LTX-Video's VAE recipe as the DriveLaW appendix lists it), on clips ``(B
   (input, reconstruction) pairs in both orders, hinge loss, from step ``gan_start_step`` with
   weight ``gan_weight`` (0: no discriminator is built).
 
-The decoder is timestep-conditioned (hybrid decoding, paper sec. 3.2): with probability
-``decode_noise_probability`` a clip's raw latents are noised, ``z = (1 - t) z + t eps`` with
-``t ~ U[0, max_decode_timestep]``, and decoded at ``temb = t``, so that at inference the decoder
-can take the last denoising step itself; otherwise it decodes clean latents at ``temb = 0``.
+The decoder is timestep-conditioned (hybrid decoding, paper sec. 3.2): from step
+``decode_noise_start_step`` on, with probability ``decode_noise_probability`` a clip's raw latents
+are noised, ``z = (1 - t) z + t eps`` with ``t ~ U[0, max_decode_timestep]``, and decoded at
+``temb = t``, so that at inference the decoder can take the last denoising step itself;
+otherwise it decodes clean latents at ``temb = 0``. A VAE trained from scratch starts with the
+decoder's timestep embeddings at zero (their last linear layer zero-initialized, as adaLN-zero
+does), so the timestep has no effect until training gives it one. Measured on the tiny preset
+(1200 steps, 8 held-out clips): noised decoding (t <= 0.05) from step 0 ended at 17.2 dB
+against 23.3 dB without it (zero-initialized embeddings did not help in the first 300 steps
+either); started at step 900 it ended at 23.4 dB, and decoding with LTX's 0.025 noise at
+t = 0.05 then costs 0.1 dB. Train it late (``decode_noise_start_step``).
 
 The VAE's ``latents_mean`` / ``latents_std`` buffers (what the diffusion models normalize latents
 with) follow an exponential moving average of the per-channel statistics of the posterior means
@@ -50,6 +57,14 @@ def psnr(reconstruction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return 10.0 * torch.log10(4.0 / mse.clamp_min(1e-10))
 
 
+def zero_timestep_embeddings(vae) -> None:
+    """Zero the last linear layer of every decoder timestep embedding: the timestep starts without effect."""
+    for name, module in vae.decoder.named_modules():
+        if name.endswith("timestep_embedder.linear_2"):
+            torch.nn.init.zeros_(module.weight)
+            torch.nn.init.zeros_(module.bias)
+
+
 class VideoAutoencoder(L.LightningModule):
     def __init__(
         self,
@@ -69,6 +84,7 @@ class VideoAutoencoder(L.LightningModule):
         sample_posterior: bool = True,
         decode_noise_probability: float = 0.5,
         max_decode_timestep: float = 0.2,
+        decode_noise_start_step: int = 0,
         latent_stats_momentum: float = 0.99,
         gradient_clip: float | None = 1.0,
         seed: int = 0,
@@ -91,6 +107,7 @@ class VideoAutoencoder(L.LightningModule):
             sample_posterior: Decode a posterior sample (true) or its mean in training.
             decode_noise_probability: Share of clips decoded from noised latents at ``temb = t``.
             max_decode_timestep: Upper bound of that ``t`` (LTX-Video 0.9.1 decodes at 0.05).
+            decode_noise_start_step: Step from which noised decoding is trained.
             latent_stats_momentum: EMA momentum of the per-channel latent statistics.
             gradient_clip: Max gradient norm of each optimizer step (null: no clipping).
             seed: Seed of the random initialization when ``pretrained`` is null.
@@ -112,6 +129,8 @@ class VideoAutoencoder(L.LightningModule):
             torch.manual_seed(seed)
             start = build_vae(video_preset(preset), pretrained, resolve_vae(vae, preset))
             self.vae = start.vae.requires_grad_(True)  # the diffusers model itself, trainable
+            if not pretrained and not vae:
+                zero_timestep_embeddings(self.vae)
             self.discriminator = PairedDiscriminator(discriminator_channels) if gan_weight > 0 else None
         self.vae.train()
         self.register_buffer("latent_stats_updates", torch.zeros((), dtype=torch.long))
@@ -132,6 +151,7 @@ class VideoAutoencoder(L.LightningModule):
         hp = self.hparams
         t = torch.rand(batch_size, generator=generator, device=self.device) * hp.max_decode_timestep
         noised = torch.rand(batch_size, generator=generator, device=self.device) < hp.decode_noise_probability
+        noised &= self.global_step >= hp.decode_noise_start_step
         return torch.where(noised, t, torch.zeros_like(t))
 
     @torch.no_grad()

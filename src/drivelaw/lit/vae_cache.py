@@ -34,7 +34,14 @@ RECORD = "drivelaw_vae.json"
 
 @dataclass(frozen=True)
 class SyntheticVAE:
-    """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 3 minutes on 2 CPU cores)."""
+    """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 6-7 minutes on 2 CPU cores,
+    rendering included; 24.0 dB held-out PSNR).
+
+    Measured while choosing it (tiny preset, 128x64, 1500 steps, PSNR on 8 held-out clips): the
+    number of distinct scenes is what matters at this budget (160 scenes x 17 frames: 19.4 dB,
+    320 x 9: 21.1 dB, 640 x 9: 24.0 dB); a sampled posterior and a learning rate of 1e-3 only
+    slowed learning, and so did noised decoding from the first step (see VideoAutoencoder).
+    """
 
     steps: int = 1500
     batch_size: int = 4
@@ -43,16 +50,24 @@ class SyntheticVAE:
     width: int = 128
     height: int = 64
     lr: float = 5e-4
+    """Learning rate after a linear warm-up over ``warmup_steps``; constant, then a tenth for the
+    last ``cooldown_steps`` (a cosine decay over the whole run was no better: 19.1 against 19.4 dB
+    at 160 scenes)."""
+    warmup_steps: int = 50
+    cooldown_steps: int = 100
     dwt_weight: float = 0.1
     sample_posterior: bool = False
     """Decode the posterior mean in training: at this scale a sampled posterior only slows learning."""
+    decode_noise_start_step: int = 1100
+    """Noised decoding (hybrid decoding's training) in the last steps only; see VideoAutoencoder."""
+    max_decode_timestep: float = 0.1
     data: SyntheticData = field(
         default_factory=lambda: SyntheticData(
-            train_scenes=32, val_scenes=8, frames=49, width=128, height=64, seed=7, scenes_per_shard=8
+            train_scenes=640, val_scenes=8, frames=9, width=128, height=64, seed=7, scenes_per_shard=16
         )
     )
     """Synthetic clips the VAE learns from (their own world seed: the DiT's data is not reused)."""
-    val_batches: int = 4
+    val_batches: int = 2
     seed: int = 0
 
     def digest(self, preset: str) -> str:
@@ -60,6 +75,12 @@ class SyntheticVAE:
 
         payload = json.dumps({"recipe": asdict(self), "preset": preset, "vae": video_preset(preset).vae}, sort_keys=True, default=str)
         return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+    def lr_factor(self, step: int) -> float:
+        """Multiplier of ``lr`` at ``step``: linear warm-up, 1, then 0.1 for the last steps."""
+        if step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        return 0.1 if step >= self.steps - self.cooldown_steps else 1.0
 
 
 def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = None, cache_dir: str | os.PathLike | None = None) -> Path:
@@ -97,8 +118,14 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
         source="synthetic", synthetic=recipe.data, batch_size=recipe.batch_size, num_workers=1, seed=recipe.seed,
     )
     model = VideoAutoencoder(
-        preset=preset, optimizer=lambda params: torch.optim.AdamW(params, lr=recipe.lr, weight_decay=0.0),
-        dwt_weight=recipe.dwt_weight, sample_posterior=recipe.sample_posterior, seed=recipe.seed,
+        preset=preset,
+        optimizer=lambda params: torch.optim.AdamW(params, lr=recipe.lr, weight_decay=0.0),
+        lr_scheduler=lambda optimizer: torch.optim.lr_scheduler.LambdaLR(optimizer, recipe.lr_factor),
+        dwt_weight=recipe.dwt_weight,
+        sample_posterior=recipe.sample_posterior,
+        decode_noise_start_step=recipe.decode_noise_start_step,
+        max_decode_timestep=recipe.max_decode_timestep,
+        seed=recipe.seed,
     )
     common = dict(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_model_summary=False, default_root_dir=str(out))
     trainer = L.Trainer(max_steps=recipe.steps, limit_val_batches=0, **common)

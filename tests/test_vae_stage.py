@@ -1,0 +1,194 @@
+"""Stage 0: the VAE's losses, its LightningModule (GAN on and off), latent statistics, export, and
+the presets held against LTX-Video 0.9.1's configs."""
+
+import json
+
+import lightning as L
+import pytest
+import torch
+from diffusers import AutoencoderKLLTXVideo, LTXVideoTransformer3DModel
+from transformers import T5Config
+
+from drivelaw.lit.vae import VideoAutoencoder, psnr
+from drivelaw.models.presets import video_preset
+from drivelaw.models.vae_losses import (
+    PairedDiscriminator,
+    haar_dwt3d,
+    hinge_discriminator_loss,
+    video_dwt_loss,
+)
+
+# ---------------------------------------------------------------------------------------------
+# LTX-Video 0.9.1's configs as its folders hold them (vae/config.json, transformer/config.json,
+# text_encoder/config.json of google/t5-v1_1-xxl), written out here, not imported from the code.
+# ---------------------------------------------------------------------------------------------
+
+LTX_091_VAE_CONFIG = {
+    "in_channels": 3, "out_channels": 3, "latent_channels": 128,
+    "block_out_channels": [128, 256, 512, 512], "decoder_block_out_channels": [256, 512, 1024],
+    "layers_per_block": [4, 3, 3, 3, 4], "decoder_layers_per_block": [5, 6, 7, 8],
+    "spatio_temporal_scaling": [True, True, True, False], "decoder_spatio_temporal_scaling": [True, True, True],
+    "decoder_inject_noise": [True, True, True, False], "upsample_residual": [True, True, True],
+    "upsample_factor": [2, 2, 2], "timestep_conditioning": True, "patch_size": 4, "patch_size_t": 1,
+    "resnet_norm_eps": 1e-6, "scaling_factor": 1.0, "encoder_causal": True, "decoder_causal": False,
+    "down_block_types": ["LTXVideoDownBlock3D"] * 4, "downsample_type": ["conv"] * 4,
+}  # fmt: skip
+LTX_091_TRANSFORMER_CONFIG = {
+    "in_channels": 128, "out_channels": 128, "patch_size": 1, "patch_size_t": 1, "num_attention_heads": 32,
+    "attention_head_dim": 64, "cross_attention_dim": 2048, "num_layers": 28, "activation_fn": "gelu-approximate",
+    "qk_norm": "rms_norm_across_heads", "norm_elementwise_affine": False, "norm_eps": 1e-6, "caption_channels": 4096,
+    "attention_bias": True, "attention_out_bias": True,
+}  # fmt: skip
+T5_XXL_ENCODER_CONFIG = {
+    "d_model": 4096, "d_kv": 64, "d_ff": 10240, "num_layers": 24, "num_heads": 64,
+    "relative_attention_num_buckets": 32, "relative_attention_max_distance": 128, "dropout_rate": 0.1,
+    "layer_norm_epsilon": 1e-6, "feed_forward_proj": "gated-gelu", "dense_act_fn": "gelu_new", "is_gated_act": True,
+}  # fmt: skip
+
+
+def built_config(model_class, kwargs: dict) -> dict:
+    with torch.device("meta"):
+        model = model_class(**kwargs)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dict(model.config).items()}
+
+
+def test_paper_vae_preset_is_ltx_091():
+    config = built_config(AutoencoderKLLTXVideo, video_preset("paper").vae)
+    for key, value in LTX_091_VAE_CONFIG.items():
+        assert config[key] == value, key
+    with torch.device("meta"):
+        vae = AutoencoderKLLTXVideo(**video_preset("paper").vae)
+    assert vae.latents_mean.shape == vae.latents_std.shape == (128,)
+    assert vae.spatial_compression_ratio == 32 and vae.temporal_compression_ratio == 8
+    assert 9.0e8 < sum(p.numel() for p in vae.parameters()) < 9.7e8  # 0.9.1's ~935M (issue: 371M before)
+
+
+def test_paper_transformer_preset_is_ltx_091():
+    config = built_config(LTXVideoTransformer3DModel, video_preset("paper").transformer)
+    for key, value in LTX_091_TRANSFORMER_CONFIG.items():
+        assert config[key] == value, key
+
+
+def test_paper_text_encoder_preset_is_t5_v1_1_xxl():
+    config = T5Config(vocab_size=32128, **video_preset("paper").text_encoder).to_dict()
+    for key, value in T5_XXL_ENCODER_CONFIG.items():
+        assert config[key] == value, key
+    assert video_preset("paper").max_prompt_tokens == 128
+
+
+def test_tiny_vae_keeps_the_091_structure():
+    tiny, paper = video_preset("tiny").vae, video_preset("paper").vae
+    structural = ("spatio_temporal_scaling", "decoder_spatio_temporal_scaling", "decoder_inject_noise", "upsample_residual",
+                  "upsample_factor", "timestep_conditioning", "patch_size", "encoder_causal", "decoder_causal")  # fmt: skip
+    assert all(tiny[key] == paper[key] for key in structural)
+
+
+# ---------------------------------------------------------------------------------------------
+# losses
+# ---------------------------------------------------------------------------------------------
+
+
+def test_haar_dwt3d_is_orthonormal_and_has_eight_bands():
+    video = torch.randn(2, 3, 8, 16, 32, generator=torch.Generator().manual_seed(0))
+    bands = haar_dwt3d(video)
+    assert bands.shape == (2, 8, 3, 4, 8, 16)
+    torch.testing.assert_close(bands.pow(2).sum(), video.pow(2).sum())  # energy preserved
+    flat = torch.ones(1, 3, 8, 16, 32)
+    assert haar_dwt3d(flat)[:, 1:].abs().max() < 1e-6  # a constant clip has no high band
+    assert haar_dwt3d(torch.randn(1, 3, 9, 17, 31)).shape == (1, 8, 3, 5, 9, 16)  # odd sizes padded
+
+
+def test_dwt_loss_weighs_high_bands_like_the_low_band():
+    target = torch.zeros(1, 3, 8, 16, 16)
+    checker = torch.zeros_like(target)
+    checker[..., ::2, :] = 0.1  # a row-wise high-frequency error only
+    offset = torch.full_like(target, 0.1 / 2**0.5)  # a low-frequency error of the same energy... roughly
+    assert video_dwt_loss(checker, target) > 0 and video_dwt_loss(target, target) == 0
+    assert video_dwt_loss(checker, target) > 0.5 * video_dwt_loss(offset, target)
+
+
+def test_paired_discriminator_learns_to_tell_the_real_clip():
+    torch.manual_seed(0)
+    discriminator = PairedDiscriminator(channels=8)
+    optimizer = torch.optim.Adam(discriminator.parameters(), lr=1e-3)
+    real = torch.rand(4, 3, 5, 16, 16) * 2 - 1
+    fake = real.mean(dim=(-1, -2), keepdim=True).expand_as(real)  # blurred "reconstruction"
+    losses = []
+    for _ in range(30):
+        loss = hinge_discriminator_loss(*discriminator.logits_for(real, fake))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# the LightningModule
+# ---------------------------------------------------------------------------------------------
+
+
+class ClipBatches(torch.utils.data.IterableDataset):
+    def __iter__(self):
+        generator = torch.Generator().manual_seed(0)
+        for index in range(64):
+            base = torch.linspace(-1, 1, 64).view(1, 1, 1, 64).expand(3, 9, 32, 64)
+            yield {"video": (base * torch.rand(3, 1, 1, 1, generator=generator)).contiguous(), "key": f"k{index}", "fps": 8.0}
+
+
+def train(model, steps):
+    trainer = L.Trainer(max_steps=steps, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0)  # fmt: skip
+    trainer.fit(model, torch.utils.data.DataLoader(ClipBatches(), batch_size=2))
+    return trainer
+
+
+def test_vae_stage_trains_the_vae_and_its_latent_statistics():
+    model = VideoAutoencoder(preset="tiny", optimizer=lambda p: torch.optim.AdamW(p, lr=5e-4), sample_posterior=False)
+    before = {k: v.clone() for k, v in model.vae.state_dict().items()}
+    batch = next(iter(torch.utils.data.DataLoader(ClipBatches(), batch_size=2)))
+    first = psnr(model.reconstruct(batch["video"], train=False)["reconstruction"].clamp(-1, 1), batch["video"]).mean()
+    train(model, 12)
+    after = psnr(model.reconstruct(batch["video"], train=False)["reconstruction"].clamp(-1, 1), batch["video"]).mean()
+    assert after > first + 1.0
+    assert not torch.equal(before["encoder.conv_in.conv.weight"], model.vae.encoder.conv_in.conv.weight)
+    assert not torch.equal(before["latents_mean"], model.vae.latents_mean) and int(model.latent_stats_updates) == 12
+    # The statistics are those of the posterior means: normalizing with them gives unit scale.
+    means = model.vae.encode(batch["video"]).latent_dist.mode()
+    normalized = (means - model.vae.latents_mean.view(1, -1, 1, 1, 1)) / model.vae.latents_std.view(1, -1, 1, 1, 1)
+    assert 0.3 < normalized.std().item() < 3.0
+
+
+def test_gan_turns_on_at_its_step_and_trains_the_discriminator():
+    model = VideoAutoencoder(preset="tiny", gan_weight=0.5, gan_start_step=4, discriminator_channels=8)
+    before = [p.clone() for p in model.discriminator.parameters()]
+    train(model, 3)
+    assert all(torch.equal(a, b) for a, b in zip(before, model.discriminator.parameters()))  # off before its step
+    train(model, 5)
+    assert not all(torch.equal(a, b) for a, b in zip(before, model.discriminator.parameters()))
+    assert VideoAutoencoder(preset="tiny").discriminator is None
+
+
+def test_decoder_timesteps_follow_the_noise_settings():
+    model = VideoAutoencoder(preset="tiny", decode_noise_probability=0.5, max_decode_timestep=0.2)
+    t = model.decode_timesteps(4000, torch.Generator().manual_seed(0))
+    assert 0.4 < (t > 0).float().mean() < 0.6 and t.max() <= 0.2
+    assert model.decode_timesteps(8, None) is not None
+    with pytest.raises(ValueError, match="max_decode_timestep"):
+        VideoAutoencoder(preset="tiny", max_decode_timestep=1.5)
+
+
+def test_vae_checkpoint_exports_a_vae_folder_that_stages_take(tmp_path):
+    from drivelaw.export import export_checkpoint
+    from drivelaw.lit.video import VideoWorldModel
+
+    model = VideoAutoencoder(preset="tiny")
+    trainer = train(model, 2)
+    trainer.save_checkpoint(tmp_path / "vae.ckpt")
+    record = export_checkpoint(tmp_path / "vae.ckpt", tmp_path / "out")
+    assert record["kind"] == "vae" and (tmp_path / "out" / "vae" / "config.json").is_file()
+    assert json.loads((tmp_path / "out" / "drivelaw_export.json").read_text())["parts"] == ["vae"]
+    video = VideoWorldModel(preset="tiny", vae=str(tmp_path / "out" / "vae"), history_frames=9)
+    torch.testing.assert_close(video.vae.vae.latents_std, model.vae.latents_std)
+    with pytest.raises(FileNotFoundError, match="not a diffusers VAE folder"):
+        VideoWorldModel(preset="tiny", vae=str(tmp_path), history_frames=9)

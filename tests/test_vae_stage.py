@@ -192,3 +192,26 @@ def test_vae_checkpoint_exports_a_vae_folder_that_stages_take(tmp_path):
     torch.testing.assert_close(video.vae.vae.latents_std, model.vae.latents_std)
     with pytest.raises(FileNotFoundError, match="not a diffusers VAE folder"):
         VideoWorldModel(preset="tiny", vae=str(tmp_path), history_frames=9)
+
+
+def test_synthetic_vae_is_trained_once_cached_and_survives_cli_instantiation(tmp_path, caplog):
+    from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters_context
+
+    from drivelaw.data import SyntheticData
+    from drivelaw.lit.vae_cache import RECORD, SyntheticVAE, synthetic_vae_folder
+
+    recipe = SyntheticVAE(
+        steps=3, warmup_steps=1, cooldown_steps=1, decode_noise_start_step=1, val_batches=1, batch_size=2,
+        data=SyntheticData(train_scenes=4, val_scenes=2, frames=9, width=128, height=64, scenes_per_shard=2, seed=3),
+    )
+    # As inside LightningCLI building another module: its hyper-parameters must not leak into stage 0.
+    with _given_hyperparameters_context({"preset": "tiny", "history_frames": 9}, "lightning.pytorch.cli.instantiate"):
+        folder = synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path)
+    assert "training the tiny VAE once" in caplog.text
+    record = json.loads((folder / RECORD).read_text())
+    assert record["steps"] == 3 and record["recipe"]["steps"] == 3 and "val_psnr_db" in record
+    assert AutoencoderKLLTXVideo.from_pretrained(folder).config.latent_channels == video_preset("tiny").vae["latent_channels"]
+    caplog.clear()
+    assert synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path) == folder  # cached: no second training
+    assert "training" not in caplog.text
+    assert [p.name for p in (tmp_path / "vae").iterdir()] == [folder.name]  # no temporary folder left

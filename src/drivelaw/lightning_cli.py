@@ -51,11 +51,21 @@ def newest_checkpoint(folder: Path) -> Path | None:
 
 
 def root_cause(error: BaseException) -> str:
-    """The message a user needs from an instantiation error jsonargparse wrapped in a union report."""
-    text = str(error)
-    reasons = [line.strip()[2:] for line in text.splitlines() if line.strip().startswith("- ")]
-    reasons = [r for r in reasons if not r.startswith("Expected a <class 'NoneType'>")]
-    return reasons[0] if reasons else text.splitlines()[0]
+    """The message a user needs from an instantiation error that jsonargparse wrapped in a union
+    report (``Errors:`` then ``- <reason>`` items, a reason's continuation lines indented deeper)."""
+    reasons: list[list[str]] = []
+    for line in str(error).splitlines():
+        stripped = line.strip()
+        if stripped.startswith("- "):
+            reasons.append([stripped[2:]])
+        elif reasons and line.startswith("    ") and stripped:
+            reasons[-1].append(stripped)
+        elif reasons and not line.startswith(" "):
+            break
+    texts = [" ".join(parts) for parts in reasons if not parts[0].startswith("Expected a <class 'NoneType'>")]
+    if not texts:
+        return str(error).splitlines()[0] if str(error) else type(error).__name__
+    return re.sub(r"^Problem with given class_path '[^']*':\s*", "", texts[0])
 
 
 class DriveLawCLI(LightningCLI):

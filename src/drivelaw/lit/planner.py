@@ -30,7 +30,9 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
+from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
+from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.trajectory_norm import TrajectoryNormalizer
 from drivelaw.models.video_features import VideoDiTFeatures
@@ -71,6 +73,7 @@ class ChainedPlanner(L.LightningModule):
         action_steps: int = 5,
         video_loss_weight: float = 1.0,
         normalizer_batches: int = 50,
+        reliance_checks: bool = True,
         optimizer: OptimizerCallable = torch.optim.AdamW,
         lr_scheduler: LRSchedulerCallable | None = None,
         seed: int = 0,
@@ -103,6 +106,8 @@ class ChainedPlanner(L.LightningModule):
             action_steps: Euler steps of the planner at inference (paper: 5).
             video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
             normalizer_batches: Training batches used to fit the trajectory statistics.
+            reliance_checks: ``drivelaw test`` also plans with deranged / zeroed features and zeroed
+                ego status and reports the paired differences (feature reliance).
             optimizer: Optimizer over the trainable parameters (paper: AdamW, lr 3e-5, wd 1e-5).
             lr_scheduler: Optional scheduler, stepped every optimizer step.
             seed: Seed of random initializations.
@@ -150,8 +155,12 @@ class ChainedPlanner(L.LightningModule):
 
     # -- features -----------------------------------------------------------------------------
 
-    def compute_features(self, batch: dict, generator: torch.Generator | None = None) -> list[torch.Tensor]:
-        """Per-level features ``[(B, N, C)]``: from the batch (feature shards) or the source."""
+    def compute_features(
+        self, batch: dict, generator: torch.Generator | None = None, keyed: bool = False
+    ) -> list[torch.Tensor]:
+        """Per-level features ``[(B, N, C)]``: from the batch (feature shards) or the source.
+
+        ``keyed`` draws the Video DiT's future-latent noise per sample key (evaluation, prediction)."""
         if "features" in batch:
             return [f.to(self.dtype) for f in batch["features"]]
         with_grad = self.hparams.video_mode == "joint" and self.training
@@ -164,6 +173,7 @@ class ChainedPlanner(L.LightningModule):
                     prompt_embeds=batch.get("prompt_embeds"),
                     prompt_mask=batch.get("prompt_mask"),
                     generator=generator,
+                    noise_keys=list(batch["key"]) if keyed else None,
                 )
             else:
                 features = self.features(batch["history"])
@@ -215,19 +225,37 @@ class ChainedPlanner(L.LightningModule):
         return loss
 
     def _evaluate(self, batch: dict, batch_idx: int, prefix: str) -> dict:
+        # Noise per sample key: a sample's plan does not depend on its batch (see keyed_noise.py).
+        features = self.compute_features(batch, keyed=True)
+        plan = self.plan(batch, features=features)
         generator = torch.Generator(self.device).manual_seed(40_000 + batch_idx)
-        features = self.compute_features(batch, generator)
-        plan = self.plan(batch, features=features, generator=generator)
         metrics = l2_at_horizons(plan, batch["trajectory"])
         metrics["action_loss"] = self.action_loss(batch, features, generator)
         self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
-        return {"plan": plan, **metrics}
+        return {"plan": plan, "features": features, **metrics}
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict:
-        return self._evaluate(batch, batch_idx, "val")
+        out = self._evaluate(batch, batch_idx, "val")
+        out.pop("features")
+        return out
 
     def test_step(self, batch: dict, batch_idx: int) -> dict:
-        return self._evaluate(batch, batch_idx, "test")
+        """The plan, and with ``reliance_checks`` the plans of :data:`~drivelaw.metrics.planning.reliance.VARIANTS`
+        (same action noise) under ``variants``, which ``PlanningMetricsReport`` turns into paired differences."""
+        out = self._evaluate(batch, batch_idx, "test")
+        features = out.pop("features")
+        if self.hparams.reliance_checks and len(batch["key"]) >= 2:
+            out["variants"] = self.reliance_plans(batch, features)
+        return out
+
+    def reliance_plans(self, batch: dict, features: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Plans ``(B, H, 3)`` with another sample's features, zeroed features, zeroed ego status."""
+        order = derangement(len(batch["key"]), features[0].device)
+        return {
+            "deranged_features": self.plan(batch, features=[f[order] for f in features]),
+            "zero_features": self.plan(batch, features=[torch.zeros_like(f) for f in features]),
+            "zero_ego_status": self.plan({**batch, "ego_status": torch.zeros_like(batch["ego_status"])}, features=features),
+        }
 
     # -- planning -------------------------------------------------------------------------------
 
@@ -241,18 +269,23 @@ class ChainedPlanner(L.LightningModule):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame) by Euler steps
-        from noise. ``reuse_features=False`` recomputes the features at every action step (what
-        public implementations do; kept for the benchmark)."""
+        from noise: drawn from ``generator`` if given, else per sample key when the batch has
+        ``key`` (the same plan for a sample at any batch size). ``reuse_features=False`` recomputes the features at every action
+        step (what public implementations do; kept for the benchmark)."""
+        keyed = generator is None and "key" in batch
         if features is None:
-            features = self.compute_features(batch, generator)
+            features = self.compute_features(batch, generator, keyed=keyed)
         steps = steps or self.hparams.action_steps
         ego_status = batch["ego_status"].to(self.dtype)
         shape = (ego_status.shape[0], self.action_dit.config.horizon, self.action_dit.config.pose_dim)
-        actions = torch.randn(shape, generator=generator, device=ego_status.device, dtype=self.dtype)
+        if keyed:
+            actions = keyed_randn(list(batch["key"]), shape[1:], "action", ego_status.device, self.dtype)
+        else:
+            actions = torch.randn(shape, generator=generator, device=ego_status.device, dtype=self.dtype)
         times = torch.linspace(1.0, 0.0, steps + 1, device=ego_status.device)
         for index in range(steps):
             if not reuse_features and index > 0:
-                features = self.compute_features(batch, generator)
+                features = self.compute_features(batch, generator, keyed=keyed)
             t = times[index].expand(shape[0]).to(self.dtype)
             velocity = self.action_dit(actions, t, ego_status, features)
             actions = actions + (times[index + 1] - times[index]) * velocity
@@ -261,13 +294,13 @@ class ChainedPlanner(L.LightningModule):
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         """``key``, ``plan`` ``(B, H, 3)``, the ``features`` it planned from (``[(B, N, D)]``) and the ``batch``.
 
+        Noise is drawn per sample key, as in ``drivelaw test``, so the plans are the scored ones.
         A planner whose trajectory statistics are not fitted yet (not trained: what
         ``drivelaw cache-features`` runs) returns no ``plan``, only the features."""
-        generator = torch.Generator(self.device).manual_seed(50_000 + batch_idx)
-        features = self.compute_features(batch, generator)
+        features = self.compute_features(batch, keyed=True)
         out = {"key": batch["key"], "features": features, "batch": batch}
         if bool(self.normalizer.fitted):
-            out["plan"] = self.plan(batch, features=features, generator=generator)
+            out["plan"] = self.plan(batch, features=features)
         else:
             rank_zero_warn("ChainedPlanner.predict_step: the planner is not trained (trajectory statistics not fitted); no plan, features only")
         return out

@@ -14,6 +14,7 @@ that a later run would trust.
 
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import json
 import logging
@@ -95,7 +96,9 @@ def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = Non
         "it is cached in %s", preset, recipe.steps, folder,
     )
     partial = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
-    record = train_synthetic_vae(preset, recipe, partial)
+    # A fresh context: this often runs inside LightningCLI's instantiation of another module, whose
+    # given-hyper-parameters context would otherwise become the VideoAutoencoder's hparams.
+    record = contextvars.Context().run(train_synthetic_vae, preset, recipe, partial)
     if (folder / RECORD).is_file():  # another process finished first: keep its folder
         shutil.rmtree(partial, ignore_errors=True)
         return folder

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from drivelaw.diffusion.flow import conditioning_frame_mask
+from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.sampler import FlowEulerSampler
 from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule
 from drivelaw.models.text import PromptEncoder
@@ -129,11 +130,14 @@ class VideoDiTFeatures(nn.Module):
         prompt_embeds: torch.Tensor | None = None,
         prompt_mask: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise_keys: Sequence[str] | None = None,
     ) -> list[torch.Tensor]:
         """Per-block features at the denoise step.
 
         Takes raw ``history`` frames ``(B, 3, T, H, W)`` and ``prompts``, or their cached encodings
-        ``history_latents`` ``(B, C, T, h, w)`` and ``prompt_embeds`` / ``prompt_mask``.
+        ``history_latents`` ``(B, C, T, h, w)`` and ``prompt_embeds`` / ``prompt_mask``. With
+        ``noise_keys`` (one per sample) the future latents' noise is drawn per key
+        (:func:`~drivelaw.diffusion.keyed_noise.keyed_randn`), else from ``generator``.
         """
         if history_latents is None:
             history_latents = self.encode_history(history)
@@ -142,9 +146,11 @@ class VideoDiTFeatures(nn.Module):
         batch, channels, past, height, width = history_latents.shape
         dtype = next(self.dit.parameters()).dtype
         history_latents = history_latents.to(dtype)
-        noise = torch.randn(
-            (batch, channels, self.future_frames, height, width), generator=generator, device=history_latents.device, dtype=dtype
-        )
+        noise_shape = (channels, self.future_frames, height, width)
+        if noise_keys is not None:
+            noise = keyed_randn(noise_keys, noise_shape, "video-features", history_latents.device, dtype)
+        else:
+            noise = torch.randn((batch, *noise_shape), generator=generator, device=history_latents.device, dtype=dtype)
         latents = torch.cat([history_latents, noise], dim=2)  # (B, C, T + F, h, w)
         frames = past + self.future_frames
         clean = conditioning_frame_mask((batch, frames, height, width), past, latents.device)  # (B, T+F, h, w)

@@ -32,6 +32,8 @@ model:
 data:
   init_args:
     source: synthetic
+    train_shards: null  # the stage configs' real shard patterns: synthetic shards stand in for them
+    val_shards: null
     width: 128
     height: 64
     batch_size: 2

@@ -86,6 +86,19 @@ def test_action_dit_shape_finite_and_deterministic():
     assert torch.equal(out, second(**inputs))
 
 
+def test_projected_features_give_the_same_velocity():
+    torch.manual_seed(0)
+    model = build_action_dit("tiny")
+    randomize_zero_layers(model)
+    inputs = planner_inputs(model)
+    projected = model.project_features(inputs["features"])
+    assert len(projected) == model.config.depth
+    again = model(inputs["a_t"], inputs["t"], inputs["ego_status"], projected=projected)
+    torch.testing.assert_close(again, model(**inputs))
+    with pytest.raises(ValueError, match="features or their projection"):
+        model(inputs["a_t"], inputs["t"], inputs["ego_status"])
+
+
 def test_action_dit_initial_output_is_exactly_zero():
     model = build_action_dit("tiny")
     out = model(**planner_inputs(model))

@@ -87,3 +87,38 @@ def test_uint8_frames_travel_small_and_become_the_same_floats_after_transfer(sha
     raw = next(iter(small.val_dataloader()))
     assert raw["video"].dtype == torch.uint8
     assert torch.equal(small.on_after_batch_transfer(raw, 0)["video"], reference)
+
+
+def test_synthetic_test_split_has_scenes_of_its_own(tmp_path):
+    from drivelaw.data import SyntheticData
+
+    synthetic = SyntheticData(train_scenes=2, val_scenes=2, test_scenes=3, frames=49, width=64, height=32, scenes_per_shard=2)
+    dm = PlanningDataModule(width=64, height=32, source="synthetic", synthetic=synthetic, cache_dir=str(tmp_path),
+                            batch_size=2, num_workers=0)  # fmt: skip
+    dm.setup("validate")
+    dm.setup("test")
+    val = {k for b in dm.val_dataloader() for k in b["key"]}
+    test = {k for b in dm.test_dataloader() for k in b["key"]}
+    assert len(test) == 3 and not val & test
+    assert all(key.startswith("test-") for key in test)
+
+
+def test_synthetic_source_says_it_ignores_given_shards(tmp_path, caplog, shards):
+    VideoClipDataModule(num_frames=17, width=64, height=32, source="synthetic", train_shards=shards, cache_dir=str(tmp_path))
+    assert "source: synthetic generates its own shards and ignores train_shards" in caplog.text
+
+
+def test_trajectory_statistics_read_no_frames(shards, monkeypatch):
+    dm = PlanningDataModule(width=64, height=32, train_shards=shards, batch_size=2, num_workers=0, shuffle_buffer=1)
+    dm.setup("fit")
+    expected = {key: trajectory for batch in dm.train_dataloader() for key, trajectory in zip(batch["key"], batch["trajectory"])}
+
+    import drivelaw.data.clip as clip_module
+
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("fit_trajectories decoded a frame")
+
+    monkeypatch.setattr(clip_module, "decode_mp4", no_decoding)
+    trajectories = dm.fit_trajectories(4)
+    assert trajectories.shape == (4, 8, 3)
+    assert any(torch.equal(trajectories[0], value) for value in expected.values())  # the training view's anchors

@@ -4,6 +4,7 @@ import json
 
 import lightning
 import pytest
+import torch
 import wandb
 from lightning.pytorch.loggers import WandbLogger
 
@@ -87,6 +88,44 @@ def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
     )
     report = json.loads((tmp_path / "test_metrics.json").read_text())["planning"]
     assert "pdms_local" not in report and report["open_loop"]["scenes"] == 4
+
+
+class ShiftedVariants(BaselinePlanner):
+    """Constant velocity (exact on the handmade clips) with variants of known error."""
+
+    def test_step(self, batch, batch_idx):
+        plan = self.plan(batch)
+        lateral = plan.clone()
+        lateral[..., 1] += torch.arange(1, plan.shape[1] + 1, dtype=plan.dtype)  # 1 m more per step
+        return {"plan": plan, "variants": {"deranged_features": lateral, "zero_features": plan.clone()}}
+
+
+def test_planning_report_gives_feature_reliance_as_paired_differences(shards, tmp_path, capsys):
+    trainer(tmp_path, [PlanningMetricsReport(pdms_local=False)]).test(
+        ShiftedVariants(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False
+    )
+    printed = capsys.readouterr().out
+    assert "Feature reliance: variant - plan per sample" in printed and "features of another sample" in printed
+    reliance = json.loads((tmp_path / "test_metrics.json").read_text())["planning"]["feature_reliance"]
+    assert set(reliance) == {"name", "units", "deranged_features", "zero_features"}
+    deranged = reliance["deranged_features"]
+    assert deranged["l2_uniad_1s"]["mean"] == pytest.approx(2.0, abs=1e-3)  # pose 2 is 2 m off
+    assert deranged["l2_uniad_3s"]["mean"] == pytest.approx(6.0, abs=1e-3) and deranged["l2_uniad_3s"]["n"] == 4
+    assert deranged["l2_uniad_3s"]["se"] == pytest.approx(0.0, abs=1e-3)
+    assert reliance["zero_features"]["l2_uniad_3s"]["mean"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_paired_difference_standard_error():
+    from drivelaw.metrics.planning.reliance import PairedDifference
+
+    metric = PairedDifference(["d"])
+    values = torch.tensor([1.0, 2.0, 3.0, float("nan"), 6.0])
+    metric.update({"d": values[:2]})
+    metric.update({"d": values[2:]})
+    result = metric.compute()["d"]
+    finite = values[~values.isnan()]
+    assert result["n"] == 4 and result["mean"] == pytest.approx(3.0)
+    assert result["se"] == pytest.approx(float(finite.std() / 2.0))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ from webdataset.tariterators import tarfile_samples
 from drivelaw.cache_features import cache_features_main
 from drivelaw.callbacks import DenoiseStepLatentCache
 from drivelaw.data import FeatureDataModule, PlanningDataModule
-from drivelaw.data.features import AnchoredPlanningView, decode_features, noise_generator
+from drivelaw.data.features import AnchoredPlanningView, decode_features
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.schema import decode_json, decode_npy
 from drivelaw.lightning_cli import lightning_main
@@ -116,7 +116,7 @@ def test_cached_features_equal_online_features(workdir, planner):
         # Online: this example alone, its future noise seeded from its sample key.
         with torch.no_grad():
             online = planner.features(history=example["history"][None], prompts=[example["prompt"]],
-                                      generator=noise_generator(f"{key}-a{ANCHOR}"))  # fmt: skip
+                                      noise_keys=[f"{key}-a{ANCHOR}"])  # fmt: skip
         online = torch.cat(online)  # (L, N, D)
         stored = cached_features(cached)
         assert stored.shape == (LEVELS, TOKENS, DIM) and decode_npy(cached["features.npy"]).dtype == np.float32
@@ -236,7 +236,7 @@ def test_cli_caches_and_its_printed_fit_command_trains(workdir, tmp_path, monkey
     example = online_example("clip-00-000")
     with torch.no_grad():
         online = torch.cat(reference.features(history=example["history"][None], prompts=[example["prompt"]],
-                                              generator=noise_generator(f"clip-00-000-a{ANCHOR}")))  # fmt: skip
+                                              noise_keys=[f"clip-00-000-a{ANCHOR}"]))  # fmt: skip
     torch.testing.assert_close(cached_features(sample), online, atol=2e-2, rtol=1e-2)
 
     # The training command it printed, as a user would paste it (2 steps here), with no video model run.

@@ -231,7 +231,8 @@ def test_agent_input_becomes_the_planning_batch(navsim):
     assert batch["velocity"].shape == batch["acceleration"].shape == (1, 2) and batch["command"].shape == (1, 4)
     # The prompt PlanningView writes for the same drive in world coordinates.
     world = arc_ego(4, fps=2.0, speed=SPEED, start=(30.0, -7.0, 0.4))
-    assert batch["prompt"] == [motion_prompt(world, 2.0, 4, "past")]
+    assert batch["prompt"] == [motion_prompt(world, 2.0, 4, "past", future_s=4.0)]
+    assert "generate the next 4.0 seconds" in batch["prompt"][0]
 
 
 def test_a_missing_camera_image_names_the_camera(navsim):

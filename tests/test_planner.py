@@ -38,6 +38,32 @@ def test_features_come_from_the_chosen_blocks_at_the_chosen_step(batch):
     assert model.action_dit.feature_dims == (64, 64)
 
 
+def test_features_are_taken_at_the_generation_schedules_level_for_the_step(batch):
+    from drivelaw.diffusion.schedules import LTX_VIDEO_091
+
+    model = planner(denoise_step=3).eval()
+    seen = []
+    handle = model.features.dit.register_forward_pre_hook(lambda _m, args: seen.append(args[1].clone()))
+    model.compute_features(batch, torch.Generator().manual_seed(0))
+    handle.remove()
+    tokens = (4 + 8) * 1 * 2  # history + future latent frames on a 1x2 latent grid (64x32)
+    expected = LTX_VIDEO_091.sigmas(10, tokens)  # the schedule video generation uses for that many tokens
+    assert len(seen) == 3  # two Euler steps, then the pass whose features are read
+    for index, sigma in enumerate(seen):
+        assert torch.all(sigma[:, :4] == 0)  # history frames stay clean
+        torch.testing.assert_close(sigma[:, 4:], torch.full_like(sigma[:, 4:], float(expected[index])))
+    assert model.features.feature_sigma((12, 1, 2)) == pytest.approx(float(expected[2]))
+
+
+def test_evaluation_plans_do_not_depend_on_the_batch(batch):
+    model = planner().eval()
+    together = model.plan(batch)
+    one = {k: (v[:1] if isinstance(v, (torch.Tensor, list)) else v) for k, v in batch.items()}
+    alone = model.plan(one)
+    torch.testing.assert_close(together[:1], alone, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(together[0], together[1])
+
+
 def dit_gradients(model, batch):
     # adaLN-Zero starts with closed gates, which would block any gradient into the features:
     # open them as a trained planner has them.

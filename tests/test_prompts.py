@@ -74,3 +74,9 @@ def test_prompt_longer_than_the_text_encoder_warns_with_its_token_count(caplog):
     assert "cut to" not in caplog.text
     encoder([" ".join(["moving at low speed"] * 60)])
     assert "prompt of 241 tokens cut to the text encoder's 128" in caplog.text
+
+
+def test_planning_prompt_states_the_planned_horizon():
+    history = arc_ego(4, 2.0, speed=6.0)  # the planning view's ego rows: 4 history frames at 2 Hz only
+    prompt = motion_prompt(history, 2.0, history_frames=4, future_s=4.0)
+    assert "Based on the past 2.0 seconds, predict and generate the next 4.0 seconds" in prompt

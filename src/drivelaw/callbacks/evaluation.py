@@ -3,7 +3,10 @@
 - :class:`PlanningMetricsReport` (stage 3 and the baselines): open-loop L2 and collision rate at
   1/2/3 s under the ST-P3 and UniAD protocols (the paper's Table 3 layout) and the
   "PDMS-style (local, not NAVSIM)" sub-scores NC DAC TTC C EP and score (Table 2's columns). The
-  official NAVSIM PDMS goes through ``drivelaw.integrations.navsim``.
+  official NAVSIM PDMS goes through ``drivelaw.integrations.navsim``. When the module's test step
+  returns ``variants`` (plans with deranged / zeroed features, zeroed ego status), it also reports
+  feature reliance: the paired per-sample differences ``variant - plan`` with standard errors
+  (:mod:`drivelaw.metrics.planning.reliance`).
 - :class:`VideoMetricsReport` (stages 1-2): per-frame FID and FVD of the frames generated after
   the conditioning frames against the ground truth (Table 1), with the sample count, the clip
   sampler (:mod:`drivelaw.metrics.eval_sampler`) and each detector's preprocessing beside them.
@@ -29,7 +32,13 @@ from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 from drivelaw.metrics.planning import CollisionRate, PDMSLocal, PlanningL2
+from drivelaw.metrics.planning.geometry import EgoShape
 from drivelaw.metrics.planning.protocols import HORIZONS_S, horizon_name
+from drivelaw.metrics.planning.reliance import VARIANTS, PairedDifference, per_sample_values
+
+RELIANCE_COLUMNS = (("l2_uniad_1s", "L2 1s"), ("l2_uniad_2s", "L2 2s"), ("l2_uniad_3s", "L2 3s"),
+                    ("l2_stp3_3s", "L2 avg3s"), ("collision_any_3s", "Coll 3s"), ("pdms_local", "PDMS"))  # fmt: skip
+"""Per-sample quantities of the reliance table: UniAD L2 at 1/2/3 s, ST-P3 L2 at 3 s, collision by 3 s, local PDMS."""
 
 PROTOCOL_NAMES = {"stp3": "ST-P3 (mean up to t)", "uniad": "UniAD (value at t)"}
 PDMS_COLUMNS = (("nc", "NC"), ("dac", "DAC"), ("ttc", "TTC"), ("comfort", "C"), ("ep", "EP"), ("score", "PDMS"))
@@ -88,13 +97,18 @@ class PlanningMetricsReport(Callback):
         if pdms_local:
             metrics["pdms"] = PDMSLocal(step_s=step_s, **ego)
         self.metrics = nn.ModuleDict({**metrics, "scenes": SumMetric()})
+        self.step_s, self.ego = step_s, EgoShape(ego_length, ego_width, ego_pose_to_center)
+        names = [name for name, _ in RELIANCE_COLUMNS]
+        self.reliance = nn.ModuleDict({variant: PairedDifference(names) for variant in VARIANTS})
         self.updated: set[str] = set()
+        self.reliance_updated: set[str] = set()
 
     def on_test_start(self, trainer, pl_module) -> None:
         self.metrics.to(pl_module.device)
-        for metric in self.metrics.values():
+        self.reliance.to(pl_module.device)
+        for metric in [*self.metrics.values(), *self.reliance.values()]:
             metric.reset()
-        self.updated = set()
+        self.updated, self.reliance_updated = set(), set()
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if "trajectory" not in batch:
@@ -112,6 +126,19 @@ class PlanningMetricsReport(Callback):
         if self.pdms_local and all(name in batch for name in ("agents", "map", "velocity")):
             self.metrics["pdms"].update(plan, target, batch["agents"], batch["map"], batch["velocity"])
             self.updated.add("pdms")
+        variants = outputs.get("variants") if isinstance(outputs, dict) else None
+        if variants:
+            self.update_reliance(plan, variants, batch)
+
+    def update_reliance(self, plan: torch.Tensor, variants: dict[str, torch.Tensor], batch: dict) -> None:
+        pdms = self.metrics["pdms"] if self.pdms_local else None
+        base = per_sample_values(plan, batch, self.step_s, self.ego, pdms)
+        for variant, variant_plan in variants.items():
+            if variant not in self.reliance:
+                continue
+            values = per_sample_values(variant_plan.detach().float(), batch, self.step_s, self.ego, pdms)
+            self.reliance[variant].update({name: values[name] - base[name] for name in base})
+            self.reliance_updated.add(variant)
 
     def compute(self) -> dict[str, float]:
         """Flat ``{name: value}`` of every metric that saw data (fractions and metres)."""
@@ -122,15 +149,24 @@ class PlanningMetricsReport(Callback):
         values["scenes"] = float(self.metrics["scenes"].compute())
         return values
 
+    def compute_reliance(self) -> dict[str, dict[str, dict[str, float]]]:
+        """``{variant: {quantity: {"mean", "se", "n"}}}`` of the paired differences ``variant - plan``."""
+        return {v: self.reliance[v].compute() for v in VARIANTS if v in self.reliance_updated}
+
     def on_test_epoch_end(self, trainer, pl_module) -> None:
         if not self.updated:
             if trainer.is_global_zero:
                 print("PlanningMetricsReport: no test batch had a trajectory and a plan; nothing to report", flush=True)
             return
         values = self.compute()
+        reliance = self.compute_reliance()
+        for variant, quantities in reliance.items():
+            for name, stats in quantities.items():
+                values[f"reliance/{variant}/{name}"] = stats["mean"]
+                values[f"reliance/{variant}/{name}_se"] = stats["se"]
         pl_module.log_dict({f"test/{k}": v for k, v in values.items()}, sync_dist=False)
         if trainer.is_global_zero:
-            payload = self.payload(values)
+            payload = self.payload(values, reliance)
             print(self.tables(payload), flush=True)
             path = write_report(trainer, self.output, "planning", payload)
             print(f"planning metrics written to {path}", flush=True)
@@ -138,7 +174,7 @@ class PlanningMetricsReport(Callback):
     # -- report ---------------------------------------------------------------------------------
 
     @staticmethod
-    def payload(values: dict[str, float]) -> dict:
+    def payload(values: dict[str, float], reliance: dict | None = None) -> dict:
         horizons = [horizon_name(h) for h in HORIZONS_S] + ["avg"]
         open_loop = {"scenes": int(values.get("scenes", 0)), "units": "L2 in metres, collision as a fraction of scenes"}
         for protocol in ("stp3", "uniad", "any"):
@@ -154,6 +190,12 @@ class PlanningMetricsReport(Callback):
                 **{column: values[f"pdms_local/{name}"] for name, column in PDMS_COLUMNS},
                 "scenes": int(values["pdms_local/scenes"]),
                 "skipped_scenes": int(values["pdms_local/skipped_scenes"]),
+            }
+        if reliance:
+            payload["feature_reliance"] = {
+                "name": "paired per-sample differences (variant - plan), mean and standard error",
+                "units": "L2 in metres, collision as a fraction of scenes, PDMS-style as a fraction",
+                **{variant: {"changes": VARIANTS[variant], **quantities} for variant, quantities in reliance.items()},
             }
         return payload
 
@@ -181,6 +223,19 @@ class PlanningMetricsReport(Callback):
                 "".join(f"{column:>7}" for _, column in PDMS_COLUMNS),
                 "".join(_cell(pdms[column], 100.0) for _, column in PDMS_COLUMNS),
             ]
+        reliance = payload.get("feature_reliance")
+        if reliance is not None:
+            lines += ["", "Feature reliance: variant - plan per sample, mean +- standard error (L2 in m, Coll and PDMS in %)",
+                      f"{'variant':<42}" + "".join(f"{column:>16}" for _, column in RELIANCE_COLUMNS)]  # fmt: skip
+            for variant, description in VARIANTS.items():
+                if variant not in reliance:
+                    continue
+                cells = []
+                for name, _ in RELIANCE_COLUMNS:
+                    stats = reliance[variant].get(name)
+                    scale = 1.0 if name.startswith("l2") else 100.0
+                    cells.append(f"{'-':>16}" if stats is None else f"{stats['mean'] * scale:>+9.2f} +-{stats['se'] * scale:<5.2f}")
+                lines.append(f"{description:<42}" + "".join(cells))
         return "\n".join(lines)
 
 

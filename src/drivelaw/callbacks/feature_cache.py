@@ -7,12 +7,13 @@ in the ``drivelaw.features/1`` layout of :mod:`drivelaw.data.features`.
 Per batch:
 
 1. ``on_predict_batch_start`` computes the features one example at a time, with the future-frame
-   noise drawn from :func:`~drivelaw.data.features.noise_generator` of the sample key, under the
-   trainer's precision, and puts them into the batch as ``batch["features"]``; ``predict_step``
-   then plans from them (no second DiT pass) and returns them. So a sample's cached features are
-   ``planner.compute_features(that_example, noise_generator(key))``, whatever the batch size,
-   rank or worker count. (Online frozen training draws fresh noise every step instead; the cache
-   fixes one draw per sample.)
+   noise drawn per feature sample key (:func:`~drivelaw.diffusion.keyed_noise.keyed_randn`, as
+   ``drivelaw test`` and ``predict`` draw it), under the trainer's precision, and puts them into
+   the batch as ``batch["features"]``; ``predict_step`` then plans from them (no second DiT pass)
+   and returns them. So a sample's cached features are
+   ``planner.compute_features({**that_example, "key": [feature_key]}, keyed=True)``, whatever the
+   batch size, rank or worker count. (Online frozen training draws fresh noise every step instead;
+   the cache fixes one draw per sample.)
 2. ``on_predict_batch_end`` writes the ``features`` that ``predict_step`` returned (or the batch's)
    in ``dtype`` with everything the planner and the metrics need from the example.
 
@@ -43,7 +44,6 @@ from drivelaw.data.features import (
     feature_key,
     feature_sample,
     feature_source_provenance,
-    noise_generator,
 )
 from drivelaw.data.schema import SPLITS
 from drivelaw.data.writer import ShardSink, tar_writer
@@ -101,11 +101,8 @@ def sample_keys(batch: dict) -> list[str]:
 
 @torch.no_grad()
 def per_sample_features(pl_module, batch: dict, keys: list[str]) -> list[torch.Tensor]:
-    """``pl_module.compute_features`` of each example alone, its noise seeded from its key: ``[(B, N, D)]``."""
-    rows = [
-        pl_module.compute_features(row, noise_generator(key, pl_module.device))
-        for row, key in zip(example_rows(batch), keys)
-    ]
+    """``pl_module.compute_features`` of each example alone, its noise drawn for its key: ``[(B, N, D)]``."""
+    rows = [pl_module.compute_features({**row, "key": [key]}, keyed=True) for row, key in zip(example_rows(batch), keys)]
     return [torch.cat(level) for level in zip(*rows)]  # L x (B, N, D)
 
 

@@ -9,6 +9,7 @@ synthetic parameters, so ``drivelaw fit --config configs/tiny.yaml`` needs no da
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -25,6 +26,8 @@ from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
 from drivelaw.data.worker_batches import WorkerCollate
 
+log = logging.getLogger(__name__)
+
 Stage = Literal["train", "val", "test"]
 FRAME_KEYS = ("video", "history", "future")
 """Batch entries that hold frames ``(B, 3, T, H, W)``."""
@@ -39,7 +42,9 @@ class SyntheticData:
     train_scenes: int = 64
     """Clips in the train split."""
     val_scenes: int = 16
-    """Clips in the val split (also used for test)."""
+    """Clips in the val split."""
+    test_scenes: int | None = None
+    """Clips in the test split, scenes of their own (null: as many as ``val_scenes``)."""
     frames: int = 49
     """Frames per clip (49 at 8 Hz = 6 s covers both the video and the planning view)."""
     fps: float = 8.0
@@ -56,7 +61,9 @@ class SyntheticData:
     """Processes that render on first use."""
 
     def spec(self, split: str) -> SynthSpec:
-        scenes = self.train_scenes if split == "train" else self.val_scenes
+        scenes = {"train": self.train_scenes, "val": self.val_scenes}.get(split)
+        if scenes is None:
+            scenes = self.val_scenes if self.test_scenes is None else self.test_scenes
         return SynthSpec(scenes, self.seed, split, self.frames, self.fps, self.width, self.height, self.scenes_per_shard)
 
 
@@ -101,6 +108,13 @@ class ClipDataModule(L.LightningDataModule):
             raise ValueError(f"source must be 'shards' or 'synthetic', got {source!r}")
         if source == "shards" and not train_shards and not val_shards and not test_shards:
             raise ValueError("source: shards needs train_shards/val_shards patterns (or set source: synthetic)")
+        if source == "synthetic" and (train_shards or val_shards or test_shards):
+            given = [name for name, value in (("train_shards", train_shards), ("val_shards", val_shards),
+                                              ("test_shards", test_shards)) if value]  # fmt: skip
+            log.warning(
+                "source: synthetic generates its own shards and ignores %s; set data.init_args.source: shards to "
+                "read them", ", ".join(given),
+            )
         if batch_size < 1 or num_workers < 0:
             raise ValueError(f"batch_size={batch_size} must be >= 1 and num_workers={num_workers} >= 0")
         self.save_hyperparameters()
@@ -126,14 +140,16 @@ class ClipDataModule(L.LightningDataModule):
     # -- Lightning hooks ------------------------------------------------------------------------
 
     def _shards(self, split: Stage) -> list[str] | None:
-        if self.source == "synthetic":
-            spec_split = "val" if split == "test" else split
-            return synthetic_shards(self.synthetic.spec(spec_split), self.cache_dir, self.synthetic.workers)
+        if self.source == "synthetic":  # each split, test included, has scenes of its own
+            return synthetic_shards(self.synthetic.spec(split), self.cache_dir, self.synthetic.workers)
         return self.shards[split]
 
     def prepare_data(self) -> None:
         if self.source == "synthetic":
-            for split in ("train", "val"):
+            state = getattr(getattr(self, "trainer", None), "state", None)
+            fn = str(getattr(getattr(state, "fn", None), "value", "fit"))
+            splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(fn, (self.predict_split,))
+            for split in splits:
                 self._shards(split)
 
     def setup(self, stage: str | None = None) -> None:
@@ -269,6 +285,24 @@ class PlanningDataModule(ClipDataModule):
             uint8_frames=uint8_frames,
         )
         super().__init__(**kwargs)
+
+    def fit_trajectories(self, count: int) -> torch.Tensor:
+        """Future trajectories ``(N <= count, future_poses, 3)`` of this rank's first training examples
+        (the training view's anchors, epoch 0), read from ``ego.npy`` and ``json`` only: fitting the
+        planner's trajectory statistics decodes no frame."""
+        view = self.make_view("train")
+        stream = ClipStream(self._shards("train"), view.trajectory_only, shuffle=True, shuffle_buffer=self.shuffle_buffer,
+                            seed=self.seed, max_skip_fraction=self.max_skip_fraction)  # fmt: skip
+        rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
+        stream.set_distributed(rank, world_size)
+        trajectories = []
+        for example in stream:
+            trajectories.append(example["trajectory"])
+            if len(trajectories) >= count:
+                break
+        if not trajectories:
+            raise ValueError("no training example to fit the trajectory statistics on: check data.init_args.train_shards")
+        return torch.stack(trajectories)
 
 
 class DerivedShardDataModule(ClipDataModule):

@@ -35,10 +35,10 @@ and the trainer ``precision``. :class:`FeatureDataModule` takes the first sample
 field; ``ChainedPlanner.setup`` refuses to train when the fields of :data:`PLANNER_FIELDS` are not
 its own (:func:`check_feature_provenance`).
 
-The future-frame noise of the denoise step is drawn per sample from a generator seeded with
-:func:`noise_seed` of the sample key, so a sample's features do not depend on the batch, the rank
+The future-frame noise of the denoise step is drawn per sample key
+(``drivelaw.diffusion.keyed_noise``), so a sample's features do not depend on the batch, the rank
 or the worker count, and can be recomputed online:
-``planner.compute_features(one_example_batch, noise_generator(key, device))``.
+``planner.compute_features({**one_example_batch, "key": [feature_key]}, keyed=True)``.
 
 Training from features: keep the stage config, freeze the DiT and swap the data module. The
 planning-view fields such as ``width`` are dropped with the class change, but ``train_shards`` /
@@ -58,7 +58,6 @@ checked) but never runs.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -108,15 +107,6 @@ def feature_key(clip_key: str, anchor_index: int | None) -> str:
     if "." in clip_key:
         raise ValueError(f"sample key {clip_key!r} must not contain '.' (WebDataset splits key and suffix there)")
     return clip_key if anchor_index is None else f"{clip_key}-a{int(anchor_index)}"
-
-
-def noise_seed(key: str) -> int:
-    """The seed of a sample's future-frame noise: the first 63 bits of sha256(key)."""
-    return int.from_bytes(hashlib.sha256(key.encode("utf-8")).digest()[:8], "little") & (2**63 - 1)
-
-
-def noise_generator(key: str, device: torch.device | str = "cpu") -> torch.Generator:
-    return torch.Generator(device).manual_seed(noise_seed(key))
 
 
 def feature_source_provenance(planner: Any) -> dict:

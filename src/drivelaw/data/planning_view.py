@@ -88,6 +88,19 @@ class PlanningView:
         clip = self.parse(sample)
         return self.example(clip, self.anchor_index(clip.timestamps_us, clip.key, epoch))
 
+    def trajectory_only(self, sample: dict, epoch: int = 0) -> dict:
+        """``key`` and ``trajectory`` ``(future_poses, 3)`` of the example at the same anchor as
+        ``self(sample, epoch)``, from ``ego.npy`` and ``json`` alone (no frame is decoded)."""
+        clip = self.parse(sample)
+        anchor = self.anchor_index(clip.timestamps_us, clip.key, epoch)
+        return {"key": clip.key, "trajectory": torch.from_numpy(self.trajectory(clip, anchor).astype(np.float32))}
+
+    def trajectory(self, clip: Clip, anchor: int) -> np.ndarray:
+        """Future poses ``(future_poses, 3)`` in the anchor's ego frame (x, y in m, heading in rad)."""
+        poses = clip.ego[:, [EGO["x"], EGO["y"], EGO["yaw"]]].astype(np.float64)
+        _, _, future_times, _ = self._times(clip.timestamps_us, anchor)
+        return to_ego_frame(interpolate_poses(clip.timestamps_us, poses, future_times), poses[anchor])
+
     @staticmethod
     def parse(sample: dict) -> Clip:
         clip = parse_clip(sample)
@@ -120,7 +133,7 @@ class PlanningView:
         if decoded is None or len(decoded) < needed:
             decoded = clip.frames(stop_after=needed)  # the clip's tail is not needed
         frames = resize_cover(decoded[history_index], self.width, self.height)
-        trajectory = to_ego_frame(interpolate_poses(timestamps, poses, future_times), anchor_pose)
+        trajectory = self.trajectory(clip, anchor)
         history_poses = to_ego_frame(poses[history_index], anchor_pose)
         status = clip.ego[anchor]
         command = np.zeros(len(COMMANDS), np.float32)
@@ -139,7 +152,10 @@ class PlanningView:
             "trajectory": torch.from_numpy(trajectory.astype(np.float32)),  # (future_poses, 3)
             "agents": torch.from_numpy(self._agents(clip, np.concatenate([[anchor], future_index]), anchor_pose)),
             "map": self._map(clip, anchor_pose),
-            "prompt": motion_prompt(history_ego, self.history_rate_hz, self.history_frames, "past", self.prompt_bins),
+            "prompt": motion_prompt(
+                history_ego, self.history_rate_hz, self.history_frames, "past", self.prompt_bins,
+                future_s=self.future_poses / self.future_rate_hz,
+            ),
         }
         if self.with_future_frames:
             future = resize_cover(decoded[future_index], self.width, self.height)

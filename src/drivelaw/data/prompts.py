@@ -94,18 +94,22 @@ def motion_prompt(
     motion_window: MotionWindow = "past",
     bins: PromptBins = PromptBins(),
     num_frames: int | None = None,
+    future_s: float | None = None,
 ) -> str:
     """The prompt for a clip of ``len(ego)`` frames at ``fps`` whose first ``history_frames`` condition.
 
     ``ego`` is ``[T, 8]`` as in ``ego.npy``, or ``None`` for video-only sources, which get the
     template without motion terms; their clip length is ``num_frames``. The past lasts
-    ``history_frames / fps`` seconds and the future the rest of the clip.
+    ``history_frames / fps`` seconds and the future the rest of the clip, unless ``future_s`` says
+    how long it is (the planning view: its ego rows are the history only, the future is the
+    planned horizon).
     """
     past_s = history_frames / fps
     total = len(ego) if ego is not None else num_frames
-    if total is None:
+    if total is None and future_s is None:
         raise ValueError("motion_prompt needs num_frames when there is no ego data")
-    future_s = (total - history_frames) / fps
+    if future_s is None:
+        future_s = (total - history_frames) / fps
     if ego is None:
         return TEMPLATE_NO_MOTION.format(past_s=_seconds(past_s), future_s=_seconds(future_s))
     if motion_window == "past":

@@ -196,7 +196,8 @@ def features_to_batch(features: Mapping[str, torch.Tensor], history_rate_hz: flo
 
     batch = dict(features)
     history_ego = features["history_ego"].detach().cpu().float().numpy()  # (B, T, 8)
-    batch["prompt"] = [motion_prompt(ego, history_rate_hz, len(ego), "past") for ego in history_ego]
+    future_s = NAVSIM_NUM_POSES * NAVSIM_INTERVAL_S  # the planned horizon: 8 poses at 0.5 s
+    batch["prompt"] = [motion_prompt(ego, history_rate_hz, len(ego), "past", future_s=future_s) for ego in history_ego]
     return batch
 
 

@@ -66,7 +66,12 @@ class BaselinePlanner(L.LightningModule):
         return self._evaluate(batch, "val")
 
     def test_step(self, batch: dict, batch_idx: int) -> dict:
-        return self._evaluate(batch, "test")
+        """L2 metrics, the plan, and (ego MLP) the plan from zeroed ego status, for the reliance table."""
+        plan = self.plan(batch)
+        out = {**self._evaluate(batch, "test"), "plan": plan}
+        if self.hparams.kind == "ego_status_mlp":
+            out["variants"] = {"zero_ego_status": self.plan({**batch, "ego_status": torch.zeros_like(batch["ego_status"])})}
+        return out
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         return {"key": batch["key"], "plan": self.plan(batch)}

@@ -283,11 +283,13 @@ class ChainedPlanner(L.LightningModule):
         else:
             actions = torch.randn(shape, generator=generator, device=ego_status.device, dtype=self.dtype)
         times = torch.linspace(1.0, 0.0, steps + 1, device=ego_status.device)
+        projected = self.action_dit.project_features(features)  # keys/values once for all steps
         for index in range(steps):
             if not reuse_features and index > 0:
                 features = self.compute_features(batch, generator, keyed=keyed)
+                projected = self.action_dit.project_features(features)
             t = times[index].expand(shape[0]).to(self.dtype)
-            velocity = self.action_dit(actions, t, ego_status, features)
+            velocity = self.action_dit(actions, t, ego_status, projected=projected)
             actions = actions + (times[index + 1] - times[index]) * velocity
         return self.normalizer.denormalize(actions)
 
@@ -325,13 +327,18 @@ class ChainedPlanner(L.LightningModule):
     def on_fit_start(self) -> None:
         if bool(self.normalizer.fitted):
             return
-        loader = self.trainer.datamodule.train_dataloader()
-        trajectories = []
-        for index, batch in enumerate(loader):
-            trajectories.append(batch["trajectory"])
-            if index + 1 >= self.hparams.normalizer_batches:
-                break
-        local = torch.cat(trajectories).to(self.device)
+        datamodule = self.trainer.datamodule
+        count = self.hparams.normalizer_batches * int(getattr(datamodule, "batch_size", 1))
+        if callable(getattr(datamodule, "fit_trajectories", None)):
+            local = datamodule.fit_trajectories(count)  # from ego.npy / json: no frame or feature decoded
+        else:  # derived shards (features, latents): their batches carry the trajectories
+            trajectories = []
+            for index, batch in enumerate(datamodule.train_dataloader()):
+                trajectories.append(batch["trajectory"])
+                if index + 1 >= self.hparams.normalizer_batches:
+                    break
+            local = torch.cat(trajectories)
+        local = local.to(self.device)
         # Every rank fits on the same gathered set, so the statistics agree across ranks.
         gathered = self.all_gather(local)
         self.normalizer.fit(gathered.reshape(-1, *local.shape[1:]).cpu())

@@ -191,12 +191,19 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(feature_dim, 2 * width)
         self.out = nn.Linear(width, width)
 
-    def forward(self, x: Tensor, features: Tensor, mask: Tensor | None = None) -> Tensor:
+    def project(self, features: Tensor) -> Tensor:
+        """Keys and values of ``features`` ``(B, N, C)``: ``(2, B, h, N, d)`` (they do not depend on
+        the action tokens, so a plan computes them once for all its Euler steps)."""
+        batch = features.shape[0]
+        kv = self.kv(self.feature_norm(features.to(self.kv.weight.dtype)))  # (B, N, 2D)
+        return kv.view(batch, -1, 2, self.heads, kv.shape[-1] // (2 * self.heads)).permute(2, 0, 3, 1, 4)
+
+    def forward(self, x: Tensor, features: Tensor | None, mask: Tensor | None = None, kv: Tensor | None = None) -> Tensor:
+        """``x`` ``(B, H, D)`` attends to ``features`` ``(B, N, C)``, or to their projection ``kv``."""
         batch, tokens, width = x.shape
         head_dim = width // self.heads
         q = self.q(x).view(batch, tokens, self.heads, head_dim).transpose(1, 2)  # (B, h, H, d)
-        kv = self.kv(self.feature_norm(features.to(x.dtype)))  # (B, N, 2D)
-        kv = kv.view(batch, -1, 2, self.heads, head_dim).permute(2, 0, 3, 1, 4)  # (2, B, h, N, d)
+        kv = self.project(features) if kv is None else kv  # (2, B, h, N, d)
         attn_mask = None if mask is None else mask.to(torch.bool)[:, None, None, :]  # (B, 1, 1, N)
         y = F.scaled_dot_product_attention(
             q, kv[0], kv[1], attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
@@ -221,12 +228,12 @@ class ActionDiTBlock(nn.Module):
         # shift, scale, gate for each of the three sub-layers
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(width, 9 * width))
 
-    def forward(self, x: Tensor, c: Tensor, features: Tensor, mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, c: Tensor, features: Tensor | None, mask: Tensor | None = None, kv: Tensor | None = None) -> Tensor:
         (shift_sa, scale_sa, gate_sa, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = (
             self.modulation(c).chunk(9, dim=-1)
         )  # 9 x (B, D)
         x = x + gate_sa.unsqueeze(1) * self.self_attention(modulate(self.norm_self(x), shift_sa, scale_sa))  # (B, H, D)
-        x = x + gate_ca.unsqueeze(1) * self.cross_attention(modulate(self.norm_cross(x), shift_ca, scale_ca), features, mask)
+        x = x + gate_ca.unsqueeze(1) * self.cross_attention(modulate(self.norm_cross(x), shift_ca, scale_ca), features, mask, kv)
         x = x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm_mlp(x), shift_mlp, scale_mlp))  # (B, H, D)
         return x
 
@@ -313,13 +320,23 @@ class ActionDiT(nn.Module):
         if feature_masks is not None and len(feature_masks) != len(features):
             raise ValueError(f"got {len(feature_masks)} feature masks for {len(features)} feature levels")
 
+    def project_features(self, features: Sequence[Tensor]) -> list[Tensor]:
+        """Every block's cross-attention keys and values ``(2, B, h, N_l, d)`` of ``features``.
+
+        A plan runs several Euler steps on the same features: project them once with this and pass
+        the result as ``forward(..., projected=...)`` instead of ``features``.
+        """
+        self.check_features(features, None)
+        return [block.cross_attention.project(features[level]) for block, level in zip(self.blocks, self.block_levels)]
+
     def forward(
         self,
         a_t: Tensor,
         t: Tensor,
         ego_status: Tensor,
-        features: Sequence[Tensor],
+        features: Sequence[Tensor] | None = None,
         feature_masks: Sequence[Tensor | None] | None = None,
+        projected: Sequence[Tensor] | None = None,
     ) -> Tensor:
         """Predict the velocity.
 
@@ -329,19 +346,27 @@ class ActionDiT(nn.Module):
             ego_status: ``(B, context_dim)`` velocity (m/s), acceleration (m/s^2), command one-hot.
             features: one ``(B, N_l, C_l)`` tensor per level, ``C_l == feature_dims[l]``.
             feature_masks: optional, one ``(B, N_l)`` bool (True = attend) or ``None`` per level.
+            projected: instead of ``features``, their :meth:`project_features` (one per block).
 
         Returns:
             velocity ``v = eps - a0`` ``(B, H, pose_dim)`` in normalized trajectory space.
         """
-        self.check_features(features, feature_masks)
+        if projected is None:
+            if features is None:
+                raise ValueError("ActionDiT needs features or their projection (projected=...)")
+            self.check_features(features, feature_masks)
+        elif len(projected) != len(self.blocks):
+            raise ValueError(f"got {len(projected)} projected feature sets for {len(self.blocks)} blocks")
         x = self.action_embedder(a_t)  # (B, H, D)
         c = self.time_embedder(t) + self.context_embedder(ego_status.to(x.dtype))  # (B, D)
-        for block, level in zip(self.blocks, self.block_levels):
+        for index, (block, level) in enumerate(zip(self.blocks, self.block_levels)):
             mask = None if feature_masks is None else feature_masks[level]
+            level_features = None if projected is not None else features[level]
+            kv = None if projected is None else projected[index]
             if self.gradient_checkpointing and torch.is_grad_enabled():
-                x = checkpoint(block, x, c, features[level], mask, use_reentrant=False)  # (B, H, D)
+                x = checkpoint(block, x, c, level_features, mask, kv, use_reentrant=False)  # (B, H, D)
             else:
-                x = block(x, c, features[level], mask)  # (B, H, D)
+                x = block(x, c, level_features, mask, kv)  # (B, H, D)
         return self.final_layer(x, c)  # (B, H, pose_dim)
 
 

@@ -6,7 +6,9 @@
   official NAVSIM PDMS goes through ``drivelaw.integrations.navsim``. When the module's test step
   returns ``variants`` (plans with deranged / zeroed features, zeroed ego status), it also reports
   feature reliance: the paired per-sample differences ``variant - plan`` with standard errors
-  (:mod:`drivelaw.metrics.planning.reliance`).
+  (:mod:`drivelaw.metrics.planning.reliance`). Batches that say which events lie in each
+  example's future (``events``, synthetic clips) also get L2 per event kind and for the "eyes
+  needed" subset (examples with any event) against the rest.
 - :class:`VideoMetricsReport` (stages 1-2): per-frame FID and FVD of the frames generated after
   the conditioning frames against the ground truth (Table 1), with the sample count, the clip
   sampler (:mod:`drivelaw.metrics.eval_sampler`) and each detector's preprocessing beside them.
@@ -20,6 +22,7 @@ JSON and percent in the printed tables, as in the paper.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Literal
 
@@ -30,6 +33,7 @@ from lightning.pytorch.utilities import move_data_to_device, rank_zero_info
 from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
+from drivelaw.data.synth.events import EVENT_KINDS
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 from drivelaw.metrics.planning import CollisionRate, PDMSLocal, PlanningL2
 from drivelaw.metrics.planning.geometry import EgoShape
@@ -39,6 +43,8 @@ from drivelaw.metrics.planning.reliance import VARIANTS, PairedDifference, per_s
 RELIANCE_COLUMNS = (("l2_uniad_1s", "L2 1s"), ("l2_uniad_2s", "L2 2s"), ("l2_uniad_3s", "L2 3s"),
                     ("l2_stp3_3s", "L2 avg3s"), ("collision_any_3s", "Coll 3s"), ("pdms_local", "PDMS"))  # fmt: skip
 """Per-sample quantities of the reliance table: UniAD L2 at 1/2/3 s, ST-P3 L2 at 3 s, collision by 3 s, local PDMS."""
+SUBSETS = ("eyes_needed", "no_event", *EVENT_KINDS)
+"""Example subsets with their own L2: any event in the future, none, and each event kind."""
 
 PROTOCOL_NAMES = {"stp3": "ST-P3 (mean up to t)", "uniad": "UniAD (value at t)"}
 PDMS_COLUMNS = (("nc", "NC"), ("dac", "DAC"), ("ttc", "TTC"), ("comfort", "C"), ("ep", "EP"), ("score", "PDMS"))
@@ -100,15 +106,20 @@ class PlanningMetricsReport(Callback):
         self.step_s, self.ego = step_s, EgoShape(ego_length, ego_width, ego_pose_to_center)
         names = [name for name, _ in RELIANCE_COLUMNS]
         self.reliance = nn.ModuleDict({variant: PairedDifference(names) for variant in VARIANTS})
+        self.subsets = nn.ModuleDict({name: PlanningL2(step_s=step_s) for name in SUBSETS})
+        self.subset_samples = nn.ModuleDict({name: SumMetric() for name in SUBSETS})
         self.updated: set[str] = set()
         self.reliance_updated: set[str] = set()
+        self.subsets_seen = False
 
     def on_test_start(self, trainer, pl_module) -> None:
         self.metrics.to(pl_module.device)
         self.reliance.to(pl_module.device)
-        for metric in [*self.metrics.values(), *self.reliance.values()]:
+        self.subsets.to(pl_module.device)
+        self.subset_samples.to(pl_module.device)
+        for metric in [*self.metrics.values(), *self.reliance.values(), *self.subsets.values(), *self.subset_samples.values()]:
             metric.reset()
-        self.updated, self.reliance_updated = set(), set()
+        self.updated, self.reliance_updated, self.subsets_seen = set(), set(), False
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if "trajectory" not in batch:
@@ -129,6 +140,20 @@ class PlanningMetricsReport(Callback):
         variants = outputs.get("variants") if isinstance(outputs, dict) else None
         if variants:
             self.update_reliance(plan, variants, batch)
+        if "events" in batch:
+            self.update_subsets(plan, target, batch["events"])
+
+    def update_subsets(self, plan: torch.Tensor, target: torch.Tensor, events: list[str]) -> None:
+        """L2 per event kind, for the eyes-needed examples (any event in the future) and the rest."""
+        kinds = [set(filter(None, str(value).split(","))) for value in events]
+        masks = {"eyes_needed": [bool(k) for k in kinds], "no_event": [not k for k in kinds]}
+        masks.update({kind: [kind in k for k in kinds] for kind in EVENT_KINDS})
+        for name, mask in masks.items():
+            rows = torch.tensor(mask, device=plan.device)
+            self.subset_samples[name].update(rows.sum().float())
+            if rows.any():
+                self.subsets[name].update(plan[rows], target[rows])
+        self.subsets_seen = True
 
     def update_reliance(self, plan: torch.Tensor, variants: dict[str, torch.Tensor], batch: dict) -> None:
         pdms = self.metrics["pdms"] if self.pdms_local else None
@@ -149,6 +174,21 @@ class PlanningMetricsReport(Callback):
         values["scenes"] = float(self.metrics["scenes"].compute())
         return values
 
+    def compute_subsets(self) -> dict[str, dict[str, float]]:
+        """``{subset: {"l2_uniad_3s": .., ..., "samples": n}}`` for the event subsets with samples
+        (every subset is computed on every rank, so the reduction across ranks never waits)."""
+        if not self.subsets_seen:
+            return {}
+        out = {}
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
+            for name in SUBSETS:
+                samples = int(self.subset_samples[name].compute())
+                values = {key: float(value) for key, value in self.subsets[name].compute().items()}
+                if samples:
+                    out[name] = {**values, "samples": samples}
+        return out
+
     def compute_reliance(self) -> dict[str, dict[str, dict[str, float]]]:
         """``{variant: {quantity: {"mean", "se", "n"}}}`` of the paired differences ``variant - plan``."""
         return {v: self.reliance[v].compute() for v in VARIANTS if v in self.reliance_updated}
@@ -165,8 +205,11 @@ class PlanningMetricsReport(Callback):
                 values[f"reliance/{variant}/{name}"] = stats["mean"]
                 values[f"reliance/{variant}/{name}_se"] = stats["se"]
         pl_module.log_dict({f"test/{k}": v for k, v in values.items()}, sync_dist=False)
+        subsets = self.compute_subsets()
+        for name, subset in subsets.items():
+            values[f"events/{name}/l2_uniad_3s"] = subset.get("l2_uniad_3s", float("nan"))
         if trainer.is_global_zero:
-            payload = self.payload(values, reliance)
+            payload = self.payload(values, reliance, subsets)
             print(self.tables(payload), flush=True)
             path = write_report(trainer, self.output, "planning", payload)
             print(f"planning metrics written to {path}", flush=True)
@@ -174,7 +217,7 @@ class PlanningMetricsReport(Callback):
     # -- report ---------------------------------------------------------------------------------
 
     @staticmethod
-    def payload(values: dict[str, float], reliance: dict | None = None) -> dict:
+    def payload(values: dict[str, float], reliance: dict | None = None, subsets: dict | None = None) -> dict:
         horizons = [horizon_name(h) for h in HORIZONS_S] + ["avg"]
         open_loop = {"scenes": int(values.get("scenes", 0)), "units": "L2 in metres, collision as a fraction of scenes"}
         for protocol in ("stp3", "uniad", "any"):
@@ -190,6 +233,11 @@ class PlanningMetricsReport(Callback):
                 **{column: values[f"pdms_local/{name}"] for name, column in PDMS_COLUMNS},
                 "scenes": int(values["pdms_local/scenes"]),
                 "skipped_scenes": int(values["pdms_local/skipped_scenes"]),
+            }
+        if subsets:
+            payload["events"] = {
+                "name": "L2 (m) on the examples with that event in their future (eyes_needed: any event; no_event: the rest)",
+                **subsets,
             }
         if reliance:
             payload["feature_reliance"] = {
@@ -223,6 +271,14 @@ class PlanningMetricsReport(Callback):
                 "".join(f"{column:>7}" for _, column in PDMS_COLUMNS),
                 "".join(_cell(pdms[column], 100.0) for _, column in PDMS_COLUMNS),
             ]
+        subsets = payload.get("events")
+        if subsets is not None:
+            lines += ["", "L2 (m, UniAD at t) by event in the future (synthetic clips)",
+                      f"{'subset':<22}{'samples':>9}" + "".join(f"{h:>7}" for h in ("1s", "2s", "3s"))]  # fmt: skip
+            for name in SUBSETS:
+                if name in subsets:
+                    row = subsets[name]
+                    lines.append(f"{name:<22}{row['samples']:>9}" + "".join(_cell(row.get(f"l2_uniad_{h}")) for h in ("1s", "2s", "3s")))
         reliance = payload.get("feature_reliance")
         if reliance is not None:
             lines += ["", "Feature reliance: variant - plan per sample, mean +- standard error (L2 in m, Coll and PDMS in %)",

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import lightning as L
@@ -22,6 +22,7 @@ from drivelaw.data.pipeline import ClipStream, EpochLoader, Transform, expand_sh
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
 from drivelaw.data.schema import SchemaError
+from drivelaw.data.synth.events import EventMix
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
 from drivelaw.data.worker_batches import WorkerCollate
@@ -59,12 +60,15 @@ class SyntheticData:
     """Clips per shard (more shards let more ranks x workers read in parallel)."""
     workers: int = 1
     """Processes that render on first use."""
+    events: EventMix = field(default_factory=EventMix)
+    """Share of scenes built around an event only the camera shows (red light, lead stopping,
+    crossing car, curve at speed); ``drivelaw.data.synth.events``."""
 
     def spec(self, split: str) -> SynthSpec:
         scenes = {"train": self.train_scenes, "val": self.val_scenes}.get(split)
         if scenes is None:
             scenes = self.val_scenes if self.test_scenes is None else self.test_scenes
-        return SynthSpec(scenes, self.seed, split, self.frames, self.fps, self.width, self.height, self.scenes_per_shard)
+        return SynthSpec(scenes, self.seed, split, self.frames, self.fps, self.width, self.height, self.scenes_per_shard, self.events)
 
 
 class ClipDataModule(L.LightningDataModule):

@@ -240,6 +240,7 @@ def feature_sample(key: str, example: dict, features: np.ndarray, provenance: di
         **(meta or {}),
         "key": key,
         "prompt": str(example.get("prompt", "")),
+        "future_events": str(example.get("events", "")),
         "features": provenance,
     }
     return {"__key__": key, "features.npy": encode_npy(features), **encode_planning_fields(example), "json": encode_json(record)}
@@ -314,6 +315,7 @@ class FeatureView:
             "features": list(features.unbind(0)),  # L x (N, D)
             **decode_planning_fields(sample),
             "prompt": str(meta.get("prompt", "")),
+            "events": str(meta.get("future_events", "")),
         }
 
 

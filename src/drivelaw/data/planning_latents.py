@@ -149,7 +149,8 @@ def planning_latent_sample(
     """The WebDataset sample of one encoded planning example (layout in the module docstring)."""
     meta = example["clip_meta"]
     key = feature_key(meta["source_key"], meta["anchor_index"])
-    record = {**meta, "key": key, "prompt": str(example["prompt"]), "planning_latents": provenance}
+    record = {**meta, "key": key, "prompt": str(example["prompt"]), "future_events": str(example.get("events", "")),
+              "planning_latents": provenance}  # fmt: skip
     sample = {
         "__key__": key,
         "history_latent.npy": encode_npy(history_latent.astype(np.float16)),
@@ -206,6 +207,7 @@ class PlanningLatentView:
             "prompt_mask": torch.from_numpy(mask.astype(np.int64)),
             **decode_planning_fields(sample),
             "prompt": str(meta.get("prompt", "")),
+            "events": str(meta.get("future_events", "")),
         }
         if record["future_frames"]:
             future = _latent(sample, "future_latent.npy", np.float16, 4)

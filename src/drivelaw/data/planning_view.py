@@ -141,6 +141,8 @@ class PlanningView:
         velocity = status[[EGO["vx"], EGO["vy"]]]
         acceleration = status[[EGO["ax"], EGO["ay"]]]
         history_ego = clip.ego[history_index]
+        now_s = (float(timestamps[anchor]) - float(timestamps[0])) / 1e6
+        future_events = [e["kind"] for e in clip.meta.get("events", []) if now_s < float(e["t0"]) <= now_s + self.horizon_s + 1e-6]
         example = {
             "key": clip.key,
             "history": frames_out(frames, self.uint8_frames, "history"),  # (3, history_frames, H, W)
@@ -152,6 +154,9 @@ class PlanningView:
             "trajectory": torch.from_numpy(trajectory.astype(np.float32)),  # (future_poses, 3)
             "agents": torch.from_numpy(self._agents(clip, np.concatenate([[anchor], future_index]), anchor_pose)),
             "map": self._map(clip, anchor_pose),
+            # Kinds of the recorded events (synthetic clips) whose onset lies in this example's future,
+            # comma-separated; "" when there is none: the "eyes needed" subset is the non-empty ones.
+            "events": ",".join(future_events),
             "prompt": motion_prompt(
                 history_ego, self.history_rate_hz, self.history_frames, "past", self.prompt_bins,
                 future_s=self.future_poses / self.future_rate_hz,

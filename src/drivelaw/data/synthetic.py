@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -20,11 +20,15 @@ from tqdm.auto import tqdm
 
 from drivelaw.data.ego import driving_commands
 from drivelaw.data.schema import SCHEMA, SPLITS
+from drivelaw.data.synth.events import EventMix
 from drivelaw.data.video_codec import encode_mp4
 from drivelaw.data.writer import ShardSink, encode_clip_sample
 
 SOURCE = "synthetic"
 MANIFEST = "manifest.json"
+WORLD_VERSION = 2
+"""Bumped whenever the synthetic world's dynamics, rendering or event detection change, so a cache
+made by an older world is never reused (version 2: staged events, crossing traffic, lamps in fog)."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,8 @@ class SynthSpec:
     """Frame height (pixels)."""
     scenes_per_shard: int = 16
     """Clips per tar shard."""
+    events: EventMix = field(default_factory=EventMix)
+    """Share of scenes built around an event only the camera shows (``drivelaw.data.synth.events``)."""
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -58,7 +64,7 @@ class SynthSpec:
             raise ValueError(f"synthetic fps must be positive, got {self.fps}")
 
     def digest(self) -> str:
-        payload = json.dumps({"schema": SCHEMA, **asdict(self)}, sort_keys=True)
+        payload = json.dumps({"schema": SCHEMA, "world_version": WORLD_VERSION, **asdict(self)}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 
@@ -72,7 +78,7 @@ def render_clip_sample(spec: SynthSpec, index: int) -> dict:
     """Simulate, render and encode scene ``index`` of ``spec`` as a WebDataset sample dict."""
     from drivelaw.data.synth.scene import make_scene
 
-    scene = make_scene(scene_seed(spec, index), spec.frames, spec.fps, spec.width, spec.height)
+    scene = make_scene(scene_seed(spec, index), spec.frames, spec.fps, spec.width, spec.height, events=spec.events)
     timestamps_us = [round(frame * 1e6 / spec.fps) for frame in range(spec.frames)]
     commands = driving_commands(scene.ego, np.asarray(timestamps_us))
     name = f"{spec.split}-s{spec.seed}-{index:06d}"
@@ -89,6 +95,7 @@ def render_clip_sample(spec: SynthSpec, index: int) -> dict:
         "command": [int(c) for c in commands],
         "camera": scene.camera,
         "has_ego": True,
+        "events": scene.events,
         "synthetic": scene.info,
     }
     mp4 = encode_mp4(scene.frames, spec.fps)

@@ -23,6 +23,8 @@ from drivelaw.data.synth.world import LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW, Road
 
 VARIANTS = ("day", "dusk", "night")
 WEATHERS = ("clear", "fog", "rain")
+LAMP_FOG_REACH = 4.0
+"""A lit lamp's fog distance as a multiple of the haze distance (see ``Renderer._lamp_fog``)."""
 
 _SHIFT = 3  # sub-pixel bits for cv2 polygon drawing
 _SCALE = float(1 << _SHIFT)
@@ -563,6 +565,12 @@ class Renderer:
     def _fog(self, distance: float) -> float:
         return 1.0 - math.exp(-distance / self.look.haze_distance_m)
 
+    def _lamp_fog(self, distance: float) -> float:
+        """Fog on a lit lamp: a light source carries through haze much farther than a surface (its
+        own glow), so it keeps its colour where the car or pole around it fades: a red signal stays
+        red at its braking distance in fog instead of turning haze-pink."""
+        return 1.0 - math.exp(-distance / (LAMP_FOG_REACH * self.look.haze_distance_m))
+
     def _vehicles(self, pose, agents, paints, agent_accel) -> list[_Drawable]:
         params, look = self.params, self.look
         camera_xy = self.camera.position(pose)[:2]
@@ -602,7 +610,7 @@ class Renderer:
                     local = np.array([end * (length / 2 + _SURFACE_EPS_M), lateral, params.lamp_height_m])
                     world = body[1] @ local + np.array([x, y, 0.0])
                     normal = body[1] @ np.array([end, 0.0, 0.0])
-                    lamp_color = _shade(color, 1.0 if glows else gain, look.haze, fog)
+                    lamp_color = _shade(color, 1.0 if glows else gain, look.haze, self._lamp_fog(distance) if glows else fog)
                     lamps.append((world, params.lamp_radius_m, lamp_color, glows, normal))
             drawables.append(_Drawable(distance, boxes, lamps))
         return drawables
@@ -625,7 +633,8 @@ class Renderer:
             z = params.pole_height_m + tall * (0.8 - 0.3 * slot)
             world = housing[1] @ np.array([-depth / 2 - _SURFACE_EPS_M, 0.0, z]) + np.array([x, y, 0.0])
             lit = lamp_state == state
-            color = _shade(_SIGNAL_COLORS[lamp_state] if lit else _LAMP_OFF, 1.0, look.haze, fog)
+            lamp_fog = self._lamp_fog(distance) if lit else fog
+            color = _shade(_SIGNAL_COLORS[lamp_state] if lit else _LAMP_OFF, 1.0, look.haze, lamp_fog)
             lamps.append((world, params.signal_lamp_radius_m, color, lit, normal))
         return _Drawable(distance, boxes, lamps)
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivelaw.data.synth.events import EventMix, detect_events, event_scenario
 from drivelaw.data.synth.render import VARIANTS, WEATHERS, Camera, Renderer, RenderParams, make_look
 from drivelaw.data.synth.world import SCENARIO_KEYS, World, WorldParams, build_world, simulate
 
@@ -36,6 +37,8 @@ class SyntheticScene:
     map: dict
     camera: dict
     info: dict
+    events: list = None  # type: ignore[assignment]
+    """``[{"kind", "t0"}]``: when the ego's motion changed and why (:mod:`drivelaw.data.synth.events`)."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,7 @@ def make_scene(
     world_params: WorldParams | None = None,
     render_params: RenderParams | None = None,
     look_params: LookParams | None = None,
+    events: EventMix | None = None,
 ) -> SyntheticScene:
     """Build, drive and render one clip, deterministically from ``seed``.
 
@@ -70,6 +74,10 @@ def make_scene(
     ``light_distance_m``, ``red_s`` (see :func:`~drivelaw.data.synth.world.build_world`), and
     ``variant`` (``day``/``dusk``/``night``) and ``weather`` (``clear``/``fog``/``rain``), which
     change the picture only. The dynamics do not depend on ``width``/``height``.
+
+    ``events`` (default :class:`~drivelaw.data.synth.events.EventMix`) builds a share of the
+    scenes around one event whose effect only the camera shows (its scenario keys come first,
+    ``scenario`` overrides them); every scene reports the events that happened in it.
     """
     if num_frames < 1 or fps <= 0 or width < 1 or height < 1:
         raise ValueError(f"need num_frames, fps, width, height > 0; got {num_frames}, {fps}, {width}, {height}")
@@ -83,6 +91,11 @@ def make_scene(
 
     rng = np.random.default_rng(seed)
     world_seed, look_seed, render_seed = (int(s) for s in rng.integers(0, 2**62, size=3))
+    events = EventMix() if events is None else events
+    event_rng = np.random.default_rng([seed, 1])  # its own stream: the other draws stay as they were
+    staged = events.draw(event_rng)
+    if staged is not None:
+        scenario = {**event_scenario(staged, event_rng, events), **scenario}
     world_scenario = {key: value for key, value in scenario.items() if key in SCENARIO_KEYS}
     world = build_world(np.random.default_rng(world_seed), num_frames / fps, world_scenario, world_params)
     trajectory = simulate(world, num_frames, fps, world_params)
@@ -108,6 +121,7 @@ def make_scene(
         "route": [piece.kind for piece in reached],
         "variant": look.variant,
         "weather": look.weather,
+        "event_scenario": staged,
     }
     camera_dict = {
         "name": "CAM_FRONT",
@@ -123,6 +137,7 @@ def make_scene(
         map=_map_dict(world, trajectory.light_states),
         camera=camera_dict,
         info=info,
+        events=detect_events(trajectory, fps),
     )
 
 

@@ -156,6 +156,16 @@ class WorldParams:
     yellow_s: float = 2.0
     red_s: tuple[float, float] = (4.0, 9.0)
 
+    lead_brake_decel: float = 3.5
+    """Deceleration of a lead that brakes to a stop (``lead_stop_at_s``), m/s^2."""
+    cross_speed_mps: tuple[float, float] = (7.0, 11.0)
+    """Speed of crossing traffic (it has priority and keeps it)."""
+    yield_gap_s: float = 3.0
+    """The ego waits at a junction entry while a crossing vehicle is less than this from the
+    conflict point (or on it); it accepts a larger gap."""
+    yield_clear_m: float = 4.0
+    """A crossing vehicle this far past the conflict point no longer blocks it."""
+
 
 # ---------------------------------------------------------------------------------------------
 # Geometry containers
@@ -256,7 +266,8 @@ class TrafficLight:
 
 @dataclass(frozen=True)
 class Vehicle:
-    """Initial state and character of one vehicle on ``lane`` (0 ego lane, 1 oncoming lane)."""
+    """Initial state and character of one vehicle on ``lane`` (0 ego lane, 1 oncoming lane,
+    2.. crossing lanes through junctions)."""
 
     lane: int
     s: float
@@ -266,6 +277,22 @@ class Vehicle:
     width: float
     paint: int
     obeys_light: bool
+    stop_at_s: float | None = None
+    """Time (s) at which this vehicle brakes to a stop at ``lead_brake_decel`` (a lead that stops)."""
+    stop_hold_s: float = 0.0
+    """How long it stays stopped before it pulls away again."""
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A crossing lane ``lane`` meets the ego lane: ``ego_s`` is the ego-lane arc length of the
+    junction entry (where a yielding vehicle waits), ``conflict_ego_s`` / ``conflict_s`` the arc
+    lengths of the conflict point on the ego lane and on the crossing lane."""
+
+    lane: int
+    ego_s: float
+    conflict_ego_s: float
+    conflict_s: float
 
 
 @dataclass(frozen=True)
@@ -281,6 +308,8 @@ class World:
     light: TrafficLight | None
     reference_s: np.ndarray
     info: dict = field(default_factory=dict)
+    crossings: list[Crossing] = field(default_factory=list)
+    """Where a crossing lane (``lanes[2:]``) cuts the ego lane: the ego yields there."""
 
     def pieces_reached(self, ego_xy: np.ndarray, lookahead_m: float) -> list[Piece]:
         """Route pieces that start before the ego position ``ego_xy`` (2,) plus ``lookahead_m``."""
@@ -555,6 +584,10 @@ SCENARIO_KEYS = (
     "traffic_light",
     "light_distance_m",
     "red_s",
+    "lead_stop_at_s",
+    "lead_stop_hold_s",
+    "cross_traffic",
+    "cross_arrival_s",
 )
 """Keys of the ``scenario`` dict that :func:`build_world` understands (see its docstring)."""
 
@@ -571,7 +604,13 @@ def build_world(rng: np.random.Generator, duration_s: float, scenario: dict | No
     * ``oncoming``: number of oncoming vehicles;
     * ``traffic_light``: False / True (= ``"cycle"``) / one of :data:`LIGHT_MODES`;
       ``light_distance_m`` puts its stop line that far ahead of the ego (else at the first
-      junction in reach, else mid-block); ``red_s`` is the red time of ``red_then_green``.
+      junction in reach, else mid-block); ``red_s`` is the red time of ``red_then_green``;
+    * ``lead_stop_at_s`` / ``lead_stop_hold_s``: the lead brakes to a stop at that time and
+      stays stopped that long before it pulls away;
+    * ``cross_traffic``: a vehicle on the crossing road of the first straight-through junction,
+      timed to reach the conflict point ``cross_arrival_s`` seconds after the ego would reach the
+      junction entry at its start speed (default 0.5: just after it, so the ego must wait); the
+      ego yields to it.
 
     ``duration_s`` only sets how much road is laid out; the road that the ego can reach is the
     same for every duration.
@@ -625,7 +664,9 @@ def build_world(rng: np.random.Generator, duration_s: float, scenario: dict | No
     lead_gap = float(scenario.get("lead_gap_m", _uniform(traffic_rng, params.lead_gap_m)))
     if lead:
         lead_s = ego_s + lead_gap + (params.ego_length_m + lead_length) / 2
-        vehicles.append(Vehicle(0, lead_s, lead_speed, lead_speed, lead_length, lead_width, lead_paint, True))
+        stop_at = scenario.get("lead_stop_at_s")
+        vehicles.append(Vehicle(0, lead_s, lead_speed, lead_speed, lead_length, lead_width, lead_paint, True,
+                                None if stop_at is None else float(stop_at), float(scenario.get("lead_stop_hold_s", 0.0))))
     low, high = params.oncoming_count
     count = int(scenario.get("oncoming", traffic_rng.integers(low, high + 1)))
     starts = np.sort(traffic_rng.uniform(*params.oncoming_range_m, size=count))
@@ -636,7 +677,17 @@ def build_world(rng: np.random.Generator, duration_s: float, scenario: dict | No
         forward_s = float(np.interp(ego_ref_s + start, ref_s, oncoming_forward_s))
         vehicles.append(Vehicle(1, oncoming_lane.length - forward_s, cruise, cruise, length, width, paint, False))
 
-    vehicles = [_feasible_start(vehicle, [ego_lane, oncoming_lane][vehicle.lane], params) for vehicle in vehicles]
+    lanes = [ego_lane, oncoming_lane]
+    crossings: list[Crossing] = []
+    if scenario.get("cross_traffic"):
+        crossing = _crossing_traffic(traffic_rng, pieces, ego_lane, ego_s, vehicles[0].speed,
+                                     float(scenario.get("cross_arrival_s", 0.5)), (center, heading, curvature, ref_s), params)  # fmt: skip
+        if crossing is not None:
+            lane, conflict, vehicle = crossing
+            lanes.append(lane)
+            crossings.append(dataclasses.replace(conflict, lane=len(lanes) - 1))
+            vehicles.append(dataclasses.replace(vehicle, lane=len(lanes) - 1))
+    vehicles = [_feasible_start(vehicle, lanes[vehicle.lane], params) for vehicle in vehicles]
 
     light_choice = scenario.get("traffic_light", light_rng.random() < params.light_prob)
     light_mode = "cycle" if light_choice is True else (light_choice or None)
@@ -658,8 +709,42 @@ def build_world(rng: np.random.Generator, duration_s: float, scenario: dict | No
         "ego_start_speed_mps": round(vehicles[0].speed, 3),
         "lead_speed_mps": round(lead_speed, 3) if lead else None,
         "oncoming": count,
+        "cross_traffic": bool(crossings),
+        "lead_stop_at_s": vehicles[1].stop_at_s if lead else None,
     }
-    return World(roads, [ego_lane, oncoming_lane], arm_lanes, pieces, vehicles, light, ref_s, info)
+    return World(roads, lanes, arm_lanes, pieces, vehicles, light, ref_s, info, crossings)
+
+
+def _crossing_traffic(
+    rng: np.random.Generator, pieces: list[Piece], ego_lane: Lane, ego_s: float, ego_speed: float, delay_s: float,
+    ref: tuple, params: WorldParams,
+) -> tuple[Lane, Crossing, Vehicle] | None:
+    """A vehicle crossing the first straight-through junction ahead, from the ego's right or left,
+    reaching the conflict point ``delay_s`` after the ego would reach the junction entry at
+    ``ego_speed``; None without such a junction."""
+    center, heading, curvature, ref_s = ref
+    junction = next((p for p in pieces if p.kind == "junction_straight" and p.core_start > float(ref_s[0])), None)
+    if junction is None:
+        return None
+    forward = junction.entry_heading
+    from_right = bool(rng.random() < 0.5)
+    direction = forward + (math.pi / 2 if from_right else -math.pi / 2)  # the crossing vehicle's heading
+    unit = np.array([math.cos(direction), math.sin(direction)])
+    span = params.junction_arm_m
+    along = np.arange(-span, span + 1e-9, params.sample_spacing_m)
+    points = offset_polyline(np.asarray(junction.center) + along[:, None] * unit, np.full(len(along), direction),
+                             -params.lane_width_m / 2)  # fmt: skip
+    lane = Lane(points, along + span, np.full(len(along), direction), np.zeros(len(along)))
+    # The conflict point: where the crossing lane passes the ego lane's centerline.
+    ego_index = int(np.argmin(np.linalg.norm(ego_lane.points[:, None] - points[None], axis=2).min(axis=1)))
+    cross_index = int(np.argmin(np.linalg.norm(points - ego_lane.points[ego_index], axis=1)))
+    entry_index = int(np.clip(np.searchsorted(ref_s, junction.core_start), 0, len(ref_s) - 1))
+    conflict = Crossing(-1, float(ego_lane.s[entry_index]), float(ego_lane.s[ego_index]), float(lane.s[cross_index]))
+    speed = _uniform(rng, params.cross_speed_mps)
+    arrival_s = max(0.5, (conflict.ego_s - ego_s) / max(ego_speed, 2.0) + delay_s)
+    start = max(0.0, conflict.conflict_s - speed * arrival_s)
+    length, width, paint = _random_vehicle_body(rng, params)
+    return lane, conflict, Vehicle(-1, start, speed, speed, length, width, paint, False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -671,12 +756,14 @@ def build_world(rng: np.random.Generator, duration_s: float, scenario: dict | No
 class Trajectory:
     """Sampled states at the output frames: ``ego`` (T, 8) and ``agents`` (T, A, 8) in the
     :mod:`drivelaw.data.schema` column order, ``agent_accel`` (T, A) m/s^2 (for brake lights),
-    ``light_states`` (T,) int (-1 without a light)."""
+    ``light_states`` (T,) int (-1 without a light), ``ego_cause`` (T,) what set the ego's
+    acceleration at each frame (``free``, ``curve``, ``lead``, ``light``, ``crossing``)."""
 
     ego: np.ndarray
     agents: np.ndarray
     agent_accel: np.ndarray
     light_states: np.ndarray
+    ego_cause: tuple[str, ...] = ()
 
 
 def _curve_speeds(lane: Lane, params: WorldParams) -> np.ndarray:
@@ -711,14 +798,15 @@ def _idm_follow(speed: float, lead_speed: float, gap: float, standstill: float, 
     return params.max_accel * (1.0 - (desired / gap) ** 2)
 
 
-def _stop_braking(speed: float, to_line: float, params: WorldParams) -> float:
+def _stop_braking(speed: float, to_line: float, params: WorldParams, onset: float | None = None) -> float:
     """Braking for a stop line ``to_line`` metres ahead of the front bumper: a constant
-    deceleration that ends ``stop_gap_m`` before it, engaged once it exceeds ``stop_onset_decel``."""
+    deceleration that ends ``stop_gap_m`` before it, engaged once it exceeds ``onset``
+    (default ``stop_onset_decel``)."""
     room = to_line - params.stop_gap_m
     need = -(speed**2) / (2 * max(room, 0.05))
     if room <= params.stop_hold_m:
         return max(need, -params.max_decel)  # at the line: finish stopping, then stay put
-    return need if need < -params.stop_onset_decel else math.inf
+    return need if need < -(params.stop_onset_decel if onset is None else onset) else math.inf
 
 
 class _Traffic:
@@ -735,6 +823,9 @@ class _Traffic:
         self.committed = np.zeros(len(vehicles), dtype=bool)  # going through a yellow/red
         self.curve_speed = [_curve_speeds(lane, params) for lane in world.lanes]
         self.previous_light: int | None = None
+        self.stood_since: dict[int, float] = {}  # vehicle -> time it came to its scheduled stop
+        self.ego_cause = "free"
+        """What set the ego's last acceleration: free, curve, lead, light, crossing (or schedule)."""
 
     def accelerations(self, t: float) -> np.ndarray:
         params, world = self.params, self.world
@@ -756,21 +847,51 @@ class _Traffic:
                 vehicle = world.vehicles[i]
                 bound, braking = _curve_limits(lane, self.curve_speed[lane_index], self.s[i], self.speed[i], params)
                 target = min(vehicle.cruise, bound)
-                a = float(np.clip(params.speed_gain_per_s * (target - self.speed[i]), -params.max_decel, params.max_accel))
+                terms = {"free": float(np.clip(params.speed_gain_per_s * (target - self.speed[i]), -params.max_decel, params.max_accel))}
+                if target < vehicle.cruise:
+                    terms["curve"] = terms.pop("free")
                 if braking < -params.comfort_decel:  # the bound is active: brake exactly as needed
-                    a = min(a, braking)
+                    terms["curve"] = min(terms.get("curve", math.inf), braking)
                 if rank + 1 < len(members):
                     j = members[rank + 1]
                     gap = self.s[j] - self.s[i] - (self.length[i] + self.length[j]) / 2
-                    a = min(a, _idm_follow(self.speed[i], self.speed[j], gap, params.min_gap_m, params))
+                    terms["lead"] = _idm_follow(self.speed[i], self.speed[j], gap, params.min_gap_m, params)
                 front = self.s[i] + self.length[i] / 2
                 if (
                     light is not None and vehicle.obeys_light and lane_index == 0
                     and light_state != LIGHT_GREEN and not self.committed[i] and front < light.stop_s
                 ):
-                    a = min(a, _stop_braking(self.speed[i], light.stop_s - front, params))
-                accel[i] = np.clip(a, -params.max_decel, params.max_accel)
+                    terms["light"] = _stop_braking(self.speed[i], light.stop_s - front, params)
+                if vehicle.stop_at_s is not None:
+                    terms["schedule"] = self._scheduled_stop(vehicle, i, t)
+                if lane_index == 0:
+                    for crossing in world.crossings:
+                        if front < crossing.ego_s and self._crossing_blocked(crossing):
+                            terms["crossing"] = _stop_braking(self.speed[i], crossing.ego_s - front, params, onset=0.5)
+                cause = min(terms, key=terms.get)
+                accel[i] = np.clip(terms[cause], -params.max_decel, params.max_accel)
+                if i == 0:
+                    self.ego_cause = cause
         return accel
+
+    def _scheduled_stop(self, vehicle: Vehicle, i: int, t: float) -> float:
+        """Braking of a vehicle that stops on schedule: ``lead_brake_decel`` from ``stop_at_s``
+        until it stands, then held ``stop_hold_s`` seconds (the release time is set when it stands)."""
+        if t < vehicle.stop_at_s:
+            return math.inf
+        if self.speed[i] > 0.05 and i not in self.stood_since:
+            return -self.params.lead_brake_decel
+        since = self.stood_since.setdefault(i, t)
+        return -self.params.max_decel if t < since + vehicle.stop_hold_s else math.inf
+
+    def _crossing_blocked(self, crossing: Crossing) -> bool:
+        """Whether a crossing vehicle is on, or within ``yield_gap_s`` of, the conflict point."""
+        members = np.nonzero((self.lane == crossing.lane) & self.active)[0]
+        for j in members:
+            to_conflict = crossing.conflict_s - self.s[j]
+            if -self.params.yield_clear_m - self.length[j] / 2 < to_conflict < self.params.yield_gap_s * max(self.speed[j], 1.0):
+                return True
+        return False
 
     def step(self, accel: np.ndarray, dt: float) -> None:
         new_speed = np.maximum(self.speed + accel * dt, 0.0)
@@ -797,12 +918,14 @@ def simulate(world: World, num_frames: int, fps: float, params: WorldParams | No
     accel = np.zeros((num_frames, count))
     active = np.zeros((num_frames, count), dtype=bool)
     light_states = np.full(num_frames, -1, dtype=np.int64)
+    causes: list[str] = []
     for frame in range(num_frames):
         for substep in range(substeps):
             t = (frame * substeps + substep) * dt
             a = traffic.accelerations(t)
             if substep == 0:
                 s[frame], speed[frame], accel[frame], active[frame] = traffic.s, traffic.speed, a, traffic.active
+                causes.append(traffic.ego_cause)
                 if world.light is not None:
                     light_states[frame] = world.light.state(t)
             if frame == num_frames - 1:
@@ -834,4 +957,4 @@ def simulate(world: World, num_frames: int, fps: float, params: WorldParams | No
             axis=1,
         )
         agent_accel[:, column] = accel[:, i]
-    return Trajectory(ego, agents, agent_accel, light_states)
+    return Trajectory(ego, agents, agent_accel, light_states, tuple(causes))

@@ -256,3 +256,19 @@ def test_cli_caches_and_its_printed_fit_command_trains(workdir, tmp_path, monkey
     with contextlib.redirect_stderr(stderr):
         assert cache_features_main([*base, "--split", "train"]) == 2
     assert "--overwrite" in stderr.getvalue()
+
+
+def test_cli_caches_every_anchor_with_anchors_all(workdir, tmp_path, monkeypatch):
+    monkeypatch.setenv("DRIVELAW_CACHE", str(tmp_path / "cache"))
+    out, clips = tmp_path / "all", workdir["clip_shards"][:1]
+    base = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "ablations" / "video_mode_frozen.yaml"),
+            "--config", str(CONFIGS / "tiny.yaml"), "--model.init_args.vae=null", "--out", str(out), "--blocks", "0",
+            "--data.init_args.source=shards", f"--data.init_args.train_shards=[{','.join(clips)}]",
+            f"--data.init_args.width={WIDTH}", f"--data.init_args.height={HEIGHT}", "--data.init_args.num_workers=0",
+            "--data.init_args.batch_size=8", f"--trainer.default_root_dir={tmp_path}", "--anchors", "all"]  # fmt: skip
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert cache_features_main(base) == 0
+    keys = sorted(read_samples(out))
+    # 49 frames at 8 Hz (0..6 s): 1.5 s of history and 4 s of future leave anchors 12..16 (5 per clip).
+    clip_keys = [k for k in CLIP_KEYS if k.startswith("clip-00")]
+    assert keys == sorted(f"{k}-a{anchor}" for k in clip_keys for anchor in range(12, 17))

@@ -6,6 +6,7 @@ DiT (with the VAE and T5) is most of a stage-3 step. This command computes them 
     drivelaw cache-features --config configs/stage3.yaml --config configs/ablations/video_mode_frozen.yaml \\
         [--config configs/tiny.yaml ...] --out features/ [--split train|val|test] \\
         [--dtype float16|bfloat16|float32] [--blocks 0,4,8] [--pool 2] [--samples-per-shard 100] \\
+        [--anchors first|all] \\
         [--overwrite] [--model.init_args.denoise_step=5 --data.init_args.train_shards='[...]' --trainer.devices=8 ...]
 
 Model and data come from the same LightningCLI YAMLs a run trains with (``model`` must be a
@@ -19,7 +20,8 @@ per sample and the projected size of the split after the first batch
 (``--trainer.limit_predict_batches=1`` stops there).
 
 ``trainer.predict`` runs over ``--split`` in the deterministic planning view (the first anchor of
-each clip; ``data.predict_split`` is set to the split), in shard order, with the
+each clip, or with ``--anchors all`` every valid anchor, the clip decoded once for all of them;
+``data.predict_split`` is set to the split), in shard order, with the
 :class:`~drivelaw.callbacks.DenoiseStepLatentCache` callback, which writes
 ``<out>/<split>-features-r<rank>-%06d.tar`` (layout and noise seeding in
 :mod:`drivelaw.data.features`). A folder that already holds this split's feature shards is refused
@@ -56,6 +58,8 @@ from drivelaw.data.schema import SPLITS
 
 OVERRIDE_PREFIXES = ("--model", "--data", "--trainer", "--seed_everything")
 DTYPES = ("float16", "bfloat16", "float32")
+ALL_ANCHORS = 10**9
+"""``--anchors all``: more anchors per clip than any clip has valid ones."""
 FROZEN_OVERLAY = "configs/ablations/video_mode_frozen.yaml"
 
 
@@ -73,6 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--blocks", help="comma-separated Video DiT blocks to cache, e.g. 0,4,8 (default: the config's, else all)")
     parser.add_argument("--pool", type=int, help="average-pool tokens spatially by this factor (default: the config's)")
     parser.add_argument("--samples-per-shard", type=int, default=100, help="samples per output shard (default 100)")
+    parser.add_argument("--anchors", choices=("first", "all"), default="first",
+                        help="first: one example per clip at its first valid anchor (default); all: every valid anchor "
+                             "(nuScenes / nuPlan clips hold many), each clip decoded once")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="delete this split's feature shards in --out first")
     return parser
 
@@ -138,6 +145,7 @@ def cache_features_main(argv: list[str]) -> int:
     from drivelaw.callbacks.feature_cache import DenoiseStepLatentCache
     from drivelaw.data.datamodules import PlanningDataModule
     from drivelaw.data.features import AnchoredPlanningView
+    from drivelaw.data.planning_latents import MultiAnchorPlanningView
     from drivelaw.lightning_cli import DriveLawCLI
     from drivelaw.lit.planner import ChainedPlanner
 
@@ -164,7 +172,12 @@ def cache_features_main(argv: list[str]) -> int:
 
     # The deterministic view of the chosen split, tagged with the anchor; no future frames.
     view = datamodule.view
-    datamodule.view = AnchoredPlanningView(**{f.name: getattr(view, f.name) for f in fields(view)})
+    settings = {f.name: getattr(view, f.name) for f in fields(view)}
+    if args.anchors == "all":
+        datamodule.view = MultiAnchorPlanningView(**settings, anchors_per_clip=ALL_ANCHORS)
+        datamodule.expand_examples = True
+    else:
+        datamodule.view = AnchoredPlanningView(**settings)
     datamodule.view.with_future_frames = False
     datamodule.predict_split = args.split
     cache = DenoiseStepLatentCache(out, args.split, args.dtype, args.samples_per_shard, overwrite=args.overwrite)

@@ -133,6 +133,8 @@ class ClipDataModule(L.LightningDataModule):
         self.max_skip_fraction = max_skip_fraction
         self.predict_split: Stage = predict_split
         self.datasets: dict[str, ClipStream] = {}
+        self.expand_examples = False
+        """Set by tools whose view returns several examples per clip (``drivelaw cache-features --anchors all``)."""
 
     view: VideoView | PlanningView
     """Set by the subclass before ``super().__init__``: how a raw sample becomes an example."""
@@ -176,6 +178,7 @@ class ClipDataModule(L.LightningDataModule):
                 shuffle_buffer=self.shuffle_buffer,
                 seed=self.seed,
                 max_skip_fraction=self.max_skip_fraction,
+                expand_examples=self.expand_examples,
             )
             stream.set_distributed(rank, world_size)
             self.datasets["predict" if predicting else split] = stream

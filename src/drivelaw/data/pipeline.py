@@ -108,9 +108,12 @@ class ClipStream(IterableDataset):
         seed: int = 0,
         max_skip_fraction: float = 0.1,
         min_samples_before_check: int = 50,
+        expand_examples: bool = False,
     ) -> None:
         self.urls = expand_shards(shards)
         self.transform = transform
+        self.expand_examples = expand_examples
+        """A transform's ``{"examples": [...]}`` (a multi-anchor view) is yielded example by example."""
         self.shuffle = shuffle
         self.shuffle_buffer = shuffle_buffer
         self.seed = seed
@@ -171,7 +174,10 @@ class ClipStream(IterableDataset):
                 self.skips.skip(url, sample.get("__key__"), _error_text(exn))
                 continue
             self.skips.ok()
-            yield item
+            if self.expand_examples and isinstance(item, dict) and "examples" in item:
+                yield from item["examples"]
+            else:
+                yield item
 
     def __iter__(self) -> Iterator[dict]:
         worker, num_workers = reader_index()

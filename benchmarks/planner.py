@@ -6,7 +6,12 @@
     in the loop) next to the same training with the DiT online;
 (c) stage-3 training steps/s with the Video DiT training (``video_mode: isolated``) from
     planning-latent shards (``drivelaw preprocess`` with the stage-3 config: no VAE or T5 in the
-    loop) next to the same training from clip shards.
+    loop) next to the same training from clip shards;
+(d) the paper-preset Action DiT's plan (5 Euler steps on fixed features): cross-attention keys and
+    values projected once per plan next to projected at every step (the 28 x 2048-d feature
+    levels' projections dominate a plan once the features exist).
+
+The tiny models use random VAEs (``vae: null``): these are rates, not learning.
 
     python benchmarks/planner.py --batch 8 --train-steps 20
 """
@@ -64,7 +69,7 @@ TRAIN_SCENES, VAL_SCENES, FRAMES = 32, 4, 49
 def tiny_training_rates(video_mode: str, datas: tuple, steps: int) -> tuple[float, ...]:
     """Training steps/s of a fresh tiny ``ChainedPlanner`` in ``video_mode`` on each data module."""
     return tuple(
-        training_steps_per_second(ChainedPlanner(preset="tiny", video_mode=video_mode, sampling_steps=10, normalizer_batches=1), data, steps)
+        training_steps_per_second(ChainedPlanner(preset="tiny", video_mode=video_mode, sampling_steps=30, normalizer_batches=1), data, steps)
         for data in datas
     )
 
@@ -97,7 +102,8 @@ def feature_shard_training(args, cache: str) -> tuple[float, float]:
     from drivelaw.data import FeatureDataModule
 
     configs = Path(__file__).parents[1] / "configs"
-    synthetic = synthetic_overrides(args, cache) + ["--data.init_args.num_workers=0", f"--data.init_args.batch_size={args.batch}"]
+    synthetic = synthetic_overrides(args, cache) + ["--data.init_args.num_workers=0", f"--data.init_args.batch_size={args.batch}",
+                                                    "--model.init_args.vae=null"]  # fmt: skip
     out = Path(cache) / "features"
     status = cache_features_main([
         "--config", str(configs / "stage3.yaml"), "--config", str(configs / "ablations" / "video_mode_frozen.yaml"),
@@ -121,13 +127,45 @@ def planning_latent_training(args, cache: str) -> tuple[float, float]:
     out = Path(cache) / "planlatents"
     status = preprocess_main([
         "--config", str(configs / "stage3.yaml"), "--config", str(configs / "tiny.yaml"), "--out", str(out),
-        "--split", "train", "--num-workers", "0", *synthetic_overrides(args, cache),
+        "--split", "train", "--num-workers", "0", "--model.init_args.vae=null", *synthetic_overrides(args, cache),
     ])  # fmt: skip
     if status != 0:
         raise RuntimeError("drivelaw preprocess (stage 3) failed")
     clip_data = synthetic_planning_data(args, cache, with_future_frames=True)
     latent_data = PlanningLatentDataModule(train_shards=[str(out / "train-planlatents-*.tar")], batch_size=args.batch, num_workers=0)
     return tiny_training_rates("isolated", (latent_data, clip_data), args.train_steps)
+
+
+def action_dit_plan_seconds(tokens: int, batch: int, steps: int, repeats: int) -> tuple[float, float]:
+    """(s per plan with keys/values projected once, s per plan projecting them at every step) for the
+    paper-preset Action DiT on random features of ``tokens`` tokens per level."""
+    from drivelaw.models.action_dit import build_action_dit
+
+    model = build_action_dit("paper").eval()
+    config = model.config
+    features = [torch.randn(batch, tokens, dim) for dim in config.feature_dims]
+    ego = torch.zeros(batch, config.context_dim)
+
+    def plan(project_once: bool) -> None:
+        actions = torch.randn(batch, config.horizon, config.pose_dim)
+        projected = model.project_features(features) if project_once else None
+        for index in range(steps):
+            t = torch.full((batch,), 1.0 - index / steps)
+            if project_once:
+                velocity = model(actions, t, ego, projected=projected)
+            else:
+                velocity = model(actions, t, ego, features)
+            actions = actions - velocity / steps
+
+    timings = []
+    with torch.no_grad():
+        for project_once in (True, False):
+            plan(project_once)  # warm-up
+            start = time.perf_counter()
+            for _ in range(repeats):
+                plan(project_once)
+            timings.append((time.perf_counter() - start) / repeats)
+    return timings[0], timings[1]
 
 
 def main() -> None:
@@ -138,12 +176,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--train-steps", type=int, default=20, help="timed training steps for (b)")
+    parser.add_argument("--action-tokens", type=int, default=192, help="feature tokens per level for (d)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cache = tempfile.mkdtemp(prefix="drivelaw-bench-")
     _, batch = planning_batch(args.batch, args.width, args.height, cache)
 
-    model = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10).eval()
+    model = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=30).eval()
     model.normalizer.fit(batch["trajectory"])
     buffered = plans_per_second(model, batch, reuse=True, repeats=args.repeats)
     rerun = plans_per_second(model, batch, reuse=False, repeats=args.repeats)
@@ -166,6 +205,13 @@ def main() -> None:
     print(f"{'from planning-latent shards':<34} {from_latents:9.2f}")
     print(f"{'from clips (decode + VAE + T5)':<34} {from_clips:9.2f}")
     print(f"ratio latents / clips: {from_latents / from_clips:.2f}")
+
+    once, every = action_dit_plan_seconds(args.action_tokens, batch=1, steps=5, repeats=max(1, args.repeats // 2))
+    print(f"\n(d) paper Action DiT (28 blocks, 28 x 2048-d levels of {args.action_tokens} tokens), batch 1, 5 action steps")
+    print(f"{'':<34} {'s/plan':>9}")
+    print(f"{'keys/values projected once':<34} {once:9.3f}")
+    print(f"{'projected at every step':<34} {every:9.3f}")
+    print(f"ratio every / once: {every / once:.2f}")
 
 
 if __name__ == "__main__":

@@ -272,3 +272,15 @@ def test_cli_caches_every_anchor_with_anchors_all(workdir, tmp_path, monkeypatch
     # 49 frames at 8 Hz (0..6 s): 1.5 s of history and 4 s of future leave anchors 12..16 (5 per clip).
     clip_keys = [k for k in CLIP_KEYS if k.startswith("clip-00")]
     assert keys == sorted(f"{k}-a{anchor}" for k in clip_keys for anchor in range(12, 17))
+
+
+def test_feature_shards_of_another_schedule_are_refused():
+    from drivelaw.data.features import check_feature_provenance, feature_source_provenance
+
+    made = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10)
+    provenance = {"schema": "drivelaw.features/1", **feature_source_provenance(made)}
+    assert provenance["schedule"]["shift_terminal"] == 0.1 and provenance["sampling_shift"] is None
+    check_feature_provenance(provenance, made)
+    shifted = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10, sampling_shift=3.0)
+    with pytest.raises(ValueError, match="sampling_shift differs.*--model.init_args.sampling_shift=null"):
+        check_feature_provenance(provenance, shifted)

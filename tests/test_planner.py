@@ -137,3 +137,26 @@ def test_ego_status_mlp_baseline_trains(batch):
     loss = model.training_step(batch, 0)
     loss.backward()
     assert torch.isfinite(loss)
+
+
+def test_random_paper_size_feature_sources_are_refused_unless_allowed():
+    from drivelaw.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="image_pretrained.*allow_random_weights"):
+        ChainedPlanner(preset="tiny", representation="image", video_mode="frozen", image_backbone="paper")
+    model = ChainedPlanner(preset="tiny", representation="image", video_mode="frozen", image_backbone="paper", allow_random_weights=True)
+    assert model.random_feature_weights
+    tiny = ChainedPlanner(preset="tiny", representation="image", video_mode="frozen")  # follows the preset: tiny
+    assert tiny.features.feature_dims == (16, 32, 64, 64) and tiny.random_feature_weights
+    assert not ChainedPlanner(preset="tiny", video_mode="frozen").random_feature_weights
+
+
+@pytest.mark.parametrize("tokens, frames", [("all", 12), ("history", 4), ("future", 8)])
+def test_feature_tokens_pick_the_latent_frames(batch, tokens, frames):
+    model = planner(feature_tokens=tokens).eval()
+    everything = planner().eval()
+    features = model.compute_features(batch, keyed=True)
+    assert [f.shape for f in features] == [torch.Size([2, frames * 2, 64])] * 4  # 1x2 latent grid per frame
+    full = everything.compute_features(batch, keyed=True)[0].unflatten(1, (12, 2))
+    start = 4 if tokens == "future" else 0
+    torch.testing.assert_close(features[0], full[:, start : start + frames].flatten(1, 2))

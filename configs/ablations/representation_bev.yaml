@@ -5,5 +5,7 @@ model:
   init_args:
     representation: image
     video_mode: frozen
-    image_backbone: paper
-    image_pretrained: null
+    image_pretrained: null  # a local transformers ResNet folder (paper: BEVFormer's ResNet-101); random weights are refused off the tiny preset
+data:
+  init_args:
+    with_future_frames: false  # the frozen feature source never uses future frames: do not decode them

@@ -4,5 +4,7 @@ model:
   init_args:
     representation: vlm
     video_mode: frozen
-    vlm: tiny  # set vlm_pretrained to a local LLaVA folder for real runs
-    vlm_pretrained: null
+    vlm_pretrained: null  # a local transformers LLaVA folder; random weights are refused off the tiny preset
+data:
+  init_args:
+    with_future_frames: false  # the frozen feature source never uses future frames: do not decode them

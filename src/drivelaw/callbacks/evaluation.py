@@ -210,6 +210,10 @@ class PlanningMetricsReport(Callback):
             values[f"events/{name}/l2_uniad_3s"] = subset.get("l2_uniad_3s", float("nan"))
         if trainer.is_global_zero:
             payload = self.payload(values, reliance, subsets)
+            if getattr(pl_module, "random_feature_weights", False):
+                payload["feature_source"] = {"representation": pl_module.hparams.representation, "random_weights": True}
+                print(f"feature source: {pl_module.hparams.representation} features from RANDOM weights (no pretrained "
+                      "folder): this row measures a random projection of the frames", flush=True)  # fmt: skip
             print(self.tables(payload), flush=True)
             path = write_report(trainer, self.output, "planning", payload)
             print(f"planning metrics written to {path}", flush=True)

@@ -59,7 +59,7 @@ checked) but never runs.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -93,8 +93,12 @@ PLANNER_FIELDS = {
     "pool": "feature_pool",
     "future_latent_frames": "future_latent_frames",
     "history_rate_hz": "history_rate_hz",
+    "sampling_shift": "sampling_shift",
+    "schedule": None,
+    "feature_tokens": "feature_tokens",
 }
-"""Provenance fields a planner must share with the shards -> its hyperparameter (None: a model fingerprint)."""
+"""Provenance fields a planner must share with the shards -> its hyperparameter (None: a model
+fingerprint or, for ``schedule``, the scheduler config of the pretrained folder)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -117,7 +121,8 @@ def feature_source_provenance(planner: Any) -> dict:
     if hp.representation != "video":
         return {"representation": hp.representation, "dit": model_fingerprint(source), "vae": None, "text_encoder": None,
                 "denoise_step": None, "sampling_steps": None, "blocks": None, "pool": None,
-                "future_latent_frames": None, "history_rate_hz": None}  # fmt: skip
+                "future_latent_frames": None, "history_rate_hz": None, "sampling_shift": None, "schedule": None,
+                "feature_tokens": None}  # fmt: skip
     dit = source.dit
     dit_config = {**fingerprint_config(dit.transformer), "spatial_compression": dit.spatial_compression,
                   "temporal_compression": dit.temporal_compression}  # fmt: skip
@@ -132,6 +137,10 @@ def feature_source_provenance(planner: Any) -> dict:
         "pool": int(source.pool),
         "future_latent_frames": int(source.future_frames),
         "history_rate_hz": float(source.history_rate_hz),
+        # The schedule the denoise step sits on (video generation's own): its config and shift rule.
+        "sampling_shift": None if source.sampling_shift is None else float(source.sampling_shift),
+        "schedule": asdict(source.sampler.schedule),
+        "feature_tokens": source.tokens,
     }
 
 

@@ -32,6 +32,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
+from drivelaw.errors import ConfigError
 from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.trajectory_norm import TrajectoryNormalizer
@@ -63,12 +64,14 @@ class ChainedPlanner(L.LightningModule):
         sampling_shift: float | None = None,
         feature_blocks: list[int] | None = None,
         feature_pool: int = 1,
+        feature_tokens: Literal["all", "history", "future"] = "all",
         future_latent_frames: int = 8,
         history_rate_hz: float = 2.0,
-        image_backbone: str = "tiny",
+        image_backbone: str | None = None,
         image_pretrained: str | None = None,
-        vlm: str = "tiny",
+        vlm: str | None = None,
         vlm_pretrained: str | None = None,
+        allow_random_weights: bool = False,
         action_preset: Literal["tiny", "paper"] | None = None,
         action_steps: int = 5,
         video_loss_weight: float = 1.0,
@@ -96,12 +99,18 @@ class ChainedPlanner(L.LightningModule):
                 generation uses (LTX: from the token count), so step k sits where generation has it.
             feature_blocks: Video DiT blocks to read (null: all).
             feature_pool: Average-pool video tokens spatially by this factor.
+            feature_tokens: Which latent frames' tokens the planner reads: ``all`` (history and the
+                future being denoised), ``history`` or ``future``.
             future_latent_frames: Noise latent frames after the history (one per future pose).
             history_rate_hz: Rate of the history frames (Hz), for RoPE's temporal coordinates.
-            image_backbone: ResNet preset for ``representation: image`` (tiny | paper).
+            image_backbone: ResNet preset for ``representation: image`` (tiny | paper); null follows
+                ``preset``, so the ablation overlay keeps the tiny overlay's sizes.
             image_pretrained: Local transformers ResNet folder.
-            vlm: LLaVA preset for ``representation: vlm``.
+            vlm: LLaVA preset for ``representation: vlm`` (null: tiny; real runs give ``vlm_pretrained``).
             vlm_pretrained: Local transformers LLaVA folder.
+            allow_random_weights: Let a non-tiny image / VLM feature source run on random weights
+                (refused otherwise: such a row of the representation table measures a random
+                projection); the test report says so either way.
             action_preset: Action DiT sizes (paper: ~133M parameters); null follows ``preset``.
             action_steps: Euler steps of the planner at inference (paper: 5).
             video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
@@ -128,6 +137,7 @@ class ChainedPlanner(L.LightningModule):
 
     def _build_features(self):
         hp = self.hparams
+        self.random_feature_weights = False
         if hp.representation == "video":
             from drivelaw.lit.vae_cache import resolve_vae
             from drivelaw.lit.video import check_same_vae, checkpoint_path_or_none, load_dit_weights
@@ -141,16 +151,29 @@ class ChainedPlanner(L.LightningModule):
             return VideoDiTFeatures(
                 models.vae, models.dit, models.text, hp.feature_blocks, hp.denoise_step, hp.sampling_steps,
                 future_frames=hp.future_latent_frames, history_rate_hz=hp.history_rate_hz, pool=hp.feature_pool,
-                schedule=FlowSchedule.from_folder(hp.pretrained), sampling_shift=hp.sampling_shift,
+                schedule=FlowSchedule.from_folder(hp.pretrained), sampling_shift=hp.sampling_shift, tokens=hp.feature_tokens,
             )
         if hp.representation == "image":
             from drivelaw.models.image_features import ImageBackboneFeatures
 
-            return ImageBackboneFeatures(hp.image_backbone, pretrained=hp.image_pretrained)
+            backbone = hp.image_backbone or ("tiny" if hp.preset == "tiny" else "paper")
+            self.random_feature_weights = hp.image_pretrained is None
+            if self.random_feature_weights and backbone != "tiny" and not hp.allow_random_weights:
+                raise ConfigError(
+                    f"representation: image with a random {backbone!r} ResNet measures a random projection; set "
+                    "model.init_args.image_pretrained to a local transformers ResNet folder, or allow_random_weights: true"
+                )
+            return ImageBackboneFeatures(backbone, pretrained=hp.image_pretrained)
         if hp.representation == "vlm":
             from drivelaw.models.vlm_features import VLMHiddenStates
 
-            return VLMHiddenStates(hp.vlm, pretrained=hp.vlm_pretrained)
+            self.random_feature_weights = hp.vlm_pretrained is None
+            if self.random_feature_weights and hp.preset != "tiny" and not hp.allow_random_weights:
+                raise ConfigError(
+                    "representation: vlm without vlm_pretrained runs a random tiny VLM; set model.init_args.vlm_pretrained "
+                    "to a local LLaVA folder, or allow_random_weights: true"
+                )
+            return VLMHiddenStates(hp.vlm or "tiny", pretrained=hp.vlm_pretrained)
         raise ValueError(f"representation must be video, image or vlm, got {hp.representation!r}")
 
     # -- features -----------------------------------------------------------------------------

@@ -36,11 +36,11 @@ RECORD = "drivelaw_vae.json"
 @dataclass(frozen=True)
 class SyntheticVAE:
     """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 6-7 minutes on 2 CPU cores,
-    rendering included; 24.0 dB held-out PSNR).
+    rendering included; 23.3 dB held-out PSNR on the world-2 clips with events).
 
     Measured while choosing it (tiny preset, 128x64, 1500 steps, PSNR on 8 held-out clips): the
     number of distinct scenes is what matters at this budget (160 scenes x 17 frames: 19.4 dB,
-    320 x 9: 21.1 dB, 640 x 9: 24.0 dB); a sampled posterior and a learning rate of 1e-3 only
+    320 x 9: 21.1 dB, 640 x 9: 24.0 dB, all on the first synthetic world); a sampled posterior and a learning rate of 1e-3 only
     slowed learning, and so did noised decoding from the first step (see VideoAutoencoder).
     """
 

@@ -11,7 +11,8 @@ Euler steps of the ``sampling_steps``-step schedule that video generation uses (
 :class:`~drivelaw.diffusion.schedules.FlowSchedule`, the same token-count shift, or the same
 ``sampling_shift`` override), then one DiT pass whose per-block hidden
 states ``(B, N, D)`` are captured by forward hooks on ``transformer_blocks[i]``. Tokens are
-ordered (frame, row, column); ``pool`` averages ``pool x pool`` spatial neighbourhoods per frame.
+ordered (frame, row, column); ``pool`` averages ``pool x pool`` spatial neighbourhoods per frame;
+``tokens`` keeps all of them, or only those of the history or of the future latent frames.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class VideoDiTFeatures(nn.Module):
         history_rate_hz: float = 2.0,
         pool: int = 1,
         schedule: FlowSchedule = LTX_VIDEO_091,
+        tokens: str = "all",
     ) -> None:
         super().__init__()
         self.vae, self.dit, self.text = vae, dit, text
@@ -89,6 +91,9 @@ class VideoDiTFeatures(nn.Module):
         self.sampler = FlowEulerSampler(sampling_steps, schedule)
         self.sampling_steps = sampling_steps
         self.sampling_shift = sampling_shift
+        if tokens not in ("all", "history", "future"):
+            raise ValueError(f"feature tokens must be all, history or future, got {tokens!r}")
+        self.tokens = tokens
         self.future_frames = future_frames
         self.history_rate_hz = history_rate_hz
         self.pool = pool
@@ -167,4 +172,9 @@ class VideoDiTFeatures(nn.Module):
         sigma = torch.where(clean, 0.0, sigmas[self.denoise_step - 1]).to(dtype)  # (B, T+F, h, w)
         with capture_blocks(self.dit, self.blocks) as captured:
             denoise(latents, sigma)
-        return [pool_tokens(captured[b], frames, height, width, self.pool) for b in self.blocks]
+        keep = {"all": slice(0, frames), "history": slice(0, past), "future": slice(past, frames)}[self.tokens]
+        kept = keep.stop - keep.start
+        return [
+            pool_tokens(captured[b].unflatten(1, (frames, -1))[:, keep].flatten(1, 2), kept, height, width, self.pool)
+            for b in self.blocks
+        ]

@@ -110,9 +110,9 @@ def test_frozen_mode_trains_only_the_action_dit(batch):
     assert trainable == {"action_dit"}
 
 
-@pytest.mark.parametrize("representation", ["image", "vlm"])
-def test_other_representations_feed_the_same_planner(batch, representation):
-    model = planner("frozen", representation=representation).eval()
+@pytest.mark.parametrize("representation, vlm", [("image", None), ("vlm", None), ("vlm", "tiny-qwen2.5-vl")])
+def test_other_representations_feed_the_same_planner(batch, representation, vlm):
+    model = planner("frozen", representation=representation, vlm=vlm).eval()
     assert model.plan(batch).shape == (2, 8, 3)
 
 
@@ -160,3 +160,22 @@ def test_feature_tokens_pick_the_latent_frames(batch, tokens, frames):
     full = everything.compute_features(batch, keyed=True)[0].unflatten(1, (12, 2))
     start = 4 if tokens == "future" else 0
     torch.testing.assert_close(features[0], full[:, start : start + frames].flatten(1, 2))
+
+
+def test_action_noise_scale_zero_gives_one_deterministic_plan(batch):
+    sampled, deterministic = planner().eval(), planner(action_noise_scale=0.0).eval()
+    deterministic.load_state_dict(sampled.state_dict())
+    features = sampled.compute_features(batch, torch.Generator().manual_seed(0))
+    with torch.no_grad():  # a trained planner's last layer is not zero: give it an output that depends on the noise
+        for model in (sampled, deterministic):
+            torch.nn.init.normal_(model.action_dit.final_layer.proj.weight, std=0.5)
+            torch.nn.init.normal_(model.action_dit.blocks[0].modulation[-1].weight, std=0.1)
+        deterministic.load_state_dict(sampled.state_dict())
+    def plans(model):
+        return [model.plan(batch, features=features, generator=torch.Generator().manual_seed(seed)) for seed in (0, 1)]
+    first, second = plans(sampled)
+    assert not torch.allclose(first, second)
+    first, second = plans(deterministic)
+    torch.testing.assert_close(first, second)
+    with pytest.raises(ValueError, match="action_noise_scale"):
+        planner(action_noise_scale=-1.0)

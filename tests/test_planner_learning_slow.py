@@ -26,10 +26,10 @@ def test_tiny_planner_beats_constant_velocity_on_held_out_scenes(tmp_path):
         synthetic=SyntheticData(train_scenes=96, val_scenes=24, frames=49, width=64, height=32, scenes_per_shard=8),
     )
     model = ChainedPlanner(
-        preset="tiny", video_mode="frozen", normalizer_batches=4, sampling_steps=10,
+        preset="tiny", video_mode="frozen", normalizer_batches=4, sampling_steps=10, action_noise_scale=0.0,
         optimizer=lambda p: torch.optim.AdamW(p, lr=1e-3, weight_decay=1e-5),
     )
-    trainer = L.Trainer(max_steps=600, accelerator="cpu", logger=False, enable_checkpointing=False,
+    trainer = L.Trainer(max_steps=300, accelerator="cpu", logger=False, enable_checkpointing=False,
                         limit_val_batches=0, enable_progress_bar=False)
     trainer.fit(model, datamodule=data)
     data.setup("validate")

@@ -1,10 +1,12 @@
 # overlays: stage3
-# Representation ablation (paper Table 5, "VLM Hidden State"): a LLaVA model's hidden states.
+# Representation ablation (paper Table 5, "VLM Hidden State"): a VLM's hidden states: Qwen2.5-VL as
+# in the paper (ReCogDrive's VLM) or LLaVA; the family is read from the folder's config.json.
 model:
   init_args:
     representation: vlm
     video_mode: frozen
-    vlm_pretrained: null  # a local transformers LLaVA folder; random weights are refused off the tiny preset
+    vlm: tiny-qwen2.5-vl  # the random CPU stand-in (used only without vlm_pretrained under the tiny preset)
+    vlm_pretrained: null  # a local transformers Qwen2.5-VL (or LLaVA) folder; random weights are refused off the tiny preset
 data:
   init_args:
     with_future_frames: false  # the frozen feature source never uses future frames: do not decode them

@@ -210,6 +210,11 @@ class PlanningMetricsReport(Callback):
             values[f"events/{name}/l2_uniad_3s"] = subset.get("l2_uniad_3s", float("nan"))
         if trainer.is_global_zero:
             payload = self.payload(values, reliance, subsets)
+            noise_scale = getattr(getattr(pl_module, "hparams", None), "action_noise_scale", None)
+            if noise_scale is not None:
+                payload["plans"] = {"action_noise_scale": float(noise_scale),
+                                    "kind": "sampled" if noise_scale == 1 else "deterministic" if noise_scale == 0 else "tempered"}
+                print(f"plans: {payload['plans']['kind']} (action_noise_scale {noise_scale:g})", flush=True)
             if getattr(pl_module, "random_feature_weights", False):
                 payload["feature_source"] = {"representation": pl_module.hparams.representation, "random_weights": True}
                 print(f"feature source: {pl_module.hparams.representation} features from RANDOM weights (no pretrained "

@@ -14,7 +14,8 @@ computed once and reused by every action step.
 - ``joint``: the action loss flows into the DiT as well.
 
 ``representation`` picks the feature source of the ablation: ``video`` (default), ``image`` (a
-ResNet's perspective features: the paper's "BEV features" row) or ``vlm`` (LLaVA hidden states).
+ResNet's perspective features: the paper's "BEV features" row) or ``vlm`` (LLaVA or Qwen2.5-VL
+hidden states).
 Trajectory normalization statistics are fitted on training batches at the start of the first
 fit and saved in the checkpoint as buffers.
 """
@@ -74,6 +75,7 @@ class ChainedPlanner(L.LightningModule):
         allow_random_weights: bool = False,
         action_preset: Literal["tiny", "paper"] | None = None,
         action_steps: int = 5,
+        action_noise_scale: float = 1.0,
         video_loss_weight: float = 1.0,
         normalizer_batches: int = 50,
         reliance_checks: bool = True,
@@ -83,7 +85,7 @@ class ChainedPlanner(L.LightningModule):
     ) -> None:
         """
         Args:
-            representation: Feature source: ``video`` (Video DiT latents), ``image`` (ResNet), ``vlm`` (LLaVA).
+            representation: Feature source: ``video`` (Video DiT latents), ``image`` (ResNet), ``vlm`` (LLaVA or Qwen2.5-VL).
             video_mode: ``frozen``, ``isolated`` (paper: detached features + video loss) or ``joint``.
             preset: Sizes of the video model (when ``pretrained`` is null) and, unless
                 ``action_preset`` says otherwise, of the Action DiT: ``tiny`` or ``paper``.
@@ -106,13 +108,20 @@ class ChainedPlanner(L.LightningModule):
             image_backbone: ResNet preset for ``representation: image`` (tiny | paper); null follows
                 ``preset``, so the ablation overlay keeps the tiny overlay's sizes.
             image_pretrained: Local transformers ResNet folder.
-            vlm: LLaVA preset for ``representation: vlm`` (null: tiny; real runs give ``vlm_pretrained``).
-            vlm_pretrained: Local transformers LLaVA folder.
+            vlm: VLM preset for ``representation: vlm``: ``tiny`` (LLaVA) or ``tiny-qwen2.5-vl``
+                (null: tiny; real runs give ``vlm_pretrained``).
+            vlm_pretrained: Local transformers LLaVA or Qwen2.5-VL folder (the paper's VLM row: Qwen2.5-VL,
+                as in ReCogDrive); the family is read from its ``config.json``.
             allow_random_weights: Let a non-tiny image / VLM feature source run on random weights
                 (refused otherwise: such a row of the representation table measures a random
                 projection); the test report says so either way.
             action_preset: Action DiT sizes (paper: ~133M parameters); null follows ``preset``.
             action_steps: Euler steps of the planner at inference (paper: 5).
+            action_noise_scale: Scale of the noise a plan starts from: 1 draws a sample of the
+                learned trajectory distribution (paper); 0 integrates from the noise's mean, one
+                deterministic plan near the distribution's centre. L2 scores a sample with the
+                distribution's spread added (about sqrt(2) x the error of its mean where the future is
+                uncertain), so the two settings answer different questions; the test report says which.
             video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
             normalizer_batches: Training batches used to fit the trajectory statistics.
             reliance_checks: ``drivelaw test`` also plans with deranged / zeroed features and zeroed
@@ -125,6 +134,8 @@ class ChainedPlanner(L.LightningModule):
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         if action_steps < 1 or normalizer_batches < 1:
             raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
+        if action_noise_scale < 0:
+            raise ValueError(f"action_noise_scale={action_noise_scale} must be >= 0 (1: sample a plan, 0: the deterministic plan)")
         if representation != "video" and video_mode != "frozen":
             raise ValueError(f"video_mode={video_mode!r} needs representation: video; image and vlm features are frozen")
         torch.manual_seed(seed)
@@ -165,15 +176,15 @@ class ChainedPlanner(L.LightningModule):
                 )
             return ImageBackboneFeatures(backbone, pretrained=hp.image_pretrained)
         if hp.representation == "vlm":
-            from drivelaw.models.vlm_features import VLMHiddenStates
+            from drivelaw.models.vlm_features import build_vlm_features
 
             self.random_feature_weights = hp.vlm_pretrained is None
             if self.random_feature_weights and hp.preset != "tiny" and not hp.allow_random_weights:
                 raise ConfigError(
                     "representation: vlm without vlm_pretrained runs a random tiny VLM; set model.init_args.vlm_pretrained "
-                    "to a local LLaVA folder, or allow_random_weights: true"
+                    "to a local LLaVA or Qwen2.5-VL folder, or allow_random_weights: true"
                 )
-            return VLMHiddenStates(hp.vlm or "tiny", pretrained=hp.vlm_pretrained)
+            return build_vlm_features(hp.vlm, pretrained=hp.vlm_pretrained)
         raise ValueError(f"representation must be video, image or vlm, got {hp.representation!r}")
 
     # -- features -----------------------------------------------------------------------------
@@ -305,6 +316,7 @@ class ChainedPlanner(L.LightningModule):
             actions = keyed_randn(list(batch["key"]), shape[1:], "action", ego_status.device, self.dtype)
         else:
             actions = torch.randn(shape, generator=generator, device=ego_status.device, dtype=self.dtype)
+        actions = actions * self.hparams.action_noise_scale
         times = torch.linspace(1.0, 0.0, steps + 1, device=ego_status.device)
         projected = self.action_dit.project_features(features)  # keys/values once for all steps
         for index in range(steps):

@@ -4,8 +4,8 @@ The model is a transformers LLaVA (``LlavaModel``: a CLIP vision tower, a projec
 language model). It was picked because it is the simplest vision-language model in transformers
 5.x that builds from a tiny random config completely offline: its image placeholders are plain
 token ids that the model fills with projected CLIP patch features, so no processor, tokenizer or
-chat template is needed to make inputs. (Qwen2-VL and Idefics3/SmolVLM need grid sizes, image
-splitting or pixel attention masks that their processors compute.)
+chat template is needed to make inputs. Qwen2.5-VL, the VLM of the paper's table (as in
+ReCogDrive), is :mod:`drivelaw.models.vlm_qwen`; :func:`build_vlm_features` picks either.
 
 Inputs: every history frame is one image. The frames are resized to the vision tower's square
 input (bilinear, the whole view squashed, no crop), mapped from [-1, 1] to [0, 1] and standardized
@@ -192,3 +192,32 @@ class VLMHiddenStates(nn.Module):
                 return_dict=True,
             )
         return [out.hidden_states[layer] for layer in self.layers]  # L x (B, N, D)
+
+
+def build_vlm_features(vlm: str | None = None, pretrained: str | None = None, **kwargs: Any) -> nn.Module:
+    """The VLM feature source for ``vlm`` (a preset name) or a local ``pretrained`` folder.
+
+    LLaVA (:class:`VLMHiddenStates`; presets :data:`VLM_PRESETS`) or Qwen2.5-VL
+    (:class:`~drivelaw.models.vlm_qwen.Qwen25VLHiddenStates`; presets ``QWEN_PRESETS``). A folder
+    is recognized by its ``config.json`` ``model_type``; ``vlm`` null is the tiny LLaVA.
+    """
+    from drivelaw.models.vlm_qwen import QWEN_PRESETS, Qwen25VLHiddenStates
+
+    if pretrained:
+        config_file = Path(pretrained).expanduser() / "config.json"
+        if not config_file.is_file():
+            raise FileNotFoundError(
+                f"pretrained VLM folder {pretrained!r} does not exist or has no config.json; point vlm_pretrained at a "
+                "local transformers LLaVA or Qwen2.5-VL folder with its tokenizer (nothing is downloaded)"
+            )
+        model_type = json.loads(config_file.read_text()).get("model_type")
+        families = {"llava": VLMHiddenStates, "qwen2_5_vl": Qwen25VLHiddenStates}
+        if model_type not in families:
+            raise ValueError(f"{config_file} has model_type {model_type!r}; VLM features read {sorted(families)} folders")
+        return families[model_type](pretrained=pretrained, **kwargs)
+    name = vlm or "tiny"
+    if name in QWEN_PRESETS:
+        return Qwen25VLHiddenStates(name, **kwargs)
+    if name in VLM_PRESETS:
+        return VLMHiddenStates(name, **kwargs)
+    raise ValueError(f"unknown VLM preset {name!r}; choose one of {sorted(VLM_PRESETS) + sorted(QWEN_PRESETS)}")

@@ -1,12 +1,10 @@
 """Qwen2.5-VL hidden states (the paper's VLM row): inputs as its processor makes them, offline folders."""
 
-import numpy as np
 import pytest
 import torch
 
 from drivelaw.models.vlm_features import build_vlm_features
 from drivelaw.models.vlm_qwen import QWEN_PRESETS, Qwen25VLHiddenStates, build_qwen_config, patchify
-
 from test_action_models import check_feature_source, history
 
 

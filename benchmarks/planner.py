@@ -9,7 +9,9 @@
     loop) next to the same training from clip shards;
 (d) the paper-preset Action DiT's plan (5 Euler steps on fixed features): cross-attention keys and
     values projected once per plan next to projected at every step (the 28 x 2048-d feature
-    levels' projections dominate a plan once the features exist).
+    levels' projections dominate a plan once the features exist);
+(e) ``drivelaw cache-features``' feature pass: the batch's examples in one DiT pass (now) next to
+    one example at a time (before), each with its keyed future noise.
 
 The tiny models use random VAEs (``vae: null``): these are rates, not learning.
 
@@ -168,6 +170,29 @@ def action_dit_plan_seconds(tokens: int, batch: int, steps: int, repeats: int) -
     return timings[0], timings[1]
 
 
+def cache_pass_seconds(model: ChainedPlanner, batch: dict, repeats: int) -> tuple[float, float]:
+    """(s per batch computing the batch's keyed features at once, s per batch one example at a time)."""
+    keys = list(batch["key"])
+    rows = [{name: value[row : row + 1] for name, value in batch.items()} for row in range(len(keys))]
+
+    def batched() -> None:
+        model.compute_features(batch, keyed=True)
+
+    def one_by_one() -> None:
+        for row in rows:
+            model.compute_features(row, keyed=True)
+
+    timings = []
+    with torch.no_grad():
+        for run in (batched, one_by_one):
+            run()  # warm-up
+            start = time.perf_counter()
+            for _ in range(repeats):
+                run()
+            timings.append((time.perf_counter() - start) / repeats)
+    return timings[0], timings[1]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=8)
@@ -212,6 +237,13 @@ def main() -> None:
     print(f"{'keys/values projected once':<34} {once:9.3f}")
     print(f"{'projected at every step':<34} {every:9.3f}")
     print(f"ratio every / once: {every / once:.2f}")
+
+    together, alone = cache_pass_seconds(model, batch, args.repeats)
+    print(f"\n(e) cache-features pass, tiny frozen DiT, {args.width}x{args.height} history, batch {args.batch}")
+    print(f"{'':<34} {'s/batch':>9}")
+    print(f"{'batched (one DiT pass)':<34} {together:9.3f}")
+    print(f"{'one example at a time':<34} {alone:9.3f}")
+    print(f"ratio one-at-a-time / batched: {alone / together:.2f}")
 
 
 if __name__ == "__main__":

@@ -120,7 +120,8 @@ def test_cached_features_equal_online_features(workdir, planner):
         online = torch.cat(online)  # (L, N, D)
         stored = cached_features(cached)
         assert stored.shape == (LEVELS, TOKENS, DIM) and decode_npy(cached["features.npy"]).dtype == np.float32
-        assert torch.equal(stored, online), key  # float32: exact, whatever the batch it was cached in
+        # float32: the same numbers up to the rounding of batched matmuls, whatever the batch it was cached in
+        torch.testing.assert_close(stored, online, atol=1e-5, rtol=1e-5, msg=key)
         half = cached_features(halves[f"{key}-a{ANCHOR}"])
         assert decode_npy(halves[f"{key}-a{ANCHOR}"]["features.npy"]).dtype == np.float16
         torch.testing.assert_close(half, online, atol=2e-3, rtol=1e-3)

@@ -1,5 +1,9 @@
 """Must hold: a short stage-3 run on synthetic shards plans better than constant velocity:
-L2 at 3 s on held-out synthetic scenes is below the baseline's (numbers printed; `-m slow -s`)."""
+L2 at 3 s on held-out synthetic scenes is below the baseline's (numbers printed; `-m slow -s`).
+
+The planner is scored on its deterministic plan (``action_noise_scale: 0``): a single sample of the
+learned distribution carries the distribution's spread into L2 (on the world with events, 300
+steps: 2.44 m sampled against 1.70 m deterministic, constant velocity 2.42 m)."""
 
 import lightning as L
 import pytest

@@ -6,14 +6,14 @@ in the ``drivelaw.features/1`` layout of :mod:`drivelaw.data.features`.
 
 Per batch:
 
-1. ``on_predict_batch_start`` computes the features one example at a time, with the future-frame
-   noise drawn per feature sample key (:func:`~drivelaw.diffusion.keyed_noise.keyed_randn`, as
-   ``drivelaw test`` and ``predict`` draw it), under the trainer's precision, and puts them into
+1. ``on_predict_batch_start`` computes the features of the whole batch in one pass, with the
+   future-frame noise drawn per feature sample key (:func:`~drivelaw.diffusion.keyed_noise.keyed_randn`,
+   as ``drivelaw test`` and ``predict`` draw it), under the trainer's precision, and puts them into
    the batch as ``batch["features"]``; ``predict_step`` then plans from them (no second DiT pass)
    and returns them. So a sample's cached features are
-   ``planner.compute_features({**that_example, "key": [feature_key]}, keyed=True)``, whatever the
-   batch size, rank or worker count. (Online frozen training draws fresh noise every step instead;
-   the cache fixes one draw per sample.)
+   ``planner.compute_features({**that_example, "key": [feature_key]}, keyed=True)`` up to float
+   rounding (batched matmuls), whatever the batch size, rank or worker count. (Online frozen
+   training draws fresh noise every step instead; the cache fixes one draw per sample.)
 2. ``on_predict_batch_end`` writes the ``features`` that ``predict_step`` returned (or the batch's)
    in ``dtype`` with everything the planner and the metrics need from the example.
 
@@ -88,11 +88,6 @@ def split_urls(trainer) -> list[str]:
     return list(getattr(stream, "urls", []))
 
 
-def example_rows(batch: dict) -> list[dict]:
-    """One single-example batch per row (tensors keep a batch dimension of 1, lists a length of 1)."""
-    return [{name: value[row : row + 1] for name, value in batch.items()} for row in range(len(batch["key"]))]
-
-
 def sample_keys(batch: dict) -> list[str]:
     """The feature sample keys of a batch: ``<clip>-a<anchor>`` when the view says the anchor."""
     metas = batch.get("clip_meta") or [None] * len(batch["key"])
@@ -100,10 +95,9 @@ def sample_keys(batch: dict) -> list[str]:
 
 
 @torch.no_grad()
-def per_sample_features(pl_module, batch: dict, keys: list[str]) -> list[torch.Tensor]:
-    """``pl_module.compute_features`` of each example alone, its noise drawn for its key: ``[(B, N, D)]``."""
-    rows = [pl_module.compute_features({**row, "key": [key]}, keyed=True) for row, key in zip(example_rows(batch), keys)]
-    return [torch.cat(level) for level in zip(*rows)]  # L x (B, N, D)
+def keyed_features(pl_module, batch: dict, keys: list[str]) -> list[torch.Tensor]:
+    """``pl_module.compute_features`` of the batch, each example's noise drawn for its feature key: ``[(B, N, D)]``."""
+    return pl_module.compute_features({**batch, "key": keys}, keyed=True)
 
 
 class DenoiseStepLatentCache(Callback):
@@ -205,7 +199,7 @@ class DenoiseStepLatentCache(Callback):
         if "features" in batch:
             return
         with trainer.precision_plugin.predict_step_context():
-            batch["features"] = per_sample_features(pl_module, batch, sample_keys(batch))
+            batch["features"] = keyed_features(pl_module, batch, sample_keys(batch))
 
     def on_predict_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         features = outputs.get("features") if isinstance(outputs, dict) else None
@@ -214,7 +208,7 @@ class DenoiseStepLatentCache(Callback):
         keys = sample_keys(batch)
         if features is None:
             with trainer.precision_plugin.predict_step_context():
-                features = per_sample_features(pl_module, batch, keys)
+                features = keyed_features(pl_module, batch, keys)
         stacked = torch.stack([level.detach().float().cpu() for level in features], dim=1)  # (B, L, N, D)
         metas = batch.get("clip_meta") or [None] * len(keys)
         if self.provenance.get("levels") is None:

@@ -200,7 +200,7 @@ def size_report(stdout: str) -> tuple[int, int, int]:
 def test_size_per_sample_and_projection_are_printed(workdir, planner, tmp_path, capsys):
     cache(planner, workdir["clip_shards"][:1], tmp_path / "f16", "float16")
     stdout = capsys.readouterr().out
-    assert "feature cache: train split, 2 sample(s) in 1 shard(s)" in stdout
+    assert "feature cache: train split, 2 clip(s) in 1 shard(s)" in stdout
     assert f"features 4 x 24 x 64 x 2 B (float16) = {LEVELS * TOKENS * DIM * 2:,} B" in stdout
     assert "feature cache: 2 sample(s) in 1 shard(s)" in stdout
     half, half_features, samples = size_report(stdout)
@@ -259,14 +259,15 @@ def test_cli_caches_and_its_printed_fit_command_trains(workdir, tmp_path, monkey
     assert "--overwrite" in stderr.getvalue()
 
 
-def test_cli_caches_every_anchor_with_anchors_all(workdir, tmp_path, monkeypatch):
+@pytest.mark.parametrize("workers, batch", [(0, 8), (1, 2)])  # 1: uint8 frames through the workers' shared batch slots
+def test_cli_caches_every_anchor_with_anchors_all(workdir, tmp_path, monkeypatch, workers, batch):
     monkeypatch.setenv("DRIVELAW_CACHE", str(tmp_path / "cache"))
     out, clips = tmp_path / "all", workdir["clip_shards"][:1]
     base = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "ablations" / "video_mode_frozen.yaml"),
             "--config", str(CONFIGS / "tiny.yaml"), "--model.init_args.vae=null", "--out", str(out), "--blocks", "0",
             "--data.init_args.source=shards", f"--data.init_args.train_shards=[{','.join(clips)}]",
-            f"--data.init_args.width={WIDTH}", f"--data.init_args.height={HEIGHT}", "--data.init_args.num_workers=0",
-            "--data.init_args.batch_size=8", f"--trainer.default_root_dir={tmp_path}", "--anchors", "all"]  # fmt: skip
+            f"--data.init_args.width={WIDTH}", f"--data.init_args.height={HEIGHT}", f"--data.init_args.num_workers={workers}",
+            f"--data.init_args.batch_size={batch}", f"--trainer.default_root_dir={tmp_path}", "--anchors", "all"]  # fmt: skip
     with contextlib.redirect_stdout(io.StringIO()):
         assert cache_features_main(base) == 0
     keys = sorted(read_samples(out))
@@ -285,3 +286,21 @@ def test_feature_shards_of_another_schedule_are_refused():
     shifted = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10, sampling_shift=3.0)
     with pytest.raises(ValueError, match="sampling_shift differs.*--model.init_args.sampling_shift=null"):
         check_feature_provenance(provenance, shifted)
+
+
+def test_feature_probe_reads_the_cache_and_fits_a_linear_future(workdir):
+    import importlib.util
+
+    script = Path(__file__).parents[1] / "scripts" / "feature_probe.py"
+    spec = importlib.util.spec_from_file_location("feature_probe", script)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    split = probe.read_split([str(workdir["a32"] / "*.tar")], batch_size=2)
+    assert len(split["ego"]) == len(CLIP_KEYS) and split["pooled"].shape == (len(CLIP_KEYS), LEVELS * DIM)
+    assert probe.ego_basis(split["ego"]).shape == (len(CLIP_KEYS), 30)
+    # A future that is a linear function of the inputs is recovered exactly on unseen examples.
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(64, 5, generator=generator)
+    y = (x @ torch.randn(5, 16, generator=generator)).view(64, 8, 2)
+    error = probe.ridge_l2_3s(x[:48], y[:48], x[48:], y[48:], alpha=1e-6)
+    assert error.shape == (16,) and error.max() < 1e-3

@@ -184,8 +184,12 @@ class DenoiseStepLatentCache(Callback):
         if trainer.is_global_zero:
             urls = split_urls(trainer)
             self.split_samples = count_samples(urls) if urls else None
+            # With --anchors all a clip becomes one sample per valid anchor: the clip count is no bound.
+            per_clip = bool(getattr(getattr(trainer, "datamodule", None), "expand_examples", False))
+            clips, self.split_samples = self.split_samples, None if per_clip else self.split_samples
             p = self.provenance
-            where = f"{self.split_samples} sample(s) in {len(urls)} shard(s)" if urls else "the predict split"
+            where = (f"{clips} clip(s) in {len(urls)} shard(s)" + (", every valid anchor of each" if per_clip else "")
+                     if urls else "the predict split")  # fmt: skip
             print(
                 f"feature cache: {self.split} split, {where} -> {self.out_dir}; {p['representation']} features of "
                 f"blocks {p['blocks']} at denoise step {p['denoise_step']}/{p['sampling_steps']}, pool {p['pool']}, "

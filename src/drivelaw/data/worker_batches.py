@@ -155,7 +155,12 @@ class WorkerCollate:
         if index is None:
             fresh = torch.stack(values, out=torch.empty(shape, dtype=dtype).share_memory_())
             return _Slot(self.token, -1, len(values), fresh, "fresh")
-        torch.stack(values, out=self._buffers[index][: len(values)])
+        buffer = self._buffers[index]
+        if any(value.untyped_storage().data_ptr() == buffer.untyped_storage().data_ptr() for value in values):
+            # Examples that one clip expanded into (several anchors) can hold rows of the very slot
+            # claimed now; stacking them onto it in place would overwrite rows still to be read.
+            values = [value.clone() for value in values]
+        torch.stack(values, out=buffer[: len(values)])
         return self._send(index, len(values), "copied")
 
     def _claim(self, key: str, shape: tuple[int, ...], dtype: torch.dtype) -> int | None:

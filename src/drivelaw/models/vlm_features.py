@@ -70,7 +70,64 @@ def build_llava_config(spec: dict[str, Any]):
     return LlavaConfig(vision_config=vision, text_config=text, **spec)
 
 
-class VLMHiddenStates(nn.Module):
+def load_pretrained_vlm(model_class, pretrained: str, family: str, dtype: str | None):
+    """``model_class.from_pretrained(folder).model`` (the LM head is unused: the hidden states are the
+    output), the folder's tokenizer and its image mean / std (CLIP's unless its
+    ``preprocessor_config.json`` says otherwise). Nothing is downloaded."""
+    from transformers import AutoTokenizer
+
+    folder = Path(pretrained).expanduser()
+    if not (folder / "config.json").is_file():
+        raise FileNotFoundError(
+            f"pretrained VLM folder {str(folder)!r} does not exist or has no config.json; point `pretrained` "
+            f"at a local transformers {family} folder with its tokenizer (nothing is downloaded), or set it to null"
+        )
+    load_kwargs = {"dtype": getattr(torch, dtype)} if dtype else {}
+    model = model_class.from_pretrained(folder, local_files_only=True, **load_kwargs).model
+    tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
+    mean, std = CLIP_MEAN, CLIP_STD
+    processor_file = folder / "preprocessor_config.json"
+    if processor_file.is_file():
+        processor = json.loads(processor_file.read_text())
+        mean, std = processor.get("image_mean", mean), processor.get("image_std", std)
+    return model, tokenizer, mean, std
+
+
+class LanguageHiddenStates(nn.Module):
+    """What every VLM feature source shares: ``self.model`` (set by the subclass, with a
+    ``config.text_config``), the selected language-model hidden states as levels, frozen by default."""
+
+    def setup_levels(self, layers: list[int] | None, prompt: str, prompt_ids: list[int] | None, freeze: bool, mean, std) -> None:
+        text_layers = self.model.config.text_config.num_hidden_layers
+        self.layers = tuple(range(1, text_layers + 1)) if layers is None else tuple(layers)
+        for layer in self.layers:
+            if not 0 <= layer <= text_layers:
+                raise ValueError(f"layers has {layer}; the language model has hidden states 0..{text_layers}")
+        self.prompt = prompt
+        self.prompt_ids = tuple(prompt_ids) if prompt_ids is not None else (3, 4, 5, 6)
+        self.freeze = freeze
+        self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+        if freeze:
+            self.model.requires_grad_(False)
+            self.model.eval()
+
+    @property
+    def feature_dims(self) -> tuple[int, ...]:
+        return (self.model.config.text_config.hidden_size,) * len(self.layers)
+
+    @property
+    def levels(self) -> int:
+        return len(self.layers)
+
+    def train(self, mode: bool = True) -> LanguageHiddenStates:
+        super().train(mode)
+        if self.freeze:
+            self.model.eval()
+        return self
+
+
+class VLMHiddenStates(LanguageHiddenStates):
     """Language-model hidden states of a LLaVA VLM that sees the history frames.
 
     Args:
@@ -100,22 +157,9 @@ class VLMHiddenStates(nn.Module):
         mean, std = CLIP_MEAN, CLIP_STD
         self.tokenizer = None
         if pretrained:
-            from transformers import AutoTokenizer, LlavaForConditionalGeneration
+            from transformers import LlavaForConditionalGeneration
 
-            folder = Path(pretrained).expanduser()
-            if not (folder / "config.json").is_file():
-                raise FileNotFoundError(
-                    f"pretrained VLM folder {str(folder)!r} does not exist or has no config.json; point `pretrained` "
-                    "at a local transformers LLaVA folder with its tokenizer (nothing is downloaded), or set it to null"
-                )
-            load_kwargs = {"dtype": getattr(torch, dtype)} if dtype else {}
-            # only the LlavaModel is kept: the hidden states are the output, the LM head is unused
-            self.model = LlavaForConditionalGeneration.from_pretrained(folder, local_files_only=True, **load_kwargs).model
-            self.tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
-            processor_file = folder / "preprocessor_config.json"
-            if processor_file.is_file():
-                processor = json.loads(processor_file.read_text())
-                mean, std = processor.get("image_mean", mean), processor.get("image_std", std)
+            self.model, self.tokenizer, mean, std = load_pretrained_vlm(LlavaForConditionalGeneration, pretrained, "LLaVA", dtype)
         else:
             from transformers import LlavaModel
 
@@ -126,43 +170,17 @@ class VLMHiddenStates(nn.Module):
                 config = VLM_PRESETS[name]
             self.model = LlavaModel(build_llava_config(config))
         llava = self.model.config
-        text_layers = llava.text_config.num_hidden_layers
-        self.layers = tuple(range(1, text_layers + 1)) if layers is None else tuple(layers)
-        for layer in self.layers:
-            if not 0 <= layer <= text_layers:
-                raise ValueError(f"layers has {layer}; the language model has hidden states 0..{text_layers}")
         self.image_size = llava.vision_config.image_size
         self.image_tokens = (self.image_size // llava.vision_config.patch_size) ** 2
         if llava.vision_feature_select_strategy == "full":
             self.image_tokens += 1  # the CLS token is kept
         self.image_token_id = llava.image_token_id
-        self.prompt = prompt
-        self.prompt_ids = tuple(prompt_ids) if prompt_ids is not None else (3, 4, 5, 6)
-        self.freeze = freeze
-        self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
-        if freeze:
-            self.model.requires_grad_(False)
-            self.model.eval()
+        self.setup_levels(layers, prompt, prompt_ids, freeze, mean, std)
 
     @classmethod
     def from_config(cls, config: dict[str, Any] | str | None = None, **kwargs) -> VLMHiddenStates:
         """Random weights from a spec (``None``: the tiny preset)."""
         return cls(config=config, **kwargs)
-
-    @property
-    def feature_dims(self) -> tuple[int, ...]:
-        return (self.model.config.text_config.hidden_size,) * len(self.layers)
-
-    @property
-    def levels(self) -> int:
-        return len(self.layers)
-
-    def train(self, mode: bool = True) -> VLMHiddenStates:
-        super().train(mode)
-        if self.freeze:
-            self.model.eval()
-        return self
 
     def input_ids(self, frames: int) -> list[int]:
         """The fixed token sequence for ``frames`` images (see the module docstring)."""

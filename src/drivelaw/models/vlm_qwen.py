@@ -28,16 +28,13 @@ Levels are a subset of the language model's hidden states ``(B, N, D)`` (0 = emb
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+from drivelaw.models.vlm_features import CLIP_MEAN, CLIP_STD, LanguageHiddenStates, load_pretrained_vlm
 
 QWEN_PRESETS: dict[str, dict[str, Any]] = {
     # CPU-sized: a 2-block vision tower on 32x64 frames with 8x8 patches merged 2x2 (8 tokens per
@@ -80,7 +77,7 @@ def patchify(images: Tensor, patch: int, merge: int, temporal: int) -> Tensor:
     return rows.reshape(count * grid_h * grid_w, channels * temporal * patch * patch)
 
 
-class Qwen25VLHiddenStates(nn.Module):
+class Qwen25VLHiddenStates(LanguageHiddenStates):
     """Language-model hidden states of a Qwen2.5-VL that sees the history frames.
 
     Args:
@@ -111,21 +108,9 @@ class Qwen25VLHiddenStates(nn.Module):
         mean, std = CLIP_MEAN, CLIP_STD
         self.tokenizer = None
         if pretrained:
-            from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
+            from transformers import Qwen2_5_VLForConditionalGeneration
 
-            folder = Path(pretrained).expanduser()
-            if not (folder / "config.json").is_file():
-                raise FileNotFoundError(
-                    f"pretrained VLM folder {str(folder)!r} does not exist or has no config.json; point vlm_pretrained "
-                    "at a local transformers Qwen2.5-VL folder with its tokenizer (nothing is downloaded)"
-                )
-            load_kwargs = {"dtype": getattr(torch, dtype)} if dtype else {}
-            self.model = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, local_files_only=True, **load_kwargs).model
-            self.tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
-            processor_file = folder / "preprocessor_config.json"
-            if processor_file.is_file():
-                processor = json.loads(processor_file.read_text())
-                mean, std = processor.get("image_mean", mean), processor.get("image_std", std)
+            self.model, self.tokenizer, mean, std = load_pretrained_vlm(Qwen2_5_VLForConditionalGeneration, pretrained, "Qwen2.5-VL", dtype)
             size = image_size or PRETRAINED_IMAGE_SIZE
         else:
             from transformers import Qwen2_5_VLModel
@@ -137,8 +122,7 @@ class Qwen25VLHiddenStates(nn.Module):
                 config = QWEN_PRESETS[name]
             self.model = Qwen2_5_VLModel(build_qwen_config(config))
             size = image_size or tuple(config["image_size"])
-        qwen = self.model.config
-        vision = qwen.vision_config
+        vision = self.model.config.vision_config
         self.patch, self.merge, self.temporal = int(vision.patch_size), int(vision.spatial_merge_size), int(vision.temporal_patch_size)
         self.image_size = (int(size[0]), int(size[1]))
         window = self.patch * self.merge
@@ -149,33 +133,7 @@ class Qwen25VLHiddenStates(nn.Module):
             )
         self.grid = (self.image_size[0] // self.patch, self.image_size[1] // self.patch)
         self.image_tokens = self.grid[0] * self.grid[1] // self.merge**2
-        text_layers = qwen.text_config.num_hidden_layers
-        self.layers = tuple(range(1, text_layers + 1)) if layers is None else tuple(layers)
-        for layer in self.layers:
-            if not 0 <= layer <= text_layers:
-                raise ValueError(f"layers has {layer}; the language model has hidden states 0..{text_layers}")
-        self.prompt = prompt
-        self.prompt_ids = tuple(prompt_ids) if prompt_ids is not None else (3, 4, 5, 6)
-        self.freeze = freeze
-        self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
-        if freeze:
-            self.model.requires_grad_(False)
-            self.model.eval()
-
-    @property
-    def feature_dims(self) -> tuple[int, ...]:
-        return (self.model.config.text_config.hidden_size,) * len(self.layers)
-
-    @property
-    def levels(self) -> int:
-        return len(self.layers)
-
-    def train(self, mode: bool = True) -> Qwen25VLHiddenStates:
-        super().train(mode)
-        if self.freeze:
-            self.model.eval()
-        return self
+        self.setup_levels(layers, prompt, prompt_ids, freeze, mean, std)
 
     def input_ids(self, frames: int) -> list[int]:
         """The fixed token sequence for ``frames`` images (see the module docstring)."""

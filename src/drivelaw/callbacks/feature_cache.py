@@ -183,10 +183,10 @@ class DenoiseStepLatentCache(Callback):
         self.written, self.bytes_per_sample = 0, None
         if trainer.is_global_zero:
             urls = split_urls(trainer)
-            self.split_samples = count_samples(urls) if urls else None
+            clips = count_samples(urls) if urls else None
             # With --anchors all a clip becomes one sample per valid anchor: the clip count is no bound.
             per_clip = bool(getattr(getattr(trainer, "datamodule", None), "expand_examples", False))
-            clips, self.split_samples = self.split_samples, None if per_clip else self.split_samples
+            self.split_samples = None if per_clip else clips
             p = self.provenance
             where = (f"{clips} clip(s) in {len(urls)} shard(s)" + (", every valid anchor of each" if per_clip else "")
                      if urls else "the predict split")  # fmt: skip

@@ -100,7 +100,7 @@ def feature_shard_training(args, cache: str) -> tuple[float, float]:
     """(steps/s from feature shards, steps/s with the DiT online) for the frozen tiny planner."""
     from pathlib import Path
 
-    from drivelaw.cache_features import cache_features_main
+    from drivelaw.commands.cache_features import cache_features_main
     from drivelaw.data import FeatureDataModule
 
     configs = Path(__file__).parents[1] / "configs"
@@ -122,8 +122,8 @@ def planning_latent_training(args, cache: str) -> tuple[float, float]:
     """(steps/s from planning-latent shards, steps/s from clips) for the isolated tiny planner."""
     from pathlib import Path
 
+    from drivelaw.commands.preprocess import preprocess_main
     from drivelaw.data import PlanningLatentDataModule
-    from drivelaw.preprocess import preprocess_main
 
     configs = Path(__file__).parents[1] / "configs"
     out = Path(cache) / "planlatents"

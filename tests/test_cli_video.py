@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from drivelaw.cli import main
-from drivelaw.lightning_cli import DriveLawCLI
+from drivelaw.commands.lightning import DriveLawCLI
+from drivelaw.commands.main import main
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 SHRINK = [

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from drivelaw.lightning_cli import DriveLawCLI
+from drivelaw.commands.lightning import DriveLawCLI
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 STAGES = sorted(p for p in CONFIGS.glob("stage*.yaml"))

@@ -312,7 +312,7 @@ CLI_READY = all(
 
 @pytest.mark.skipif(not CLI_READY, reason="the CLI needs all four converter modules")
 def test_cli(openscene, tmp_path, capsys):
-    from drivelaw.cli import main
+    from drivelaw.commands.main import main
 
     navtrain = tmp_path / "navtrain.yaml"
     write_navtrain(navtrain, [token(TRAIN_LOG, 4)], [TRAIN_LOG])

@@ -311,7 +311,7 @@ CONVERTER_MODULES = [f"drivelaw.data.convert.{name}" for name in ("nuscenes", "n
     reason="the CLI imports all four converter modules",
 )
 def test_cli_converts(dataset, tmp_path):
-    from drivelaw.cli import main
+    from drivelaw.commands.main import main
 
     out = tmp_path / "cli"
     argv = ["data", "convert", "nuplan", "--root", str(dataset), "--out", str(out), "--split", "val",

@@ -541,7 +541,7 @@ CONVERTER_MODULES = ("nuscenes", "nuplan", "navsim", "opendv")
     reason="the CLI imports all four converter modules",
 )
 def test_cli_converts_and_inspects(mini, tmp_path, capsys):
-    from drivelaw.cli import main
+    from drivelaw.commands.main import main
 
     out = tmp_path / "out"
     convert = ["data", "convert", "nuscenes", "--root", str(mini), "--out", str(out)]

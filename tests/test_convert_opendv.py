@@ -260,7 +260,7 @@ CONVERTER_MODULES = ("nuscenes", "nuplan", "navsim", "opendv")
     reason="the CLI imports all four converter modules",
 )
 def test_cli_converts_resized_and_inspects(tmp_path, capsys):
-    from drivelaw.cli import main
+    from drivelaw.commands.main import main
 
     root = _dataset(tmp_path, [ENTRY])
     write_video(root / "videos" / "Night_Rider" / "valVideo001.mp4", 4.0)

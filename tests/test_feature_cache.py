@@ -18,13 +18,13 @@ import pytest
 import torch
 from webdataset.tariterators import tarfile_samples
 
-from drivelaw.cache_features import cache_features_main
 from drivelaw.callbacks import DenoiseStepLatentCache
+from drivelaw.commands.cache_features import cache_features_main
+from drivelaw.commands.lightning import lightning_main
 from drivelaw.data import FeatureDataModule, PlanningDataModule
 from drivelaw.data.features import AnchoredPlanningView, decode_features
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.schema import decode_json, decode_npy
-from drivelaw.lightning_cli import lightning_main
 from drivelaw.lit.planner import ChainedPlanner
 from drivelaw.models.text import PromptEncoder
 from drivelaw.models.vae import VideoVAE

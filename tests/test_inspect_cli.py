@@ -1,4 +1,4 @@
-from drivelaw.cli import main
+from drivelaw.commands.main import main
 
 from helpers import make_clip_sample, write_shard
 

@@ -14,13 +14,13 @@ import pytest
 import torch
 from webdataset.tariterators import tarfile_samples
 
+from drivelaw.commands.preprocess import preprocess_main
 from drivelaw.data import PlanningLatentDataModule
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.schema import decode_json, decode_npy
 from drivelaw.lit.planner import ChainedPlanner
 from drivelaw.models.text import PromptEncoder
 from drivelaw.models.vae import VideoVAE
-from drivelaw.preprocess import preprocess_main
 
 from helpers import write_clip_shards
 

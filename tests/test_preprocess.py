@@ -14,13 +14,13 @@ import pytest
 import torch
 from webdataset.tariterators import tarfile_samples
 
+from drivelaw.commands.preprocess import preprocess_main, window_starts
 from drivelaw.data import LatentDataModule
 from drivelaw.data.schema import decode_json, decode_npy
 from drivelaw.data.video_view import VideoView
 from drivelaw.lit.video import VideoWorldModel
 from drivelaw.models.fingerprint import model_fingerprint
 from drivelaw.models.vae import VideoVAE
-from drivelaw.preprocess import preprocess_main, window_starts
 
 from helpers import make_clip_sample, write_clip_shards, write_shard
 

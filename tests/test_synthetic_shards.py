@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 from webdataset.tariterators import tarfile_samples
 
-from drivelaw.cli import main
+from drivelaw.commands.main import main
 from drivelaw.data import SyntheticData, VideoClipDataModule
 from drivelaw.data.clip import parse_clip
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards, write_synthetic_shards

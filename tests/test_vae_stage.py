@@ -179,7 +179,7 @@ def test_decoder_timesteps_follow_the_noise_settings():
 
 
 def test_vae_checkpoint_exports_a_vae_folder_that_stages_take(tmp_path):
-    from drivelaw.export import export_checkpoint
+    from drivelaw.commands.export import export_checkpoint
     from drivelaw.lit.video import VideoWorldModel
 
     model = VideoAutoencoder(preset="tiny")

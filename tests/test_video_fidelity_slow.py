@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from drivelaw.cli import main
+from drivelaw.commands.main import main
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 

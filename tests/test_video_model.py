@@ -6,7 +6,7 @@ import torch
 from diffusers import AutoencoderKLLTXVideo, LTXVideoTransformer3DModel
 
 from drivelaw.callbacks import NoiseReinjection
-from drivelaw.export import export_checkpoint
+from drivelaw.commands.export import export_checkpoint
 from drivelaw.lit.video import VideoWorldModel
 from drivelaw.models.build import build_video_models
 from drivelaw.models.video_dit import VideoDiT

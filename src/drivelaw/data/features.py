@@ -1,7 +1,7 @@
 """``drivelaw.features/1`` shards: the planner's video features at one denoise step, cached once.
 
 With a frozen Video DiT (``video_mode: frozen``) the features of a planning example never change,
-so ``drivelaw cache-features`` (:mod:`drivelaw.cache_features`, through the
+so ``drivelaw cache-features`` (:mod:`drivelaw.commands.cache_features`, through the
 :class:`~drivelaw.callbacks.DenoiseStepLatentCache` callback) computes them once and stage 3 then
 trains from these shards without running the VAE, T5 or the DiT. Shards are
 ``<split>-features-r<rank>-%06d.tar`` (one writer per rank); one sample is one planning example

@@ -1,6 +1,6 @@
 """``drivelaw.latents/1`` shards: clip windows encoded once by the frozen VAE and T5, read for training.
 
-``drivelaw preprocess`` (:mod:`drivelaw.preprocess`) writes ``<split>-latents-%06d.tar``; one
+``drivelaw preprocess`` (:mod:`drivelaw.commands.preprocess`) writes ``<split>-latents-%06d.tar``; one
 sample is one window of one clip, keyed ``<clip key>-w<start frame>``:
 
 ======================  ====================================================================

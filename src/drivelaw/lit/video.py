@@ -313,7 +313,7 @@ def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str, parameter: str 
     """
     import os
 
-    from drivelaw.export import checkpoint_kind
+    from drivelaw.commands.export import checkpoint_kind
 
     expected = "a stage-1 checkpoint" if parameter == "init_checkpoint" else "a stage-2 checkpoint"
     if not os.path.isfile(checkpoint_path):

@@ -1,22 +1,16 @@
-"""The ``drivelaw`` command.
+"""``drivelaw data synth | inspect | convert``: make and check ``drivelaw.clip/1`` shards.
 
-The Lightning sub-commands (``fit``, ``validate``, ``test``, ``predict``) go to the LightningCLI
-subclass in :mod:`drivelaw.lightning_cli`; tool sub-commands (``data synth|inspect``, ...) are
-plain argparse programs registered in :data:`TOOLS`, so neither kind imports the other's stack.
+``synth`` renders the procedural driving world (:mod:`drivelaw.data.synthetic`), ``inspect``
+validates shards (:mod:`drivelaw.data.inspect_shards`), ``convert`` turns real datasets into
+shards (:mod:`drivelaw.data.convert`); each imports its stack only when it runs.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
-from collections.abc import Callable
 
 from drivelaw.data.schema import SPLITS
-
-# ---------------------------------------------------------------------------------------------
-# drivelaw data synth | inspect | convert
-# ---------------------------------------------------------------------------------------------
 
 
 def _data_parser() -> argparse.ArgumentParser:
@@ -85,65 +79,3 @@ def data_main(argv: list[str]) -> int:
 
         return convert_main(args)
     raise AssertionError(args.command)
-
-
-# ---------------------------------------------------------------------------------------------
-# Dispatch
-# ---------------------------------------------------------------------------------------------
-
-def export_main(argv: list[str]) -> int:
-    from drivelaw.export import export_main as run
-
-    return run(argv)
-
-
-def preprocess_main(argv: list[str]) -> int:
-    from drivelaw.preprocess import preprocess_main as run
-
-    return run(argv)
-
-
-def cache_features_main(argv: list[str]) -> int:
-    from drivelaw.cache_features import cache_features_main as run
-
-    return run(argv)
-
-
-TOOLS: dict[str, Callable[[list[str]], int]] = {
-    "data": data_main,
-    "preprocess": preprocess_main,
-    "cache-features": cache_features_main,
-    "export": export_main,
-}
-LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
-
-
-USAGE = """usage: drivelaw {{{commands}}} ...
-
-  fit | validate | test | predict   LightningCLI: drivelaw fit --config configs/stage2.yaml [--config ...]
-  data                              make and check drivelaw.clip/1 shards (synth, inspect, convert)
-  preprocess                        encode clip shards into latent shards (VAE latents + prompt embeddings)
-  cache-features                    write the planner's Video DiT features at the denoise step to feature shards
-  export                            write a trained video model as a diffusers folder"""
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    commands = (*LIGHTNING_COMMANDS, *TOOLS)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE.format(commands=", ".join(commands)))
-        return 0
-    command, rest = argv[0], argv[1:]
-    if command in LIGHTNING_COMMANDS:
-        from drivelaw.lightning_cli import lightning_main
-
-        return lightning_main(argv)
-    if command in TOOLS:
-        return TOOLS[command](rest)
-    print(f"drivelaw: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
-    return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -10,8 +10,9 @@ training recipe in :mod:`drivelaw.data.planning_latents`)::
 
 ``--windows-per-clip`` is the number of anchors per clip, evenly spaced over the valid ones.
 Future-frame latents are written when the data config has ``with_future_frames: true`` (the
-``isolated`` / ``joint`` video loss needs them). The options and the refusal to mix runs are
-those of :mod:`drivelaw.preprocess`.
+``isolated`` / ``joint`` video loss needs them). The options are those of
+:mod:`drivelaw.commands.preprocess`; the refusal to mix runs and the encoding loop are
+:mod:`drivelaw.commands.shard_encoding`'s.
 """
 
 from __future__ import annotations
@@ -22,6 +23,14 @@ from pathlib import Path
 
 import torch
 
+from drivelaw.commands.shard_encoding import (
+    BatchedEncoder,
+    UsageError,
+    clip_loader,
+    fail,
+    run_encoding,
+    split_urls,
+)
 from drivelaw.data.datamodules import PlanningDataModule
 from drivelaw.data.planning_latents import (
     PLANNING_LATENT_SCHEMA,
@@ -31,14 +40,6 @@ from drivelaw.data.planning_latents import (
 )
 from drivelaw.data.video_view import uint8_to_model
 from drivelaw.data.writer import ShardSink
-from drivelaw.preprocess import (
-    BatchedEncoder,
-    UsageError,
-    _fail,
-    clip_loader,
-    run_encoding,
-    split_urls,
-)
 
 
 def _model_frames(frames: torch.Tensor) -> torch.Tensor:
@@ -73,16 +74,16 @@ def preprocess_planning(args: argparse.Namespace, model, datamodule, out: Path) 
     from drivelaw.models.fingerprint import model_fingerprint
 
     if model.hparams.representation != "video":
-        return _fail(
+        return fail(
             f"representation={model.hparams.representation!r} has no VAE or text encoder to precompute; "
             "planning latents are for representation: video"
         )
     if not isinstance(datamodule, PlanningDataModule):
-        return _fail(f"the config's data is {type(datamodule).__name__}; stage-3 preprocess reads a drivelaw.data.PlanningDataModule")
+        return fail(f"the config's data is {type(datamodule).__name__}; stage-3 preprocess reads a drivelaw.data.PlanningDataModule")
     try:
         urls = split_urls(args, datamodule, out, SOURCE)
     except UsageError as error:
-        return _fail(str(error))
+        return fail(str(error))
 
     view = datamodule.view
     source = model.features
@@ -99,7 +100,7 @@ def preprocess_planning(args: argparse.Namespace, model, datamodule, out: Path) 
         "future_frames": bool(view.with_future_frames),
     }
     if float(model.hparams.history_rate_hz) != provenance["history_rate_hz"]:
-        return _fail(
+        return fail(
             f"model history_rate_hz={model.hparams.history_rate_hz} but data history_rate_hz={view.history_rate_hz}: "
             "make them agree (the DiT's RoPE uses the model's)"
         )

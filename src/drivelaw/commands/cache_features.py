@@ -143,10 +143,10 @@ def cache_features_main(argv: list[str]) -> int:
     from lightning.pytorch.callbacks import BasePredictionWriter
 
     from drivelaw.callbacks.feature_cache import DenoiseStepLatentCache
+    from drivelaw.commands.lightning import DriveLawCLI
     from drivelaw.data.datamodules import PlanningDataModule
     from drivelaw.data.features import AnchoredPlanningView
     from drivelaw.data.planning_latents import MultiAnchorPlanningView
-    from drivelaw.lightning_cli import DriveLawCLI
     from drivelaw.lit.planner import ChainedPlanner
 
     model_args = [a for a in overrides if a.startswith("--model")]
@@ -199,7 +199,7 @@ def cache_features_main(argv: list[str]) -> int:
     return 0
 
 
-def main() -> int:  # pragma: no cover - `python -m drivelaw.cache_features`
+def main() -> int:  # pragma: no cover - `python -m drivelaw.commands.cache_features`
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     return cache_features_main(sys.argv[1:])
 

@@ -1,0 +1,77 @@
+"""The ``drivelaw`` command: the entry point, dispatching to one module per sub-command.
+
+The Lightning sub-commands (``fit``, ``validate``, ``test``, ``predict``) go to the LightningCLI
+subclass in :mod:`drivelaw.commands.lightning`; tool sub-commands (``data synth|inspect``, ...) are
+plain argparse programs registered in :data:`TOOLS`, each imported only when it runs, so neither
+kind imports the other's stack.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+
+
+def data_main(argv: list[str]) -> int:
+    from drivelaw.commands.data import data_main as run
+
+    return run(argv)
+
+
+def export_main(argv: list[str]) -> int:
+    from drivelaw.commands.export import export_main as run
+
+    return run(argv)
+
+
+def preprocess_main(argv: list[str]) -> int:
+    from drivelaw.commands.preprocess import preprocess_main as run
+
+    return run(argv)
+
+
+def cache_features_main(argv: list[str]) -> int:
+    from drivelaw.commands.cache_features import cache_features_main as run
+
+    return run(argv)
+
+
+TOOLS: dict[str, Callable[[list[str]], int]] = {
+    "data": data_main,
+    "preprocess": preprocess_main,
+    "cache-features": cache_features_main,
+    "export": export_main,
+}
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
+USAGE = """usage: drivelaw {{{commands}}} ...
+
+  fit | validate | test | predict   LightningCLI: drivelaw fit --config configs/stage2.yaml [--config ...]
+  data                              make and check drivelaw.clip/1 shards (synth, inspect, convert)
+  preprocess                        encode clip shards into latent shards (VAE latents + prompt embeddings)
+  cache-features                    write the planner's Video DiT features at the denoise step to feature shards
+  export                            write a trained video model as a diffusers folder"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    commands = (*LIGHTNING_COMMANDS, *TOOLS)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE.format(commands=", ".join(commands)))
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command in LIGHTNING_COMMANDS:
+        from drivelaw.commands.lightning import lightning_main
+
+        return lightning_main(argv)
+    if command in TOOLS:
+        return TOOLS[command](rest)
+    print(f"drivelaw: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,6 +13,8 @@ from drivelaw.lit.vae import VideoAutoencoder, psnr
 from drivelaw.models.presets import video_preset
 from drivelaw.models.vae_losses import (
     PairedDiscriminator,
+    detail_psnr,
+    detail_weighted_l1,
     haar_dwt3d,
     hinge_discriminator_loss,
     video_dwt_loss,
@@ -107,6 +109,32 @@ def test_dwt_loss_weighs_high_bands_like_the_low_band():
     assert video_dwt_loss(checker, target) > 0.5 * video_dwt_loss(offset, target)
 
 
+def scene_with_a_lamp() -> torch.Tensor:
+    """A flat grey clip ``(1, 3, 2, 32, 32)`` with one bright 2x2 "lamp": 4 detailed pixels of 1024."""
+    clip = torch.zeros(1, 3, 2, 32, 32)
+    clip[..., 10:12, 20:22] = 1.0
+    return clip
+
+
+def test_detail_weighted_l1_weighs_an_object_above_the_background():
+    target = scene_with_a_lamp()
+    lamp_lost = torch.zeros_like(target)  # the object painted as background
+    background_off = target.clone()
+    background_off[..., 16:, :16] += 4 / 256  # the same total L1 error, spread over 256 flat pixels
+    assert detail_weighted_l1(lamp_lost, target, 0.0).item() == pytest.approx(detail_weighted_l1(background_off, target, 0.0).item(), rel=1e-4)
+    assert detail_weighted_l1(lamp_lost, target, 4.0) > 2 * detail_weighted_l1(background_off, target, 4.0)
+    assert detail_weighted_l1(target, target, 4.0) == 0
+
+
+def test_detail_psnr_scores_the_object_pixels_only():
+    target = scene_with_a_lamp()
+    assert detail_psnr(torch.zeros_like(target), target) < 10.0  # the lamp is gone
+    blurred_background = target.clone()
+    blurred_background[..., 25:, :] += 0.2  # a flat error away from the lamp
+    assert detail_psnr(blurred_background, target) > 40.0
+    assert torch.isnan(detail_psnr(target, torch.zeros_like(target)))  # no detailed pixel: undefined, not perfect
+
+
 def test_paired_discriminator_learns_to_tell_the_real_clip():
     torch.manual_seed(0)
     discriminator = PairedDiscriminator(channels=8)
@@ -144,7 +172,11 @@ def train(model, steps):
 
 
 def test_vae_stage_trains_the_vae_and_its_latent_statistics():
-    model = VideoAutoencoder(preset="tiny", optimizer=lambda p: torch.optim.AdamW(p, lr=5e-4), sample_posterior=False)
+    # A short EMA (momentum 0.5): after 12 steps the statistics follow the latest means, not the first.
+    model = VideoAutoencoder(
+        preset="tiny", optimizer=lambda p: torch.optim.AdamW(p, lr=5e-4), sample_posterior=False, latent_stats_momentum=0.5
+    )
+    torch.manual_seed(0)  # the noised decoding draws from the global generator: independent of test order
     before = {k: v.clone() for k, v in model.vae.state_dict().items()}
     batch = next(iter(torch.utils.data.DataLoader(ClipBatches(), batch_size=2)))
     first = psnr(model.reconstruct(batch["video"], train=False)["reconstruction"].clamp(-1, 1), batch["video"]).mean()
@@ -209,7 +241,7 @@ def test_synthetic_vae_is_trained_once_cached_and_survives_cli_instantiation(tmp
         folder = synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path)
     assert "training the tiny VAE once" in caplog.text
     record = json.loads((folder / RECORD).read_text())
-    assert record["steps"] == 3 and record["recipe"]["steps"] == 3 and "val_psnr_db" in record
+    assert record["steps"] == 3 and record["recipe"]["steps"] == 3 and {"val_psnr_db", "val_detail_psnr_db"} <= record.keys()
     assert AutoencoderKLLTXVideo.from_pretrained(folder).config.latent_channels == video_preset("tiny").vae["latent_channels"]
     caplog.clear()
     assert synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path) == folder  # cached: no second training

@@ -3,7 +3,9 @@
 
 Losses (LTX-Video's VAE recipe as the DriveLaW appendix lists it), on clips ``(B, 3, T, H, W)``:
 
-- pixel reconstruction: ``l1_weight * L1 + mse_weight * MSE``;
+- pixel reconstruction: ``l1_weight * L1 + mse_weight * MSE``, where the L1 may weight detailed
+  pixels up (``detail_weight``, :func:`~drivelaw.models.vae_losses.detail_weighted_l1`: 0 is
+  LTX's plain L1);
 - KL of the posterior to N(0, I), per latent element, times ``kl_weight`` (the encoder's log-variance
   is one value shared by all channels: LTX's "uniform log-variance");
 - video-DWT: L1 per 3D Haar sub-band, averaged over the eight (``dwt_weight``);
@@ -28,7 +30,8 @@ with) follow an exponential moving average of the per-channel statistics of the 
 seen in training, so an exported VAE hands its DiT unit-scale latents.
 
 Validation and test report ``psnr`` (dB, clean decode of the posterior mean, over all pixels of
-the clip); ``drivelaw predict`` returns input | reconstruction pairs for ``VideoPredictionWriter``.
+the clip) and ``detail_psnr`` (the same over the high-contrast pixels only: objects and edges);
+``drivelaw predict`` returns input | reconstruction pairs for ``VideoPredictionWriter``.
 Optimization is manual (two optimizers when the GAN is on), so gradient clipping is this module's
 ``gradient_clip`` and not the trainer's ``gradient_clip_val``.
 """
@@ -45,6 +48,8 @@ from drivelaw.models.build import build_vae
 from drivelaw.models.presets import PresetName, video_preset
 from drivelaw.models.vae_losses import (
     PairedDiscriminator,
+    detail_psnr,
+    detail_weighted_l1,
     generator_adversarial_loss,
     hinge_discriminator_loss,
     video_dwt_loss,
@@ -76,6 +81,7 @@ class VideoAutoencoder(L.LightningModule):
         l1_weight: float = 1.0,
         mse_weight: float = 0.0,
         kl_weight: float = 1e-6,
+        detail_weight: float = 0.0,
         dwt_weight: float = 0.1,
         gan_weight: float = 0.0,
         gan_start_step: int = 0,
@@ -99,6 +105,7 @@ class VideoAutoencoder(L.LightningModule):
             l1_weight: Weight of the pixel L1 loss.
             mse_weight: Weight of the pixel MSE loss.
             kl_weight: Weight of the KL term (per latent element).
+            detail_weight: Extra L1 weight of detailed pixels (0: plain L1; see ``detail_weighted_l1``).
             dwt_weight: Weight of the video-DWT loss (eight 3D Haar sub-bands).
             gan_weight: Weight of the reconstruction-GAN loss (0: no discriminator).
             gan_start_step: Step from which the GAN terms are on (the discriminator waits too).
@@ -115,7 +122,7 @@ class VideoAutoencoder(L.LightningModule):
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler", "discriminator_optimizer"])
         for name, value in (("l1_weight", l1_weight), ("mse_weight", mse_weight), ("kl_weight", kl_weight),
-                            ("dwt_weight", dwt_weight), ("gan_weight", gan_weight)):
+                            ("detail_weight", detail_weight), ("dwt_weight", dwt_weight), ("gan_weight", gan_weight)):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if not 0.0 <= decode_noise_probability <= 1.0:
@@ -186,7 +193,7 @@ class VideoAutoencoder(L.LightningModule):
         target = video.float()
         posterior = out["posterior"]
         kl = 0.5 * (posterior.mean.float().pow(2) + posterior.var.float() - 1.0 - posterior.logvar.float())
-        terms = {"l1": (rec - target).abs().mean(), "mse": F.mse_loss(rec, target), "kl": kl.mean()}  # KL per element
+        terms = {"l1": detail_weighted_l1(rec, target, hp.detail_weight), "mse": F.mse_loss(rec, target), "kl": kl.mean()}  # KL per element
         terms["dwt"] = video_dwt_loss(rec, target) if hp.dwt_weight > 0 else rec.new_zeros(())
         terms["loss"] = hp.l1_weight * terms["l1"] + hp.mse_weight * terms["mse"] + hp.kl_weight * terms["kl"] + hp.dwt_weight * terms["dwt"]
         return terms
@@ -235,7 +242,10 @@ class VideoAutoencoder(L.LightningModule):
         out = self.reconstruct(video, train=False)
         reconstruction = out["reconstruction"].clamp(-1, 1)
         terms = self.reconstruction_losses(video, out)
-        values = {"loss": terms["loss"], "l1": terms["l1"], "psnr": psnr(reconstruction, video).mean()}
+        values = {
+            "loss": terms["loss"], "l1": terms["l1"], "psnr": psnr(reconstruction, video).mean(),
+            "detail_psnr": detail_psnr(reconstruction, video),
+        }
         self.log_dict({f"{prefix}/{k}": v for k, v in values.items()}, prog_bar=prefix == "val", batch_size=video.shape[0], sync_dist=True)
         return {"reconstruction": reconstruction, **values}
 

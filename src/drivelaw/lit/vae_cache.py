@@ -35,8 +35,8 @@ RECORD = "drivelaw_vae.json"
 
 @dataclass(frozen=True)
 class SyntheticVAE:
-    """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 6-7 minutes on 2 CPU cores,
-    rendering included; 23.3 dB held-out PSNR on the world-2 clips with events).
+    """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 7 minutes on 2 CPU cores,
+    rendering included; 24.2 dB held-out PSNR, 21.9 dB on the detailed pixels).
 
     Measured while choosing it (tiny preset, 128x64, 1500 steps, PSNR on 8 held-out clips): the
     number of distinct scenes is what matters at this budget (160 scenes x 17 frames: 19.4 dB,
@@ -57,6 +57,11 @@ class SyntheticVAE:
     warmup_steps: int = 50
     cooldown_steps: int = 100
     dwt_weight: float = 0.1
+    detail_weight: float = 4.0
+    """Extra L1 weight of detailed pixels (``VideoAutoencoder.detail_weight``). With plain L1 (0)
+    the same run ended at 19.3 dB, 16.5 dB on detailed pixels (the 23.3 dB of an earlier run of
+    it shows how much a plain-L1 run varies); with 4: 24.2 / 21.9 dB. Both still decode every
+    frame as a straight road whatever the curve, and lose most cars and lamps at this budget."""
     sample_posterior: bool = False
     """Decode the posterior mean in training: at this scale a sampled posterior only slows learning."""
     decode_noise_start_step: int = 1100
@@ -125,6 +130,7 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
         optimizer=lambda params: torch.optim.AdamW(params, lr=recipe.lr, weight_decay=0.0),
         lr_scheduler=lambda optimizer: torch.optim.lr_scheduler.LambdaLR(optimizer, recipe.lr_factor),
         dwt_weight=recipe.dwt_weight,
+        detail_weight=recipe.detail_weight,
         sample_posterior=recipe.sample_posterior,
         decode_noise_start_step=recipe.decode_noise_start_step,
         max_decode_timestep=recipe.max_decode_timestep,
@@ -140,7 +146,8 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
     )[0]
     out.mkdir(parents=True, exist_ok=True)
     model.vae.save_pretrained(out, safe_serialization=True)
-    record = {"recipe": asdict(recipe), "preset": preset, "val_psnr_db": float(metrics["val/psnr"]), "steps": trainer.global_step}
+    record = {"recipe": asdict(recipe), "preset": preset, "val_psnr_db": float(metrics["val/psnr"]),
+              "val_detail_psnr_db": float(metrics["val/detail_psnr"]), "steps": trainer.global_step}
     (out / RECORD).write_text(json.dumps(record, indent=1, default=str))
     return record
 

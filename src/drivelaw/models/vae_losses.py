@@ -5,6 +5,10 @@
   sub-bands (low/high in time x height x width); the loss is the L1 distance per sub-band,
   averaged over the eight, so the seven high-frequency bands weigh as much as the low one (a
   plain pixel loss is dominated by the low band, where most of the energy is).
+- :func:`local_contrast` / :func:`detail_weighted_l1`: pixel L1 weighted up where the input
+  differs from its own local mean (cars, lamps, lane edges). A plain L1 is dominated by the large
+  flat regions (sky, road, grass), so a VAE trained for a short budget learns them first and
+  decodes small objects as the background; the weight makes it spend capacity on them early.
 - :class:`PairedDiscriminator`: a 3D patch discriminator that sees the input and its
   reconstruction side by side (channel-concatenated) and tells which of the two is the real one.
   Judging the pair, not a lone sample, makes it look at the differences, which is what a
@@ -45,6 +49,41 @@ def video_dwt_loss(reconstruction: torch.Tensor, target: torch.Tensor) -> torch.
     """Mean over the eight 3D Haar sub-bands of their L1 error (a scalar, float32)."""
     difference = haar_dwt3d(reconstruction.float()) - haar_dwt3d(target.float())  # (B, 8, C, T', H', W')
     return difference.abs().mean(dim=(0, 2, 3, 4, 5)).mean()
+
+
+def local_contrast(video: torch.Tensor, kernel: int = 9) -> torch.Tensor:
+    """Per-pixel contrast ``(B, 1, T, H, W)``: the L1 distance (summed over channels) of each pixel
+    of ``video`` ``(B, C, T, H, W)`` from the mean of its ``kernel`` x ``kernel`` neighbourhood in
+    its own frame (edges replicated). Zero on flat regions, up to ~2 per channel on a lone dot."""
+    b, c, t, h, w = video.shape
+    frames = video.float().transpose(1, 2).reshape(b * t, c, h, w)
+    pad = kernel // 2
+    local_mean = F.avg_pool2d(F.pad(frames, (pad, pad, pad, pad), mode="replicate"), kernel, stride=1)
+    contrast = (frames - local_mean).abs().sum(dim=1, keepdim=True)  # (B*T, 1, H, W)
+    return contrast.reshape(b, t, 1, h, w).transpose(1, 2)
+
+
+def detail_weighted_l1(reconstruction: torch.Tensor, target: torch.Tensor, weight: float, kernel: int = 9) -> torch.Tensor:
+    """L1 with per-pixel weights ``1 + weight * contrast / mean(contrast)`` (contrast of ``target``,
+    :func:`local_contrast`, mean over the batch), normalized by the mean weight so that its scale
+    matches a plain L1's: ``weight = 0`` is plain L1. A scalar, float32."""
+    error = (reconstruction.float() - target.float()).abs()
+    if weight == 0:
+        return error.mean()
+    contrast = local_contrast(target, kernel)
+    pixel_weight = 1.0 + weight * contrast / contrast.mean().clamp_min(1e-6)
+    return (error * pixel_weight).mean() / pixel_weight.mean()
+
+
+def detail_psnr(reconstruction: torch.Tensor, target: torch.Tensor, threshold: float = 0.3, kernel: int = 9) -> torch.Tensor:
+    """PSNR in dB over the detailed pixels only (``local_contrast(target) > threshold``: objects,
+    lamps, lane edges), pooled over the batch; whole-clip PSNR hides a VAE that paints every
+    object as road. A scalar; NaN when no pixel passes the threshold."""
+    mask = local_contrast(target, kernel) > threshold  # (B, 1, T, H, W)
+    squared = (reconstruction.float() - target.float()).pow(2).mean(dim=1, keepdim=True)
+    if not mask.any():
+        return squared.new_tensor(float("nan"))
+    return 10.0 * torch.log10(4.0 / squared[mask].mean().clamp_min(1e-10))
 
 
 class PairedDiscriminator(nn.Module):

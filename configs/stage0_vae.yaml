@@ -42,6 +42,7 @@ model:
         lr: 1.0e-05
         weight_decay: 0.0
     l1_weight: 1.0
+    detail_weight: 0.0  # LTX's plain L1; > 0 weights high-contrast pixels up (vae: synthetic uses 4)
     kl_weight: 1.0e-06
     dwt_weight: 0.1
     gan_weight: 0.1

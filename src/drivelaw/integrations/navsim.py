@@ -329,7 +329,7 @@ class DriveLawAgent(AbstractAgent):
         for key, navsim_value in (("history_frames", self.history_frames), ("history_rate_hz", self.history_rate_hz)):
             if key in data and not math.isclose(float(data[key]), navsim_value):
                 raise ValueError(f"the planner was trained with {key}={data[key]}, the agent feeds it {navsim_value}")
-        planner = ChainedPlanner.load_from_checkpoint(self.checkpoint_path, map_location=self.device_name)
+        planner = ChainedPlanner.load_from_checkpoint(self.checkpoint_path, map_location=self.device_name, weights_only=True)
         future_rate_hz = float(data.get("future_rate_hz", 1 / NAVSIM_INTERVAL_S))
         num_poses = int(self._trajectory_sampling.num_poses)
         interval_s = float(self._trajectory_sampling.interval_length)
@@ -382,8 +382,9 @@ DriveLaWAgent = DriveLawAgent  # the paper's spelling
 
 def _datamodule_hparams(checkpoint_path: str) -> dict:
     """The planning data module's hyperparameters saved in a Lightning checkpoint (empty when the
-    planner was trained without one, e.g. on feature shards). Memory-mapped: weights are not read."""
-    checkpoint = torch.load(checkpoint_path, map_location="cpu", mmap=True, weights_only=False)
+    planner was trained without one, e.g. on feature shards). Memory-mapped: weights are not read;
+    ``weights_only=True``: a checkpoint cannot run code."""
+    checkpoint = torch.load(checkpoint_path, map_location="cpu", mmap=True, weights_only=True)
     return dict(checkpoint.get("datamodule_hyper_parameters") or {})
 
 

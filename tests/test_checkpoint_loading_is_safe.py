@@ -1,0 +1,31 @@
+"""Every checkpoint the package or its scripts load is read with ``weights_only=True``, said
+explicitly: a checkpoint a user downloads cannot run code, whatever torch's default becomes."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).parents[1]
+LOADS = re.compile(r"(torch\.load|\.load_from_checkpoint)\(")
+
+
+def checkpoint_loads() -> list[tuple[str, str]]:
+    """``(file:line, call text up to its closing parenthesis)`` of every load in src/ and scripts/."""
+    found = []
+    for path in sorted([*(ROOT / "src").rglob("*.py"), *(ROOT / "scripts").rglob("*.py")]):
+        text = path.read_text()
+        for match in LOADS.finditer(text):
+            depth, end = 0, match.end() - 1
+            for end in range(match.end() - 1, len(text)):
+                depth += {"(": 1, ")": -1}.get(text[end], 0)
+                if depth == 0:
+                    break
+            line = text.count("\n", 0, match.start()) + 1
+            found.append((f"{path.relative_to(ROOT)}:{line}", text[match.start() : end + 1]))
+    return found
+
+
+def test_every_checkpoint_load_says_weights_only_true():
+    loads = checkpoint_loads()
+    assert any("navsim.py" in where for where, _ in loads)  # the scan sees the calls it must check
+    unsafe = [where for where, call in loads if "weights_only=True" not in call]
+    assert not unsafe, f"checkpoint loads without weights_only=True: {unsafe}"

@@ -1,10 +1,12 @@
+import json
+
 import numpy as np
 import pytest
 from webdataset.tariterators import tarfile_samples
 
 from drivelaw.data.clip import parse_clip
-from drivelaw.data.schema import SchemaError, decode_json, validate_meta
-from drivelaw.data.video_codec import decode_mp4, encode_mp4
+from drivelaw.data.schema import SchemaError, decode_json, decode_npy, encode_npy, validate_meta
+from drivelaw.data.video_codec import VideoDecodeError, decode_mp4, encode_mp4
 from drivelaw.data.writer import ShardSink
 
 from helpers import make_clip_sample
@@ -61,3 +63,32 @@ def test_meta_errors_name_the_field(change, message):
 def test_key_with_a_dot_is_refused():
     with pytest.raises(ValueError, match="must not contain"):
         make_clip_sample("clip.a", num_frames=9)
+
+
+def test_reversed_timestamps_are_refused_with_their_reason():
+    meta = decode_json(make_clip_sample(num_frames=9)["json"])
+    meta["timestamps_us"] = meta["timestamps_us"][::-1]
+    with pytest.raises(SchemaError, match="strictly increasing: entry 1"):
+        validate_meta(meta)
+
+
+def test_non_finite_agents_and_map_coordinates_are_refused():
+    sample = make_clip_sample(num_frames=9)
+    agents = decode_npy(sample["agents.npy"])
+    agents[3, 0, 1] = np.nan
+    with pytest.raises(SchemaError, match="agents.npy holds NaN"):
+        parse_clip({**sample, "agents.npy": encode_npy(agents)})
+    for bad in (float("nan"), float("inf"), "3.0"):
+        broken = {"drivable_area": [[[0.0, 0.0], [10.0, bad], [0.0, 5.0]]], "lane_centerlines": []}
+        with pytest.raises(SchemaError, match="drivable_area"):
+            parse_clip({**sample, "map.json": json.dumps(broken).encode()})
+    assert parse_clip(sample).agents is not None  # the untouched sample still parses
+
+
+def test_a_json_claiming_more_frames_than_the_mp4_holds_is_refused_for_every_window():
+    frames = np.zeros((9, 32, 64, 3), np.uint8)
+    mp4 = encode_mp4(frames, 8.0)
+    for stop_after in (None, 3):  # a short window never reaches the real end, and is refused all the same
+        with pytest.raises(VideoDecodeError, match="container says 9 frames, json says num_frames=17"):
+            decode_mp4(mp4, expected_frames=17, stop_after=stop_after)
+    assert decode_mp4(mp4, expected_frames=9, stop_after=3).shape[0] == 3

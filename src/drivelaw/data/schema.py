@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -108,6 +109,15 @@ def validate_meta(meta: dict) -> None:
             raise SchemaError(f"json {field} has {len(meta[field])} entries for num_frames={num_frames}")
     if any(c not in range(len(COMMANDS)) for c in meta["command"]):
         raise SchemaError(f"json command values must be in 0..3 ({', '.join(COMMANDS)})")
+    timestamps = meta["timestamps_us"]
+    if not all(isinstance(t, int) and not isinstance(t, bool) for t in timestamps):
+        raise SchemaError("json timestamps_us must be integers (microseconds)")
+    for index in range(1, len(timestamps)):
+        if timestamps[index] <= timestamps[index - 1]:
+            raise SchemaError(
+                f"json timestamps_us must be strictly increasing: entry {index} ({timestamps[index]}) follows "
+                f"{timestamps[index - 1]}; write the frames in time order"
+            )
 
 
 def has_ego(meta: dict) -> bool:
@@ -132,12 +142,31 @@ def validate_arrays(meta: dict, ego: np.ndarray | None, agents: np.ndarray | Non
             raise SchemaError(
                 f"agents.npy is {agents.dtype}{list(agents.shape)}, expected float32[{num_frames}, A, 8]"
             )
+        if not np.isfinite(agents).all():
+            raise SchemaError("agents.npy holds NaN or inf values (write 0 with valid = 0 for an absent agent)")
+
+
+def _bad_coordinate(value: Any) -> Any:
+    """The first entry of a nested list of coordinates that is not a finite number (None: all are)."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            stack.extend(item)
+        elif isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+            return item
+    return None
 
 
 def validate_map(map_data: dict) -> None:
+    """``map.json``: lists ``drivable_area`` and ``lane_centerlines`` of point lists, every coordinate
+    a finite number (JSON's ``NaN`` / ``Infinity``, which Python's parser accepts, are refused)."""
     for field in ("drivable_area", "lane_centerlines"):
         if not isinstance(map_data.get(field), list):
             raise SchemaError(f"map.json needs a list {field!r} (world coordinates, metres)")
+        bad = _bad_coordinate(map_data[field])
+        if bad is not None:
+            raise SchemaError(f"map.json {field!r} holds {bad!r} where a finite coordinate (metres) belongs")
 
 
 def shard_name(split: str, source: str) -> str:

@@ -59,8 +59,9 @@ def decode_mp4(
     """Decode mp4 bytes to RGB ``uint8 [T, H, W, 3]`` (``channels_first``: ``[3, T, H, W]``).
 
     Raises :class:`VideoDecodeError` when nothing decodes, or when ``expected_frames`` is given
-    and the stream holds a different number of frames (a truncated upload decodes partially).
-    With ``stop_after``, decoding stops after that many frames (a training window rarely needs
+    and the stream holds a different number of frames (a truncated upload decodes partially), or
+    its container header says so (checked before any decoding, so a clip whose json claims more
+    frames than its mp4 holds is refused whichever window is read). With ``stop_after``, decoding stops after that many frames (a training window rarely needs
     the clip's tail); the count check then only asks for ``stop_after`` frames.
 
     With ``indices``, the result is ``[len(indices), H, W, 3]``: those frames, in that order
@@ -91,6 +92,11 @@ def decode_mp4(
     if not capture.isOpened():
         raise VideoDecodeError("not a decodable mp4 stream")
     try:
+        # The container header's frame count (free to read) must agree with the json, so that a clip
+        # is refused in every epoch and not only in those whose window reaches past the real end.
+        header_frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        if expected_frames is not None and header_frames > 0 and header_frames != expected_frames:
+            raise VideoDecodeError(f"mp4 container says {header_frames} frames, json says num_frames={expected_frames}")
         if indices is None:
             # The container's frame count is a hint (it may be missing or wrong), used to size the output.
             hint = expected_frames or int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or 1

@@ -110,13 +110,38 @@ def one_line_error(capsys, argv) -> str:
 
 def test_stage_config_without_the_ltx_weights_stops_at_start_up_in_one_line(tmp_path, capsys):
     err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage1.yaml"), f"--trainer.default_root_dir={tmp_path}",
-                                  "--trainer.logger=false"])
+                                  "--data.init_args.source=synthetic", "--trainer.logger=false"])
     assert "drivelaw fit: error: pretrained folder 'checkpoints/LTX-Video-0.9.1' does not exist" in err
+
+
+def test_shard_patterns_that_match_nothing_stop_before_any_model_is_built(tmp_path, capsys, monkeypatch):
+    import drivelaw.lit.video as video
+
+    def never(*args, **kwargs):
+        raise AssertionError("the model was built before the shard patterns were checked")
+
+    monkeypatch.setattr(video.VideoWorldModel, "__init__", never)
+    # The stage-1 config's default shards (data/shards/...) do not exist here.
+    err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage1.yaml"), f"--trainer.default_root_dir={tmp_path}",
+                                  "--trainer.logger=false"])
+    assert "data.init_args.train_shards: shard pattern 'data/shards/train-nuscenes-*.tar' matches no file" in err
+    with pytest.raises(Exception, match="matches no file"):  # --debug: the exception itself, for a traceback
+        main(["fit", "--debug", "--config", str(CONFIGS / "stage1.yaml"), f"--trainer.default_root_dir={tmp_path}",
+              "--trainer.logger=false"])
+
+
+def test_an_unwritable_cache_folder_is_named_at_start_up(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the cache folder should be")
+    err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                                  *SHRINK, f"--trainer.default_root_dir={tmp_path}",
+                                  f"--data.init_args.cache_dir={blocker / 'cache'}", "--trainer.logger=false"])
+    assert f"data.init_args.cache_dir='{blocker / 'cache'}' cannot be written" in err
 
 
 def test_stage2_without_a_stage1_checkpoint_names_the_parameter(tmp_path, capsys):
     err = one_line_error(capsys, ["fit", "--config", str(CONFIGS / "stage2.yaml"), f"--trainer.default_root_dir={tmp_path}",
-                                  "--model.init_args.pretrained=null", "--trainer.logger=false"])
+                                  "--model.init_args.pretrained=null", "--data.init_args.source=synthetic", "--trainer.logger=false"])
     assert "model.init_args.init_checkpoint: auto found no stage1 checkpoint" in err and "none" in err
 
 

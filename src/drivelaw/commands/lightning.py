@@ -26,6 +26,7 @@ import logging
 import os
 import re
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -110,6 +111,45 @@ class DriveLawCLI(LightningCLI):
             if init_args is not None and "save_dir" in init_args and init_args["save_dir"] in (None, "."):
                 init_args["save_dir"] = str(root)
 
+    def check_data_paths(self) -> None:
+        """Before any model is built: the shard patterns this command reads match files, and the
+        cache folder can be written; each failure is one :class:`StartupError` naming the option.
+        Without a subcommand (``preprocess`` / ``cache-features`` build the CLI with ``run=False``
+        and read the splits they are told) the shard patterns are left to those commands."""
+        from drivelaw.data.pipeline import expand_shards
+
+        if self.subcommand is None:
+            return
+        init_args = getattr(self.config[self.subcommand].get("data"), "init_args", None)
+        if init_args is None:
+            return
+        if init_args.get("source", "shards") == "shards":
+            read = {  # the splits each command reads (test falls back to val_shards, as the data modules do)
+                "fit": ("train", "val"),
+                "validate": ("val",),
+                "test": ("test",) if init_args.get("test_shards") else ("val",),
+                "predict": (init_args.get("predict_split") or "val",),
+            }
+            for split in read.get(self.subcommand, ()):
+                patterns = init_args.get(f"{split}_shards")
+                if patterns:
+                    try:
+                        expand_shards(patterns)
+                    except FileNotFoundError as error:
+                        raise StartupError(f"data.init_args.{split}_shards: {error}") from None
+        cache_dir = init_args.get("cache_dir")
+        if cache_dir:
+            folder = Path(cache_dir).expanduser()
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                with tempfile.NamedTemporaryFile(dir=folder):
+                    pass
+            except OSError as error:
+                raise StartupError(
+                    f"data.init_args.cache_dir={cache_dir!r} cannot be written ({error.strerror or error}); "
+                    "point it at a writable folder"
+                ) from None
+
     def resolve_parent_checkpoint(self) -> None:
         """Turn ``auto`` / ``auto:<stage>`` into a checkpoint path (or ``none`` on tiny runs); see the module docstring."""
         config = self.config[self.subcommand] if self.subcommand else self.config
@@ -141,6 +181,7 @@ class DriveLawCLI(LightningCLI):
             )
 
     def instantiate_classes(self) -> None:
+        self.check_data_paths()
         self.resolve_parent_checkpoint()
         try:
             super().instantiate_classes()
@@ -166,9 +207,15 @@ class DriveLawCLI(LightningCLI):
 
 
 def lightning_main(args: list[str]) -> int:
+    """Run a LightningCLI command; a :class:`ConfigError` becomes one line on stderr and exit code 2
+    (``--debug`` or ``DRIVELAW_DEBUG=1``: the traceback instead)."""
+    debug = "--debug" in args or os.environ.get("DRIVELAW_DEBUG", "") not in ("", "0")
+    args = [arg for arg in args if arg != "--debug"]
     try:
         DriveLawCLI(args=args)
     except ConfigError as error:
+        if debug:
+            raise
         command = args[0] if args else "fit"
         message = re.sub(r"\s+", " ", str(error)).strip()
         print(f"drivelaw {command}: error: {message}", file=sys.stderr)

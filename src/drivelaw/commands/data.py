@@ -1,14 +1,16 @@
-"""``drivelaw data synth | inspect | convert``: make and check ``drivelaw.clip/1`` shards.
+"""``drivelaw data synth | inspect | index | convert``: make and check ``drivelaw.clip/1`` shards.
 
 ``synth`` renders the procedural driving world (:mod:`drivelaw.data.synthetic`), ``inspect``
-validates shards (:mod:`drivelaw.data.inspect_shards`), ``convert`` turns real datasets into
-shards (:mod:`drivelaw.data.convert`); each imports its stack only when it runs.
+validates shards (:mod:`drivelaw.data.inspect_shards`), ``index`` writes the sample-count index
+of shards that came without one (:mod:`drivelaw.data.shard_index`), ``convert`` turns real
+datasets into shards (:mod:`drivelaw.data.convert`); each imports its stack only when it runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from drivelaw.data.schema import SPLITS
 
@@ -39,6 +41,15 @@ def _data_parser() -> argparse.ArgumentParser:
         "inspect", help="validate shards", description="Validate every sample of the given shards; exit 1 if any is bad."
     )
     inspect.add_argument("shards", nargs="+", help="shard files, folders, globs or brace patterns")
+
+    index = commands.add_parser(
+        "index",
+        help="index shards written without one",
+        description="Write <shard>.tar.index.json (sample count, sha256) for every shard of the folders that has "
+        "none, so that readers count every sample a damaged shard loses. drivelaw's own writers index as they write.",
+    )
+    index.add_argument("folders", nargs="+", help="folders of .tar shards")
+    index.add_argument("--overwrite", action="store_true", help="re-index shards that already have an index")
 
     from drivelaw.data.convert import add_convert_parser
 
@@ -74,6 +85,20 @@ def data_main(argv: list[str]) -> int:
             return 2
         print(report.format())
         return 0 if report.ok else 1
+    if args.command == "index":
+        from drivelaw.data.shard_index import index_folder
+
+        failed_any = False
+        for folder in args.folders:
+            if not Path(folder).is_dir():
+                print(f"drivelaw data index: {folder} is not a folder of shards", file=sys.stderr)
+                return 2
+            indexed, failed = index_folder(folder, overwrite=args.overwrite)
+            print(f"{folder}: indexed {len(indexed)} shard(s)")
+            for shard, reason in failed:
+                print(f"  not indexed (cannot be read to its end): {shard}: {reason}")
+            failed_any |= bool(failed)
+        return 1 if failed_any else 0
     if args.command == "convert":
         from drivelaw.data.convert import convert_main
 

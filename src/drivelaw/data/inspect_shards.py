@@ -1,8 +1,9 @@
 """``drivelaw data inspect``: validate shards against ``drivelaw.clip/1`` before anyone trains on them.
 
 Every sample is parsed and its mp4 fully decoded (frame count and size checked against the
-json). The report counts good clips per (source, split) and lists every bad shard and key with
-the reason; the command exits non-zero when anything is bad.
+json), and a shard with an index (``<shard>.tar.index.json``) must hold its indexed sample count
+and checksum. The report counts good clips per (source, split) and lists every bad shard and key
+with the reason; the command exits non-zero when anything is bad.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from tqdm.auto import tqdm
 
 from drivelaw.data.clip import parse_clip
 from drivelaw.data.pipeline import expand_shards, read_shard
+from drivelaw.data.shard_index import file_sha256, read_index
 from drivelaw.data.skips import DATA_ERRORS
 
 KNOWN_KEYS = {"__key__", "__url__", "__local_path__", "mp4", "json", "ego.npy", "agents.npy", "map.json"}
@@ -59,7 +61,7 @@ def inspect_shards(patterns: list[str], progress: bool = True) -> InspectReport:
     for url in tqdm(urls, desc="inspect", unit="shard", disable=not progress):
         for sample, failure in read_shard(url):
             if failure is not None:
-                report.problems.append((url, "-", failure))
+                report.problems.append((url, "-", str(failure)))
                 continue
             try:
                 source, split, num_frames = inspect_sample(sample)
@@ -68,4 +70,8 @@ def inspect_shards(patterns: list[str], progress: bool = True) -> InspectReport:
                 continue
             report.good[(source, split)] += 1
             report.frames[(source, split)] += num_frames
+        index = read_index(url)
+        if index is not None and file_sha256(url) != index["sha256"]:
+            report.problems.append((url, "-", "shard differs from its index (sha256): copy it again, or run "
+                                    "`drivelaw data index --overwrite` if it was changed on purpose"))
     return report

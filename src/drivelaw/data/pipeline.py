@@ -20,12 +20,14 @@ import multiprocessing
 import os
 import random
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 
 import torch
 from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.tariterators import tarfile_samples
 
+from drivelaw.data.shard_index import read_index
 from drivelaw.data.skips import DATA_ERRORS, SkipCounter
 
 Transform = Callable[[dict, int], dict]
@@ -79,20 +81,42 @@ def _error_text(exn: BaseException) -> str:
     return f"{type(exn).__name__}: {message}"
 
 
-def read_shard(url: str) -> Iterator[tuple[dict | None, str | None]]:
-    """Raw samples of one tar as ``(sample, None)``, then ``(None, reason)`` per tar-level failure.
+@dataclass(frozen=True)
+class ShardFailure:
+    """Why a shard could not be read to its end, and how many of its samples that lost: the
+    indexed count minus the samples read (:mod:`~drivelaw.data.shard_index`), or 1 for a shard
+    without an index. Formats as its reason."""
+
+    reason: str
+    lost: int = 1
+
+    def __str__(self) -> str:
+        return self.reason
+
+
+def read_shard(url: str) -> Iterator[tuple[dict | None, ShardFailure | None]]:
+    """Raw samples of one tar as ``(sample, None)``, then at most one ``(None, failure)``.
 
     A truncated tar yields the samples before the cut (the last one may be incomplete, which
-    parsing then reports as a missing key) followed by the failure.
+    parsing then reports as a missing key) followed by the failure. A tar that reads cleanly but
+    holds fewer samples than its index says ends early: that is a failure too.
     """
     failures: list[BaseException] = []
+    read = 0
     try:
         for sample in tarfile_samples([{"url": url}], handler=lambda exn: failures.append(exn) or True):
+            read += 1
             yield sample, None
     except DATA_ERRORS as exn:
         failures.append(exn)
-    for exn in failures:
-        yield None, f"unreadable tar: {_error_text(exn)}"
+    index = read_index(url)
+    expected = index["samples"] if index is not None else None
+    if failures:
+        reason = f"unreadable tar: {_error_text(failures[0])}"
+        lost = max(expected - read, 1) if expected is not None else 1
+        yield None, ShardFailure(reason if expected is None else f"{reason} ({read} of {expected} samples read)", lost)
+    elif expected is not None and read < expected:
+        yield None, ShardFailure(f"shard ends early: {read} of {expected} samples (its index says {expected})", expected - read)
 
 
 class ClipStream(IterableDataset):
@@ -162,7 +186,7 @@ class ClipStream(IterableDataset):
         for url in urls:
             for sample, failure in read_shard(url):
                 if failure is not None:
-                    self.skips.skip(url, None, failure)
+                    self.skips.skip(url, None, failure.reason, count=failure.lost)
                 else:
                     yield url, sample
 

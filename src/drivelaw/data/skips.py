@@ -56,12 +56,16 @@ class SkipCounter:
     def ok(self) -> None:
         self.seen += 1
 
-    def skip(self, shard: str, key: str | None, reason: str) -> None:
-        self.seen += 1
-        self.skipped += 1
-        self.per_shard[shard] += 1
-        self.reasons[reason.split(":")[0]] += 1
-        log.warning("skipped sample: shard=%s key=%s reason=%s", shard, key, reason)
+    def skip(self, shard: str, key: str | None, reason: str, count: int = 1) -> None:
+        """Count ``count`` bad samples of ``shard`` (more than one: the samples a shard lost at once)."""
+        self.seen += count
+        self.skipped += count
+        self.per_shard[shard] += count
+        self.reasons[reason.split(":")[0]] += count
+        if count == 1:
+            log.warning("skipped sample: shard=%s key=%s reason=%s", shard, key, reason)
+        else:
+            log.warning("skipped %d samples: shard=%s reason=%s", count, shard, reason)
         if self.seen >= self.min_samples:
             self.check()
 

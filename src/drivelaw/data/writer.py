@@ -1,7 +1,9 @@
 """Writing ``drivelaw.clip/1`` shards atomically.
 
-Each shard is written to ``<name>.tar.tmp`` and renamed when it is complete, so an interrupted
-job never leaves a partial shard that looks finished, and a rerun can skip finished shards.
+Each shard is written to ``<name>.tar.tmp``, fsynced, indexed (``<name>.tar.index.json``: its
+sample count and checksum, see :mod:`drivelaw.data.shard_index`) and renamed when it is complete,
+so an interrupted job never leaves a partial shard that looks finished, a rerun can skip finished
+shards, and a reader of a shard damaged later knows how many samples it lost.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import numpy as np
 from webdataset import TarWriter
 
 from drivelaw.data.schema import encode_json, encode_npy, shard_name
+from drivelaw.data.shard_index import write_index
 
 
 def encode_clip_sample(
@@ -76,7 +79,10 @@ class ShardSink:
         if self._writer is None:
             return
         self._writer.close()
+        with open(self._tmp, "rb+") as handle:  # on disk before it gets its final name
+            os.fsync(handle.fileno())
         final = self.path_for(self.index)
+        write_index(final, self.count, data_path=self._tmp)
         os.replace(self._tmp, final)
         self.written.append(final)
         self._writer, self._tmp = None, None

@@ -1,0 +1,87 @@
+"""Shard indexes: each shard's sample count and checksum, in a small JSON file beside it.
+
+``<name>.tar`` gets ``<name>.tar.index.json``: ``{"schema": "drivelaw.shard-index/1", "samples":
+N, "sha256": "...", "bytes": B}``. Every :class:`~drivelaw.data.writer.ShardSink` writes one when it
+finishes a shard (before the shard gets its final name, so a finished shard always has its
+index); ``drivelaw data index DIR`` writes them for shards written by someone else.
+
+Readers use the count: when a shard cannot be read to its end (a truncated copy, garbage bytes),
+the samples it lost are ``samples`` minus those read, each one counted as a skip, so the skipped
+fraction says how much data is really gone. A shard without an index still reads; its failure
+counts as one skip, as no count says more.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from webdataset.tariterators import tarfile_samples
+
+SCHEMA = "drivelaw.shard-index/1"
+SUFFIX = ".index.json"
+
+
+def index_path(shard: str | os.PathLike) -> Path:
+    return Path(f"{shard}{SUFFIX}")
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file, fsynced before the rename."""
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def write_index(shard: str | os.PathLike, samples: int, data_path: str | os.PathLike | None = None) -> dict:
+    """Write the index of ``shard`` (its bytes read from ``data_path``, default the shard itself)."""
+    data_path = data_path or shard
+    record = {"schema": SCHEMA, "samples": int(samples), "sha256": file_sha256(data_path), "bytes": os.path.getsize(data_path)}
+    write_atomically(index_path(shard), json.dumps(record, indent=1).encode())
+    return record
+
+
+def read_index(shard: str | os.PathLike) -> dict | None:
+    """The index of ``shard``, or None when it has none (or an unreadable one: counted as none)."""
+    try:
+        record = json.loads(index_path(shard).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("schema") != SCHEMA or not isinstance(record.get("samples"), int):
+        return None
+    return record
+
+
+def count_samples(shard: str | os.PathLike) -> int:
+    """Samples in a readable tar (members grouped by key, as WebDataset reads them); raises on a bad tar."""
+    return sum(1 for _ in tarfile_samples([{"url": str(shard)}]))
+
+
+def index_folder(folder: str | os.PathLike, overwrite: bool = False) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """Index every ``*.tar`` of ``folder`` without one (``overwrite``: all of them); returns the
+    indexed shards and the ``(shard, reason)`` of those that could not be read to their end."""
+    indexed, failed = [], []
+    for shard in sorted(Path(folder).glob("*.tar")):
+        if not overwrite and read_index(shard) is not None:
+            continue
+        try:
+            samples = count_samples(shard)
+        except Exception as error:  # noqa: BLE001 - any failure to read the tar is reported, not raised
+            failed.append((shard, f"{type(error).__name__}: {error}"))
+            continue
+        write_index(shard, samples)
+        indexed.append(shard)
+    return indexed, failed

@@ -1,16 +1,19 @@
 """Train-loader throughput of ``VideoClipDataModule`` next to a bare decode of the same mp4 bytes.
 
 Both sides use the same decoder (``drivelaw.data.video_codec.decode_mp4``) and the same number of
-processes, in one run. Two bare decodes are timed, of mp4 bytes already in memory:
+processes, each started once for the whole run (the loader's persistent workers, one process
+pool for the bare side), in one run. Two bare decodes are timed, of mp4 bytes already in memory:
 
-- ``bare decode``: every frame of every clip, as a loader that decodes whole clips would;
-- ``bare, same frames``: the frames the train view picks (decoding stops after its window's last
-  frame), so loader / this ratio is what the pipeline costs on top of the decoding it must do:
-  tar reading, parsing, shuffling, collating and moving batches to the training process.
+- ``bare, same frames`` (the headline): the frames the train view picks (decoding stops after its
+  window's last frame), so loader / this ratio is what the pipeline costs on top of the decoding
+  it must do: tar reading, parsing, shuffling, collating and moving batches to the training process;
+- ``bare decode``: every frame of every clip, as a loader that decodes whole clips would (a loader
+  of shorter windows decodes less, so this ratio flatters it; it is printed for reference).
 
-Target: loader / bare decode >= 0.8. Frames leave the loader as uint8 and become float in
-``on_after_batch_transfer``, on the GPU in a GPU run; the ``loader+convert`` rows also pay that
-conversion on the CPU, as a CPU-only run does.
+Target: loader / bare decode of the same frames >= 0.8. Frames leave the loader as uint8 and become
+float in ``on_after_batch_transfer``, on the GPU in a GPU run; the ``loader+convert`` rows also pay
+that conversion on the CPU, as a CPU-only run does. Use enough scenes that a round lasts several
+seconds (192 scenes: about 10 s a side on 2 cores); the printed rounds show the spread.
 
     python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 5
     python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 5 --num-frames 49  # whole clips
@@ -45,13 +48,12 @@ def decode_jobs(shards: list[str], view: VideoView) -> tuple[list[Job], list[Job
     return whole, [(clip.mp4, view.frame_indices(clip.timestamps_us, clip.key, 0)) for clip in clips]
 
 
-def bare_decode(jobs: list[Job], processes: int) -> float:
-    """Clips/s to decode ``jobs`` with ``processes`` processes, as the view does (channels first,
-    stopping after the last index) when indices are given."""
+def bare_decode(jobs: list[Job], pool=None) -> float:
+    """Clips/s to decode ``jobs`` in ``pool`` (None: in this process), as the view does (channels
+    first, stopping after the last index) when indices are given."""
     start = time.perf_counter()
-    if processes > 1:
-        with get_context("fork").Pool(processes) as pool:
-            pool.map(_decode, jobs, chunksize=1)
+    if pool is not None:
+        pool.map(_decode, jobs, chunksize=1)
     else:
         for job in jobs:
             _decode(job)
@@ -96,7 +98,9 @@ def main() -> None:
 
     # The clips are rendered at the view's size, so the view decodes them as the same-frames side does.
     whole, same = decode_jobs(shards, dm.datasets["train"].transform)
-    bare_decode(whole[:4], 1)  # warm up the codec and the page cache
+    bare_decode(whole[:4])  # warm up the codec and the page cache
+    # The bare side's processes start once, as the loader's persistent workers do.
+    pool = get_context("fork").Pool(args.workers) if args.workers > 1 else None
     # One loader per side for the whole run, as a fit keeps its train loader: its persistent
     # workers start in the first round only. Rounds alternate the sides, so a slow spell of a
     # shared machine hits all of them alike.
@@ -104,12 +108,15 @@ def main() -> None:
     loaders = {name: dm.train_dataloader() for name, _ in sides}
     rows: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        rows.setdefault("bare decode", []).append(bare_decode(whole, args.workers))
-        rows.setdefault("bare, same frames", []).append(bare_decode(same, args.workers))
+        rows.setdefault("bare decode", []).append(bare_decode(whole, pool))
+        rows.setdefault("bare, same frames", []).append(bare_decode(same, pool))
         for name, convert in sides:
             rows.setdefault(name, []).append(loader_pass(dm, loaders[name], convert))
     for loader in loaders.values():
         loader.shutdown_workers()
+    if pool is not None:
+        pool.close()
+        pool.join()
     rates = {name: statistics.median(values) for name, values in rows.items()}
 
     frames = "float32" if args.float_frames else "uint8 (loader+convert: also converted to float on the CPU)"
@@ -126,10 +133,12 @@ def main() -> None:
         counts = {arrival: sum(s[arrival] for s in stats) for arrival in stats[0]}
         print("video batches received: " + ", ".join(f"{count} {arrival}" for arrival, count in counts.items()))
     loader = rates["train loader"]
-    print(f"ratio loader / bare decode: {loader / rates['bare decode']:.2f} (target >= 0.80)")
-    print(f"ratio loader / bare decode of the same frames (the pipeline's own cost): {loader / rates['bare, same frames']:.2f}")
+    print(f"ratio loader / bare decode of the same frames: {loader / rates['bare, same frames']:.2f} (target >= 0.80)")
     if "loader+convert" in rates:
-        print(f"ratio loader+convert / bare decode (a CPU-only run): {rates['loader+convert'] / rates['bare decode']:.2f}")
+        print(f"ratio loader+convert / bare decode of the same frames (a CPU-only run): "
+              f"{rates['loader+convert'] / rates['bare, same frames']:.2f}")
+    print(f"for reference, loader / bare decode of whole clips (decodes more frames than the loader): "
+          f"{loader / rates['bare decode']:.2f}")
 
 
 if __name__ == "__main__":

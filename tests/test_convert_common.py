@@ -118,6 +118,25 @@ def test_run_conversion_shards_resumes_and_skips(tmp_path):
     assert len(again.resumed) == 3 and (out / "train-testset-000000.tar").stat().st_mtime_ns == before
     # The shard with the broken unit had a good unit too, so it exists and is kept.
     assert again.written == []
+    # The resumed report still names what the first run skipped, and counts the kept clips.
+    assert ("e", "ValueError: unit e is broken") in again.skipped and ("a-extra", "too short") in again.skipped
+    assert again.clips == {"train": 3, "val": 1}
+
+
+def test_a_rerun_with_other_parameters_or_listing_is_refused_until_overwrite(tmp_path):
+    converter = ListConverter(tmp_path, tmp_path, ["a", "b", "c"])
+    out = tmp_path / "out"
+    run_conversion(converter, out, options=EncodeOptions("testset", 8.0), progress=False)
+    assert (out / "convert-testset.manifest.json").is_file()
+    with pytest.raises(DatasetError, match=r"encoding.fps 8.0 -> 10.0.*--overwrite"):
+        run_conversion(converter, out, options=EncodeOptions("testset", 10.0), progress=False)
+    grown = ListConverter(tmp_path, tmp_path, ["0", "a", "b", "c"])  # a scene added in front shifts the shards
+    with pytest.raises(DatasetError, match=r"the train listing \(3 units then, 4 now"):
+        run_conversion(grown, out, options=EncodeOptions("testset", 8.0), progress=False)
+    redone = run_conversion(grown, out, options=EncodeOptions("testset", 10.0), progress=False, overwrite=True)
+    assert redone.resumed == [] and redone.clips == {"train": 4}
+    assert [parse_clip(sample).meta["fps"] for sample, _ in read_shard(str(out / "train-testset-000000.tar"))] == [10.0, 10.0]
+    assert run_conversion(grown, out, options=EncodeOptions("testset", 10.0), progress=False).written == []  # resumes
 
 
 def test_missing_root_is_named(tmp_path):

@@ -25,6 +25,7 @@ from drivelaw.data import FeatureDataModule, PlanningDataModule
 from drivelaw.data.features import AnchoredPlanningView, decode_features
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.schema import decode_json, decode_npy
+from drivelaw.data.shard_index import read_index
 from drivelaw.lit.planner import ChainedPlanner
 from drivelaw.models.text import PromptEncoder
 from drivelaw.models.vae import VideoVAE
@@ -227,7 +228,8 @@ def test_cli_caches_and_its_printed_fit_command_trains(workdir, tmp_path, monkey
         assert cache_features_main([*base, "--split", "train"]) == 0
         assert cache_features_main([*base, "--split", "val"]) == 0
     text = stdout.getvalue()
-    assert sorted(p.name for p in out.iterdir()) == ["train-features-r0-000000.tar", "val-features-r0-000000.tar"]
+    assert sorted(p.name for p in out.glob("*.tar")) == ["train-features-r0-000000.tar", "val-features-r0-000000.tar"]
+    assert all(read_index(shard)["samples"] > 0 for shard in out.glob("*.tar"))  # indexed as written
     assert "features 2 x 12 x 64 x 2 B (bfloat16)" in text and f"feature shards: {out}" in text
 
     # bfloat16, blocks 0 and 2, pooled by 2 (1x2 -> 1x1 tokens per frame), tiny's 10-step schedule.

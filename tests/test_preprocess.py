@@ -92,7 +92,7 @@ def test_preprocess_writes_latents_equal_to_online_encoding(workdir, model):
     stdout = workdir["stdout"]
     assert "clips: 4 written, 1 skipped" in stdout and "bytes per sample" in stdout
     assert stdout.strip().endswith(str(workdir["out"]))
-    assert sorted(p.name for p in workdir["out"].iterdir()) == ["train-latents-000000.tar", "train-latents-000001.tar"]
+    assert sorted(p.name for p in workdir["out"].glob("*.tar")) == ["train-latents-000000.tar", "train-latents-000001.tar"]
 
     samples = {s["__key__"]: s for s in read_samples(workdir["out"])}
     clip_keys = [f"clip-{s:02d}-{i:03d}" for s in range(2) for i in range(2)]

@@ -33,7 +33,8 @@ def add_convert_parser(commands: argparse._SubParsersAction) -> None:
         "convert",
         help="convert a real dataset into shards",
         description="Convert a dataset in its released on-disk format into <out>/<split>-<source>-%%06d.tar "
-        "shards: parallel over scenes/logs, resumable (finished shards are kept), then inspected.",
+        "shards: parallel over scenes/logs, resumable (finished shards are kept while the parameters and the "
+        "listing match the folder's manifest), then inspected.",
     )
     datasets = convert.add_subparsers(dest="dataset", required=True)
     for name in CONVERTERS:
@@ -54,6 +55,11 @@ def add_convert_parser(commands: argparse._SubParsersAction) -> None:
             help=f"scenes/logs/videos per shard (default {cls.units_per_shard})",
         )
         parser.add_argument("--no-inspect", action="store_true", help="skip the final drivelaw data inspect")
+        parser.add_argument(
+            "--overwrite", action="store_true",
+            help="delete this source's shards of the converted splits and convert again (needed when the parameters "
+            "or the dataset listing differ from the folder's convert-<source>.manifest.json)",
+        )
         cls.add_arguments(parser)
 
 
@@ -67,12 +73,12 @@ def convert_main(args: argparse.Namespace) -> int:
     if (args.width is None) != (args.height is None):
         print(f"{prog}: give both --width and --height, or neither (native size)", file=sys.stderr)
         return 2
-    common = {"dataset", "root", "out", "split", "workers", "fps", "width", "height", "units_per_shard", "no_inspect", "command"}
+    common = {"dataset", "root", "out", "split", "workers", "fps", "width", "height", "units_per_shard", "no_inspect", "overwrite", "command"}
     extra = {k: v for k, v in vars(args).items() if k not in common}
     try:
         converter = converter_class(args.dataset)(args.root, **extra)
         options = EncodeOptions(converter.source, args.fps, args.width, args.height)
-        report = run_conversion(converter, args.out, args.split, args.workers, options, args.units_per_shard)
+        report = run_conversion(converter, args.out, args.split, args.workers, options, args.units_per_shard, overwrite=args.overwrite)
     except DatasetError as error:
         print(f"{prog}: {error}", file=sys.stderr)
         return 2

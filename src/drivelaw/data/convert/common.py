@@ -338,21 +338,35 @@ def run_conversion(
     options: EncodeOptions | None = None,
     units_per_shard: int | None = None,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> ConvertReport:
-    """Convert every unit of ``split`` into shards under ``out_dir`` (see the module docstring)."""
+    """Convert every unit of ``split`` into shards under ``out_dir`` (see the module docstring).
+
+    A :class:`~drivelaw.data.convert.manifest.ConversionManifest` in ``out_dir`` remembers the
+    parameters, the source listing and each shard's clips and skips: a rerun with other parameters
+    or another listing raises :class:`DatasetError` naming the difference (``overwrite``: delete
+    this source's shards of the planned splits and convert again); a rerun with the same ones
+    resumes and reports the skips of the kept shards too.
+    """
+    from drivelaw.data.convert.manifest import ConversionManifest
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     options = options or EncodeOptions(converter.source, converter.default_fps)
     units = converter.units(split)
     if not units:
         raise DatasetError(f"no {converter.source} units found under {converter.root} for split {split or 'any'}")
+    plan = plan_shards(units, units_per_shard or converter.units_per_shard)
+    manifest = ConversionManifest.open(out_dir, converter, options, units_per_shard or converter.units_per_shard, plan, overwrite)
     report = ConvertReport(skipped=list(converter.listing_skips))
     jobs = []
-    for shard_split, groups in plan_shards(units, units_per_shard or converter.units_per_shard).items():
+    for shard_split, groups in plan.items():
         for index, group in groups:
             final = out_dir / (shard_name(shard_split, options.source) % index)
             if final.exists():
                 report.resumed.append(final)
+                report.clips[shard_split] += manifest.clips_of(final)
+                report.skipped.extend(manifest.skips_of(final))
             else:
                 jobs.append(ShardJob(converter, options, out_dir, shard_split, index, group))
     bar = tqdm(total=sum(len(job.units) for job in jobs), desc=f"convert {converter.source}", unit="unit", disable=not progress)
@@ -361,6 +375,7 @@ def run_conversion(
         shard, clips, skipped = result
         if shard is not None:
             report.written.append(shard)
+            manifest.record_shard(shard, clips, skipped)
         report.clips[job.split] += clips
         report.skipped.extend(skipped)
         bar.update(len(job.units))

@@ -22,6 +22,7 @@ trainer:
       project: drivelaw
       name: stage0
   callbacks:
+    - class_path: drivelaw.callbacks.SkipReport  # data/skipped/* per epoch, summed over ranks; <log dir>/skipped.json
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 2000

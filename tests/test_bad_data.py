@@ -100,3 +100,42 @@ def test_patterns_expand_braces_globs_and_folders(tmp_path):
     assert expand_shards(str(tmp_path / "train-handmade-{000000..000002}.tar")) == paths
     assert expand_shards(str(tmp_path / "*.tar")) == paths
     assert expand_shards(str(tmp_path)) == paths
+
+
+def missing_mp4(sample):
+    del sample["mp4"]
+    return sample
+
+
+def workers_stream(tmp_path, bad_per_shard: dict[int, int], max_skip_fraction: float) -> tuple[ClipStream, list]:
+    """Four shards of 10 small samples, ``bad_per_shard[i]`` of shard ``i`` without their mp4;
+    with 2 DataLoader workers, worker 0 reads shards 0 and 2, worker 1 shards 1 and 3."""
+    from drivelaw.data.pipeline import EpochLoader
+
+    shards = []
+    for number in range(4):
+        samples = [make_clip_sample(f"s{number}-{i:02d}", num_frames=9, width=32, height=16, with_agents=False) for i in range(10)]
+        samples = [missing_mp4(s) if i < bad_per_shard.get(number, 0) else s for i, s in enumerate(samples)]
+        shards.append(str(write_shard(tmp_path / f"train-x-{number:06d}.tar", samples)))
+    view = VideoView(num_frames=9, width=32, height=32, history_frames=4, train=False)
+    stream = ClipStream(shards, view, max_skip_fraction=max_skip_fraction, min_samples_before_check=10**6)
+    return stream, EpochLoader(stream, batch_size=None, num_workers=2)
+
+
+def test_workers_share_one_ledger_so_the_fraction_is_the_whole_ranks(tmp_path):
+    # Worker 0 alone sees 5 bad of 20 (25 %); the rank sees 5 of 40 (12.5 %), under the limit.
+    stream, loader = workers_stream(tmp_path, {0: 5}, max_skip_fraction=0.15)
+    keys = [item["key"] for item in loader]
+    assert len(keys) == 35 and stream.skips.seen == 40 and stream.skips.skipped == 5
+    assert stream.skips.per_shard == {stream.urls[0]: 5} and stream.skips.reasons == {"SchemaError": 5}
+
+
+def test_with_two_workers_the_error_names_the_truly_worst_shard(tmp_path):
+    # Shard 0 (worker 0) has 3 bad, shard 3 (worker 1) has 6: the rank's worst is shard 3.
+    stream, loader = workers_stream(tmp_path, {0: 3, 3: 6}, max_skip_fraction=0.1)
+    with pytest.raises(TooManyBadSamples, match=r"9 of 40 samples.*worst shard: .*train-x-000003.tar \(6 bad\)"):
+        list(loader)
+    (tmp_path / "again").mkdir()
+    stream, loader = workers_stream(tmp_path / "again", {0: 3, 3: 6}, max_skip_fraction=0.5)
+    for _ in range(2):  # each pass counts afresh
+        assert len(list(loader)) == 31 and stream.skips.skipped == 9

@@ -38,6 +38,15 @@ def run(tmp_path_factory):
     return root, base
 
 
+def test_fit_writes_the_skip_ledger_of_each_epoch(run):
+    root, _ = run
+    ledgers = list(root.rglob("skipped.json"))
+    assert len(ledgers) == 1, ledgers
+    records = json.loads(ledgers[0].read_text())
+    assert {record["split"] for record in records} == {"train", "val"}
+    assert all(record["skipped"] == 0 and record["seen"] > 0 for record in records)
+
+
 def test_fit_writes_a_checkpoint_under_the_root_dir(run):
     root, _ = run
     assert list(root.rglob("last.ckpt")), f"no checkpoint under {root}"

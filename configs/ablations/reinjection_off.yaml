@@ -3,6 +3,7 @@
 # Overlay on configs/stage1.yaml or stage2.yaml; the callback list is replaced by this one.
 trainer:
   callbacks:
+    - class_path: drivelaw.callbacks.SkipReport
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 2000

@@ -1,10 +1,11 @@
-"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers."""
+"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers, the skip report."""
 
 from drivelaw.callbacks.evaluation import PlanningMetricsReport, VideoMetricsReport
 from drivelaw.callbacks.feature_cache import DenoiseStepLatentCache
 from drivelaw.callbacks.loggers import FVDLogger, TrajectoryPlotLogger
 from drivelaw.callbacks.noise_reinjection import NoiseReinjection
 from drivelaw.callbacks.planning_writer import PlanningPredictionWriter
+from drivelaw.callbacks.skip_report import SkipReport
 from drivelaw.callbacks.video_writer import VideoPredictionWriter
 
 __all__ = [
@@ -13,6 +14,7 @@ __all__ = [
     "NoiseReinjection",
     "PlanningMetricsReport",
     "PlanningPredictionWriter",
+    "SkipReport",
     "TrajectoryPlotLogger",
     "VideoMetricsReport",
     "VideoPredictionWriter",

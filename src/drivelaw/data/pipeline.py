@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.tariterators import tarfile_samples
 
 from drivelaw.data.shard_index import read_index
-from drivelaw.data.skips import DATA_ERRORS, SkipCounter
+from drivelaw.data.skips import DATA_ERRORS, SkipCounter, SkipLedger
 
 Transform = Callable[[dict, int], dict]
 """``transform(raw_sample, epoch) -> example``; raises a data error for a bad sample."""
@@ -146,7 +146,7 @@ class ClipStream(IterableDataset):
         self._epoch = 0
         self._shared_epoch = None
         self.rank, self.world_size = default_rank()
-        self.skips = SkipCounter(max_skip_fraction, min_samples_before_check)
+        self.skips = SkipCounter(max_skip_fraction, min_samples_before_check, SkipLedger(self.urls))
 
     # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
 
@@ -164,6 +164,11 @@ class ClipStream(IterableDataset):
         copy of this stream for the whole run) see each new epoch. Call before the workers start."""
         if self._shared_epoch is None:
             self._shared_epoch = multiprocessing.Value("q", self._epoch, lock=False)
+
+    def share_skips(self) -> None:
+        """Count the skips of all DataLoader workers in one shared ledger (reset by the loader at
+        each pass, not by each worker). Call before the workers start."""
+        self.skips.ledger.share()
 
     def set_distributed(self, rank: int, world_size: int) -> None:
         if not 0 <= rank < world_size:
@@ -205,7 +210,8 @@ class ClipStream(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         worker, num_workers = reader_index()
-        self.skips = SkipCounter(self.max_skip_fraction, self.min_samples_before_check)
+        if not self.skips.ledger.shared:
+            self.skips.ledger.reset()  # a pass of its own; a shared ledger is reset by its loader
         raw = self._raw_samples(self.shards_for_reader(worker, num_workers))
         if self.shuffle and self.shuffle_buffer > 1:
             # Shuffle the samples as they are stored, before the transform decodes them: a buffer
@@ -214,7 +220,8 @@ class ClipStream(IterableDataset):
             # are still in the cache.
             raw = _buffer_shuffle(raw, self.shuffle_buffer, random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}"))
         yield from self._transformed(raw)
-        self.skips.check()
+        if not self.skips.ledger.shared:  # a shared ledger is judged by its loader once every worker is done
+            self.skips.check()
 
 
 def _buffer_shuffle(stream: Iterator, size: int, rng: random.Random) -> Iterator:
@@ -243,6 +250,8 @@ class EpochLoader(DataLoader):
         super().__init__(dataset, *args, **kwargs)
         if self.persistent_workers:
             dataset.share_epoch()
+        if self.num_workers > 0:
+            dataset.share_skips()
         self._epoch_source = epoch_source
         self._passes = 0
 
@@ -250,7 +259,14 @@ class EpochLoader(DataLoader):
         epoch = self._epoch_source() if self._epoch_source is not None else self._passes
         self.dataset.set_epoch(epoch)
         self._passes += 1
-        return super().__iter__()
+        if self.dataset.skips.ledger.shared:
+            self.dataset.skips.ledger.reset()
+        return self._checked(super().__iter__())
+
+    def _checked(self, batches: Iterator):
+        """The pass's batches, then the stop decision on the whole pass's counts (all workers)."""
+        yield from batches
+        self.dataset.skips.check()
 
     def shutdown_workers(self) -> None:
         """Stop the persistent workers now; the next pass starts new ones. Lightning does this at

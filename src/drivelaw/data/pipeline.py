@@ -16,6 +16,7 @@ is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
 from __future__ import annotations
 
 import glob
+import logging
 import multiprocessing
 import os
 import random
@@ -29,6 +30,8 @@ from webdataset.tariterators import tarfile_samples
 
 from drivelaw.data.shard_index import read_index
 from drivelaw.data.skips import DATA_ERRORS, SkipCounter, SkipLedger
+
+log = logging.getLogger("drivelaw.data")
 
 Transform = Callable[[dict, int], dict]
 """``transform(raw_sample, epoch) -> example``; raises a data error for a bad sample."""
@@ -84,8 +87,8 @@ def _error_text(exn: BaseException) -> str:
 @dataclass(frozen=True)
 class ShardFailure:
     """Why a shard could not be read to its end, and how many of its samples that lost: the
-    indexed count minus the samples read (:mod:`~drivelaw.data.shard_index`), or 1 for a shard
-    without an index. Formats as its reason."""
+    indexed count minus the samples read (:mod:`~drivelaw.data.shard_index`; 0 when the damage
+    lies past the last sample), or 1 for a shard without an index. Formats as its reason."""
 
     reason: str
     lost: int = 1
@@ -113,7 +116,7 @@ def read_shard(url: str) -> Iterator[tuple[dict | None, ShardFailure | None]]:
     expected = index["samples"] if index is not None else None
     if failures:
         reason = f"unreadable tar: {_error_text(failures[0])}"
-        lost = max(expected - read, 1) if expected is not None else 1
+        lost = max(expected - read, 0) if expected is not None else 1  # 0: the damage is past the last sample
         yield None, ShardFailure(reason if expected is None else f"{reason} ({read} of {expected} samples read)", lost)
     elif expected is not None and read < expected:
         yield None, ShardFailure(f"shard ends early: {read} of {expected} samples (its index says {expected})", expected - read)
@@ -190,8 +193,10 @@ class ClipStream(IterableDataset):
         """``(url, raw sample)`` of ``urls`` in order; unreadable tar parts are skipped and counted."""
         for url in urls:
             for sample, failure in read_shard(url):
-                if failure is not None:
+                if failure is not None and failure.lost:
                     self.skips.skip(url, None, failure.reason, count=failure.lost)
+                elif failure is not None:
+                    log.warning("shard %s: %s; every indexed sample was read", url, failure.reason)
                 else:
                     yield url, sample
 

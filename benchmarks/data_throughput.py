@@ -12,8 +12,9 @@ pool for the bare side), in one run. Two bare decodes are timed, of mp4 bytes al
 
 Target: loader / bare decode of the same frames >= 0.8. Frames leave the loader as uint8 and become
 float in ``on_after_batch_transfer``, on the GPU in a GPU run; the ``loader+convert`` rows also pay
-that conversion on the CPU, as a CPU-only run does. Use enough scenes that a round lasts several
-seconds (192 scenes: about 10 s a side on 2 cores); the printed rounds show the spread.
+that conversion on the CPU, as a CPU-only run does. A round runs each side over the clips
+``--passes`` times, so that it lasts long enough to mean something (192 scenes, 8 passes: about
+7 s a side on 2 cores; one pass is under a second); the printed rounds show the spread.
 
     python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 5
     python benchmarks/data_throughput.py --scenes 192 --workers 2 --repeats 5 --num-frames 49  # whole clips
@@ -65,12 +66,12 @@ def _decode(job: Job) -> None:
     decode_mp4(blob) if indices is None else decode_mp4(blob, indices=indices, channels_first=True)
 
 
-def loader_pass(dm: VideoClipDataModule, loader, convert: bool) -> float:
-    """Clips/s of one epoch of ``loader``. ``convert`` also runs ``on_after_batch_transfer``
+def loader_pass(dm: VideoClipDataModule, loader, convert: bool, passes: int = 1) -> float:
+    """Clips/s of ``passes`` epochs of ``loader``. ``convert`` also runs ``on_after_batch_transfer``
     (uint8 -> float) here in the main process, as a CPU-only run does; a GPU run converts on the
     device, so its CPUs only pay for the loader."""
     start = time.perf_counter()
-    clips = sum(len((dm.on_after_batch_transfer(batch, 0) if convert else batch)["key"]) for batch in loader)
+    clips = sum(len((dm.on_after_batch_transfer(batch, 0) if convert else batch)["key"]) for _ in range(passes) for batch in loader)
     return clips / (time.perf_counter() - start)
 
 
@@ -83,6 +84,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="DataLoader workers = bare-decode processes")
     parser.add_argument("--num-frames", type=int, default=25, help="frames per training example")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds; medians are printed (default 3)")
+    parser.add_argument("--passes", type=int, default=8, help="passes over the clips per side and round (default 8)")
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--float-frames", action="store_true", help="send float frames through the loader (uint8_frames: false)")
     args = parser.parse_args()
@@ -108,10 +110,10 @@ def main() -> None:
     loaders = {name: dm.train_dataloader() for name, _ in sides}
     rows: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        rows.setdefault("bare decode", []).append(bare_decode(whole, pool))
-        rows.setdefault("bare, same frames", []).append(bare_decode(same, pool))
+        rows.setdefault("bare decode", []).append(bare_decode(whole * args.passes, pool))
+        rows.setdefault("bare, same frames", []).append(bare_decode(same * args.passes, pool))
         for name, convert in sides:
-            rows.setdefault(name, []).append(loader_pass(dm, loaders[name], convert))
+            rows.setdefault(name, []).append(loader_pass(dm, loaders[name], convert, args.passes))
     for loader in loaders.values():
         loader.shutdown_workers()
     if pool is not None:
@@ -121,7 +123,8 @@ def main() -> None:
 
     frames = "float32" if args.float_frames else "uint8 (loader+convert: also converted to float on the CPU)"
     print(f"\n{args.scenes} clips of {args.frames} frames at {args.width}x{args.height}, {args.num_frames}-frame "
-          f"training windows, {max(1, args.workers)} process(es), {frames} frames; median of {args.repeats} interleaved rounds")
+          f"training windows, {max(1, args.workers)} process(es), {frames} frames; median of {args.repeats} interleaved rounds "
+          f"of {args.passes} passes a side")
     decoded = {"bare decode": args.frames, "bare, same frames": np.mean([indices.max() + 1 for _, indices in same])}
     print(f"{'':>17} {'clips/s':>9} {'decoded/clip':>13} {'frames out/s':>13}   rounds")
     for name, rate in rates.items():

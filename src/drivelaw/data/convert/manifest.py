@@ -72,7 +72,12 @@ class ConversionManifest:
                 for shard in out_dir.glob(f"{split}-{options.source}-*.tar"):
                     index_path(shard).unlink(missing_ok=True)
                     shard.unlink()
-            old = None if old is None else {**old, "shards": {k: v for k, v in old["shards"].items() if k.split("-")[0] not in plan}}
+            if old is not None:
+                kept = {k: v for k, v in old["shards"].items() if k.split("-")[0] not in plan}
+                if kept and _differences(old["parameters"], parameters):
+                    log.warning("--overwrite redoes the %s split(s) only; %d shard(s) of other splits in %s keep their old "
+                                "parameters: convert those splits with --overwrite too", ", ".join(plan), len(kept), out_dir)
+                old = {**old, "shards": kept}
         elif old is not None:
             changed = _differences(old["parameters"], parameters)
             for split, now in listings.items():

@@ -110,10 +110,23 @@ def test_frozen_mode_trains_only_the_action_dit(batch):
     assert trainable == {"action_dit"}
 
 
-@pytest.mark.parametrize("representation, vlm", [("image", None), ("vlm", None), ("vlm", "tiny-qwen2.5-vl")])
+@pytest.mark.parametrize("representation, vlm", [("image", None), ("vlm", None), ("vlm", "tiny-qwen2.5-vl"), ("pixels", None)])
 def test_other_representations_feed_the_same_planner(batch, representation, vlm):
     model = planner("frozen", representation=representation, vlm=vlm).eval()
     assert model.plan(batch).shape == (2, 8, 3)
+
+
+def test_pixel_features_are_the_history_frames_patches(batch):
+    model = planner("frozen", representation="pixels", pixel_patch=16)
+    history = batch["history"]  # (B, 3, T, 32, 64)
+    (tokens,) = model.compute_features(batch)
+    frames = history.shape[2]
+    assert tokens.shape == (2, frames * 2 * 4, 3 * 16 * 16)
+    # token (frame 1, row 1, column 2) of sample 1 holds that square's pixels, channel-major
+    square = history[1, :, 1, 16:32, 32:48]
+    assert torch.equal(tokens[1, 1 * 8 + 1 * 4 + 2], square.reshape(-1))
+    with pytest.raises(ValueError, match="pixel patch=24"):
+        planner("frozen", representation="pixels", pixel_patch=24).compute_features(batch)
 
 
 def test_image_features_cannot_be_trained_jointly():

@@ -39,7 +39,7 @@ from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.trajectory_norm import TrajectoryNormalizer
 from drivelaw.models.video_features import VideoDiTFeatures
 
-Representation = Literal["video", "image", "vlm"]
+Representation = Literal["video", "image", "vlm", "pixels"]
 VideoMode = Literal["frozen", "isolated", "joint"]
 
 
@@ -73,6 +73,7 @@ class ChainedPlanner(L.LightningModule):
         vlm: str | None = None,
         vlm_pretrained: str | None = None,
         allow_random_weights: bool = False,
+        pixel_patch: int = 16,
         action_preset: Literal["tiny", "paper"] | None = None,
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
@@ -85,7 +86,8 @@ class ChainedPlanner(L.LightningModule):
     ) -> None:
         """
         Args:
-            representation: Feature source: ``video`` (Video DiT latents), ``image`` (ResNet), ``vlm`` (LLaVA or Qwen2.5-VL).
+            representation: Feature source: ``video`` (Video DiT latents), ``image`` (ResNet), ``vlm`` (LLaVA or Qwen2.5-VL),
+                or ``pixels`` (raw patches of the history frames: the control, see ``pixel_features``).
             video_mode: ``frozen``, ``isolated`` (paper: detached features + video loss) or ``joint``.
             preset: Sizes of the video model (when ``pretrained`` is null) and, unless
                 ``action_preset`` says otherwise, of the Action DiT: ``tiny`` or ``paper``.
@@ -115,6 +117,7 @@ class ChainedPlanner(L.LightningModule):
             allow_random_weights: Let a non-tiny image / VLM feature source run on random weights
                 (refused otherwise: such a row of the representation table measures a random
                 projection); the test report says so either way.
+            pixel_patch: Patch side in pixels of ``representation: pixels``.
             action_preset: Action DiT sizes (paper: ~133M parameters); null follows ``preset``.
             action_steps: Euler steps of the planner at inference (paper: 5).
             action_noise_scale: Scale of the noise a plan starts from: 1 draws a sample of the
@@ -175,6 +178,10 @@ class ChainedPlanner(L.LightningModule):
                     "model.init_args.image_pretrained to a local transformers ResNet folder, or allow_random_weights: true"
                 )
             return ImageBackboneFeatures(backbone, pretrained=hp.image_pretrained)
+        if hp.representation == "pixels":
+            from drivelaw.models.pixel_features import PixelPatchFeatures
+
+            return PixelPatchFeatures(hp.pixel_patch)
         if hp.representation == "vlm":
             from drivelaw.models.vlm_features import build_vlm_features
 
@@ -185,7 +192,7 @@ class ChainedPlanner(L.LightningModule):
                     "to a local LLaVA or Qwen2.5-VL folder, or allow_random_weights: true"
                 )
             return build_vlm_features(hp.vlm, pretrained=hp.vlm_pretrained)
-        raise ValueError(f"representation must be video, image or vlm, got {hp.representation!r}")
+        raise ValueError(f"representation must be video, image, vlm or pixels, got {hp.representation!r}")
 
     # -- features -----------------------------------------------------------------------------
 

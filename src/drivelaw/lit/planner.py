@@ -28,7 +28,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
-from lightning.pytorch.utilities import rank_zero_warn
+from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.diffusion.keyed_noise import keyed_randn
@@ -36,6 +36,7 @@ from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.errors import ConfigError
 from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.action_dit import build_action_dit
+from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.trajectory_norm import TrajectoryNormalizer
 from drivelaw.models.video_features import VideoDiTFeatures
 
@@ -74,6 +75,7 @@ class ChainedPlanner(L.LightningModule):
         vlm_pretrained: str | None = None,
         allow_random_weights: bool = False,
         pixel_patch: int = 16,
+        feature_norm: bool = False,
         action_preset: Literal["tiny", "paper"] | None = None,
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
@@ -118,6 +120,9 @@ class ChainedPlanner(L.LightningModule):
                 (refused otherwise: such a row of the representation table measures a random
                 projection); the test report says so either way.
             pixel_patch: Patch side in pixels of ``representation: pixels``.
+            feature_norm: Standardize every feature token and channel with statistics of the
+                first ``normalizer_batches`` training batches (``models.feature_norm``: lets a
+                weak VAE's latents count; mind the buffer size at the paper preset).
             action_preset: Action DiT sizes (paper: ~133M parameters); null follows ``preset``.
             action_steps: Euler steps of the planner at inference (paper: 5).
             action_noise_scale: Scale of the noise a plan starts from: 1 draws a sample of the
@@ -145,6 +150,7 @@ class ChainedPlanner(L.LightningModule):
         self.features = self._build_features()
         self.action_dit = build_action_dit(action_preset or preset, feature_dims=self.features.feature_dims)
         self.normalizer = TrajectoryNormalizer(horizon=self.action_dit.config.horizon)
+        self.feature_normalizer = FeatureNormalizer(len(self.features.feature_dims)) if feature_norm else None
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
@@ -220,6 +226,17 @@ class ChainedPlanner(L.LightningModule):
                 features = self.features(batch["history"])
         return features if with_grad else [f.detach() for f in features]
 
+    def scene_features(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
+        """What the Action DiT reads: the features, standardized when ``feature_norm`` is on."""
+        return features if self.feature_normalizer is None else self.feature_normalizer.normalize(features)
+
+    def blank_features(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Features without information (the reliance check's "zeroed"): zeros, or with
+        ``feature_norm`` the training mean, which the Action DiT then reads as zeros."""
+        if self.feature_normalizer is None:
+            return [torch.zeros_like(f) for f in features]
+        return self.feature_normalizer.blank(features)
+
     # -- losses ---------------------------------------------------------------------------------
 
     def action_loss(self, batch: dict, features: list[torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
@@ -227,7 +244,7 @@ class ChainedPlanner(L.LightningModule):
         t = torch.rand(a0.shape[0], generator=generator, device=a0.device, dtype=a0.dtype)  # (B,)
         noise = torch.randn(a0.shape, generator=generator, device=a0.device, dtype=a0.dtype)
         a_t = add_noise(a0, noise, t)
-        velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), features)  # (B, H, 3)
+        velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), self.scene_features(features))  # (B, H, 3)
         return F.mse_loss(velocity.float(), velocity_target(a0, noise).float())
 
     def video_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -294,7 +311,7 @@ class ChainedPlanner(L.LightningModule):
         order = derangement(len(batch["key"]), features[0].device)
         return {
             "deranged_features": self.plan(batch, features=[f[order] for f in features]),
-            "zero_features": self.plan(batch, features=[torch.zeros_like(f) for f in features]),
+            "zero_features": self.plan(batch, features=self.blank_features(features)),
             "zero_ego_status": self.plan({**batch, "ego_status": torch.zeros_like(batch["ego_status"])}, features=features),
         }
 
@@ -325,11 +342,11 @@ class ChainedPlanner(L.LightningModule):
             actions = torch.randn(shape, generator=generator, device=ego_status.device, dtype=self.dtype)
         actions = actions * self.hparams.action_noise_scale
         times = torch.linspace(1.0, 0.0, steps + 1, device=ego_status.device)
-        projected = self.action_dit.project_features(features)  # keys/values once for all steps
+        projected = self.action_dit.project_features(self.scene_features(features))  # keys/values once for all steps
         for index in range(steps):
             if not reuse_features and index > 0:
                 features = self.compute_features(batch, generator, keyed=keyed)
-                projected = self.action_dit.project_features(features)
+                projected = self.action_dit.project_features(self.scene_features(features))
             t = times[index].expand(shape[0]).to(self.dtype)
             velocity = self.action_dit(actions, t, ego_status, projected=projected)
             actions = actions + (times[index + 1] - times[index]) * velocity
@@ -367,8 +384,30 @@ class ChainedPlanner(L.LightningModule):
             check_feature_provenance(provenance, self)
 
     def on_fit_start(self) -> None:
-        if bool(self.normalizer.fitted):
-            return
+        if not bool(self.normalizer.fitted):
+            self.fit_trajectory_statistics()
+        if self.feature_normalizer is not None and not bool(self.feature_normalizer.fitted):
+            self.fit_feature_statistics()
+
+    @torch.no_grad()
+    def fit_feature_statistics(self) -> None:
+        """Fit ``feature_normalizer`` on the first ``normalizer_batches`` training batches, summed over
+        ranks, once at fit start (in isolated / joint mode the Video DiT's features drift from them)."""
+        datamodule, total = self.trainer.datamodule, None
+        for index, batch in enumerate(datamodule.train_dataloader()):
+            batch = datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0)
+            moments = FeatureNormalizer.moments(self.compute_features(batch, keyed=True))
+            total = moments if total is None else [a + b for a, b in zip(total, moments)]
+            if index + 1 >= self.hparams.normalizer_batches:
+                break
+        if total is None:
+            raise ValueError("feature_norm: the training split gave no batch to fit the feature statistics on")
+        if self.trainer.world_size > 1:
+            total = [self.all_gather(m).sum(0) for m in total]
+        self.feature_normalizer.fit_moments([m.cpu() for m in total])
+        self.feature_normalizer.to(self.device)
+
+    def fit_trajectory_statistics(self) -> None:
         datamodule = self.trainer.datamodule
         count = self.hparams.normalizer_batches * int(getattr(datamodule, "batch_size", 1))
         if callable(getattr(datamodule, "fit_trajectories", None)):

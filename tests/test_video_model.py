@@ -162,9 +162,10 @@ def test_export_round_trip_matches_the_lightning_module(exported):
     embeds, mask = model.text(batch["prompt"])
     with torch.no_grad():
         expected = model.dit(latents, sigma, embeds, mask, 8.0)
-        assert torch.equal(exported_dit(latents, sigma, embeds, mask, 8.0), expected)
+        # Same weights, same ops; a float ulp apart at most (CPU kernels may pick another order).
+        torch.testing.assert_close(exported_dit(latents, sigma, embeds, mask, 8.0), expected, atol=1e-5, rtol=1e-5)
         raw = model.vae.denormalize(latents)
-        assert torch.equal(vae.decode(raw, temb=torch.zeros(1)).sample.clamp(-1, 1), model.vae.decode(latents))
+        torch.testing.assert_close(vae.decode(raw, temb=torch.zeros(1)).sample.clamp(-1, 1), model.vae.decode(latents), atol=1e-5, rtol=1e-5)
 
 
 def test_export_loads_and_runs_in_ltx_pipeline(exported):

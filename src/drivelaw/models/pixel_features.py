@@ -7,7 +7,8 @@ a learned representation can add on a given world and planner recipe, and tells 
 hold nothing" apart from "the planner cannot use what they hold". Measured on the synthetic world
 (train seed 101, 2048 clips; held-out seed 202, 512 clips; tiny Action DiT, 1500 steps at batch 32):
 16-pixel patches plan 1.39 m at 3 s against 1.46 m of an ego-status MLP, with a derangement
-penalty of +0.20 +- 0.04 m, where the tiny VAE's latents give +0.005 +- 0.013 m.
+penalty of +0.20 +- 0.04 m, where the latents of a 16x tiny VAE trained on reconstruction give
++0.005 +- 0.013 m (README, "Where the tiny chain stands").
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ fit and saved in the checkpoint as buffers.
 
 from __future__ import annotations
 
+import itertools
 from typing import Any, Literal
 
 import lightning as L
@@ -393,15 +394,12 @@ class ChainedPlanner(L.LightningModule):
     def fit_feature_statistics(self) -> None:
         """Fit ``feature_normalizer`` on the first ``normalizer_batches`` training batches, summed over
         ranks, once at fit start (in isolated / joint mode the Video DiT's features drift from them)."""
-        datamodule, total = self.trainer.datamodule, None
-        for index, batch in enumerate(datamodule.train_dataloader()):
-            batch = datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0)
-            moments = FeatureNormalizer.moments(self.compute_features(batch, keyed=True))
-            total = moments if total is None else [a + b for a, b in zip(total, moments)]
-            if index + 1 >= self.hparams.normalizer_batches:
-                break
-        if total is None:
-            raise ValueError("feature_norm: the training split gave no batch to fit the feature statistics on")
+        datamodule = self.trainer.datamodule
+        batches = itertools.islice(datamodule.train_dataloader(), self.hparams.normalizer_batches)
+        total = FeatureNormalizer.summed_moments(
+            self.compute_features(datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0), keyed=True)
+            for batch in batches
+        )
         if self.trainer.world_size > 1:
             total = [self.all_gather(m).sum(0) for m in total]
         self.feature_normalizer.fit_moments([m.cpu() for m in total])

@@ -17,7 +17,7 @@ The statistics are buffers, sized on the first fit or when a checkpoint is loade
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -65,15 +65,20 @@ class FeatureNormalizer(nn.Module):
         self.fitted.fill_(True)
         return self
 
-    def fit(self, batches: Sequence[Sequence[Tensor]]) -> FeatureNormalizer:
-        """Fit from feature batches ``[[(B, N_l, C_l)] per level] per batch``."""
+    @classmethod
+    def summed_moments(cls, batches: Iterable[Sequence[Tensor]]) -> list[Tensor]:
+        """:meth:`moments` summed over feature batches ``[[(B, N_l, C_l)] per level] per batch``."""
         total = None
         for features in batches:
-            moments = self.moments(features)
+            moments = cls.moments(features)
             total = moments if total is None else [a + b for a, b in zip(total, moments)]
         if total is None:
-            raise ValueError("FeatureNormalizer.fit got no batches")
-        return self.fit_moments(total)
+            raise ValueError("FeatureNormalizer: no feature batch to fit the statistics on")
+        return total
+
+    def fit(self, batches: Iterable[Sequence[Tensor]]) -> FeatureNormalizer:
+        """Fit from feature batches ``[[(B, N_l, C_l)] per level] per batch``."""
+        return self.fit_moments(self.summed_moments(batches))
 
     def normalize(self, features: Sequence[Tensor]) -> list[Tensor]:
         """``[(B, N_l, C_l)]`` -> standardized, same shapes and dtypes."""

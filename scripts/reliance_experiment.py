@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import math
 import warnings
-from dataclasses import fields
 from pathlib import Path
 
 import lightning as L
@@ -71,8 +70,7 @@ def collect(model: ChainedPlanner, args, seed: int, split: str, clips: int) -> t
                               width=128, height=64, seed=seed, scenes_per_shard=16)
     data = PlanningDataModule(width=128, height=64, source="synthetic", cache_dir=args.cache, batch_size=32, num_workers=1,
                               synthetic=synthetic)
-    settings = {f.name: getattr(data.view, f.name) for f in fields(data.view)}
-    data.view = MultiAnchorPlanningView(**settings, anchors_per_clip=1)
+    data.view = MultiAnchorPlanningView.of(data.view, anchors_per_clip=1)
     data.view.with_future_frames = False
     data.expand_examples, data.predict_split = True, split
     trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=True, enable_model_summary=False)

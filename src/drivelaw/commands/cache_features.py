@@ -172,12 +172,11 @@ def cache_features_main(argv: list[str]) -> int:
 
     # The deterministic view of the chosen split, tagged with the anchor; no future frames.
     view = datamodule.view
-    settings = {f.name: getattr(view, f.name) for f in fields(view)}
     if args.anchors == "all":
-        datamodule.view = MultiAnchorPlanningView(**settings, anchors_per_clip=ALL_ANCHORS)
+        datamodule.view = MultiAnchorPlanningView.of(view, ALL_ANCHORS)
         datamodule.expand_examples = True
     else:
-        datamodule.view = AnchoredPlanningView(**settings)
+        datamodule.view = AnchoredPlanningView(**{f.name: getattr(view, f.name) for f in fields(view)})
     datamodule.view.with_future_frames = False
     datamodule.predict_split = args.split
     cache = DenoiseStepLatentCache(out, args.split, args.dtype, args.samples_per_shard, overwrite=args.overwrite)

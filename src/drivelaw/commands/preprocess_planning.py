@@ -18,7 +18,6 @@ Future-frame latents are written when the data config has ``with_future_frames: 
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -107,8 +106,7 @@ def preprocess_planning(args: argparse.Namespace, model, datamodule, out: Path) 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     source.vae.to(device)
     source.text.to(device)
-    settings = {f.name: getattr(view, f.name) for f in fields(view)} | {"train": False}
-    anchored = MultiAnchorPlanningView(**settings, anchors_per_clip=args.windows_per_clip)
+    anchored = MultiAnchorPlanningView.of(view, args.windows_per_clip, train=False)
     loader = clip_loader(urls, anchored, datamodule, args)
     print(
         f"drivelaw preprocess (stage 3): {len(urls)} {args.split} shard(s) -> {out}; vae {provenance['vae']}, "

@@ -39,7 +39,7 @@ one each epoch.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -53,6 +53,7 @@ from drivelaw.data.features import (
     feature_key,
 )
 from drivelaw.data.latents import typed_array
+from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, encode_json, encode_npy
 
@@ -119,6 +120,12 @@ class MultiAnchorPlanningView(AnchoredPlanningView):
     clip is decoded once. Returns ``{"key", "examples": [example with clip_meta, ...]}``."""
 
     anchors_per_clip: int = 1
+
+    @classmethod
+    def of(cls, view: PlanningView, anchors_per_clip: int, **changes) -> MultiAnchorPlanningView:
+        """``view``'s settings (with ``changes``) at ``anchors_per_clip`` anchors."""
+        settings = {f.name: getattr(view, f.name) for f in fields(view)} | changes
+        return cls(**settings, anchors_per_clip=anchors_per_clip)
 
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
         clip = self.parse(sample)

@@ -158,7 +158,7 @@ def main() -> None:
         feature_norm=args.feature_norm,
     )
     if args.store and Path(args.store).is_file():
-        features_train, train, features_test, test = torch.load(args.store, weights_only=False)
+        features_train, train, features_test, test = torch.load(args.store, weights_only=True)
     else:
         features_train, train = collect(model, args, args.train_seed, "train", args.train_clips)
         features_test, test = collect(model, args, args.test_seed, "test", args.test_clips)

@@ -59,6 +59,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--workers", type=int, default=2, help="processes rendering the synthetic clips")
     p.add_argument("--cache", default=None, help="synthetic shard cache (default $DRIVELAW_CACHE)")
     p.add_argument("--store", help="file that keeps the collected features and frames between runs")
     return p.parse_args()
@@ -67,7 +68,7 @@ def parse_args() -> argparse.Namespace:
 def collect(model: ChainedPlanner, args, seed: int, split: str, clips: int) -> tuple[list[torch.Tensor], dict]:
     """Frozen features ``[(N, T, C)]`` and ``ego_status``, ``trajectory``, ``history`` (uint8) of a split."""
     synthetic = SyntheticData(train_scenes=clips, val_scenes=clips, test_scenes=clips, frames=args.frames, fps=args.fps,
-                              width=128, height=64, seed=seed, scenes_per_shard=16)
+                              width=128, height=64, seed=seed, scenes_per_shard=16, workers=args.workers)
     data = PlanningDataModule(width=128, height=64, source="synthetic", cache_dir=args.cache, batch_size=32, num_workers=1,
                               synthetic=synthetic)
     data.view = MultiAnchorPlanningView.of(data.view, anchors_per_clip=1)
@@ -159,6 +160,9 @@ def main() -> None:
     )
     if args.store and Path(args.store).is_file():
         features_train, train, features_test, test = torch.load(args.store, weights_only=True)
+        # fewer training clips than were stored: the first ones (a learning curve on the same clips)
+        features_train = [f[: args.train_clips] for f in features_train]
+        train = {key: value[: args.train_clips] for key, value in train.items()}
     else:
         features_train, train = collect(model, args, args.train_seed, "train", args.train_clips)
         features_test, test = collect(model, args, args.test_seed, "test", args.test_clips)

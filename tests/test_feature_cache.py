@@ -37,8 +37,9 @@ CONFIGS = Path(__file__).parents[1] / "configs"
 WIDTH, HEIGHT = 64, 32
 CLIP_KEYS = [f"clip-{s:02d}-{i:03d}" for s in range(2) for i in range(2)]
 ANCHOR = 12  # 1.5 s of history at 8 Hz: the deterministic view's first anchor
-# Tiny preset at 64x32: 4 DiT blocks of width 64; (4 history + 8 future) latent frames of 1x2 tokens.
-LEVELS, TOKENS, DIM = 4, 24, 64
+# Tiny preset at 64x32: 4 DiT blocks of width 64; (4 history + 8 future) latent frames of 2x4 tokens
+# (the tiny VAE compresses 16x in space).
+LEVELS, TOKENS, DIM = 4, 96, 64
 
 pytestmark = pytest.mark.filterwarnings("ignore:ChainedPlanner.predict_step")
 
@@ -202,7 +203,7 @@ def test_size_per_sample_and_projection_are_printed(workdir, planner, tmp_path, 
     cache(planner, workdir["clip_shards"][:1], tmp_path / "f16", "float16")
     stdout = capsys.readouterr().out
     assert "feature cache: train split, 2 clip(s) in 1 shard(s)" in stdout
-    assert f"features 4 x 24 x 64 x 2 B (float16) = {LEVELS * TOKENS * DIM * 2:,} B" in stdout
+    assert f"features 4 x 96 x 64 x 2 B (float16) = {LEVELS * TOKENS * DIM * 2:,} B" in stdout
     assert "feature cache: 2 sample(s) in 1 shard(s)" in stdout
     half, half_features, samples = size_report(stdout)
     assert half_features == LEVELS * TOKENS * DIM * 2 and samples == 2
@@ -230,9 +231,9 @@ def test_cli_caches_and_its_printed_fit_command_trains(workdir, tmp_path, monkey
     text = stdout.getvalue()
     assert sorted(p.name for p in out.glob("*.tar")) == ["train-features-r0-000000.tar", "val-features-r0-000000.tar"]
     assert all(read_index(shard)["samples"] > 0 for shard in out.glob("*.tar"))  # indexed as written
-    assert "features 2 x 12 x 64 x 2 B (bfloat16)" in text and f"feature shards: {out}" in text
+    assert "features 2 x 24 x 64 x 2 B (bfloat16)" in text and f"feature shards: {out}" in text
 
-    # bfloat16, blocks 0 and 2, pooled by 2 (1x2 -> 1x1 tokens per frame), tiny's 10-step schedule.
+    # bfloat16, blocks 0 and 2, pooled by 2 (2x4 -> 1x2 tokens per frame), tiny's 10-step schedule.
     sample = read_samples(out)[f"clip-00-000-a{ANCHOR}"]
     assert decode_npy(sample["features.npy"]).dtype == np.uint16
     reference = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10, feature_blocks=[0, 2], feature_pool=2)

@@ -33,8 +33,8 @@ def test_plan_is_b_by_8_by_3_and_finite(batch):
 def test_features_come_from_the_chosen_blocks_at_the_chosen_step(batch):
     model = planner(feature_blocks=[0, 2], denoise_step=3, feature_pool=2).eval()
     features = model.compute_features(batch, torch.Generator().manual_seed(0))
-    # 4 history + 8 future latent frames; 64x32 -> 2x1 latent grid, pooled 2x2 -> 1x1
-    assert [f.shape for f in features] == [torch.Size([2, 12, 64])] * 2
+    # 4 history + 8 future latent frames; 64x32 -> 4x2 latent grid (16x), pooled 2x2 -> 2x1
+    assert [f.shape for f in features] == [torch.Size([2, 12 * 2, 64])] * 2
     assert model.action_dit.feature_dims == (64, 64)
 
 
@@ -46,13 +46,13 @@ def test_features_are_taken_at_the_generation_schedules_level_for_the_step(batch
     handle = model.features.dit.register_forward_pre_hook(lambda _m, args: seen.append(args[1].clone()))
     model.compute_features(batch, torch.Generator().manual_seed(0))
     handle.remove()
-    tokens = (4 + 8) * 1 * 2  # history + future latent frames on a 1x2 latent grid (64x32)
+    tokens = (4 + 8) * 2 * 4  # history + future latent frames on a 2x4 latent grid (64x32)
     expected = LTX_VIDEO_091.sigmas(10, tokens)  # the schedule video generation uses for that many tokens
     assert len(seen) == 3  # two Euler steps, then the pass whose features are read
     for index, sigma in enumerate(seen):
         assert torch.all(sigma[:, :4] == 0)  # history frames stay clean
         torch.testing.assert_close(sigma[:, 4:], torch.full_like(sigma[:, 4:], float(expected[index])))
-    assert model.features.feature_sigma((12, 1, 2)) == pytest.approx(float(expected[2]))
+    assert model.features.feature_sigma((12, 2, 4)) == pytest.approx(float(expected[2]))
 
 
 def test_evaluation_plans_do_not_depend_on_the_batch(batch):
@@ -169,8 +169,8 @@ def test_feature_tokens_pick_the_latent_frames(batch, tokens, frames):
     model = planner(feature_tokens=tokens).eval()
     everything = planner().eval()
     features = model.compute_features(batch, keyed=True)
-    assert [f.shape for f in features] == [torch.Size([2, frames * 2, 64])] * 4  # 1x2 latent grid per frame
-    full = everything.compute_features(batch, keyed=True)[0].unflatten(1, (12, 2))
+    assert [f.shape for f in features] == [torch.Size([2, frames * 8, 64])] * 4  # 2x4 latent grid per frame
+    full = everything.compute_features(batch, keyed=True)[0].unflatten(1, (12, 8))
     start = 4 if tokens == "future" else 0
     torch.testing.assert_close(features[0], full[:, start : start + frames].flatten(1, 2))
 

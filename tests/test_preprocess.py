@@ -100,7 +100,8 @@ def test_preprocess_writes_latents_equal_to_online_encoding(workdir, model):
 
     vae_fp, text_fp = model_fingerprint(model.vae), model_fingerprint(model.text)
     channels = model.vae.latent_channels
-    latent_shape = (channels, 1 + (NUM_FRAMES - 1) // 8, HEIGHT // 32, WIDTH // 32)
+    compression = model.vae.spatial_compression
+    latent_shape = (channels, 1 + (NUM_FRAMES - 1) // 8, HEIGHT // compression, WIDTH // compression)
     for key, sample in samples.items():
         latent, prompt = decode_npy(sample["latent.npy"]), decode_npy(sample["prompt.npy"])
         mask, ego = decode_npy(sample["prompt_mask.npy"]), decode_npy(sample["ego.npy"])
@@ -139,7 +140,7 @@ def test_latent_batches_train_without_vae_or_text_encoder(workdir, model, monkey
     dm.setup("fit")
     assert dm.provenance["vae"] == model_fingerprint(model.vae) and "source_key" not in dm.provenance
     batch = next(iter(dm.train_dataloader()))
-    assert batch["latents"].shape == (3, 64, 3, 2, 4) and batch["latents"].dtype == torch.float32
+    assert batch["latents"].shape == (3, 64, 3, 4, 8) and batch["latents"].dtype == torch.float32
     assert batch["prompt_embeds"].shape == (3, 128, 32) and batch["prompt_embeds"].dtype == torch.float32
     assert batch["prompt_mask"].shape == (3, 128) and batch["prompt_mask"].dtype == torch.long
     assert batch["ego"].shape == (3, NUM_FRAMES, 8)

@@ -81,8 +81,10 @@ def test_paper_text_encoder_preset_is_t5_v1_1_xxl():
 def test_tiny_vae_keeps_the_091_structure():
     tiny, paper = video_preset("tiny").vae, video_preset("paper").vae
     structural = ("spatio_temporal_scaling", "decoder_spatio_temporal_scaling", "decoder_inject_noise", "upsample_residual",
-                  "upsample_factor", "timestep_conditioning", "patch_size", "encoder_causal", "decoder_causal")  # fmt: skip
+                  "upsample_factor", "timestep_conditioning", "encoder_causal", "decoder_causal")  # fmt: skip
     assert all(tiny[key] == paper[key] for key in structural)
+    # 2x2 patches instead of 4x4: 16x in space, so a 128x64 frame keeps an 8x4 latent grid (presets.py)
+    assert (tiny["patch_size"], paper["patch_size"]) == (2, 4) and tiny["patch_size_t"] == paper["patch_size_t"]
 
 
 # ---------------------------------------------------------------------------------------------

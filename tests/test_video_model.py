@@ -34,7 +34,7 @@ def model():
 def test_shapes_through_vae_dit_sampler_decoder(model):
     batch = video_batch()
     latents = model.vae.encode(batch["video"])
-    assert latents.shape == (2, 64, 3, 2, 4)  # 17 frames -> 1 + 16/8 latent frames, 32x spatial
+    assert latents.shape == (2, 64, 3, 4, 8)  # 17 frames -> 1 + 16/8 latent frames; the tiny VAE is 16x in space
     out = model.generate(batch, generator=torch.Generator().manual_seed(0))
     assert out["latents"].shape == latents.shape
     assert out["video"].shape == batch["video"].shape
@@ -155,7 +155,7 @@ def test_export_round_trip_matches_the_lightning_module(exported):
     model, out = exported
     transformer = LTXVideoTransformer3DModel.from_pretrained(out / "transformer")
     vae = AutoencoderKLLTXVideo.from_pretrained(out / "vae")
-    exported_dit = VideoDiT(transformer).eval()
+    exported_dit = VideoDiT(transformer, vae.spatial_compression_ratio, vae.temporal_compression_ratio).eval()  # RoPE scale
     batch = video_batch(batch_size=1)
     latents = model.vae.encode(batch["video"])
     sigma = torch.rand(1, *latents.shape[2:], generator=torch.Generator().manual_seed(0))
@@ -205,7 +205,7 @@ def test_sampler_and_dit_match_ltx_pipeline_latents_with_the_091_scheduler(expor
         shift_terminal=0.1,
     )
     frames, height, width, steps = 17, 64, 128, 6
-    noise = torch.randn(1, 64, 3, 2, 4, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(1, 64, 3, 4, 8, generator=torch.Generator().manual_seed(1))
     prompt = "moving at low speed"
     theirs = pipeline(
         prompt=prompt, num_inference_steps=steps, height=height, width=width, num_frames=frames, frame_rate=8,
@@ -214,7 +214,7 @@ def test_sampler_and_dit_match_ltx_pipeline_latents_with_the_091_scheduler(expor
     embeds, mask = model.text([prompt])
     model.sampler.set_timesteps(steps, num_tokens=noise[0, 0].numel())
     ours = model.sampler.sample(lambda x, s: model.dit(x, s, embeds, mask, 8.0), noise.clone()).latents
-    torch.testing.assert_close(ours, tokens_to_latents(theirs, 3, 2, 4), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(ours, tokens_to_latents(theirs, 3, 4, 8), atol=1e-5, rtol=1e-5)
 
 
 def test_missing_pretrained_folder_names_the_path_and_the_layout(tmp_path):

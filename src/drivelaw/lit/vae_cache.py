@@ -35,8 +35,9 @@ RECORD = "drivelaw_vae.json"
 
 @dataclass(frozen=True)
 class SyntheticVAE:
-    """The stage-0 recipe behind ``vae: synthetic`` (defaults: about 7 minutes on 2 CPU cores,
-    rendering included; 24.2 dB held-out PSNR, 21.9 dB on the detailed pixels).
+    """The stage-0 recipe behind ``vae: synthetic`` (defaults, tiny preset at 16x16x8: about 15
+    minutes on 2 CPU cores, rendering included; 25.7 dB held-out PSNR, 22.8 dB on the detailed
+    pixels; the 32x preset it replaced reached 24.2 / 21.9 dB in 13 minutes).
 
     Measured while choosing it (tiny preset, 128x64, 1500 steps, PSNR on 8 held-out clips): the
     number of distinct scenes is what matters at this budget (160 scenes x 17 frames: 19.4 dB,

@@ -93,15 +93,18 @@ T5_V1_1_XXL: dict[str, Any] = dict(
 )
 
 VIDEO_PRESETS: dict[str, VideoModelPreset] = {
-    # The 0.9.1 layout at a CPU width: same blocks, compression, noise injection and timestep
-    # conditioning; 64 latent channels (1:384 at 32x32x8, twice LTX's ratio) keep 128x64 clips
-    # reconstructable after a few minutes of training (drivelaw.lit.vae_cache).
+    # The 0.9.1 layout at a CPU width: same blocks, noise injection and timestep conditioning.
+    # 2x2 patches instead of 4x4 (16x16x8 compression) so that a 128x64 frame keeps an 8x4 latent
+    # grid, close to the paper's 40x22 in shape; at 32x its 4x2 grid decoded every frame as one
+    # centred straight road and its latents told a planner nothing (README, "Where the tiny chain
+    # stands"). 64 latent channels; a few minutes of training (drivelaw.lit.vae_cache).
     "tiny": VideoModelPreset(
         vae={
             **LTX_091_VAE,
             "latent_channels": 64,
-            "block_out_channels": (32, 64, 128, 128),
-            "decoder_block_out_channels": (32, 64, 128),
+            "patch_size": 2,
+            "block_out_channels": (16, 32, 64, 64),
+            "decoder_block_out_channels": (16, 32, 64),
             "layers_per_block": (1, 1, 1, 1, 1),
             "decoder_layers_per_block": (1, 1, 1, 1),
         },

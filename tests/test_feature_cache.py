@@ -279,6 +279,24 @@ def test_cli_caches_every_anchor_with_anchors_all(workdir, tmp_path, monkeypatch
     assert keys == sorted(f"{k}-a{anchor}" for k in clip_keys for anchor in range(12, 17))
 
 
+def test_caching_one_synthetic_split_renders_that_split_only(tmp_path, monkeypatch):
+    """The tiny chain's recipe (tiny_planner.yaml) at 2 clips: `--split test` on another world seed
+    renders the test split and nothing else (it used to render train and val too)."""
+    monkeypatch.setenv("DRIVELAW_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "features"
+    args = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+            "--config", str(CONFIGS / "tiny_planner.yaml"), "--model.init_args.vae=null", "--model.init_args.video_checkpoint=none",
+            "--data.init_args.synthetic.test_scenes=2", "--data.init_args.synthetic.seed=202", "--data.init_args.synthetic.workers=1",
+            "--data.init_args.num_workers=0", f"--trainer.default_root_dir={tmp_path}", "--out", str(out), "--split", "test"]  # fmt: skip
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert cache_features_main(args) == 0
+    assert [p.name.split("-")[0] for p in (tmp_path / "cache" / "synthetic").iterdir()] == ["test"]
+    samples = read_samples(out)
+    assert sorted(samples) == ["test-s202-000000-a3", "test-s202-000001-a3"]  # 1.5 s of history at 2 Hz
+    # feature_tokens: history: the 4 history latent frames of the 4x8 grid (128x64 at 16x), 4 blocks
+    assert cached_features(samples["test-s202-000000-a3"]).shape == (4, 4 * 4 * 8, 64)
+
+
 def test_feature_shards_of_another_schedule_are_refused():
     from drivelaw.data.features import check_feature_provenance, feature_source_provenance
 

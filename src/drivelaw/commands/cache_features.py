@@ -166,7 +166,8 @@ def cache_features_main(argv: list[str]) -> int:
             f"training (add --config {FROZEN_OVERLAY}), with the DiT's features as they are now",
             file=sys.stderr,
         )
-    datamodule.prepare_data()
+    # Only this split's shards (rendered first when synthetic): prepare_data() outside a trainer
+    # would render the train and val splits too.
     if not datamodule._shards(args.split):
         return _fail(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
 

@@ -1,0 +1,38 @@
+# overlays: stage3, after tiny.yaml
+# The tiny chain's planner recipe: what makes the tiny Action DiT use the tiny stage-2 Video DiT's
+# features on the synthetic world (README, "Where the tiny chain stands": measured training on
+# world seed 101 and scoring on seed 202). Features are cached once, then the planner trains
+# from the feature shards in about two minutes; the README's "Then plan on that world model"
+# gives the commands.
+trainer:
+  max_steps: 1500
+  val_check_interval: 500
+model:
+  init_args:
+    # Frozen, not isolated: the features' statistics are fitted once at fit start, and an
+    # isolated Video DiT at the tiny learning rate would move its features away from them.
+    video_mode: frozen
+    # Per-token, per-channel standardization: the tiny VAE's latents hold the scene as a small
+    # variation on a per-position constant that the Action DiT's LayerNorm keeps (without it the
+    # derangement penalty is -0.002 +- 0.007 m).
+    feature_norm: true
+    normalizer_batches: 64  # 2048 clips / 32: the whole train split fits the statistics
+    # The history frames' tokens only: the tiny Video DiT's noised future tokens drown them.
+    feature_tokens: history
+    # Score the plan from the noise's mean (the measured figures); 1 samples as the paper does.
+    action_noise_scale: 0.0
+data:
+  init_args:
+    batch_size: 32
+    with_future_frames: false  # a frozen Video DiT has no video loss
+    synthetic:
+      # The number of distinct scenes is what the planner learns the scene from: 1024 clips
+      # planned 1.49 m against the ego MLP's 1.46 m, 2048 clips 1.38 m against 1.42 m.
+      train_scenes: 2048
+      val_scenes: 64
+      test_scenes: 512
+      frames: 12  # 1.5 s of history + 4 s of future at the planning view's 2 Hz
+      fps: 2.0
+      seed: 101
+      scenes_per_shard: 64
+      workers: 2

@@ -147,7 +147,8 @@ def test_feature_batches_train_the_planner_without_the_dit(workdir, no_video_mod
     dm = FeatureDataModule(train_shards=folder, val_shards=folder, batch_size=2, num_workers=0)
     dm.setup("fit")
     batch = next(iter(dm.train_dataloader()))
-    assert "history" not in batch and len(batch["key"]) == 2 and len(batch["map"]) == 2 and len(batch["prompt"]) == 2
+    assert "history" not in batch and len(batch["key"]) == 2 and len(batch["prompt"]) == 2
+    assert "map" not in batch and len(next(iter(dm.val_dataloader()))["map"]) == 2  # evaluation only: decoding it was 75 %
     assert isinstance(batch["features"], list) and len(batch["features"]) == LEVELS
     assert all(f.shape == (2, TOKENS, DIM) and f.dtype == torch.float32 for f in batch["features"])
     shapes = {name: tuple(batch[name].shape) for name in ("trajectory", "ego_status", "velocity", "acceleration", "command", "history_poses", "agents")}

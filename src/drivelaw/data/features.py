@@ -301,7 +301,8 @@ class FeatureView:
     provenance: dict | None = None
     """Samples of another provenance are refused; ``None`` accepts any."""
     train: bool = True
-    """Unused (cached features have one anchor); kept so that ``ClipDataModule.make_view`` applies."""
+    """Train-split examples leave out ``map`` (see :func:`decode_planning_fields`); cached features
+    have one anchor, so nothing else differs."""
     seed: int = 0
 
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
@@ -322,14 +323,17 @@ class FeatureView:
         return {
             "key": sample["__key__"],
             "features": list(features.unbind(0)),  # L x (N, D)
-            **decode_planning_fields(sample),
+            **decode_planning_fields(sample, with_map=not self.train),
             "prompt": str(meta.get("prompt", "")),
             "events": str(meta.get("future_events", "")),
         }
 
 
-def decode_planning_fields(sample: dict) -> dict:
-    """The :data:`PLANNING_KEYS` of a derived sample as a planning example's tensors (shapes checked)."""
+def decode_planning_fields(sample: dict, with_map: bool = True) -> dict:
+    """The :data:`PLANNING_KEYS` of a derived sample as a planning example's tensors (shapes checked).
+
+    ``with_map=False`` leaves out ``map``: only evaluation draws on it, and its JSON is most of a
+    sample's decoding (a synthetic clip's 134 KB map: 75 % of 13 ms)."""
     trajectory = _array(sample, "trajectory.npy", 2, (None, 3))  # (H, 3)
     velocity = _array(sample, "velocity.npy", 1, (2,))
     acceleration = _array(sample, "acceleration.npy", 1, (2,))
@@ -337,8 +341,7 @@ def decode_planning_fields(sample: dict) -> dict:
     ego_status = _array(sample, "ego_status.npy", 1, (8,))
     history_poses = _array(sample, "history_poses.npy", 2, (None, 3))
     agents = _array(sample, "agents.npy", 3, (trajectory.shape[0] + 1, None, 8))
-    map_data = decode_json(sample["map.json"])
-    return {
+    example = {
         "history_poses": torch.from_numpy(history_poses),
         "velocity": torch.from_numpy(velocity),
         "acceleration": torch.from_numpy(acceleration),
@@ -346,9 +349,12 @@ def decode_planning_fields(sample: dict) -> dict:
         "ego_status": torch.from_numpy(ego_status),
         "trajectory": torch.from_numpy(trajectory),
         "agents": torch.from_numpy(agents),
-        "map": {name: [np.asarray(item, np.float32).reshape(-1, 2) for item in map_data.get(name, [])]
-                for name in ("drivable_area", "lane_centerlines")},  # fmt: skip
     }
+    if with_map:
+        map_data = decode_json(sample["map.json"])
+        example["map"] = {name: [np.asarray(item, np.float32).reshape(-1, 2) for item in map_data.get(name, [])]
+                          for name in ("drivable_area", "lane_centerlines")}  # fmt: skip
+    return example
 
 
 class FeatureDataModule(DerivedShardDataModule):

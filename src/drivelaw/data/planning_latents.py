@@ -190,7 +190,7 @@ class PlanningLatentView:
 
     provenance: dict | None = None
     train: bool = True
-    """Unused (anchors are fixed in the shards); kept so that ``ClipDataModule.make_view`` applies."""
+    """Train-split examples leave out ``map`` (``decode_planning_fields``); anchors are fixed in the shards."""
     seed: int = 0
 
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
@@ -212,7 +212,7 @@ class PlanningLatentView:
             "history_latents": torch.from_numpy(history.astype(np.float32)),
             "prompt_embeds": torch.from_numpy(prompt.astype(np.float32)),
             "prompt_mask": torch.from_numpy(mask.astype(np.int64)),
-            **decode_planning_fields(sample),
+            **decode_planning_fields(sample, with_map=not self.train),
             "prompt": str(meta.get("prompt", "")),
             "events": str(meta.get("future_events", "")),
         }

@@ -2,10 +2,10 @@
 # The tiny chain's planner recipe: what makes the tiny Action DiT use the tiny stage-2 Video DiT's
 # features on the synthetic world (README, "Where the tiny chain stands": measured training on
 # world seed 101 and scoring on seed 202). Features are cached once, then the planner trains
-# from the feature shards in about two minutes; the README's "Then plan on that world model"
-# gives the commands.
+# from the feature shards (cached as float32: the measured figures) in about three minutes; the
+# README's "Then plan on that world model" gives the commands.
 trainer:
-  max_steps: 1500
+  max_steps: 2000  # 1500 steps: 1.42 m and a penalty of 2.6 standard errors; 2000: 1.39 m, 3.8 (README)
   val_check_interval: 500
 model:
   init_args:
@@ -26,8 +26,8 @@ data:
     batch_size: 32
     with_future_frames: false  # a frozen Video DiT has no video loss
     synthetic:
-      # The number of distinct scenes is what the planner learns the scene from: 1024 clips
-      # planned 1.49 m against the ego MLP's 1.46 m, 2048 clips 1.38 m against 1.42 m.
+      # The number of distinct scenes is what the planner learns the scene from (in the reliance
+      # script's loop, 1024 clips planned 1.49 m against the ego MLP's 1.46 m; 2048: 1.38 / 1.42).
       train_scenes: 2048
       val_scenes: 64
       test_scenes: 512

@@ -1,4 +1,5 @@
-# overlays: stage3, after tiny.yaml
+# overlays: stage3
+# Stack after configs/tiny.yaml.
 # The tiny chain's planner recipe: what makes the tiny Action DiT use the tiny stage-2 Video DiT's
 # features on the synthetic world (README, "Where the tiny chain stands": measured training on
 # world seed 101 and scoring on seed 202). Features are cached once, then the planner trains

@@ -10,6 +10,9 @@ CONFIGS = Path(__file__).parents[1] / "configs"
 STAGES = sorted(p for p in CONFIGS.glob("stage*.yaml"))
 ABLATIONS = sorted((CONFIGS / "ablations").glob("*.yaml"))
 OVERLAYS = sorted(p for p in CONFIGS.rglob("*.yaml") if p not in STAGES and p not in ABLATIONS)
+STAGE_OVERLAYS = [p for p in OVERLAYS if p.read_text().startswith("# overlays:")]
+"""Overlays of some stages only (``tiny_planner.yaml``); the rest overlay every stage."""
+OVERLAYS = [p for p in OVERLAYS if p not in STAGE_OVERLAYS]
 
 
 def overlaid_stages(ablation: Path) -> list[str]:
@@ -66,6 +69,12 @@ def test_stage_sizes_match_the_paper():
 @pytest.mark.parametrize("overlay", OVERLAYS, ids=lambda p: str(p.relative_to(CONFIGS)))
 def test_overlays_compose_on_every_stage(stage, overlay):
     parse(stage, overlay)
+
+
+@pytest.mark.parametrize("overlay", STAGE_OVERLAYS, ids=lambda p: p.name)
+def test_stage_overlays_compose_after_tiny_on_their_stages(overlay):
+    for stage in overlaid_stages(overlay):
+        parse(CONFIGS / f"{stage}.yaml", CONFIGS / "tiny.yaml", overlay)
 
 
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=lambda p: p.name)

@@ -1,6 +1,6 @@
 # CPU overlay for any stage: tiny models, synthetic shards generated on first use (cached under
 # $DRIVELAW_CACHE or ~/.cache/drivelaw), a tiny VAE trained once on synthetic clips on first use
-# (vae: synthetic; about 15 minutes on 2 cores, cached beside the shards), a few hundred steps, W&B offline.
+# (vae: synthetic; about 4.5 minutes on 2 cores, cached beside the shards), a few hundred steps, W&B offline.
 #   drivelaw fit --config configs/stage2.yaml --config configs/tiny.yaml
 # Outputs go to outputs/tiny/<stage>, so the stages of a tiny chain find each other's checkpoints.
 # Only fields every stage shares are set here, so the same file overlays stages 0, 1, 2 and 3.

@@ -22,6 +22,12 @@ model:
     feature_tokens: history
     # Score the plan from the noise's mean (the measured figures); 1 samples as the paper does.
     action_noise_scale: 0.0
+    # tiny.yaml's lr of 1e-3 decays to 1e-5 over the run (keep T_max equal to trainer.max_steps).
+    lr_scheduler:
+      class_path: torch.optim.lr_scheduler.CosineAnnealingLR
+      init_args:
+        T_max: 2000
+        eta_min: 1.0e-05
 data:
   init_args:
     batch_size: 32

@@ -24,7 +24,7 @@ SHRINK = [
     "--data.init_args.synthetic.height=32",
     "--data.init_args.synthetic.scenes_per_shard=2",
     "--model.init_args.sampling_steps=2",
-    "--model.init_args.vae=null",  # a random VAE: these check the plumbing (tests/test_video_fidelity_slow.py the pictures)
+    "--model.init_args.vae=null",  # a random VAE: these check the plumbing (tests/test_tiny_chain_slow.py the pictures)
 ]
 
 
@@ -51,6 +51,14 @@ def test_fit_writes_a_checkpoint_under_the_root_dir(run):
     root, _ = run
     assert list(root.rglob("last.ckpt")), f"no checkpoint under {root}"
     assert list(root.rglob("wandb/offline-run-*")), "W&B must log offline on the tiny overlay"
+
+
+def test_a_finished_command_ends_its_wandb_run(run):
+    """The next command in the same process (a notebook, the tiny-chain test) starts a run and a
+    checkpoint folder of its own instead of reusing this one's."""
+    import wandb
+
+    assert wandb.run is None
 
 
 def test_fit_writes_under_the_stage_folder_and_prints_the_checkpoint(run, capsys):

@@ -220,4 +220,14 @@ def lightning_main(args: list[str]) -> int:
         message = re.sub(r"\s+", " ", str(error)).strip()
         print(f"drivelaw {command}: error: {message}", file=sys.stderr)
         return 2
+    finally:
+        finish_wandb_run()
     return 0
+
+
+def finish_wandb_run() -> None:
+    """End the W&B run a command's ``WandbLogger`` started, so that the next command in the same
+    process (a notebook, a test) gets a run and a checkpoint folder of its own instead of reusing it."""
+    wandb = sys.modules.get("wandb")
+    if wandb is not None and getattr(wandb, "run", None) is not None:
+        wandb.finish()

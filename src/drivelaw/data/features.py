@@ -229,8 +229,20 @@ def _numpy(value) -> np.ndarray:
 
 
 def _json_points(points) -> list[list[float]]:
-    """``[N, 2]`` float32 points as JSON numbers in float32's shortest repr (exact when read back as float32)."""
-    return [[float(str(value)) for value in row] for row in _numpy(points).astype(np.float32).reshape(-1, 2)]
+    """``[N, 2]`` float32 points as short JSON numbers that read back as the same float32: each value
+    rounded to the fewest decimals (0-9) that keep it, else float32's shortest repr. Vectorized: a
+    ``str`` per value made this 60 % of a cached sample's encoding (a map holds ~10k values)."""
+    values = _numpy(points).astype(np.float32).reshape(-1)
+    wide = values.astype(np.float64)
+    out, pending = wide.copy(), np.ones(values.shape, dtype=bool)
+    for decimals in range(10):
+        rounded = np.round(wide, decimals)
+        exact = pending & (rounded.astype(np.float32) == values)
+        out[exact] = rounded[exact]
+        pending &= ~exact
+    for index in np.flatnonzero(pending):  # very small values, NaN, inf
+        out[index] = float(str(values[index]))
+    return out.reshape(-1, 2).tolist()
 
 
 def encode_planning_fields(example: dict) -> dict:

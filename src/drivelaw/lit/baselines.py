@@ -12,7 +12,7 @@ from typing import Literal
 
 import lightning as L
 import torch
-from lightning.pytorch.cli import OptimizerCallable
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from drivelaw.lit.planner import l2_at_horizons
 from drivelaw.models.baselines import ConstantVelocity, EgoStatusMLP
@@ -26,6 +26,7 @@ class BaselinePlanner(L.LightningModule):
         dt: float = 0.5,
         horizon: int = 8,
         optimizer: OptimizerCallable = torch.optim.AdamW,
+        lr_scheduler: LRSchedulerCallable | None = None,
     ) -> None:
         """
         Args:
@@ -34,16 +35,18 @@ class BaselinePlanner(L.LightningModule):
             dt: Time between poses (s).
             horizon: Number of poses.
             optimizer: Optimizer of the MLP.
+            lr_scheduler: Optional scheduler, stepped every optimizer step (the planner's, so that
+                the two train alike).
         """
         super().__init__()
-        self.save_hyperparameters(ignore=["optimizer"])
+        self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         if kind == "constant_velocity":
             self.model = ConstantVelocity(dt=dt, horizon=horizon)
         elif kind == "ego_status_mlp":
             self.model = EgoStatusMLP(hidden_dim=hidden_dim, horizon=horizon)
         else:
             raise ValueError(f"kind must be constant_velocity or ego_status_mlp, got {kind!r}")
-        self.optimizer = optimizer
+        self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         self.automatic_optimization = kind != "constant_velocity"
 
     def plan(self, batch: dict) -> torch.Tensor:
@@ -78,4 +81,9 @@ class BaselinePlanner(L.LightningModule):
 
     def configure_optimizers(self):
         parameters = list(self.model.parameters())
-        return self.optimizer(parameters) if parameters else None
+        if not parameters:
+            return None
+        optimizer = self.optimizer(parameters)
+        if self.lr_scheduler is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.lr_scheduler(optimizer), "interval": "step"}}

@@ -35,26 +35,29 @@ RECORD = "drivelaw_vae.json"
 
 @dataclass(frozen=True)
 class SyntheticVAE:
-    """The stage-0 recipe behind ``vae: synthetic`` (defaults, tiny preset at 16x16x8: about 15
-    minutes on 2 CPU cores, rendering included; 25.7 dB held-out PSNR, 22.8 dB on the detailed
-    pixels; the 32x preset it replaced reached 24.2 / 21.9 dB in 13 minutes).
+    """The stage-0 recipe behind ``vae: synthetic`` (defaults, tiny preset at 16x16x8: about 4.5
+    minutes on 2 CPU cores, rendering included; 23.2 dB held-out PSNR, 21.4 dB on the detailed
+    pixels).
 
-    Measured while choosing it (tiny preset, 128x64, 1500 steps, PSNR on 8 held-out clips): the
-    number of distinct scenes is what matters at this budget (160 scenes x 17 frames: 19.4 dB,
-    320 x 9: 21.1 dB, 640 x 9: 24.0 dB, all on the first synthetic world); a sampled posterior and a learning rate of 1e-3 only
-    slowed learning, and so did noised decoding from the first step (see VideoAutoencoder).
+    Measured while choosing it (tiny preset, 128x64, PSNR on 8 held-out clips): the number of
+    distinct scenes is what matters at these budgets (1500 steps on the 32x preset: 160 scenes x
+    17 frames: 19.4 dB, 320 x 9: 21.1 dB, 640 x 9: 24.0 dB); a sampled posterior only slowed
+    learning, and so did noised decoding from the first step (see VideoAutoencoder). On the 16x
+    preset, 640 scenes: 1500 steps at lr 5e-4 reached 25.7 / 22.8 dB in 15 minutes, 500 steps at
+    5e-4 23.2 / 21.1 dB, 400 steps at 1e-3 23.2 / 21.4 dB in 3.5 minutes of training (the
+    default: the test suite trains it once, and a first run waits for it).
     """
 
-    steps: int = 1500
+    steps: int = 400
     batch_size: int = 4
     num_frames: int = 9
     """Frames per training clip (1 + 8: one causal first frame and one 8-frame latent group)."""
     width: int = 128
     height: int = 64
-    lr: float = 5e-4
+    lr: float = 1e-3
     """Learning rate after a linear warm-up over ``warmup_steps``; constant, then a tenth for the
     last ``cooldown_steps`` (a cosine decay over the whole run was no better: 19.1 against 19.4 dB
-    at 160 scenes)."""
+    at 160 scenes, 1500 steps)."""
     warmup_steps: int = 50
     cooldown_steps: int = 100
     dwt_weight: float = 0.1
@@ -65,12 +68,12 @@ class SyntheticVAE:
     frame as a straight road whatever the curve, and lose most cars and lamps at this budget."""
     sample_posterior: bool = False
     """Decode the posterior mean in training: at this scale a sampled posterior only slows learning."""
-    decode_noise_start_step: int = 1100
+    decode_noise_start_step: int = 300
     """Noised decoding (hybrid decoding's training) in the last steps only; see VideoAutoencoder."""
     max_decode_timestep: float = 0.1
     data: SyntheticData = field(
         default_factory=lambda: SyntheticData(
-            train_scenes=640, val_scenes=8, frames=9, width=128, height=64, seed=7, scenes_per_shard=16
+            train_scenes=640, val_scenes=8, frames=9, width=128, height=64, seed=7, scenes_per_shard=16, workers=2
         )
     )
     """Synthetic clips the VAE learns from (their own world seed: the DiT's data is not reused)."""

@@ -97,7 +97,7 @@ VIDEO_PRESETS: dict[str, VideoModelPreset] = {
     # 2x2 patches instead of 4x4 (16x16x8 compression) so that a 128x64 frame keeps an 8x4 latent
     # grid, close to the paper's 40x22 in shape; at 32x its 4x2 grid decoded every frame as one
     # centred straight road and its latents told a planner nothing (README, "Where the tiny chain
-    # stands"). 64 latent channels; about 15 minutes of training on 2 cores (drivelaw.lit.vae_cache).
+    # stands"). 64 latent channels; about 4.5 minutes of training on 2 cores (drivelaw.lit.vae_cache).
     "tiny": VideoModelPreset(
         vae={
             **LTX_091_VAE,

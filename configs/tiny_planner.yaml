@@ -6,7 +6,7 @@
 # from the feature shards (cached as float32: the measured figures) in about three minutes; the
 # README's "Then plan on that world model" gives the commands.
 trainer:
-  max_steps: 2000  # 1500 steps: 1.42 m and a penalty of 2.6 standard errors; 2000: 1.39 m, 3.8 (README)
+  max_steps: 2000  # L2 at 3 s 1.37 m, a derangement penalty of 2.6-3.4 standard errors (README)
   val_check_interval: 500
 model:
   init_args:
@@ -22,7 +22,9 @@ model:
     feature_tokens: history
     # Score the plan from the noise's mean (the measured figures); 1 samples as the paper does.
     action_noise_scale: 0.0
-    # tiny.yaml's lr of 1e-3 decays to 1e-5 over the run (keep T_max equal to trainer.max_steps).
+    # tiny.yaml's lr of 1e-3 decays to 1e-5 over the run; T_max below trainer.max_steps is refused.
+    # The ego-status MLP stacked after this file trains on the same schedule (at a constant 1e-3
+    # its 3 s L2 swings to 1.83 m; the planner's does not move).
     lr_scheduler:
       class_path: torch.optim.lr_scheduler.CosineAnnealingLR
       init_args:

@@ -15,6 +15,7 @@ import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from drivelaw.lit.planner import l2_at_horizons
+from drivelaw.lit.schedules import step_schedule
 from drivelaw.models.baselines import ConstantVelocity, EgoStatusMLP
 
 
@@ -83,7 +84,4 @@ class BaselinePlanner(L.LightningModule):
         parameters = list(self.model.parameters())
         if not parameters:
             return None
-        optimizer = self.optimizer(parameters)
-        if self.lr_scheduler is None:
-            return optimizer
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.lr_scheduler(optimizer), "interval": "step"}}
+        return step_schedule(self.optimizer(parameters), self.lr_scheduler, self.trainer.max_steps)

@@ -35,6 +35,7 @@ from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.errors import ConfigError
+from drivelaw.lit.schedules import step_schedule
 from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.feature_norm import FeatureNormalizer
@@ -425,10 +426,7 @@ class ChainedPlanner(L.LightningModule):
 
     def configure_optimizers(self):
         parameters = [p for p in self.parameters() if p.requires_grad]
-        optimizer = self.optimizer(parameters)
-        if self.lr_scheduler is None:
-            return optimizer
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.lr_scheduler(optimizer), "interval": "step"}}
+        return step_schedule(self.optimizer(parameters), self.lr_scheduler, self.trainer.max_steps)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # The frozen VAE and T5 are rebuilt from the preset / pretrained folder, not saved.

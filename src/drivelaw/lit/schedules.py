@@ -1,0 +1,26 @@
+"""The optimizer configuration the planners share: a step-wise learning-rate schedule, checked
+against the run's length."""
+
+from __future__ import annotations
+
+import torch
+from lightning.pytorch.cli import LRSchedulerCallable
+
+from drivelaw.errors import ConfigError
+
+
+def step_schedule(optimizer: torch.optim.Optimizer, lr_scheduler: LRSchedulerCallable | None, max_steps: int):
+    """``configure_optimizers``' return value: ``optimizer`` alone, or with ``lr_scheduler`` built on
+    it and stepped every optimizer step. A cosine schedule shorter than ``max_steps`` (its ``T_max``)
+    would raise the learning rate again after ``T_max`` steps, so it is refused."""
+    if lr_scheduler is None:
+        return optimizer
+    scheduler = lr_scheduler(optimizer)
+    period = getattr(scheduler, "T_max", None)
+    if period is not None and 0 < period < max_steps:
+        raise ConfigError(
+            f"lr_scheduler {type(scheduler).__name__} has T_max={period} but trainer.max_steps={max_steps}: after "
+            f"step {period} the cosine would raise the learning rate again. Fix: set "
+            f"--model.init_args.lr_scheduler.init_args.T_max={max_steps} (or more)"
+        )
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

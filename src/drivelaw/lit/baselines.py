@@ -14,8 +14,8 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.planner import l2_at_horizons
-from drivelaw.lit.schedules import step_schedule
 from drivelaw.models.baselines import ConstantVelocity, EgoStatusMLP
 
 

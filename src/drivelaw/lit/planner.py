@@ -35,7 +35,7 @@ from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.errors import ConfigError
-from drivelaw.lit.schedules import step_schedule
+from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.feature_norm import FeatureNormalizer

@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.lit.lr_schedules import scheduler_config
 from drivelaw.lit.vae_cache import resolve_vae
 from drivelaw.models.build import build_vae
 from drivelaw.models.presets import PresetName, video_preset
@@ -276,4 +277,4 @@ class VideoAutoencoder(L.LightningModule):
             optimizers.append(self.discriminator_optimizer(self.discriminator.parameters()))
         if self.lr_scheduler is None:
             return optimizers
-        return optimizers, [{"scheduler": self.lr_scheduler(vae_optimizer), "interval": "step"}]
+        return optimizers, [scheduler_config(vae_optimizer, self.lr_scheduler, self.trainer.max_steps)]

@@ -33,6 +33,7 @@ from drivelaw.diffusion.flow import (
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.errors import ConfigError
+from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.vae_cache import resolve_vae
 from drivelaw.models.build import build_video_models
 from drivelaw.models.fingerprint import check_latent_provenance, model_fingerprint
@@ -203,10 +204,7 @@ class VideoWorldModel(L.LightningModule):
             self.ema.update_parameters(self.dit)
 
     def configure_optimizers(self):
-        optimizer = self.optimizer(self.dit.parameters())
-        if self.lr_scheduler is None:
-            return optimizer
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.lr_scheduler(optimizer), "interval": "step"}}
+        return step_schedule(self.optimizer(self.dit.parameters()), self.lr_scheduler, self.trainer.max_steps)
 
     # -- generation ----------------------------------------------------------------------------
 

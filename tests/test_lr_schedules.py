@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from drivelaw.errors import ConfigError
-from drivelaw.lit.schedules import step_schedule
+from drivelaw.lit.lr_schedules import step_schedule
 
 
 def optimizer():

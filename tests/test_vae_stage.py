@@ -249,3 +249,13 @@ def test_synthetic_vae_is_trained_once_cached_and_survives_cli_instantiation(tmp
     assert synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path) == folder  # cached: no second training
     assert "training" not in caplog.text
     assert [p.name for p in (tmp_path / "vae").iterdir()] == [folder.name]  # no temporary folder left
+
+
+def test_synthetic_vae_digest_follows_the_world_version(monkeypatch):
+    import drivelaw.lit.vae_cache as vae_cache
+
+    recipe = vae_cache.SyntheticVAE()
+    before = recipe.digest("tiny")
+    monkeypatch.setattr(vae_cache, "WORLD_VERSION", vae_cache.WORLD_VERSION + 1)
+    assert recipe.digest("tiny") != before  # a VAE of an older world is retrained, not reused
+    assert recipe.digest("paper") != recipe.digest("tiny")

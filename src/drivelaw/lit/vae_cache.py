@@ -6,7 +6,7 @@ tiny overlay points ``model.init_args.vae`` here. :func:`synthetic_vae_folder` r
 (:class:`~drivelaw.lit.vae.VideoAutoencoder` on :class:`~drivelaw.data.VideoClipDataModule` with
 ``source: synthetic``) with :class:`SyntheticVAE`'s recipe, with a progress bar, and saves the
 VAE with ``save_pretrained`` into ``<cache>/vae/<preset>-<digest>/`` (a diffusers ``vae/`` folder;
-the digest covers the recipe, the preset's VAE config and the synthetic data spec), plus
+the digest covers the recipe, the preset's VAE config, the synthetic data spec and the world version), plus
 ``drivelaw_vae.json`` with the recipe and the held-out reconstruction PSNR. The folder is
 written under a temporary name and renamed when complete, so an interrupted run leaves nothing
 that a later run would trust.
@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from drivelaw.data.datamodules import SyntheticData
-from drivelaw.data.synthetic import default_cache_dir
+from drivelaw.data.synthetic import WORLD_VERSION, default_cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +83,11 @@ class SyntheticVAE:
     def digest(self, preset: str) -> str:
         from drivelaw.models.presets import video_preset
 
-        payload = json.dumps({"recipe": asdict(self), "preset": preset, "vae": video_preset(preset).vae}, sort_keys=True, default=str)
+        # The world version too: a VAE trained on an older synthetic world is never reused.
+        payload = json.dumps(
+            {"recipe": asdict(self), "preset": preset, "vae": video_preset(preset).vae, "world_version": WORLD_VERSION},
+            sort_keys=True, default=str,
+        )
         return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
     def lr_factor(self, step: int) -> float:

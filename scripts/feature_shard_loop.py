@@ -1,0 +1,206 @@
+"""Where does the chain lose the scene? A fast in-memory stage-3 loop on cached feature shards.
+
+Reads the shards that ``drivelaw cache-features`` wrote (README, "Then plan on that world model")
+into memory and trains, with the recipe of ``configs/tiny_planner.yaml`` (AdamW lr 1e-3, weight
+decay 1e-5, a cosine to 1e-5, batch 32, clipping at 1, deterministic plans), one of:
+
+- ``planner``: the tiny Action DiT on the cached Video DiT features (what ``drivelaw fit`` trains);
+- ``latents``: the same planner on the VAE latents of the history frames (no Video DiT);
+- ``pixels``: the same planner on raw 16x16 patches of the history frames (no VAE: the control);
+- ``mlp``: the ego-status MLP (NAVSIM's baseline, L1 loss; ``--loss l2`` for MSE);
+- ``oracle``: the ego-status MLP with the true event kinds of each clip's future added to its input.
+
+and prints L2 at 1 / 2 / 3 s on the test shards, on the eyes-needed / no-event subsets, per event
+kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with its standard error::
+
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 2000
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --steps 16000
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind pixels \\
+        --clips "$DRIVELAW_CACHE/synthetic/train-*" "$DRIVELAW_CACHE/synthetic/test-*"
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind latents --clips ... --vae DIR
+
+``--clips`` names the synthetic shard folders of the train and test clips (for ``pixels`` and
+``latents``: their first ``history`` frames are decoded from the mp4s). The numbers in the README's
+"Where the tiny chain stands" that name this script came from it; its planner is the CLI's recipe
+in another data order and noise stream (1.352 m at 3 s here, 1.366-1.402 m through the CLI).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import io
+import json
+import math
+import tarfile
+import tempfile
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+EVENT_KINDS = ("lead_brake", "red_light_stop", "curve_at_speed", "cross_go", "cross_traffic", "red_light_go", "lead_go")
+POSE_OF = {"1s": 1, "2s": 3, "3s": 5}  # pose index of each horizon (8 poses at 0.5 s)
+
+
+def parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--features", required=True, help="folder of {train,test}-features-*.tar from drivelaw cache-features")
+    p.add_argument("--kind", choices=("planner", "latents", "pixels", "mlp", "oracle"), default="planner")
+    p.add_argument("--clips", nargs=2, metavar=("TRAIN_DIR", "TEST_DIR"), help="synthetic shard folders (pixels, latents)")
+    p.add_argument("--vae", help="VAE folder for --kind latents")
+    p.add_argument("--history", type=int, default=4, help="history frames of each example (the anchor's and before)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--loss", choices=("l1", "l2"), default="l1", help="loss of the MLP kinds")
+    p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
+    p.add_argument("--threads", type=int, default=2)
+    return p.parse_args()
+
+
+def read_feature_shards(pattern: str) -> dict:
+    """``features (N, L, T, C)``, ``ego_status``, ``trajectory`` and the future ``events`` of every sample."""
+    rows: dict[str, dict] = {}
+    for path in sorted(glob.glob(pattern)):
+        with tarfile.open(path) as tar:
+            for member in tar.getmembers():
+                key, _, field = member.name.partition(".")
+                if field in ("features.npy", "ego_status.npy", "trajectory.npy", "json"):
+                    data = tar.extractfile(member).read()
+                    value = json.loads(data) if field == "json" else np.load(io.BytesIO(data))
+                    rows.setdefault(key, {})[field.removesuffix(".npy")] = value
+    if not rows:
+        raise SystemExit(f"no feature shards match {pattern}")
+    keys = sorted(rows)
+    out = {name: torch.from_numpy(np.stack([rows[k][name] for k in keys])) for name in ("features", "ego_status", "trajectory")}
+    out["key"] = keys
+    out["events"] = [set(filter(None, rows[k]["json"].get("future_events", "").split(","))) for k in keys]
+    return out
+
+
+def read_history_frames(folder: str, keys: list[str], history: int) -> torch.Tensor:
+    """The first ``history`` frames of each sample's clip ``(N, 3, T, H, W)`` in [-1, 1] (one anchor per clip)."""
+    import cv2
+
+    frames = {}
+    for path in sorted(glob.glob(f"{folder}/*.tar")):
+        with tarfile.open(path) as tar:
+            for member in (m for m in tar.getmembers() if m.name.endswith(".mp4")):
+                with tempfile.NamedTemporaryFile(suffix=".mp4") as file:
+                    file.write(tar.extractfile(member).read())
+                    file.flush()
+                    capture, clip = cv2.VideoCapture(file.name), []
+                    while len(clip) < history and (frame := capture.read())[0]:
+                        clip.append(frame[1][:, :, ::-1])
+                frames[member.name.removesuffix(".mp4")] = np.stack(clip)
+    clips = np.stack([frames[key.rsplit("-a", 1)[0]] for key in keys])  # (N, T, H, W, 3)
+    return torch.from_numpy(clips).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
+
+
+def vae_latent_tokens(vae_folder: str, history: torch.Tensor) -> torch.Tensor:
+    """History frames encoded one at a time by the VAE, as tokens ``(N, 1, T*h*w, C)``."""
+    from drivelaw.models.build import build_video_models
+    from drivelaw.models.video_features import VideoDiTFeatures
+
+    models = build_video_models("tiny", None, seed=0, vae=vae_folder)
+    source = VideoDiTFeatures(models.vae, models.dit, models.text, None, 1, 30)
+    with torch.no_grad():
+        latents = torch.cat([source.encode_history(history[i:i + 64]) for i in range(0, len(history), 64)])  # (N, C, T, h, w)
+    return latents.flatten(2).transpose(1, 2)[:, None]
+
+
+def levels(features: torch.Tensor) -> list[torch.Tensor]:
+    return list(features.unbind(1))  # L x (N, T, C)
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    from drivelaw.lit.planner import ChainedPlanner
+    from drivelaw.models.action_dit import build_action_dit
+    from drivelaw.models.baselines import EgoStatusMLP
+    from drivelaw.models.feature_norm import FeatureNormalizer
+    from drivelaw.models.pixel_features import PixelPatchFeatures
+
+    train, test = (read_feature_shards(f"{args.features}/{split}-features-*.tar") for split in ("train", "test"))
+    if args.kind in ("pixels", "latents"):
+        if not args.clips or (args.kind == "latents" and not args.vae):
+            raise SystemExit(f"--kind {args.kind} needs --clips TRAIN_DIR TEST_DIR" + (" and --vae DIR" if args.kind == "latents" else ""))
+        for split, folder in zip((train, test), args.clips):
+            history = read_history_frames(folder, split["key"], args.history)
+            split["features"] = PixelPatchFeatures()(history)[0][:, None] if args.kind == "pixels" else vae_latent_tokens(args.vae, history)
+
+    flow = args.kind in ("planner", "latents", "pixels")
+    torch.manual_seed(args.seed)
+    if flow:
+        model = ChainedPlanner(preset="tiny", video_mode="frozen", feature_norm=True, feature_tokens="history", action_noise_scale=0.0, seed=args.seed)
+        dims = tuple(train["features"].shape[-1] for _ in range(train["features"].shape[1]))
+        model.action_dit = build_action_dit("tiny", feature_dims=dims)
+        model.feature_normalizer = FeatureNormalizer(len(dims))
+        model.normalizer.fit(train["trajectory"])
+        model.feature_normalizer.fit_moments(FeatureNormalizer.summed_moments([levels(train["features"])]))
+        parameters = list(model.action_dit.parameters())
+    else:
+        extra = len(EVENT_KINDS) if args.kind == "oracle" else 0
+        model = EgoStatusMLP(input_dim=8 + extra, loss=args.loss)
+        parameters = list(model.parameters())
+
+    def mlp_input(split: dict, rows) -> torch.Tensor:
+        ego = split["ego_status"][rows]
+        if args.kind != "oracle":
+            return ego
+        events = [split["events"][i] for i in torch.arange(len(split["key"]))[rows].tolist()]
+        return torch.cat([ego, torch.tensor([[float(k in e) for k in EVENT_KINDS] for e in events])], -1)
+
+    optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=1e-5)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.steps, eta_min=1e-5)
+    generator = torch.Generator().manual_seed(1000 + args.seed)
+    order, position, start = torch.randperm(len(train["key"]), generator=generator), 0, time.time()
+    for step in range(args.steps):
+        if position + args.batch_size > len(order):
+            order, position = torch.randperm(len(train["key"]), generator=generator), 0
+        rows = order[position:position + args.batch_size]
+        position += args.batch_size
+        if flow:  # the planner's flow-matching loss (ChainedPlanner.action_loss), noise from this loop's generator
+            a0 = model.normalizer.normalize(train["trajectory"][rows])
+            t = torch.rand(len(rows), generator=generator)[:, None, None]
+            eps = torch.randn(a0.shape, generator=generator)
+            features = model.scene_features(levels(train["features"][rows]))
+            loss = F.mse_loss(model.action_dit((1 - t) * a0 + t * eps, t[:, 0, 0], train["ego_status"][rows], features=features), eps - a0)
+        else:
+            loss = model.loss({"ego_status": mlp_input(train, rows), "trajectory": train["trajectory"][rows]})
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+        optimizer.step()
+        schedule.step()
+        if step % 1000 == 0:
+            print(f"step {step} loss {loss.item():.4f} {time.time() - start:.0f}s", flush=True)
+
+    @torch.no_grad()
+    def errors(features: list[torch.Tensor]) -> torch.Tensor:
+        """L2 (m) of every test plan at every pose ``(N, H)``."""
+        if flow:
+            plan = model.plan({"ego_status": test["ego_status"], "key": test["key"]}, features=features)
+        else:
+            plan = model(mlp_input(test, slice(None)))
+        return (plan[..., :2] - test["trajectory"][..., :2]).norm(dim=-1)
+
+    error = errors(levels(test["features"]))
+    eyes = torch.tensor([bool(e) for e in test["events"]])
+    print(f"{args.kind}, {args.steps} steps: L2 " + " / ".join(f"{error[:, i].mean():.3f}" for i in POSE_OF.values())
+          + f" m at 1 / 2 / 3 s; eyes needed {error[eyes, 5].mean():.3f} ({int(eyes.sum())}), no event {error[~eyes, 5].mean():.3f}")
+    for kind in EVENT_KINDS:
+        rows = torch.tensor([kind in e for e in test["events"]])
+        if rows.any():
+            print(f"  {kind:15s} {int(rows.sum()):4d} clips  L2 3 s {error[rows, 5].mean():.3f}")
+    if flow:
+        deranged = torch.roll(test["features"], 1, dims=0)
+        penalty = errors(levels(deranged))[:, 5] - error[:, 5]
+        print(f"  derangement penalty at 3 s {penalty.mean():+.3f} +- {penalty.std() / math.sqrt(len(penalty)):.3f} m")
+
+
+if __name__ == "__main__":
+    main()

@@ -14,6 +14,7 @@ and prints L2 at 1 / 2 / 3 s on the test shards, on the eyes-needed / no-event s
 kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with its standard error::
 
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 2000
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 8000 --feature-dropout 0.3
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --steps 16000
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind pixels \\
         --clips "$DRIVELAW_CACHE/synthetic/train-*" "$DRIVELAW_CACHE/synthetic/test-*"
@@ -55,6 +56,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--loss", choices=("l1", "l2"), default="l1", help="loss of the MLP kinds")
+    p.add_argument("--feature-dropout", type=float, default=0.0, help="the planner's feature_dropout (planner kinds)")
     p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
     p.add_argument("--threads", type=int, default=2)
     return p.parse_args()
@@ -135,7 +137,8 @@ def main() -> None:
     flow = args.kind in ("planner", "latents", "pixels")
     torch.manual_seed(args.seed)
     if flow:
-        model = ChainedPlanner(preset="tiny", video_mode="frozen", feature_norm=True, feature_tokens="history", action_noise_scale=0.0, seed=args.seed)
+        model = ChainedPlanner(preset="tiny", video_mode="frozen", feature_norm=True, feature_tokens="history", action_noise_scale=0.0,
+                               feature_dropout=args.feature_dropout, seed=args.seed)
         dims = tuple(train["features"].shape[-1] for _ in range(train["features"].shape[1]))
         model.action_dit = build_action_dit("tiny", feature_dims=dims)
         model.feature_normalizer = FeatureNormalizer(len(dims))
@@ -167,7 +170,7 @@ def main() -> None:
             a0 = model.normalizer.normalize(train["trajectory"][rows])
             t = torch.rand(len(rows), generator=generator)[:, None, None]
             eps = torch.randn(a0.shape, generator=generator)
-            features = model.scene_features(levels(train["features"][rows]))
+            features = model.scene_features(model.drop_features(levels(train["features"][rows]), generator))
             loss = F.mse_loss(model.action_dit((1 - t) * a0 + t * eps, t[:, 0, 0], train["ego_status"][rows], features=features), eps - a0)
         else:
             loss = model.loss({"ego_status": mlp_input(train, rows), "trajectory": train["trajectory"][rows]})
@@ -178,6 +181,8 @@ def main() -> None:
         schedule.step()
         if step % 1000 == 0:
             print(f"step {step} loss {loss.item():.4f} {time.time() - start:.0f}s", flush=True)
+
+    model.eval()
 
     @torch.no_grad()
     def errors(features: list[torch.Tensor]) -> torch.Tensor:

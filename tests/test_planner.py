@@ -192,3 +192,18 @@ def test_action_noise_scale_zero_gives_one_deterministic_plan(batch):
     torch.testing.assert_close(first, second)
     with pytest.raises(ValueError, match="action_noise_scale"):
         planner(action_noise_scale=-1.0)
+
+
+def test_feature_dropout_blanks_whole_samples_in_training_only():
+    model = planner(video_mode="frozen", feature_dropout=0.5)
+    features = [torch.randn(64, 5, 64) + 3.0 for _ in model.features.feature_dims]
+    dropped = model.train().drop_features(features, torch.Generator().manual_seed(0))
+    blank = model.blank_features(features)
+    kept = torch.tensor([torch.equal(dropped[0][i], features[0][i]) for i in range(64)])
+    blanked = torch.tensor([torch.equal(dropped[0][i], blank[0][i]) for i in range(64)])
+    assert (kept ^ blanked).all() and 16 < int(blanked.sum()) < 48  # every sample whole, about half blanked
+    for level in range(1, len(features)):  # a sample is blanked at every level or at none
+        assert all(torch.equal(dropped[level][i], blank[level][i]) for i in torch.nonzero(blanked).flatten())
+    assert all(torch.equal(a, b) for a, b in zip(model.eval().drop_features(features), features))
+    with pytest.raises(ValueError, match="feature_dropout"):
+        planner(feature_dropout=1.0)

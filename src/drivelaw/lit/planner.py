@@ -78,6 +78,7 @@ class ChainedPlanner(L.LightningModule):
         allow_random_weights: bool = False,
         pixel_patch: int = 16,
         feature_norm: bool = False,
+        feature_dropout: float = 0.0,
         action_preset: Literal["tiny", "paper"] | None = None,
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
@@ -125,6 +126,11 @@ class ChainedPlanner(L.LightningModule):
             feature_norm: Standardize every feature token and channel with statistics of the
                 first ``normalizer_batches`` training batches (``models.feature_norm``: lets a
                 weak VAE's latents count; mind the buffer size at the paper preset).
+            feature_dropout: In training, the share of samples whose features are replaced by blank
+                ones (as the reliance check's "zeroed"), so that the planner keeps an ego-status
+                plan and reads the scene as a correction; 0 (default, the paper) never. On the tiny
+                chain at 8000 steps, 0.3 planned 1.32-1.36 m at 3 s in three runs against 1.37 m in
+                one without: within the run-to-run spread, not yet a measured gain.
             action_preset: Action DiT sizes (paper: ~133M parameters); null follows ``preset``.
             action_steps: Euler steps of the planner at inference (paper: 5).
             action_noise_scale: Scale of the noise a plan starts from: 1 draws a sample of the
@@ -144,6 +150,8 @@ class ChainedPlanner(L.LightningModule):
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         if action_steps < 1 or normalizer_batches < 1:
             raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
+        if not 0.0 <= feature_dropout < 1.0:
+            raise ValueError(f"feature_dropout={feature_dropout} must be in [0, 1): the share of training samples planned on blank features")
         if action_noise_scale < 0:
             raise ValueError(f"action_noise_scale={action_noise_scale} must be >= 0 (1: sample a plan, 0: the deterministic plan)")
         if representation != "video" and video_mode != "frozen":
@@ -239,6 +247,15 @@ class ChainedPlanner(L.LightningModule):
             return [torch.zeros_like(f) for f in features]
         return self.feature_normalizer.blank(features)
 
+    def drop_features(self, features: list[torch.Tensor], generator: torch.Generator | None = None) -> list[torch.Tensor]:
+        """In training, each sample's features ``[(B, N, C)]`` replaced by :meth:`blank_features` with
+        probability ``feature_dropout``; unchanged in evaluation."""
+        share = self.hparams.feature_dropout
+        if not self.training or share == 0:
+            return features
+        keep = torch.rand(features[0].shape[0], generator=generator, device=features[0].device) >= share  # (B,)
+        return [torch.where(keep[:, None, None], f, blank) for f, blank in zip(features, self.blank_features(features))]
+
     # -- losses ---------------------------------------------------------------------------------
 
     def action_loss(self, batch: dict, features: list[torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
@@ -246,7 +263,8 @@ class ChainedPlanner(L.LightningModule):
         t = torch.rand(a0.shape[0], generator=generator, device=a0.device, dtype=a0.dtype)  # (B,)
         noise = torch.randn(a0.shape, generator=generator, device=a0.device, dtype=a0.dtype)
         a_t = add_noise(a0, noise, t)
-        velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), self.scene_features(features))  # (B, H, 3)
+        features = self.scene_features(self.drop_features(features, generator))
+        velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), features)  # (B, H, 3)
         return F.mse_loss(velocity.float(), velocity_target(a0, noise).float())
 
     def video_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:

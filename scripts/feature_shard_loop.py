@@ -30,18 +30,17 @@ from __future__ import annotations
 
 import argparse
 import glob
-import io
-import json
 import math
-import tarfile
-import tempfile
 import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-EVENT_KINDS = ("lead_brake", "red_light_stop", "curve_at_speed", "cross_go", "cross_traffic", "red_light_go", "lead_go")
+from drivelaw.data.features import FeatureView
+from drivelaw.data.pipeline import read_shard
+from drivelaw.data.synth.events import EVENT_KINDS
+from drivelaw.data.video_codec import decode_mp4
+
 POSE_OF = {"1s": 1, "2s": 3, "3s": 5}  # pose index of each horizon (8 poses at 0.5 s)
 
 
@@ -62,41 +61,35 @@ def parse_args() -> argparse.Namespace:
     return p.parse_args()
 
 
+def shard_samples(pattern: str):
+    """Raw samples of every tar matching ``pattern``; a damaged shard stops the run, naming it."""
+    paths = sorted(glob.glob(pattern))
+    if not paths:
+        raise SystemExit(f"no shards match {pattern}")
+    for path in paths:
+        for sample, failure in read_shard(path):
+            if failure is not None:
+                raise SystemExit(f"{path}: {failure}")
+            yield sample
+
+
 def read_feature_shards(pattern: str) -> dict:
-    """``features (N, L, T, C)``, ``ego_status``, ``trajectory`` and the future ``events`` of every sample."""
-    rows: dict[str, dict] = {}
-    for path in sorted(glob.glob(pattern)):
-        with tarfile.open(path) as tar:
-            for member in tar.getmembers():
-                key, _, field = member.name.partition(".")
-                if field in ("features.npy", "ego_status.npy", "trajectory.npy", "json"):
-                    data = tar.extractfile(member).read()
-                    value = json.loads(data) if field == "json" else np.load(io.BytesIO(data))
-                    rows.setdefault(key, {})[field.removesuffix(".npy")] = value
-    if not rows:
-        raise SystemExit(f"no feature shards match {pattern}")
-    keys = sorted(rows)
-    out = {name: torch.from_numpy(np.stack([rows[k][name] for k in keys])) for name in ("features", "ego_status", "trajectory")}
-    out["key"] = keys
-    out["events"] = [set(filter(None, rows[k]["json"].get("future_events", "").split(","))) for k in keys]
-    return out
+    """``features (N, L, T, C)``, ``ego_status``, ``trajectory`` and the future ``events`` of every sample,
+    through the feature view ``drivelaw fit`` reads them with."""
+    view = FeatureView(train=True)
+    examples = sorted((view(sample) for sample in shard_samples(pattern)), key=lambda example: example["key"])
+    return {
+        "key": [e["key"] for e in examples],
+        "features": torch.stack([torch.stack(e["features"]) for e in examples]).float(),
+        "ego_status": torch.stack([e["ego_status"] for e in examples]),
+        "trajectory": torch.stack([e["trajectory"] for e in examples]),
+        "events": [set(filter(None, e["events"].split(","))) for e in examples],
+    }
 
 
 def read_history_frames(folder: str, keys: list[str], history: int) -> torch.Tensor:
     """The first ``history`` frames of each sample's clip ``(N, 3, T, H, W)`` in [-1, 1] (one anchor per clip)."""
-    import cv2
-
-    frames = {}
-    for path in sorted(glob.glob(f"{folder}/*.tar")):
-        with tarfile.open(path) as tar:
-            for member in (m for m in tar.getmembers() if m.name.endswith(".mp4")):
-                with tempfile.NamedTemporaryFile(suffix=".mp4") as file:
-                    file.write(tar.extractfile(member).read())
-                    file.flush()
-                    capture, clip = cv2.VideoCapture(file.name), []
-                    while len(clip) < history and (frame := capture.read())[0]:
-                        clip.append(frame[1][:, :, ::-1])
-                frames[member.name.removesuffix(".mp4")] = np.stack(clip)
+    frames = {sample["__key__"]: decode_mp4(sample["mp4"], stop_after=history)[:history] for sample in shard_samples(f"{folder}/*.tar")}
     clips = np.stack([frames[key.rsplit("-a", 1)[0]] for key in keys])  # (N, T, H, W, 3)
     return torch.from_numpy(clips).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
 
@@ -166,12 +159,9 @@ def main() -> None:
             order, position = torch.randperm(len(train["key"]), generator=generator), 0
         rows = order[position:position + args.batch_size]
         position += args.batch_size
-        if flow:  # the planner's flow-matching loss (ChainedPlanner.action_loss), noise from this loop's generator
-            a0 = model.normalizer.normalize(train["trajectory"][rows])
-            t = torch.rand(len(rows), generator=generator)[:, None, None]
-            eps = torch.randn(a0.shape, generator=generator)
-            features = model.scene_features(model.drop_features(levels(train["features"][rows]), generator))
-            loss = F.mse_loss(model.action_dit((1 - t) * a0 + t * eps, t[:, 0, 0], train["ego_status"][rows], features=features), eps - a0)
+        if flow:  # the planner's own flow-matching loss, its noise from this loop's generator
+            batch = {"trajectory": train["trajectory"][rows], "ego_status": train["ego_status"][rows]}
+            loss = model.action_loss(batch, levels(train["features"][rows]), generator)
         else:
             loss = model.loss({"ego_status": mlp_input(train, rows), "trajectory": train["trajectory"][rows]})
         optimizer.zero_grad()

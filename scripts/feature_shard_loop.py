@@ -16,6 +16,8 @@ kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with i
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 2000
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 8000 --feature-dropout 0.3
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --steps 16000
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --standardize-ego
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --blank-features
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind pixels \\
         --clips "$DRIVELAW_CACHE/synthetic/train-*" "$DRIVELAW_CACHE/synthetic/test-*"
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind latents --clips ... --vae DIR
@@ -57,6 +59,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--loss", choices=("l1", "l2"), default="l1", help="loss of the MLP kinds")
     p.add_argument("--feature-dropout", type=float, default=0.0, help="the planner's feature_dropout (planner kinds)")
     p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
+    p.add_argument("--standardize-ego", action="store_true",
+                   help="standardize velocity and acceleration by their training mean and std (command one-hot as is)")
+    p.add_argument("--blank-features", action="store_true", help="planner kinds on all-zero features: ego status only")
     p.add_argument("--threads", type=int, default=2)
     return p.parse_args()
 
@@ -106,6 +111,14 @@ def vae_latent_tokens(vae_folder: str, history: torch.Tensor) -> torch.Tensor:
     return latents.flatten(2).transpose(1, 2)[:, None]
 
 
+def standardize_ego_status(train: dict, test: dict) -> None:
+    """Velocity and acceleration (the first 4 numbers) standardized by the training split's moments, in place."""
+    continuous = train["ego_status"][:, :4]
+    mean, std = continuous.mean(0), continuous.std(0).clamp_min(1e-3)
+    for split in (train, test):
+        split["ego_status"] = torch.cat([(split["ego_status"][:, :4] - mean) / std, split["ego_status"][:, 4:]], -1)
+
+
 def levels(features: torch.Tensor) -> list[torch.Tensor]:
     return list(features.unbind(1))  # L x (N, T, C)
 
@@ -126,6 +139,12 @@ def main() -> None:
         for split, folder in zip((train, test), args.clips):
             history = read_history_frames(folder, split["key"], args.history)
             split["features"] = PixelPatchFeatures()(history)[0][:, None] if args.kind == "pixels" else vae_latent_tokens(args.vae, history)
+
+    if args.standardize_ego:
+        standardize_ego_status(train, test)
+    if args.blank_features:
+        for split in (train, test):
+            split["features"] = torch.zeros_like(split["features"][:, :, :4])  # 4 tokens of zeros per level
 
     flow = args.kind in ("planner", "latents", "pixels")
     torch.manual_seed(args.seed)

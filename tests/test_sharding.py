@@ -76,3 +76,44 @@ def test_persistent_workers_see_each_new_epoch(shards):
     persistent = epoch_keys(True, [0, 1, 2])
     assert persistent == epoch_keys(False, [0, 1, 2])  # the same order as workers started per epoch
     assert persistent[0] != persistent[1] != persistent[2]
+
+
+def rank_batches(shards, rank, world_size, batch_size, workers, epoch=0):
+    stream = ClipStream(shards, key_only, shuffle=True, seed=3)
+    stream.set_distributed(rank, world_size, batch_size)
+    stream.set_epoch(epoch)
+    loader = DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate_clips)
+    return [list(batch["key"]) for batch in loader]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_every_rank_gets_the_same_number_of_full_batches_from_uneven_shards(tmp_path, workers):
+    # 3 shards of 5, 2 and 4 samples on 2 ranks: shard-wise the ranks would hold 9 and 2 samples.
+    shards = []
+    for index, count in enumerate((5, 2, 4)):
+        shards += write_clip_shards(tmp_path / f"s{index}", shards=1, per_shard=count, num_frames=9)
+    batches = [rank_batches(shards, rank, 2, batch_size=2, workers=workers) for rank in range(2)]
+    assert [len(b) for b in batches] == [2, 2]  # floor(11 / (2 ranks x 2)) full batches each
+    assert all(len(batch) == 2 for rank in batches for batch in rank)
+
+
+def test_fewer_shards_than_readers_split_by_sample(shards):
+    one_shard = shards[:1]  # 3 samples, 2 ranks x 2 workers
+    stream_keys = []
+    for rank in range(2):
+        stream = ClipStream(one_shard, key_only)
+        stream.set_distributed(rank, 2)
+        stream_keys.append(keys_of(stream, workers=2))
+    assert sorted(stream_keys[0] + stream_keys[1]) == sorted(keys_of(ClipStream(one_shard, key_only), workers=0))
+    assert not set(stream_keys[0]) & set(stream_keys[1])
+
+
+def test_a_split_too_small_for_one_batch_per_rank_is_refused(shards):
+    with pytest.raises(ValueError, match="no batch of 16 on each of 2 ranks"):
+        ClipStream(shards[:1], key_only).set_distributed(0, 2, batch_size=16)
+
+
+def test_one_rank_reads_every_sample_once_whatever_the_batch_size(shards):
+    stream = ClipStream(shards, key_only)
+    stream.set_distributed(0, 1, batch_size=5)
+    assert stream.batches_per_rank is None and len(keys_of(stream, workers=0)) == 24

@@ -50,8 +50,9 @@ class SkipReport(L.Callback):
         summary = ledger.unpack(np.asarray(counts, dtype=np.int64))
         fraction = summary["skipped"] / max(summary["seen"], 1)
         record = {"split": split, "epoch": trainer.current_epoch, "step": trainer.global_step, "fraction": fraction, **summary}
+        folder = Path(trainer.log_dir or trainer.default_root_dir)  # on every rank: log_dir is a broadcast
         if trainer.is_global_zero:
-            self._write(trainer, record)
+            self._write(folder, record)
             if trainer.logger is not None:
                 metrics = {f"data/skipped/{split}/{kind}": float(count) for kind, count in summary["reasons"].items()}
                 metrics[f"data/skipped_fraction/{split}"] = fraction
@@ -67,8 +68,7 @@ class SkipReport(L.Callback):
         if error is not None:
             raise error
 
-    def _write(self, trainer, record: dict) -> None:
+    def _write(self, folder: Path, record: dict) -> None:
         self.records.append(record)
-        folder = Path(trainer.log_dir or trainer.default_root_dir)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / self.filename).write_text(json.dumps(self.records, indent=1))

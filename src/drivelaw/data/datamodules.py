@@ -180,7 +180,7 @@ class ClipDataModule(L.LightningDataModule):
                 max_skip_fraction=self.max_skip_fraction,
                 expand_examples=self.expand_examples,
             )
-            stream.set_distributed(rank, world_size)
+            stream.set_distributed(rank, world_size, self.batch_size)
             self.datasets["predict" if predicting else split] = stream
 
     def _loader(self, split: Stage) -> EpochLoader | list:
@@ -301,7 +301,7 @@ class PlanningDataModule(ClipDataModule):
         stream = ClipStream(self._shards("train"), view.trajectory_only, shuffle=True, shuffle_buffer=self.shuffle_buffer,
                             seed=self.seed, max_skip_fraction=self.max_skip_fraction)  # fmt: skip
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
-        stream.set_distributed(rank, world_size)
+        stream.set_distributed(rank, world_size, self.batch_size)
         trajectories = []
         for example in stream:
             trajectories.append(example["trajectory"])

@@ -5,9 +5,17 @@
 
 1. shuffles the shard list with ``Random((seed, epoch))`` (the same order on every rank),
 2. gives shard ``i`` to global reader ``i % (world_size * num_workers)``, so the samples of
-   different ranks and workers are disjoint,
+   different ranks and workers are disjoint (with fewer shards than readers, every reader reads
+   every shard and keeps every ``readers``-th sample),
 3. reads the shards and shuffles their raw samples through a buffer seeded by ``(seed, epoch, reader)``,
 4. applies ``transform`` (decoding happens here, inside the DataLoader worker).
+
+On several ranks every rank must see the same number of batches, or the ranks reach the end of a
+pass at different steps and the next collective (an FSDP all-gather, a DDP all-reduce, a metric
+sync) waits forever. :meth:`ClipStream.set_distributed` with a ``batch_size`` therefore fixes the
+batches per rank and pass at ``floor(samples / (world_size * batch_size))`` (samples from the shard
+indexes): a reader whose shards run out first reads them again, reshuffled, and the rest of a
+pass is dropped, as ``DistributedSampler`` pads and trims. One rank alone reads every sample once.
 
 A sample whose reading or transform raises a data error (see :data:`~drivelaw.data.skips.DATA_ERRORS`)
 is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
@@ -28,7 +36,7 @@ from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.tariterators import tarfile_samples
 
-from drivelaw.data.shard_index import read_index
+from drivelaw.data.shard_index import count_samples, read_index
 from drivelaw.data.skips import DATA_ERRORS, SkipCounter, SkipLedger
 
 log = logging.getLogger("drivelaw.data")
@@ -122,6 +130,12 @@ def read_shard(url: str) -> Iterator[tuple[dict | None, ShardFailure | None]]:
         yield None, ShardFailure(f"shard ends early: {read} of {expected} samples (its index says {expected})", expected - read)
 
 
+def shard_samples(url: str) -> int:
+    """Samples in a shard: its index's count, or counted by reading it when it has no index."""
+    index = read_index(url)
+    return index["samples"] if index is not None else count_samples(url)
+
+
 class ClipStream(IterableDataset):
     """An epoch-aware, rank- and worker-split stream of transformed clip samples."""
 
@@ -149,6 +163,9 @@ class ClipStream(IterableDataset):
         self._epoch = 0
         self._shared_epoch = None
         self.rank, self.world_size = default_rank()
+        self.batch_size: int | None = None
+        self.batches_per_rank: int | None = None
+        """Batches of ``batch_size`` every rank yields per pass on several ranks (None: every sample once)."""
         self.skips = SkipCounter(max_skip_fraction, min_samples_before_check, SkipLedger(self.urls))
 
     # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
@@ -173,24 +190,41 @@ class ClipStream(IterableDataset):
         each pass, not by each worker). Call before the workers start."""
         self.skips.ledger.share()
 
-    def set_distributed(self, rank: int, world_size: int) -> None:
+    def set_distributed(self, rank: int, world_size: int, batch_size: int | None = None) -> None:
+        """This stream's rank; with ``batch_size`` on several ranks, also the equal batches per rank
+        (module docstring). Raises when the split has fewer samples than one batch on every rank."""
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world size {world_size}")
         self.rank, self.world_size = rank, world_size
+        self.batch_size, self.batches_per_rank = batch_size, None
+        if batch_size is None or world_size == 1:
+            return
+        samples = sum(shard_samples(url) for url in self.urls)
+        self.batches_per_rank = samples // (world_size * batch_size)
+        if self.batches_per_rank == 0:
+            raise ValueError(
+                f"{samples} samples in {len(self.urls)} shards ({self.urls[0]} ...) give no batch of {batch_size} "
+                f"on each of {world_size} ranks; lower data.init_args.batch_size or add samples"
+            )
 
     # -- iteration ------------------------------------------------------------------------------
 
-    def shards_for_reader(self, worker: int, num_workers: int) -> list[str]:
-        """The shards this (rank, worker) reads in the current epoch."""
+    def shards_for_reader(self, worker: int, num_workers: int, cycle: int = 0) -> list[str]:
+        """The shards this (rank, worker) reads in the current epoch (its ``cycle``-th time through
+        them, when equal batches per rank make it read them again); every shard when there are
+        fewer shards than readers (then :meth:`_raw_samples` keeps this reader's share)."""
         urls = list(self.urls)
         if self.shuffle:
-            random.Random(f"{self.seed}-{self.epoch}").shuffle(urls)
+            random.Random(f"{self.seed}-{self.epoch}" + (f"-{cycle}" if cycle else "")).shuffle(urls)
         readers = self.world_size * num_workers
-        reader = self.rank * num_workers + worker
-        return urls[reader::readers]
+        if len(urls) < readers:
+            return urls
+        return urls[self.rank * num_workers + worker::readers]
 
-    def _raw_samples(self, urls: list[str]) -> Iterator[tuple[str, dict]]:
-        """``(url, raw sample)`` of ``urls`` in order; unreadable tar parts are skipped and counted."""
+    def _raw_samples(self, urls: list[str], share: tuple[int, int] | None = None) -> Iterator[tuple[str, dict]]:
+        """``(url, raw sample)`` of ``urls`` in order; unreadable tar parts are skipped and counted.
+        ``share = (reader, readers)`` keeps every ``readers``-th sample only, from the ``reader``-th."""
+        position = 0
         for url in urls:
             for sample, failure in read_shard(url):
                 if failure is not None and failure.lost:
@@ -198,7 +232,9 @@ class ClipStream(IterableDataset):
                 elif failure is not None:
                     log.warning("shard %s: %s; every indexed sample was read", url, failure.reason)
                 else:
-                    yield url, sample
+                    position += 1
+                    if share is None or (position - 1) % share[1] == share[0]:
+                        yield url, sample
 
     def _transformed(self, raw: Iterator[tuple[str, dict]]) -> Iterator[dict]:
         for url, sample in raw:
@@ -213,18 +249,46 @@ class ClipStream(IterableDataset):
             else:
                 yield item
 
-    def __iter__(self) -> Iterator[dict]:
-        worker, num_workers = reader_index()
-        if not self.skips.ledger.shared:
-            self.skips.ledger.reset()  # a pass of its own; a shared ledger is reset by its loader
-        raw = self._raw_samples(self.shards_for_reader(worker, num_workers))
+    def _reader_pass(self, worker: int, num_workers: int, cycle: int = 0) -> Iterator[dict]:
+        """The examples of one pass of this reader over its shards."""
+        urls = self.shards_for_reader(worker, num_workers, cycle)
+        readers = self.world_size * num_workers
+        share = (self.rank * num_workers + worker, readers) if len(self.urls) < readers else None
+        raw = self._raw_samples(urls, share)
         if self.shuffle and self.shuffle_buffer > 1:
             # Shuffle the samples as they are stored, before the transform decodes them: a buffer
             # of mp4 bytes is some 50x smaller than one of decoded clips (64 clips of 121 uint8 frames
             # at 1280x704 would hold 21 GB per worker), and each clip is batched while its frames
             # are still in the cache.
-            raw = _buffer_shuffle(raw, self.shuffle_buffer, random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}"))
+            name = f"{self.seed}-{self.epoch}-{self.rank}-{worker}" + (f"-{cycle}" if cycle else "")
+            raw = _buffer_shuffle(raw, self.shuffle_buffer, random.Random(name))
         yield from self._transformed(raw)
+
+    def _equal_pass(self, worker: int, num_workers: int) -> Iterator[dict]:
+        """Exactly this worker's share of ``batches_per_rank`` full batches: its shards read again
+        (reshuffled) while short, the rest dropped. The DataLoader batches each worker's examples
+        on their own, so a share of whole batches per worker gives the rank its exact count."""
+        batches = self.batches_per_rank // num_workers + (worker < self.batches_per_rank % num_workers)
+        wanted, given, cycle = batches * self.batch_size, 0, 0
+        while given < wanted:
+            before = given
+            for example in self._reader_pass(worker, num_workers, cycle):
+                yield example
+                given += 1
+                if given == wanted:
+                    return
+            if given == before:  # nothing readable at all: the skip check says why
+                return
+            cycle += 1
+
+    def __iter__(self) -> Iterator[dict]:
+        worker, num_workers = reader_index()
+        if not self.skips.ledger.shared:
+            self.skips.ledger.reset()  # a pass of its own; a shared ledger is reset by its loader
+        if self.batches_per_rank is None:
+            yield from self._reader_pass(worker, num_workers)
+        else:
+            yield from self._equal_pass(worker, num_workers)
         if not self.skips.ledger.shared:  # a shared ledger is judged by its loader once every worker is done
             self.skips.check()
 

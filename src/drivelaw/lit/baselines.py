@@ -14,6 +14,7 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.distributed import parallelize_for_strategy
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.planner import l2_at_horizons
 from drivelaw.models.baselines import ConstantVelocity, EgoStatusMLP
@@ -79,6 +80,11 @@ class BaselinePlanner(L.LightningModule):
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         return {"key": batch["key"], "plan": self.plan(batch)}
+
+    def configure_model(self) -> None:
+        """Under :class:`~drivelaw.distributed.FSDP2Strategy`: the MLP is one FSDP unit."""
+        if any(True for _ in self.model.parameters()):
+            parallelize_for_strategy(self.trainer.strategy, [(self.model, [])])
 
     def configure_optimizers(self):
         parameters = list(self.model.parameters())

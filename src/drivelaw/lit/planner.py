@@ -34,6 +34,7 @@ from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
+from drivelaw.distributed import parallelize_for_strategy
 from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.metrics.planning.reliance import derangement
@@ -441,6 +442,14 @@ class ChainedPlanner(L.LightningModule):
         gathered = self.all_gather(local)
         self.normalizer.fit(gathered.reshape(-1, *local.shape[1:]).cpu())
         self.normalizer.to(self.device)
+
+    def configure_model(self) -> None:
+        """Under :class:`~drivelaw.distributed.FSDP2Strategy`: shard the Action DiT per block, and the
+        Video DiT per block when this planner runs it (not on cached features alone)."""
+        sharded = [(self.action_dit, self.action_dit.blocks)]
+        if self.hparams.representation == "video":
+            sharded.append((self.features.dit, self.features.dit.blocks))
+        parallelize_for_strategy(self.trainer.strategy, sharded)
 
     def configure_optimizers(self):
         parameters = [p for p in self.parameters() if p.requires_grad]

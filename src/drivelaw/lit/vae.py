@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.distributed import parallelize_for_strategy
 from drivelaw.lit.lr_schedules import scheduler_config
 from drivelaw.lit.vae_cache import resolve_vae
 from drivelaw.models.build import build_vae
@@ -269,6 +270,15 @@ class VideoAutoencoder(L.LightningModule):
             "ground_truth": batch["video"],
             "dit_calls": 0,
         }
+
+    def configure_model(self) -> None:
+        """Under :class:`~drivelaw.distributed.FSDP2Strategy`: one FSDP unit per encoder down block and
+        decoder up block of the VAE, the discriminator whole."""
+        blocks = [*self.vae.encoder.down_blocks, *self.vae.decoder.up_blocks]
+        sharded = [(self.vae, blocks)]
+        if self.discriminator is not None:
+            sharded.append((self.discriminator, []))
+        parallelize_for_strategy(self.trainer.strategy, sharded)
 
     def configure_optimizers(self):
         vae_optimizer = self.optimizer(self.vae.parameters())

@@ -32,6 +32,7 @@ from drivelaw.diffusion.flow import (
 )
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
+from drivelaw.distributed import parallelize_for_strategy
 from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.vae_cache import resolve_vae
@@ -202,6 +203,13 @@ class VideoWorldModel(L.LightningModule):
     def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
         if self.ema is not None:
             self.ema.update_parameters(self.dit)
+
+    def configure_model(self) -> None:
+        """Under :class:`~drivelaw.distributed.FSDP2Strategy`: shard the Video DiT (and its EMA) per block."""
+        sharded = [(self.dit, self.dit.blocks)]
+        if self.ema is not None:
+            sharded.append((self.ema.module, self.ema.module.blocks))
+        parallelize_for_strategy(self.trainer.strategy, sharded)
 
     def configure_optimizers(self):
         return step_schedule(self.optimizer(self.dit.parameters()), self.lr_scheduler, self.trainer.max_steps)

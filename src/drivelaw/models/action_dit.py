@@ -228,6 +228,10 @@ class ActionDiTBlock(nn.Module):
         # shift, scale, gate for each of the three sub-layers
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(width, 9 * width))
 
+    def project_features(self, features: Tensor) -> Tensor:
+        """This block's cross-attention keys and values ``(2, B, h, N, d)`` of ``features`` ``(B, N, C)``."""
+        return self.cross_attention.project(features)
+
     def forward(self, x: Tensor, c: Tensor, features: Tensor | None, mask: Tensor | None = None, kv: Tensor | None = None) -> Tensor:
         (shift_sa, scale_sa, gate_sa, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = (
             self.modulation(c).chunk(9, dim=-1)
@@ -327,7 +331,7 @@ class ActionDiT(nn.Module):
         the result as ``forward(..., projected=...)`` instead of ``features``.
         """
         self.check_features(features, None)
-        return [block.cross_attention.project(features[level]) for block, level in zip(self.blocks, self.block_levels)]
+        return [block.project_features(features[level]) for block, level in zip(self.blocks, self.block_levels)]
 
     def forward(
         self,

@@ -88,4 +88,4 @@ class VideoDiT(nn.Module):
             rope_interpolation_scale=rope_scale,
             return_dict=False,
         )[0]  # (B, N, C)
-        return tokens_to_latents(out, frames, height, width)
+        return tokens_to_latents(out, frames, height, width).contiguous()  # not a view: FSDP2 hooks its backward on the output

@@ -33,6 +33,7 @@ from pathlib import Path
 import lightning as L
 from lightning.pytorch.cli import LightningCLI
 
+from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint
 from drivelaw.errors import ConfigError
 
 log = logging.getLogger("drivelaw")
@@ -47,7 +48,8 @@ class StartupError(ConfigError):
 
 
 def newest_checkpoint(folder: Path) -> Path | None:
-    candidates = [p for p in folder.rglob("last*.ckpt") if p.is_file()] if folder.is_dir() else []
+    """The newest ``last*.ckpt`` under ``folder``: a file, or the folder of a sharded (FSDP2) run."""
+    candidates = [p for p in folder.rglob("last*.ckpt") if p.is_file() or is_sharded_checkpoint(p)] if folder.is_dir() else []
     return max(candidates, key=lambda p: p.stat().st_mtime) if candidates else None
 
 
@@ -180,9 +182,21 @@ class DriveLawCLI(LightningCLI):
                 f"checkpoint (--model.init_args.{parameter}=PATH), or to none for an ablation without {parent}"
             )
 
+    def consolidate_sharded_ckpt_path(self) -> None:
+        """``--ckpt_path`` naming a sharded (FSDP2) checkpoint folder, read by a run that is not
+        sharded itself (``drivelaw predict`` on one device): read its consolidated file instead."""
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        path = config.get("ckpt_path")
+        strategy = config["trainer"].get("strategy")
+        sharded_run = "FSDP2Strategy" in str(getattr(strategy, "class_path", strategy))
+        if isinstance(path, str) and is_sharded_checkpoint(path) and not sharded_run:
+            config["ckpt_path"] = checkpoint_file(path)
+            log.info("ckpt_path: %s is a sharded checkpoint; reading its consolidated copy %s", path, config["ckpt_path"])
+
     def instantiate_classes(self) -> None:
         self.check_data_paths()
         self.resolve_parent_checkpoint()
+        self.consolidate_sharded_ckpt_path()
         try:
             super().instantiate_classes()
         except (FileNotFoundError, ValueError) as error:

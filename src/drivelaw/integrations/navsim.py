@@ -57,6 +57,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from drivelaw.checkpoint_files import checkpoint_file
+
 CAMERAS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
 PLANS_FORMAT = "drivelaw.navsim_plans/1"
 PLAN_FRAME = "current ego frame"
@@ -302,7 +304,7 @@ class DriveLawAgent(AbstractAgent):
         if camera not in CAMERAS:
             raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {camera!r}")
         self._trajectory_sampling = sampling
-        self.checkpoint_path = str(checkpoint_path)
+        self.checkpoint_path = checkpoint_file(checkpoint_path)  # a sharded (FSDP2) folder: its consolidated copy
         self.camera = camera
         self.width, self.height = width, height
         self.history_frames = history_frames

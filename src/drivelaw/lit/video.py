@@ -23,6 +23,7 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.checkpoint_files import checkpoint_file
 from drivelaw.diffusion.flow import (
     add_noise,
     conditioning_frame_mask,
@@ -322,6 +323,7 @@ def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str, parameter: str 
     from drivelaw.commands.export import checkpoint_kind
 
     expected = "a stage-1 checkpoint" if parameter == "init_checkpoint" else "a stage-2 checkpoint"
+    checkpoint_path = checkpoint_file(checkpoint_path)  # a sharded (FSDP2) folder: its consolidated copy
     if not os.path.isfile(checkpoint_path):
         raise FileNotFoundError(
             f"{parameter} {checkpoint_path!r} does not exist; set it to {expected} (a drivelaw VideoWorldModel .ckpt) "

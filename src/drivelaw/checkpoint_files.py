@@ -1,0 +1,71 @@
+"""Checkpoint files from sharded (FSDP2) runs, for the single-process readers.
+
+Under :class:`~drivelaw.distributed.FSDP2Strategy` with ``save_distributed_checkpoint: true`` a
+checkpoint is a folder: ``torch.distributed.checkpoint`` shards of ``state_dict`` and
+``optimizer_<i>`` plus Lightning's ``meta.pt`` (everything else: hyperparameters, loops, callbacks).
+Everything that reads one checkpoint on one process (``drivelaw predict`` / ``test`` on one
+device, ``drivelaw export``, ``init_checkpoint`` / ``video_checkpoint``, the NAVSIM agent) goes
+through :func:`checkpoint_file`, which turns such a folder into one ordinary Lightning checkpoint
+beside it (``last.ckpt/`` -> ``last-consolidated.ckpt``), once, and reuses it while it is newer
+than the folder. Only torch is needed here (the NAVSIM environment has no Lightning).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import torch
+
+META_FILENAME = "meta.pt"  # Lightning's name for the non-tensor part of a sharded checkpoint
+DCP_METADATA = ".metadata"  # torch.distributed.checkpoint's index of the shards
+
+
+def is_sharded_checkpoint(path: str | os.PathLike) -> bool:
+    path = Path(path)
+    return path.is_dir() and (path / DCP_METADATA).is_file()
+
+
+def consolidated_path(folder: str | os.PathLike) -> Path:
+    folder = Path(folder)
+    name = folder.name[: -len(".ckpt")] if folder.name.endswith(".ckpt") else folder.name
+    return folder.with_name(f"{name}-consolidated.ckpt")
+
+
+def consolidate(folder: str | os.PathLike, output: str | os.PathLike | None = None) -> Path:
+    """Write the sharded checkpoint ``folder`` as one Lightning checkpoint file; returns its path.
+
+    The whole checkpoint (weights and optimizer states) is assembled in host memory.
+    """
+    from torch.distributed.checkpoint import FileSystemReader
+    from torch.distributed.checkpoint.format_utils import _EmptyStateDictLoadPlanner
+    from torch.distributed.checkpoint.state_dict_loader import _load_state_dict
+
+    folder = Path(folder)
+    output = Path(output) if output is not None else consolidated_path(folder)
+    state: dict = {}
+    _load_state_dict(state, storage_reader=FileSystemReader(folder), planner=_EmptyStateDictLoadPlanner(), no_dist=True)
+    meta = folder / META_FILENAME
+    checkpoint = torch.load(meta, map_location="cpu", weights_only=True) if meta.is_file() else {}
+    checkpoint["state_dict"] = state.pop("state_dict")
+    optimizers = sorted((key for key in state if re.fullmatch(r"optimizer_\d+", key)), key=lambda key: int(key.split("_")[1]))
+    if optimizers:
+        checkpoint["optimizer_states"] = [state.pop(key) for key in optimizers]
+    partial = output.with_name(f"{output.name}.{os.getpid()}.partial")  # ranks may consolidate the same folder at once
+    torch.save(checkpoint, partial)
+    os.replace(partial, output)  # a reader never sees half a file
+    return output
+
+
+def checkpoint_file(path: str | os.PathLike) -> str:
+    """``path`` itself for a checkpoint file; for a sharded checkpoint folder, its consolidated
+    file (written now unless an up-to-date one exists)."""
+    if not is_sharded_checkpoint(path):
+        return str(path)
+    folder = Path(path)
+    output = consolidated_path(folder)
+    newest_part = max(p.stat().st_mtime for p in folder.iterdir())
+    if not output.is_file() or output.stat().st_mtime < newest_part:
+        consolidate(folder, output)
+    return str(output)

@@ -1,0 +1,90 @@
+"""Run by ``torch.distributed.run`` from test_distributed.py: the tiny Video DiT and Action DiT trained
+a few steps sharded by :func:`drivelaw.distributed.parallelize` (each rank half of a fixed global batch)
+and, on every rank, unsharded on the whole batch; writes ``OUT/rank<r>.json`` with both loss lists."""
+
+import copy
+import json
+import os
+import sys
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.distributed.device_mesh import init_device_mesh
+
+from drivelaw.distributed import ParallelConfig, parallelize
+from drivelaw.models.action_dit import build_action_dit
+from drivelaw.models.build import build_dit
+from drivelaw.models.presets import video_preset
+
+STEPS, BATCH = 3, 4
+
+
+def video_case(generator):
+    model = build_dit(video_preset("tiny"))
+    latents = torch.randn(BATCH, 64, 2, 2, 4, generator=generator)
+    sigma = torch.rand(BATCH, 2, 2, 4, generator=generator)
+    embeds = torch.randn(BATCH, 6, 32, generator=generator)
+    target = torch.randn(BATCH, 64, 2, 2, 4, generator=generator)
+    mask = torch.ones(BATCH, 6)
+
+    def loss(m, rows):
+        return F.mse_loss(m(latents[rows], sigma[rows], embeds[rows], mask[rows], 8.0), target[rows])
+
+    return model, loss
+
+
+def action_case(generator):
+    model = build_action_dit("tiny")
+    a_t = torch.randn(BATCH, 8, 3, generator=generator)
+    t = torch.rand(BATCH, generator=generator)
+    ego = torch.randn(BATCH, 8, generator=generator)
+    features = [torch.randn(BATCH, 5, 64, generator=generator) for _ in range(4)]
+    target = torch.randn(BATCH, 8, 3, generator=generator)
+
+    def loss(m, rows):
+        return F.mse_loss(m(a_t[rows], t[rows], ego[rows], [f[rows] for f in features]), target[rows])
+
+    return model, loss
+
+
+def train(model, loss, rows, reduce):
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(STEPS):
+        value = loss(model, rows)
+        value.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        losses.append(reduce(value.detach()).item())
+    return losses
+
+
+def main() -> None:
+    case, checkpointing, out = sys.argv[1], sys.argv[2] == "1", Path(sys.argv[3])
+    dist.init_process_group("gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    torch.manual_seed(0)
+    model, loss = {"video": video_case, "action": action_case}[case](torch.Generator().manual_seed(1))
+    reference = train(copy.deepcopy(model), loss, slice(None), lambda v: v)
+
+    mesh = init_device_mesh("cpu", (world,))
+    parallelize(model, model.blocks, mesh, ParallelConfig(param_dtype="float32", activation_checkpointing=checkpointing))
+    share = BATCH // world
+
+    def global_mean(value):
+        dist.all_reduce(value)
+        return value / world
+
+    sharded = train(model, loss, slice(rank * share, (rank + 1) * share), global_mean)
+    local = sum(p.to_local().numel() for p in model.parameters())
+    full = sum(p.numel() for p in model.parameters())
+    record = {"rank": rank, "reference": reference, "sharded": sharded, "local_params": local, "params": full}
+    (out / f"rank{rank}.json").write_text(json.dumps(record))
+    dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    main()

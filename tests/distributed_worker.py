@@ -32,7 +32,7 @@ def video_case(generator):
     def loss(m, rows):
         return F.mse_loss(m(latents[rows], sigma[rows], embeds[rows], mask[rows], 8.0), target[rows])
 
-    return model, loss
+    return model, loss, None
 
 
 def action_case(generator):
@@ -46,7 +46,12 @@ def action_case(generator):
     def loss(m, rows):
         return F.mse_loss(m(a_t[rows], t[rows], ego[rows], [f[rows] for f in features]), target[rows])
 
-    return model, loss
+    def plan(m, rows):
+        with torch.no_grad():
+            projected = m.project_features([f[rows] for f in features])
+            return m(a_t[rows], t[rows], ego[rows], projected=projected)
+
+    return model, loss, plan
 
 
 def train(model, loss, rows, reduce):
@@ -66,8 +71,9 @@ def main() -> None:
     dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
     torch.manual_seed(0)
-    model, loss = {"video": video_case, "action": action_case}[case](torch.Generator().manual_seed(1))
-    reference = train(copy.deepcopy(model), loss, slice(None), lambda v: v)
+    model, loss, plan = {"video": video_case, "action": action_case}[case](torch.Generator().manual_seed(1))
+    reference_model = copy.deepcopy(model)
+    reference = train(reference_model, loss, slice(None), lambda v: v)
 
     mesh = init_device_mesh("cpu", (world,))
     parallelize(model, model.blocks, mesh, ParallelConfig(param_dtype="float32", activation_checkpointing=checkpointing))
@@ -77,10 +83,14 @@ def main() -> None:
         dist.all_reduce(value)
         return value / world
 
-    sharded = train(model, loss, slice(rank * share, (rank + 1) * share), global_mean)
-    local = sum(p.to_local().numel() for p in model.parameters())
+    rows = slice(rank * share, (rank + 1) * share)
+    sharded = train(model, loss, rows, global_mean)
+    local = sum(p.to_local().numel() for p in model.parameters())  # this rank's shards
     full = sum(p.numel() for p in model.parameters())
-    record = {"rank": rank, "reference": reference, "sharded": sharded, "local_params": local, "params": full}
+    planned = None
+    if plan is not None:  # a plan's path: keys and values projected once (an FSDP forward method), then the blocks
+        planned = [plan(m, rows).tolist() for m in (reference_model, model)]
+    record = {"rank": rank, "reference": reference, "sharded": sharded, "local_params": local, "params": full, "planned": planned}
     (out / f"rank{rank}.json").write_text(json.dumps(record))
     dist.destroy_process_group()
 

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from drivelaw.distributed import FSDP2Strategy, ParallelConfig
 
@@ -30,6 +31,9 @@ def test_sharded_training_matches_one_process_step_by_step(case, checkpointing, 
     for record in ranks:
         assert record["sharded"] == pytest.approx(record["reference"], rel=1e-5, abs=1e-6)
         assert record["reference"][0] != record["reference"][-1]  # it trained
+        if case == "action":  # the trained models plan alike, the sharded one through project_features
+            reference_plan, sharded_plan = record["planned"]
+            assert torch.allclose(torch.tensor(sharded_plan), torch.tensor(reference_plan), atol=1e-5)
     # Each rank holds about half of every parameter.
     assert sum(r["local_params"] for r in ranks) == ranks[0]["params"]
     assert max(r["local_params"] for r in ranks) < 0.6 * ranks[0]["params"]

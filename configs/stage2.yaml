@@ -16,6 +16,8 @@ trainer:
   check_val_every_n_epoch: null
   limit_val_batches: 8
   default_root_dir: outputs
+  plugins:
+    - class_path: drivelaw.lit.checkpoint_io.AtomicCheckpointIO  # a kill while saving never leaves half a last.ckpt
   logger:
     class_path: lightning.pytorch.loggers.WandbLogger
     init_args:
@@ -23,6 +25,7 @@ trainer:
       name: stage2
   callbacks:
     - class_path: drivelaw.callbacks.SkipReport  # data/skipped/* per epoch, summed over ranks; <log dir>/skipped.json
+    - class_path: drivelaw.callbacks.OOMReport  # an out-of-memory error names the batch's keys and shapes, and the knobs
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 2000

@@ -3,7 +3,7 @@
 :class:`FSDP2Strategy` is Lightning's ``ModelParallelStrategy`` with a 1-D data-parallel mesh over
 every rank (Lightning's ``"auto"`` would give a 2-D mesh with a tensor-parallel dimension drivelaw
 does not use) and the :class:`ParallelConfig` that :func:`parallelize` reads. The LightningModules
-call :func:`parallelize_for_strategy` from ``configure_model`` with the modules they train; under any
+call :func:`parallelize_for_trainer` from ``configure_model`` with the modules they train; under any
 other strategy (single device, DDP) it does nothing, so the models stay plain ``nn.Module``s and
 single-device runs are unchanged.
 
@@ -144,9 +144,11 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
     return module
 
 
-def parallelize_for_strategy(strategy, modules: Iterable[tuple[nn.Module, Iterable[nn.Module]]]) -> None:
-    """Apply :func:`parallelize` to each ``(module, blocks)`` when ``strategy`` is an
-    :class:`FSDP2Strategy`; do nothing under any other strategy."""
+def parallelize_for_trainer(trainer, modules: Iterable[tuple[nn.Module, Iterable[nn.Module]]]) -> None:
+    """Apply :func:`parallelize` to each ``(module, blocks)`` when ``trainer`` (a LightningModule's
+    ``_trainer``) runs an :class:`FSDP2Strategy`; do nothing under any other strategy or without a
+    trainer (``load_from_checkpoint`` calls ``configure_model`` too)."""
+    strategy = getattr(trainer, "strategy", None)
     if not isinstance(strategy, FSDP2Strategy):
         return
     mesh = strategy.device_mesh["data_parallel"]

@@ -1,9 +1,10 @@
-"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers, the skip report."""
+"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers, the skip and out-of-memory reports."""
 
 from drivelaw.callbacks.evaluation import PlanningMetricsReport, VideoMetricsReport
 from drivelaw.callbacks.feature_cache import DenoiseStepLatentCache
 from drivelaw.callbacks.loggers import FVDLogger, TrajectoryPlotLogger
 from drivelaw.callbacks.noise_reinjection import NoiseReinjection
+from drivelaw.callbacks.oom_report import OOMReport
 from drivelaw.callbacks.planning_writer import PlanningPredictionWriter
 from drivelaw.callbacks.skip_report import SkipReport
 from drivelaw.callbacks.video_writer import VideoPredictionWriter
@@ -12,6 +13,7 @@ __all__ = [
     "DenoiseStepLatentCache",
     "FVDLogger",
     "NoiseReinjection",
+    "OOMReport",
     "PlanningMetricsReport",
     "PlanningPredictionWriter",
     "SkipReport",

@@ -14,13 +14,14 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from drivelaw.distributed import parallelize_for_strategy
+from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.lit.lr_schedules import step_schedule
+from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.planner import l2_at_horizons
 from drivelaw.models.baselines import ConstantVelocity, EgoStatusMLP
 
 
-class BaselinePlanner(L.LightningModule):
+class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
     def __init__(
         self,
         kind: Literal["constant_velocity", "ego_status_mlp"] = "ego_status_mlp",
@@ -29,6 +30,7 @@ class BaselinePlanner(L.LightningModule):
         horizon: int = 8,
         optimizer: OptimizerCallable = torch.optim.AdamW,
         lr_scheduler: LRSchedulerCallable | None = None,
+        max_nonfinite_steps: int = 10,
     ) -> None:
         """
         Args:
@@ -39,9 +41,12 @@ class BaselinePlanner(L.LightningModule):
             optimizer: Optimizer of the MLP.
             lr_scheduler: Optional scheduler, stepped every optimizer step (the planner's, so that
                 the two train alike).
+            max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
+                skips its step; ``drivelaw.lit.nonfinite``).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
+        check_max_nonfinite_steps(max_nonfinite_steps)
         if kind == "constant_velocity":
             self.model = ConstantVelocity(dt=dt, horizon=horizon)
         elif kind == "ego_status_mlp":
@@ -58,8 +63,9 @@ class BaselinePlanner(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int):
         if not self.automatic_optimization:
             return None  # constant velocity has nothing to learn
-        loss = self.model.loss(batch)
-        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
+        loss = self.finite_loss(self.model.loss(batch), batch)
+        if loss is not None:
+            self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
         return loss
 
     def _evaluate(self, batch: dict, prefix: str) -> dict:
@@ -84,7 +90,7 @@ class BaselinePlanner(L.LightningModule):
     def configure_model(self) -> None:
         """Under :class:`~drivelaw.distributed.FSDP2Strategy`: the MLP is one FSDP unit."""
         if any(True for _ in self.model.parameters()):
-            parallelize_for_strategy(self.trainer.strategy, [(self.model, [])])
+            parallelize_for_trainer(self._trainer, [(self.model, [])])
 
     def configure_optimizers(self):
         parameters = list(self.model.parameters())

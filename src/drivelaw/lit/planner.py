@@ -34,9 +34,10 @@ from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
-from drivelaw.distributed import parallelize_for_strategy
+from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
+from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.feature_norm import FeatureNormalizer
@@ -55,7 +56,7 @@ def l2_at_horizons(prediction: torch.Tensor, target: torch.Tensor, steps: tuple[
     return out
 
 
-class ChainedPlanner(L.LightningModule):
+class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     def __init__(
         self,
         representation: Representation = "video",
@@ -89,6 +90,7 @@ class ChainedPlanner(L.LightningModule):
         optimizer: OptimizerCallable = torch.optim.AdamW,
         lr_scheduler: LRSchedulerCallable | None = None,
         seed: int = 0,
+        max_nonfinite_steps: int = 10,
     ) -> None:
         """
         Args:
@@ -146,9 +148,12 @@ class ChainedPlanner(L.LightningModule):
             optimizer: Optimizer over the trainable parameters (paper: AdamW, lr 3e-5, wd 1e-5).
             lr_scheduler: Optional scheduler, stepped every optimizer step.
             seed: Seed of random initializations.
+            max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
+                skips its step; ``drivelaw.lit.nonfinite``).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
+        check_max_nonfinite_steps(max_nonfinite_steps)
         if action_steps < 1 or normalizer_batches < 1:
             raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
         if not 0.0 <= feature_dropout < 1.0:
@@ -300,7 +305,9 @@ class ChainedPlanner(L.LightningModule):
             video = self.video_loss(batch)
             self.log("train/video_loss", video, batch_size=len(batch["key"]))
             loss = loss + self.hparams.video_loss_weight * video
-        self.log("train/loss", loss, batch_size=len(batch["key"]))
+        loss = self.finite_loss(loss, batch)
+        if loss is not None:
+            self.log("train/loss", loss, batch_size=len(batch["key"]))
         return loss
 
     def _evaluate(self, batch: dict, batch_idx: int, prefix: str) -> dict:
@@ -449,7 +456,7 @@ class ChainedPlanner(L.LightningModule):
         sharded = [(self.action_dit, self.action_dit.blocks)]
         if self.hparams.representation == "video":
             sharded.append((self.features.dit, self.features.dit.blocks))
-        parallelize_for_strategy(self.trainer.strategy, sharded)
+        parallelize_for_trainer(self._trainer, sharded)
 
     def configure_optimizers(self):
         parameters = [p for p in self.parameters() if p.requires_grad]

@@ -43,8 +43,9 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from drivelaw.distributed import parallelize_for_strategy
+from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.lit.lr_schedules import scheduler_config
+from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.vae_cache import resolve_vae
 from drivelaw.models.build import build_vae
 from drivelaw.models.presets import PresetName, video_preset
@@ -72,7 +73,7 @@ def zero_timestep_embeddings(vae) -> None:
             torch.nn.init.zeros_(module.bias)
 
 
-class VideoAutoencoder(L.LightningModule):
+class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
     def __init__(
         self,
         preset: PresetName = "paper",
@@ -96,6 +97,7 @@ class VideoAutoencoder(L.LightningModule):
         latent_stats_momentum: float = 0.99,
         gradient_clip: float | None = 1.0,
         seed: int = 0,
+        max_nonfinite_steps: int = 10,
     ) -> None:
         """
         Args:
@@ -120,9 +122,12 @@ class VideoAutoencoder(L.LightningModule):
             latent_stats_momentum: EMA momentum of the per-channel latent statistics.
             gradient_clip: Max gradient norm of each optimizer step (null: no clipping).
             seed: Seed of the random initialization when ``pretrained`` is null.
+            max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
+                skips its step, the discriminator's too; ``drivelaw.lit.nonfinite``).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler", "discriminator_optimizer"])
+        check_max_nonfinite_steps(max_nonfinite_steps)
         for name, value in (("l1_weight", l1_weight), ("mse_weight", mse_weight), ("kl_weight", kl_weight),
                             ("detail_weight", detail_weight), ("dwt_weight", dwt_weight), ("gan_weight", gan_weight)):
             if value < 0:
@@ -207,7 +212,6 @@ class VideoAutoencoder(L.LightningModule):
         optimizers = self.optimizers()
         vae_optimizer, disc_optimizer = optimizers if isinstance(optimizers, list) else (optimizers, None)
         out = self.reconstruct(video)
-        self.update_latent_stats(out["means"].detach())
         terms = self.reconstruction_losses(video, out)
         loss = terms["loss"]
         gan = self.gan_active
@@ -215,6 +219,9 @@ class VideoAutoencoder(L.LightningModule):
             real_first, fake_first = self.discriminator.logits_for(video, out["reconstruction"])
             terms["adversarial"] = generator_adversarial_loss(real_first, fake_first)
             loss = loss + self.hparams.gan_weight * terms["adversarial"]
+        if self.finite_loss(loss, batch) is None:
+            return None
+        self.update_latent_stats(out["means"].detach())
         vae_optimizer.zero_grad(set_to_none=True)
         self.manual_backward(loss)
         self._clip(vae_optimizer)
@@ -278,7 +285,7 @@ class VideoAutoencoder(L.LightningModule):
         sharded = [(self.vae, blocks)]
         if self.discriminator is not None:
             sharded.append((self.discriminator, []))
-        parallelize_for_strategy(self.trainer.strategy, sharded)
+        parallelize_for_trainer(self._trainer, sharded)
 
     def configure_optimizers(self):
         vae_optimizer = self.optimizer(self.vae.parameters())

@@ -33,9 +33,10 @@ from drivelaw.diffusion.flow import (
 )
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
-from drivelaw.distributed import parallelize_for_strategy
+from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
+from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.vae_cache import resolve_vae
 from drivelaw.models.build import build_video_models
 from drivelaw.models.fingerprint import check_latent_provenance, model_fingerprint
@@ -44,7 +45,7 @@ from drivelaw.models.presets import PresetName
 FROZEN_PREFIXES = ("vae.", "text.")
 
 
-class VideoWorldModel(L.LightningModule):
+class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
     FROZEN_PREFIXES = FROZEN_PREFIXES
     """State-dict prefixes of the frozen VAE and T5: rebuilt from the config, never saved."""
 
@@ -66,6 +67,7 @@ class VideoWorldModel(L.LightningModule):
         hybrid_t1: float | None = None,
         hybrid_noise_scale: float | None = None,
         seed: int = 0,
+        max_nonfinite_steps: int = 10,
     ) -> None:
         """
         Args:
@@ -92,9 +94,12 @@ class VideoWorldModel(L.LightningModule):
             hybrid_noise_scale: Noise mixed into the raw latents before that decode (LTX-Video 0.9.1's
                 ``decode_noise_scale``: 0.025; null: ``hybrid_t1``).
             seed: Seed of the random initialization when ``pretrained`` is null.
+            max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
+                skips its step; ``drivelaw.lit.nonfinite``).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
+        check_max_nonfinite_steps(max_nonfinite_steps)
         if history_frames < 1:
             raise ValueError(f"history_frames must be >= 1, got {history_frames}")
         if not 0.0 <= prompt_dropout < 1.0:
@@ -184,8 +189,9 @@ class VideoWorldModel(L.LightningModule):
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        loss = self.flow_loss(batch, drop_prompts=True)
-        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
+        loss = self.finite_loss(self.flow_loss(batch, drop_prompts=True), batch)
+        if loss is not None:
+            self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
         return loss
 
     def validation_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -210,7 +216,7 @@ class VideoWorldModel(L.LightningModule):
         sharded = [(self.dit, self.dit.blocks)]
         if self.ema is not None:
             sharded.append((self.ema.module, self.ema.module.blocks))
-        parallelize_for_strategy(self.trainer.strategy, sharded)
+        parallelize_for_trainer(self._trainer, sharded)
 
     def configure_optimizers(self):
         return step_schedule(self.optimizer(self.dit.parameters()), self.lr_scheduler, self.trainer.max_steps)

@@ -203,7 +203,12 @@ class ClipDataModule(L.LightningDataModule):
             prefetch_factor=PREFETCH_FACTOR if self.num_workers > 0 else None,
             pin_memory=False,
             epoch_source=lambda: self.trainer.current_epoch if self.trainer else 0,
+            progress_source=self._trained_batches if split == "train" else None,
         )
+
+    def _trained_batches(self) -> int:
+        """Batches of the current training pass the trainer has trained on (for exact resume)."""
+        return self.trainer.fit_loop.epoch_loop.batch_progress.current.processed if self.trainer else 0
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         """uint8 frames (``uint8_frames: true``) become [-1, 1] floats here, on the device."""

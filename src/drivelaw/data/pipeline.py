@@ -293,6 +293,20 @@ class ClipStream(IterableDataset):
             self.skips.check()
 
 
+def random_state() -> dict:
+    """torch's global random state (CPU, and every CUDA device when there is one)."""
+    state = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_random_state(state: dict) -> None:
+    torch.set_rng_state(state["cpu"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
 def _buffer_shuffle(stream: Iterator, size: int, rng: random.Random) -> Iterator:
     buffer: list = []
     for item in stream:
@@ -313,15 +327,31 @@ class EpochLoader(DataLoader):
     epoch comes from ``epoch_source`` (the trainer's current epoch) or counts passes. With
     ``persistent_workers`` the stream keeps its epoch in shared memory, so the workers, started
     once per run, see it change.
+
+    Exact resume: with ``progress_source`` (the batches of the current pass the trainer has
+    trained on), the loader is stateful. Lightning stores :meth:`state_dict` (the epoch, that count
+    and torch's random state) in each checkpoint and hands it to :meth:`load_state_dict` when a
+    run resumes, so the resumed pass skips the batches already trained on (they are read and
+    dropped: the same order at the cost of reading them once more) and the first new batch meets
+    the random state the interrupted run had there, so the noise the steps draw is the same too.
     """
 
-    def __init__(self, dataset: ClipStream, *args, epoch_source: Callable[[], int] | None = None, **kwargs) -> None:
+    def __init__(
+        self,
+        dataset: ClipStream,
+        *args,
+        epoch_source: Callable[[], int] | None = None,
+        progress_source: Callable[[], int] | None = None,
+        **kwargs,
+    ) -> None:
         super().__init__(dataset, *args, **kwargs)
         if self.persistent_workers:
             dataset.share_epoch()
         if self.num_workers > 0:
             dataset.share_skips()
         self._epoch_source = epoch_source
+        self._progress_source = progress_source
+        self._resume: dict | None = None
         self._passes = 0
 
     def __iter__(self):
@@ -330,12 +360,32 @@ class EpochLoader(DataLoader):
         self._passes += 1
         if self.dataset.skips.ledger.shared:
             self.dataset.skips.ledger.reset()
-        return self._checked(super().__iter__())
+        resume, self._resume = self._resume, None
+        if resume is not None and resume["epoch"] != epoch:
+            resume = None  # the checkpoint ended its pass: this one starts from the beginning
+        return self._checked(super().__iter__(), resume)
 
-    def _checked(self, batches: Iterator):
-        """The pass's batches, then the stop decision on the whole pass's counts (all workers)."""
-        yield from batches
+    def _checked(self, batches: Iterator, resume: dict | None = None):
+        """The pass's batches (after those a resumed run trained on), then the stop decision on the
+        whole pass's counts (all workers)."""
+        skip = resume["batches"] if resume is not None else 0
+        for index, batch in enumerate(batches):
+            if index < skip:
+                continue
+            if index == skip and resume is not None:
+                set_random_state(resume["random_state"])
+            yield batch
         self.dataset.skips.check()
+
+    # -- exact resume (Lightning's stateful-loader protocol) ---------------------------------
+
+    def state_dict(self) -> dict:
+        if self._progress_source is None:
+            return {}
+        return {"epoch": self.dataset.epoch, "batches": int(self._progress_source()), "random_state": random_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._resume = dict(state) if state else None
 
     def shutdown_workers(self) -> None:
         """Stop the persistent workers now; the next pass starts new ones. Lightning does this at

@@ -1,0 +1,23 @@
+"""A test callback for subprocess runs (test_resume.py): the loss of every training step to a file,
+and optionally SIGKILL of its own process when step ``kill_at`` is about to start."""
+
+import json
+import os
+import signal
+
+import lightning as L
+
+
+class StepLog(L.Callback):
+    def __init__(self, path: str, kill_at: int | None = None) -> None:
+        self.path, self.kill_at = path, kill_at
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self.kill_at is not None and trainer.global_step == self.kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)  # no cleanup, no final checkpoint: a preempted node
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        loss = outputs["loss"] if isinstance(outputs, dict) else outputs
+        with open(self.path, "a") as handle:
+            handle.write(json.dumps({"step": trainer.global_step, "epoch": trainer.current_epoch, "keys": list(batch["key"]),
+                                     "loss": float(loss)}) + "\n")  # fmt: skip

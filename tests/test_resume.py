@@ -1,4 +1,4 @@
-"""Exact resume: a tiny fit killed mid-epoch (SIGKILL) and resumed from its last checkpoint trains on
+"""Exact resume: a tiny fit killed mid-epoch (SIGKILL) and resumed with ``--ckpt_path last`` trains on
 the same batches with the same losses, step for step, as the run that was never interrupted."""
 
 import json
@@ -22,7 +22,7 @@ def fit(root: Path, log: Path, cache: Path, *extra: str) -> subprocess.Completed
             "--model.init_args.init_checkpoint=none", "--model.init_args.vae=null",
             f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}",
             "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint",
-            f"--trainer.callbacks.dirpath={root / 'resume'}", "--trainer.callbacks.every_n_train_steps=2",
+            f"--trainer.callbacks.dirpath={root / 'stage2' / 'resume'}", "--trainer.callbacks.every_n_train_steps=2",
             "--trainer.callbacks.save_last=true",
             "--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={log}", *extra]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]), "WANDB_MODE": "offline"}
@@ -44,10 +44,10 @@ def test_a_killed_fit_resumes_with_the_same_batches_and_losses(tmp_path):
 
     killed = fit(tmp_path / "run", tmp_path / "run.jsonl", cache, "--trainer.callbacks.kill_at=5")
     assert killed.returncode == -9, killed.stderr[-3000:]  # SIGKILL at the start of step 6
-    checkpoint = tmp_path / "run" / "resume" / "last.ckpt"
-    assert checkpoint.is_file() and not list((tmp_path / "run" / "resume").glob(".*partial"))
+    folder = tmp_path / "run" / "stage2" / "resume"
+    assert (folder / "last.ckpt").is_file() and not list(folder.glob(".*partial"))
 
-    resumed = fit(tmp_path / "run", tmp_path / "resumed.jsonl", cache, f"--ckpt_path={checkpoint}")
+    resumed = fit(tmp_path / "run", tmp_path / "resumed.jsonl", cache, "--ckpt_path=last")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     after = steps(tmp_path / "resumed.jsonl")
     assert sorted(after) == [5, 6, 7, 8, 9]  # the checkpoint of step 4, then the rest

@@ -17,6 +17,7 @@ What this subclass adds to LightningCLI:
   an untrained Video DiT; any other run stops and names the parameter to set (a path, or ``none``
   for the ablations);
 - errors a user makes at start-up (paths, checkpoints, values) print as one line, not a traceback;
+- ``--ckpt_path last`` names the newest ``last*.ckpt`` under the stage's root (resume after a kill);
 - the checkpoint (fit) and the prediction folder (predict) are printed at the end.
 """
 
@@ -182,6 +183,19 @@ class DriveLawCLI(LightningCLI):
                 f"checkpoint (--model.init_args.{parameter}=PATH), or to none for an ablation without {parent}"
             )
 
+    def resolve_last_ckpt_path(self) -> None:
+        """``--ckpt_path last``: the newest ``last*.ckpt`` under this stage's output root (every run
+        of a stage writes under its own logger folder, where Lightning's own ``last`` would not look)."""
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        if config.get("ckpt_path") != "last":
+            return
+        root = Path(config["trainer"]["default_root_dir"])
+        found = newest_checkpoint(root)
+        if found is None:
+            raise StartupError(f"--ckpt_path last: no last*.ckpt under {root}; give the checkpoint's path, or drop --ckpt_path to start afresh")
+        log.info("ckpt_path: last -> %s", found)
+        config["ckpt_path"] = str(found)
+
     def consolidate_sharded_ckpt_path(self) -> None:
         """``--ckpt_path`` naming a sharded (FSDP2) checkpoint folder, read by a run that is not
         sharded itself (``drivelaw predict`` on one device): read its consolidated file instead."""
@@ -196,6 +210,7 @@ class DriveLawCLI(LightningCLI):
     def instantiate_classes(self) -> None:
         self.check_data_paths()
         self.resolve_parent_checkpoint()
+        self.resolve_last_ckpt_path()
         self.consolidate_sharded_ckpt_path()
         try:
             super().instantiate_classes()

@@ -293,18 +293,29 @@ class ClipStream(IterableDataset):
             self.skips.check()
 
 
-def random_state() -> dict:
-    """torch's global random state (CPU, and every CUDA device when there is one)."""
+def random_states() -> list[dict]:
+    """torch's global random state (CPU, and the CUDA devices when there are any) of every rank,
+    indexed by rank: a checkpoint is written by rank 0, and each rank resumes with its own."""
     state = {"cpu": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return [state]
+    states: list = [None] * torch.distributed.get_world_size()
+    torch.distributed.all_gather_object(states, state)  # every rank saves a checkpoint at the same step
+    return states
 
 
-def set_random_state(state: dict) -> None:
-    torch.set_rng_state(state["cpu"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+def set_random_state(states: list[dict]) -> None:
+    """This rank's entry of :func:`random_states`; left as it is (with a warning) when the run
+    resumes on another number of ranks than it was saved on."""
+    rank, world_size = default_rank()
+    if len(states) != world_size:
+        log.warning("the checkpoint holds the random states of %d ranks and this run has %d: the noise after resuming differs", len(states), world_size)
+        return
+    torch.set_rng_state(states[rank]["cpu"])
+    if "cuda" in states[rank] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states[rank]["cuda"])
 
 
 def _buffer_shuffle(stream: Iterator, size: int, rng: random.Random) -> Iterator:
@@ -330,7 +341,7 @@ class EpochLoader(DataLoader):
 
     Exact resume: with ``progress_source`` (the batches of the current pass the trainer has
     trained on), the loader is stateful. Lightning stores :meth:`state_dict` (the epoch, that count
-    and torch's random state) in each checkpoint and hands it to :meth:`load_state_dict` when a
+    and torch's random state on every rank) in each checkpoint and hands it to :meth:`load_state_dict` when a
     run resumes, so the resumed pass skips the batches already trained on (they are read and
     dropped: the same order at the cost of reading them once more) and the first new batch meets
     the random state the interrupted run had there, so the noise the steps draw is the same too.
@@ -373,7 +384,7 @@ class EpochLoader(DataLoader):
             if index < skip:
                 continue
             if index == skip and resume is not None:
-                set_random_state(resume["random_state"])
+                set_random_state(resume["random_states"])
             yield batch
         self.dataset.skips.check()
 
@@ -382,7 +393,7 @@ class EpochLoader(DataLoader):
     def state_dict(self) -> dict:
         if self._progress_source is None:
             return {}
-        return {"epoch": self.dataset.epoch, "batches": int(self._progress_source()), "random_state": random_state()}
+        return {"epoch": self.dataset.epoch, "batches": int(self._progress_source()), "random_states": random_states()}
 
     def load_state_dict(self, state: dict) -> None:
         self._resume = dict(state) if state else None

@@ -1,6 +1,6 @@
 """Run by ``torch.distributed.run`` from test_distributed.py: the tiny Video DiT and Action DiT trained
 a few steps sharded by :func:`drivelaw.distributed.parallelize` (each rank half of a fixed global batch)
-and, on every rank, unsharded on the whole batch; writes ``OUT/rank<r>.json`` with both loss lists."""
+and, on every rank, unsharded on the whole batch; writes ``OUT/<case>-rank<r>.json`` with both loss lists."""
 
 import copy
 import json
@@ -66,12 +66,14 @@ def train(model, loss, rows, reduce):
     return losses
 
 
-def main() -> None:
-    case, checkpointing, out = sys.argv[1], sys.argv[2] == "1", Path(sys.argv[3])
-    dist.init_process_group("gloo")
-    rank, world = dist.get_rank(), dist.get_world_size()
+CASES = {"video": (video_case, True), "action": (action_case, False)}
+"""Each case: its model and whether it trains with activation checkpointing."""
+
+
+def run_case(case: str, rank: int, world: int) -> dict:
     torch.manual_seed(0)
-    model, loss, plan = {"video": video_case, "action": action_case}[case](torch.Generator().manual_seed(1))
+    build, checkpointing = CASES[case]
+    model, loss, plan = build(torch.Generator().manual_seed(1))
     reference_model = copy.deepcopy(model)
     reference = train(reference_model, loss, slice(None), lambda v: v)
 
@@ -90,8 +92,15 @@ def main() -> None:
     planned = None
     if plan is not None:  # a plan's path: keys and values projected once (an FSDP forward method), then the blocks
         planned = [plan(m, rows).tolist() for m in (reference_model, model)]
-    record = {"rank": rank, "reference": reference, "sharded": sharded, "local_params": local, "params": full, "planned": planned}
-    (out / f"rank{rank}.json").write_text(json.dumps(record))
+    return {"rank": rank, "reference": reference, "sharded": sharded, "local_params": local, "params": full, "planned": planned}
+
+
+def main() -> None:
+    out = Path(sys.argv[1])
+    dist.init_process_group("gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    for case in CASES:
+        (out / f"{case}-rank{rank}.json").write_text(json.dumps(run_case(case, rank, world)))
     dist.destroy_process_group()
 
 

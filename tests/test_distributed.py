@@ -15,19 +15,21 @@ from drivelaw.distributed import FSDP2Strategy, ParallelConfig
 HERE = Path(__file__).parent
 
 
-def run_workers(case: str, checkpointing: bool, out: Path) -> list[dict]:
+@pytest.fixture(scope="module")
+def sharded_runs(tmp_path_factory) -> Path:
+    """Both cases of ``distributed_worker.py`` on 2 gloo processes, in one launch."""
+    out = tmp_path_factory.mktemp("sharded")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-               str(HERE / "distributed_worker.py"), case, str(int(checkpointing)), str(out)]  # fmt: skip
-    done = subprocess.run(command, capture_output=True, text=True, timeout=180, env=env)
+               str(HERE / "distributed_worker.py"), str(out)]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
-    return [json.loads((out / f"rank{rank}.json").read_text()) for rank in range(2)]
+    return out
 
 
-@pytest.mark.parametrize(("case", "checkpointing"), [("video", True), ("action", False)])
-def test_sharded_training_matches_one_process_step_by_step(case, checkpointing, tmp_path):
-    ranks = run_workers(case, checkpointing, tmp_path)
-    assert len(ranks) == 2
+@pytest.mark.parametrize("case", ["video", "action"])  # the Video DiT with activation checkpointing, the Action DiT
+def test_sharded_training_matches_one_process_step_by_step(case, sharded_runs):
+    ranks = [json.loads((sharded_runs / f"{case}-rank{rank}.json").read_text()) for rank in range(2)]
     for record in ranks:
         assert record["sharded"] == pytest.approx(record["reference"], rel=1e-5, abs=1e-6)
         assert record["reference"][0] != record["reference"][-1]  # it trained

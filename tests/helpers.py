@@ -107,3 +107,22 @@ def raw_tar_bytes(members: dict[str, bytes]) -> bytes:
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))
     return buffer.getvalue()
+
+
+def tiny_clip_overrides(train_scenes: int = 4, val_scenes: int = 2) -> list[str]:
+    """LightningCLI overrides that shrink the tiny overlay for plumbing tests of the video stages:
+    64x32 synthetic clips of 33 frames, 2 scenes a shard, 2 sampling steps, no progress bar and a
+    random VAE (the pictures are ``tests/test_tiny_chain_slow.py``'s job)."""
+    return [
+        "--trainer.enable_progress_bar=false",
+        "--data.init_args.width=64",
+        "--data.init_args.height=32",
+        f"--data.init_args.synthetic.train_scenes={train_scenes}",
+        f"--data.init_args.synthetic.val_scenes={val_scenes}",
+        "--data.init_args.synthetic.frames=33",
+        "--data.init_args.synthetic.width=64",
+        "--data.init_args.synthetic.height=32",
+        "--data.init_args.synthetic.scenes_per_shard=2",
+        "--model.init_args.sampling_steps=2",
+        "--model.init_args.vae=null",
+    ]

@@ -8,23 +8,15 @@ import pytest
 from drivelaw.commands.lightning import DriveLawCLI
 from drivelaw.commands.main import main
 
+from helpers import tiny_clip_overrides
+
 CONFIGS = Path(__file__).parents[1] / "configs"
 SHRINK = [
     "--trainer.max_steps=4",
     "--trainer.val_check_interval=2",
     "--trainer.limit_val_batches=1",
-    "--trainer.enable_progress_bar=false",
     "--data.init_args.num_workers=0",
-    "--data.init_args.width=64",
-    "--data.init_args.height=32",
-    "--data.init_args.synthetic.train_scenes=4",
-    "--data.init_args.synthetic.val_scenes=2",
-    "--data.init_args.synthetic.frames=33",
-    "--data.init_args.synthetic.width=64",
-    "--data.init_args.synthetic.height=32",
-    "--data.init_args.synthetic.scenes_per_shard=2",
-    "--model.init_args.sampling_steps=2",
-    "--model.init_args.vae=null",  # a random VAE: these check the plumbing (tests/test_tiny_chain_slow.py the pictures)
+    *tiny_clip_overrides(),
 ]
 
 

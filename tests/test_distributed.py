@@ -12,6 +12,8 @@ import torch
 
 from drivelaw.distributed import FSDP2Strategy, ParallelConfig
 
+from helpers import tiny_clip_overrides
+
 HERE = Path(__file__).parent
 
 
@@ -54,20 +56,10 @@ TINY_RUN = [
     "--trainer.max_steps=3",
     "--trainer.val_check_interval=3",
     "--trainer.limit_val_batches=1",
-    "--trainer.enable_progress_bar=false",
     "--data.init_args.batch_size=1",
     "--data.init_args.num_workers=0",
-    "--data.init_args.width=64",
-    "--data.init_args.height=32",
-    "--data.init_args.synthetic.train_scenes=4",
-    "--data.init_args.synthetic.val_scenes=2",
-    "--data.init_args.synthetic.frames=33",
-    "--data.init_args.synthetic.width=64",
-    "--data.init_args.synthetic.height=32",
-    "--data.init_args.synthetic.scenes_per_shard=2",
-    "--model.init_args.sampling_steps=2",
     "--model.init_args.init_checkpoint=none",
-    "--model.init_args.vae=null",  # a random VAE: the plumbing, not the pictures
+    *tiny_clip_overrides(),
 ]
 
 

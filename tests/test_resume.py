@@ -7,19 +7,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+from helpers import tiny_clip_overrides
+
 HERE = Path(__file__).parent
 CONFIGS = HERE.parent / "configs"
 
 
 def fit(root: Path, log: Path, cache: Path, *extra: str) -> subprocess.CompletedProcess:
     args = ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
-            "--trainer.max_steps=9", "--trainer.limit_val_batches=0", "--trainer.enable_progress_bar=false",
+            "--trainer.max_steps=9", "--trainer.limit_val_batches=0",
             "--data.init_args.batch_size=1", "--data.init_args.num_workers=1",
-            "--data.init_args.width=64", "--data.init_args.height=32",
-            "--data.init_args.synthetic.train_scenes=6", "--data.init_args.synthetic.val_scenes=2",
-            "--data.init_args.synthetic.frames=33", "--data.init_args.synthetic.width=64",
-            "--data.init_args.synthetic.height=32", "--data.init_args.synthetic.scenes_per_shard=2",
-            "--model.init_args.init_checkpoint=none", "--model.init_args.vae=null",
+            *tiny_clip_overrides(train_scenes=6), "--model.init_args.init_checkpoint=none",
             f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}",
             "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint",
             f"--trainer.callbacks.dirpath={root / 'stage2' / 'resume'}", "--trainer.callbacks.every_n_train_steps=2",

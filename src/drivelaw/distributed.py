@@ -133,14 +133,13 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
         if config.compile:
             block.compile()
         fully_shard(block, mesh=mesh, mp_policy=policy, reshard_after_forward=config.reshard_after_forward)
-        for name in FORWARD_METHODS:
-            if hasattr(block, name):
-                register_fsdp_forward_method(block, name)
     # The root's parameters are gathered for its whole forward and kept for the backward.
     fully_shard(module, mesh=mesh, mp_policy=policy, reshard_after_forward=False)
-    for name in FORWARD_METHODS:  # so that a plan's first call initializes FSDP from the root
-        if hasattr(module, name):
-            register_fsdp_forward_method(module, name)
+    # On the root too, so that a plan's first call initializes FSDP from the root.
+    for unit in (*blocks, module):
+        for name in FORWARD_METHODS:
+            if hasattr(unit, name):
+                register_fsdp_forward_method(unit, name)
     return module
 
 

@@ -35,11 +35,12 @@ def describe_batch(batch) -> str:
 
 class OOMReport(L.Callback):
     def __init__(self) -> None:
-        self.batch = None
-        self.where = ""
+        self.batch = "no batch yet"
+        self.where = "start-up"
 
     def _remember(self, trainer, batch, where: str) -> None:
-        self.batch, self.where = batch, f"{where} step {trainer.global_step}"
+        # The description, not the batch: holding its tensors would keep them on the GPU a step longer.
+        self.batch, self.where = describe_batch(batch), f"{where} step {trainer.global_step}"
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         self._remember(trainer, batch, "training")
@@ -58,5 +59,5 @@ class OOMReport(L.Callback):
             return
         log.error(
             "out of memory on rank %d at %s, batch %s. Lower the memory with: %s",
-            trainer.global_rank, self.where or "start-up", describe_batch(self.batch), "; ".join(KNOBS),
+            trainer.global_rank, self.where, self.batch, "; ".join(KNOBS),
         )

@@ -36,7 +36,7 @@ from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.tariterators import tarfile_samples
 
-from drivelaw.data.shard_index import count_samples, read_index
+from drivelaw.data.shard_index import read_index, split_samples
 from drivelaw.data.skips import DATA_ERRORS, SkipCounter, SkipLedger
 
 log = logging.getLogger("drivelaw.data")
@@ -130,12 +130,6 @@ def read_shard(url: str) -> Iterator[tuple[dict | None, ShardFailure | None]]:
         yield None, ShardFailure(f"shard ends early: {read} of {expected} samples (its index says {expected})", expected - read)
 
 
-def shard_samples(url: str) -> int:
-    """Samples in a shard: its index's count, or counted by reading it when it has no index."""
-    index = read_index(url)
-    return index["samples"] if index is not None else count_samples(url)
-
-
 class ClipStream(IterableDataset):
     """An epoch-aware, rank- and worker-split stream of transformed clip samples."""
 
@@ -199,7 +193,10 @@ class ClipStream(IterableDataset):
         self.batch_size, self.batches_per_rank = batch_size, None
         if batch_size is None or world_size == 1:
             return
-        samples = sum(shard_samples(url) for url in self.urls)
+        samples, unindexed = split_samples(self.urls)
+        if unindexed:
+            log.warning("%d of %d shards have no index, so their samples were counted by reading them; "
+                        "`drivelaw data index DIR` writes the indexes once", unindexed, len(self.urls))  # fmt: skip
         self.batches_per_rank = samples // (world_size * batch_size)
         if self.batches_per_rank == 0:
             raise ValueError(
@@ -209,16 +206,22 @@ class ClipStream(IterableDataset):
 
     # -- iteration ------------------------------------------------------------------------------
 
+    def sample_share(self, worker: int, num_workers: int) -> tuple[int, int] | None:
+        """``(reader, readers)`` when there are fewer shards than readers, so that every reader
+        reads every shard and keeps every ``readers``-th sample; None when shards are split."""
+        readers = self.world_size * num_workers
+        return (self.rank * num_workers + worker, readers) if len(self.urls) < readers else None
+
     def shards_for_reader(self, worker: int, num_workers: int, cycle: int = 0) -> list[str]:
         """The shards this (rank, worker) reads in the current epoch (its ``cycle``-th time through
-        them, when equal batches per rank make it read them again); every shard when there are
-        fewer shards than readers (then :meth:`_raw_samples` keeps this reader's share)."""
+        them, when equal batches per rank make it read them again); every shard under a
+        :meth:`sample_share`."""
         urls = list(self.urls)
         if self.shuffle:
             random.Random(f"{self.seed}-{self.epoch}" + (f"-{cycle}" if cycle else "")).shuffle(urls)
-        readers = self.world_size * num_workers
-        if len(urls) < readers:
+        if self.sample_share(worker, num_workers) is not None:
             return urls
+        readers = self.world_size * num_workers
         return urls[self.rank * num_workers + worker::readers]
 
     def _raw_samples(self, urls: list[str], share: tuple[int, int] | None = None) -> Iterator[tuple[str, dict]]:
@@ -251,10 +254,7 @@ class ClipStream(IterableDataset):
 
     def _reader_pass(self, worker: int, num_workers: int, cycle: int = 0) -> Iterator[dict]:
         """The examples of one pass of this reader over its shards."""
-        urls = self.shards_for_reader(worker, num_workers, cycle)
-        readers = self.world_size * num_workers
-        share = (self.rank * num_workers + worker, readers) if len(self.urls) < readers else None
-        raw = self._raw_samples(urls, share)
+        raw = self._raw_samples(self.shards_for_reader(worker, num_workers, cycle), self.sample_share(worker, num_workers))
         if self.shuffle and self.shuffle_buffer > 1:
             # Shuffle the samples as they are stored, before the transform decodes them: a buffer
             # of mp4 bytes is some 50x smaller than one of decoded clips (64 clips of 121 uint8 frames

@@ -70,6 +70,19 @@ def count_samples(shard: str | os.PathLike) -> int:
     return sum(1 for _ in tarfile_samples([{"url": str(shard)}]))
 
 
+def split_samples(shards: list[str]) -> tuple[int, int]:
+    """``(samples, unindexed)`` of ``shards``: the indexes' counts, and for each shard without an
+    index its samples counted by reading it (``unindexed`` says how many were read)."""
+    samples = unindexed = 0
+    for shard in shards:
+        index = read_index(shard)
+        if index is None:
+            samples, unindexed = samples + count_samples(shard), unindexed + 1
+        else:
+            samples += index["samples"]
+    return samples, unindexed
+
+
 def index_folder(folder: str | os.PathLike, overwrite: bool = False) -> tuple[list[Path], list[tuple[Path, str]]]:
     """Index every ``*.tar`` of ``folder`` without one (``overwrite``: all of them); returns the
     indexed shards and the ``(shard, reason)`` of those that could not be read to their end."""

@@ -1,6 +1,8 @@
 """Run by ``torch.distributed.run`` from test_distributed.py: the tiny Video DiT and Action DiT trained
 a few steps sharded by :func:`drivelaw.distributed.parallelize` (each rank half of a fixed global batch)
-and, on every rank, unsharded on the whole batch; writes ``OUT/<case>-rank<r>.json`` with both loss lists."""
+and, on every rank, unsharded on the whole batch; writes ``OUT/<case>-rank<r>.json`` with both loss lists.
+Then the sharded build: ranks but 0 build the Video DiT on the meta device and get rank 0's weights
+(``OUT/meta-rank<r>.json``)."""
 
 import copy
 import json
@@ -13,9 +15,15 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.distributed.device_mesh import init_device_mesh
 
-from drivelaw.distributed import ParallelConfig, parallelize
+from drivelaw.distributed import (
+    ParallelConfig,
+    load_from_rank0,
+    parallelize,
+    sharded_build,
+    sharded_init_device,
+)
 from drivelaw.models.action_dit import build_action_dit
-from drivelaw.models.build import build_dit
+from drivelaw.models.build import build_dit, build_video_models
 from drivelaw.models.presets import video_preset
 
 STEPS, BATCH = 3, 4
@@ -95,12 +103,32 @@ def run_case(case: str, rank: int, world: int) -> dict:
     return {"rank": rank, "reference": reference, "sharded": sharded, "local_params": local, "params": full, "planned": planned}
 
 
+def meta_case(rank: int, world: int) -> dict:
+    """Rank 0's Video DiT (seed 0) against what every rank holds after the sharded build."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+    reference = build_video_models("tiny", seed=0).dit.state_dict()
+    with sharded_build():
+        device = sharded_init_device()
+        models = build_video_models("tiny", seed=3, dit_device=device)  # another seed: only rank 0's weights may count
+    built_on_meta = all(p.is_meta for p in models.dit.parameters())
+    if rank == 0:  # rank 0 stands for a rank-0 build of seed 0
+        models.dit.load_state_dict(reference)
+    full_state = models.dit.state_dict() if rank == 0 else {}
+    parallelize(models.dit, models.dit.blocks, init_device_mesh("cpu", (world,)), ParallelConfig(param_dtype="float32"))
+    load_from_rank0(models.dit, full_state, torch.device("cpu"))
+    loaded = get_model_state_dict(models.dit, options=StateDictOptions(full_state_dict=True))
+    equal = sorted(loaded) == sorted(reference) and all(torch.equal(loaded[k], reference[k]) for k in reference)
+    return {"rank": rank, "device": str(device), "built_on_meta": built_on_meta, "equal_to_rank0": equal}
+
+
 def main() -> None:
     out = Path(sys.argv[1])
     dist.init_process_group("gloo")
     rank, world = dist.get_rank(), dist.get_world_size()
     for case in CASES:
         (out / f"{case}-rank{rank}.json").write_text(json.dumps(run_case(case, rank, world)))
+    (out / f"meta-rank{rank}.json").write_text(json.dumps(meta_case(rank, world)))
     dist.destroy_process_group()
 
 

@@ -43,6 +43,24 @@ def test_sharded_training_matches_one_process_step_by_step(case, sharded_runs):
     assert max(r["local_params"] for r in ranks) < 0.6 * ranks[0]["params"]
 
 
+def test_sharded_build_puts_the_dit_on_rank_0_only(sharded_runs):
+    """Rank 1 builds the Video DiT on the meta device (another seed, no weights) and ends with rank 0's."""
+    ranks = [json.loads((sharded_runs / f"meta-rank{rank}.json").read_text()) for rank in range(2)]
+    assert [r["device"] for r in ranks] == ["None", "meta"]
+    assert [r["built_on_meta"] for r in ranks] == [False, True]
+    assert all(r["equal_to_rank0"] for r in ranks)
+
+
+def test_sharded_init_device_is_none_outside_a_sharded_build():
+    from drivelaw.distributed import sharded_build, sharded_init_device
+
+    assert sharded_init_device() is None
+    with sharded_build():
+        assert sharded_init_device() is None  # this process is rank 0
+    with sharded_build(False):
+        assert sharded_init_device() is None
+
+
 def test_parallel_config_refuses_unknown_dtypes():
     with pytest.raises(ValueError, match="param_dtype='bf16'"):
         ParallelConfig(param_dtype="bf16")

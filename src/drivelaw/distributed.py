@@ -14,13 +14,23 @@ single-device runs are unchanged.
 3. ``fully_shard`` per block, then the root, with a ``MixedPrecisionPolicy`` whose parameters are
    ``param_dtype`` (bf16 by default) and whose gradients are reduced in float32.
 
+Building: the whole model exists on rank 0's host only. While the ``drivelaw`` CLI builds the
+model of an FSDP2 run it holds :func:`sharded_build`; under it, :func:`sharded_init_device` tells the
+LightningModules to build their sharded transformers on the meta device on every other rank (no
+weights read, no memory). :func:`parallelize_for_trainer` shards each transformer, materializes its
+shard on the training device and fills it from rank 0's full weights
+(``set_model_state_dict(..., broadcast_from_rank0=True)``), so every rank starts from exactly
+rank 0's weights.
+
 Process launch and communication are Lightning's and PyTorch's (SLURM, torchrun, or Lightning's
 own launcher for ``devices: N`` on one machine).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import contextvars
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Literal
@@ -28,6 +38,7 @@ from typing import Literal
 import torch
 from lightning.fabric.plugins.collectives.torch_collective import default_pg_timeout
 from lightning.pytorch.strategies import ModelParallelStrategy
+from lightning.pytorch.utilities import rank_zero_only
 from torch import nn
 
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
@@ -98,6 +109,28 @@ class FSDP2Strategy(ModelParallelStrategy):
         super().setup_environment()
 
 
+_SHARDED_BUILD = contextvars.ContextVar("drivelaw_sharded_build", default=False)
+
+
+@contextmanager
+def sharded_build(enabled: bool = True) -> Iterator[None]:
+    """Models built inside are for an FSDP2 run (:func:`sharded_init_device`); the CLI holds it
+    while it instantiates the model when ``trainer.strategy`` is an :class:`FSDP2Strategy`."""
+    token = _SHARDED_BUILD.set(enabled)
+    try:
+        yield
+    finally:
+        _SHARDED_BUILD.reset(token)
+
+
+def sharded_init_device() -> torch.device | None:
+    """Where a LightningModule builds the transformers it shards: ``meta`` inside
+    :func:`sharded_build` on every rank but 0 (the rank is read from the launcher's environment, as
+    Lightning does), None (as usual) everywhere else. A model built on the meta device gets its
+    weights from rank 0 in :func:`parallelize_for_trainer`, so it must not load any itself."""
+    return torch.device("meta") if _SHARDED_BUILD.get() and rank_zero_only.rank != 0 else None
+
+
 def is_sharded(module: nn.Module) -> bool:
     from torch.distributed.fsdp import FSDPModule
 
@@ -143,13 +176,33 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
     return module
 
 
+def load_from_rank0(module: nn.Module, full_state: dict[str, torch.Tensor], device: torch.device) -> None:
+    """Materialize the sharded ``module`` on ``device`` and fill its shards from ``full_state``
+    (rank 0's whole state dict; ``{}`` on the other ranks, whose ``module`` may be on the meta device)."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
+
+    module.to_empty(device=device)
+    set_model_state_dict(module, full_state, options=StateDictOptions(full_state_dict=True, broadcast_from_rank0=True))
+    left = [name for name, tensor in (*module.named_parameters(), *module.named_buffers()) if tensor.is_meta]
+    if left:  # a non-persistent buffer is in no state dict, so nothing can fill it
+        raise RuntimeError(f"{type(module).__name__}: {left[:3]} stayed on the meta device after loading rank 0's weights")
+
+
 def parallelize_for_trainer(trainer, modules: Iterable[tuple[nn.Module, Iterable[nn.Module]]]) -> None:
     """Apply :func:`parallelize` to each ``(module, blocks)`` when ``trainer`` (a LightningModule's
-    ``_trainer``) runs an :class:`FSDP2Strategy`; do nothing under any other strategy or without a
-    trainer (``load_from_checkpoint`` calls ``configure_model`` too)."""
+    ``_trainer``) runs an :class:`FSDP2Strategy`, then give every rank rank 0's weights
+    (:func:`load_from_rank0`); do nothing under any other strategy or without a trainer
+    (``load_from_checkpoint`` calls ``configure_model`` too)."""
     strategy = getattr(trainer, "strategy", None)
     if not isinstance(strategy, FSDP2Strategy):
         return
     mesh = strategy.device_mesh["data_parallel"]
     for module, blocks in modules:
+        if is_sharded(module):  # configure_model runs again for ``test`` after ``fit``
+            continue
+        full_state = module.state_dict() if strategy.global_rank == 0 else {}
+        if any(tensor.is_meta for tensor in full_state.values()):
+            raise RuntimeError(f"rank 0 built {type(module).__name__} on the meta device; it must hold the weights every rank loads")
         parallelize(module, blocks, mesh, strategy.parallel_config)
+        load_from_rank0(module, full_state, strategy.root_device)
+        del full_state

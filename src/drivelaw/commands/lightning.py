@@ -23,6 +23,7 @@ What this subclass adds to LightningCLI:
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import re
@@ -201,19 +202,39 @@ class DriveLawCLI(LightningCLI):
         sharded itself (``drivelaw predict`` on one device): read its consolidated file instead."""
         config = self.config[self.subcommand] if self.subcommand else self.config
         path = config.get("ckpt_path")
-        strategy = config["trainer"].get("strategy")
-        sharded_run = "FSDP2Strategy" in str(getattr(strategy, "class_path", strategy))
-        if isinstance(path, str) and is_sharded_checkpoint(path) and not sharded_run:
+        if isinstance(path, str) and is_sharded_checkpoint(path) and not self.runs_fsdp2():
             config["ckpt_path"] = checkpoint_file(path)
             log.info("ckpt_path: %s is a sharded checkpoint; reading its consolidated copy %s", path, config["ckpt_path"])
 
+    def runs_fsdp2(self) -> bool:
+        """Whether ``trainer.strategy`` is :class:`~drivelaw.distributed.FSDP2Strategy` (or a subclass)."""
+        from drivelaw.distributed import FSDP2Strategy
+
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        strategy = config["trainer"].get("strategy")
+        class_path = getattr(strategy, "class_path", strategy)
+        if isinstance(strategy, FSDP2Strategy):
+            return True
+        if not isinstance(class_path, str) or "." not in class_path:
+            return False  # a registered name ("ddp", "auto")
+        module, _, name = class_path.rpartition(".")
+        try:
+            cls = getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError):
+            return False  # jsonargparse names the bad class_path when it instantiates it
+        return isinstance(cls, type) and issubclass(cls, FSDP2Strategy)
+
     def instantiate_classes(self) -> None:
+        from drivelaw.distributed import sharded_build
+
         self.check_data_paths()
         self.resolve_parent_checkpoint()
         self.resolve_last_ckpt_path()
         self.consolidate_sharded_ckpt_path()
         try:
-            super().instantiate_classes()
+            # Under FSDP2, ranks but 0 build the sharded transformers on the meta device.
+            with sharded_build(self.runs_fsdp2()):
+                super().instantiate_classes()
         except (FileNotFoundError, ValueError) as error:
             raise StartupError(root_cause(error)) from error
 

@@ -34,7 +34,7 @@ from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.schedules import FlowSchedule
-from drivelaw.distributed import parallelize_for_trainer
+from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
@@ -179,9 +179,13 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             from drivelaw.lit.video import check_same_vae, checkpoint_path_or_none, load_dit_weights
             from drivelaw.models.build import build_video_models
 
-            models = build_video_models(hp.preset, hp.pretrained, seed=hp.seed, vae=resolve_vae(hp.vae, hp.preset))
+            # An FSDP2 rank but 0 builds the DiT on the meta device; configure_model fills it from rank 0.
+            dit_device = sharded_init_device()
+            models = build_video_models(
+                hp.preset, hp.pretrained, seed=hp.seed, vae=resolve_vae(hp.vae, hp.preset), dit_device=dit_device
+            )
             video_checkpoint = checkpoint_path_or_none(hp.video_checkpoint, "video_checkpoint")
-            if video_checkpoint:
+            if video_checkpoint and dit_device is None:
                 record = load_dit_weights(models.dit, video_checkpoint, "video_checkpoint")
                 check_same_vae(record, models.vae, "video_checkpoint")
             return VideoDiTFeatures(

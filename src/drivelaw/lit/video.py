@@ -33,7 +33,7 @@ from drivelaw.diffusion.flow import (
 )
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
-from drivelaw.distributed import parallelize_for_trainer
+from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
@@ -108,7 +108,9 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"hybrid_t1 must be in (0, 1), got {hybrid_t1}")
         if hybrid_noise_scale is not None and not 0.0 <= hybrid_noise_scale < 1.0:
             raise ValueError(f"hybrid_noise_scale must be in [0, 1), got {hybrid_noise_scale}")
-        models = build_video_models(preset, pretrained, seed=seed, vae=resolve_vae(vae, preset))
+        # An FSDP2 rank but 0 builds the DiT on the meta device; configure_model fills it from rank 0.
+        dit_device = sharded_init_device()
+        models = build_video_models(preset, pretrained, seed=seed, vae=resolve_vae(vae, preset), dit_device=dit_device)
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
         if hybrid_t1 is not None and not self.vae.timestep_conditioning:
             raise ValueError(
@@ -117,7 +119,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             )
         self.schedule = FlowSchedule.from_folder(pretrained)
         init_checkpoint = checkpoint_path_or_none(init_checkpoint, "init_checkpoint")
-        if init_checkpoint:
+        if init_checkpoint and dit_device is None:
             check_same_vae(load_dit_weights(self.dit, init_checkpoint, "init_checkpoint"), self.vae, "init_checkpoint")
         self.dit.set_gradient_checkpointing(gradient_checkpointing)
         self.ema = None

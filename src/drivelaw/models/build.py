@@ -14,6 +14,7 @@ stage-0 export) replaces the VAE of the preset or of the pretrained folder.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,14 +74,24 @@ def build_vae(preset: VideoModelPreset, pretrained: str | None = None, vae: str 
     return VideoVAE(AutoencoderKLLTXVideo(**preset.vae))
 
 
-def build_dit(preset: VideoModelPreset, pretrained: str | None = None, vae: VideoVAE | None = None) -> VideoDiT:
+def build_dit(
+    preset: VideoModelPreset, pretrained: str | None = None, vae: VideoVAE | None = None, device: torch.device | None = None
+) -> VideoDiT:
+    """The Video DiT of ``pretrained`` (else random ``preset`` weights); on ``device: meta`` only its
+    structure (the pretrained config, no weights read), to be filled later (an FSDP2 rank but 0)."""
     from diffusers import LTXVideoTransformer3DModel
 
+    meta = device is not None and torch.device(device).type == "meta"
     if pretrained:
-        folder = check_pretrained_folder(pretrained, ("transformer",))
-        transformer = LTXVideoTransformer3DModel.from_pretrained(folder / "transformer", local_files_only=True)
+        folder = check_pretrained_folder(pretrained, ("transformer",)) / "transformer"
+        if meta:
+            with torch.device("meta"):
+                transformer = LTXVideoTransformer3DModel.from_config(LTXVideoTransformer3DModel.load_config(folder))
+        else:
+            transformer = LTXVideoTransformer3DModel.from_pretrained(folder, local_files_only=True)
     else:
-        transformer = LTXVideoTransformer3DModel(**preset.transformer)
+        with torch.device(device) if device is not None else nullcontext():
+            transformer = LTXVideoTransformer3DModel(**preset.transformer)
     spatial, temporal = (vae.spatial_compression, vae.temporal_compression) if vae is not None else (32, 8)
     return VideoDiT(transformer, spatial_compression=spatial, temporal_compression=temporal)
 
@@ -100,10 +111,18 @@ def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None) 
 
 
 def build_video_models(
-    preset: str = "tiny", pretrained: str | None = None, seed: int | None = 0, vae: str | Path | None = None
+    preset: str = "tiny",
+    pretrained: str | None = None,
+    seed: int | None = 0,
+    vae: str | Path | None = None,
+    dit_device: torch.device | None = None,
 ) -> VideoModels:
     """The VAE, Video DiT and prompt encoder: random ``preset`` weights (seeded) or ``pretrained``;
-    ``vae`` (a diffusers VAE folder) replaces the VAE."""
+    ``vae`` (a diffusers VAE folder) replaces the VAE. ``dit_device: meta`` builds the Video DiT's
+    structure only (:func:`build_dit`); the other two are built as usual.
+
+    The prompt encoder draws from its own seeded stream, so building the DiT on the meta device
+    (which draws nothing) leaves its random weights those of every other rank."""
     spec = video_preset(preset)
     if pretrained:
         check_pretrained_folder(pretrained)
@@ -111,7 +130,10 @@ def build_video_models(
         if seed is not None:
             torch.manual_seed(seed)
         autoencoder = build_vae(spec, pretrained, vae)
-        dit = build_dit(spec, pretrained, autoencoder)
+        dit = build_dit(spec, pretrained, autoencoder, device=dit_device)
+    with torch.random.fork_rng(enabled=seed is not None):
+        if seed is not None:
+            torch.manual_seed(seed)
         text = build_text_encoder(spec, pretrained)
     if dit.transformer.config.in_channels != autoencoder.latent_channels:
         raise ValueError(

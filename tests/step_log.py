@@ -1,5 +1,6 @@
-"""A test callback for subprocess runs (test_resume.py): the loss of every training step to a file,
-and optionally SIGKILL of its own process when step ``kill_at`` is about to start."""
+"""A test callback for subprocess runs (test_resume.py, test_distributed.py): the loss of every
+training step to a file (one line per step and rank), and optionally SIGKILL of its own process when
+step ``kill_at`` is about to start."""
 
 import json
 import os
@@ -20,4 +21,4 @@ class StepLog(L.Callback):
         loss = outputs["loss"] if isinstance(outputs, dict) else outputs
         with open(self.path, "a") as handle:
             handle.write(json.dumps({"step": trainer.global_step, "epoch": trainer.current_epoch, "keys": list(batch["key"]),
-                                     "loss": float(loss)}) + "\n")  # fmt: skip
+                                     "rank": trainer.global_rank, "loss": float(loss)}) + "\n")  # fmt: skip

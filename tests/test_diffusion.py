@@ -385,3 +385,23 @@ def test_previous_step_estimate_equals_previous_clean_prediction():
     )
     estimate = ReinjectionHook(EdgeDecoder(), x0_from="previous_step").estimate_x0(state)
     torch.testing.assert_close(estimate, x0_from_velocity(x_prev, v_prev, sigma_prev))
+
+
+def test_keyed_draws_depend_on_the_sample_and_the_step_not_on_the_batch():
+    from drivelaw.diffusion.keyed_noise import KeyedDraws, training_draws
+
+    pair = KeyedDraws(["a", "b"], "train-3")
+    assert torch.equal(pair.randn("noise", (2, 3))[1], KeyedDraws(["b"], "train-3").randn("noise", (2, 3))[0])
+    assert torch.equal(pair.rand("t", ())[:1], KeyedDraws(["a"], "train-3").rand("t", ()))
+    assert not torch.equal(pair.randn("noise", (2, 3)), KeyedDraws(["a", "b"], "train-4").randn("noise", (2, 3)))
+    assert not torch.equal(pair.randn("noise", (4,)), pair.randn("other", (4,)))  # each draw its own stream
+    assert training_draws("batch", ["a"], 3) is None
+    assert training_draws("keyed", ["a", "b"], 3) == pair
+
+
+def test_token_sigmas_from_given_draws_keep_the_clean_frames_clean():
+    uniform = torch.full((2, 3, 1, 1), 0.5)
+    sigma, mask = sample_token_sigmas((2, 3, 1, 1), 1, uniform=uniform)
+    assert sigma[:, 0].eq(0).all() and sigma[:, 1:].eq(0.5).all() and mask[:, 0].eq(0).all()
+    with pytest.raises(ValueError, match="uniform draws of shape"):
+        sample_token_sigmas((2, 4, 1, 1), 1, uniform=uniform)

@@ -69,50 +69,106 @@ def test_parallel_config_refuses_unknown_dtypes():
 
 
 CONFIGS = HERE.parent / "configs"
-TINY_RUN = [
-    "--trainer.accelerator=cpu",
-    "--trainer.max_steps=3",
-    "--trainer.val_check_interval=3",
-    "--trainer.limit_val_batches=1",
-    "--data.init_args.batch_size=1",
-    "--data.init_args.num_workers=0",
-    "--model.init_args.init_checkpoint=none",
-    *tiny_clip_overrides(),
-]
+EXACT = ["--data.init_args.rank_split=batch", "--model.init_args.training_noise=keyed"]
+"""One process's batches sliced over the ranks, and noise per sample key: N ranks train as one process."""
 
 
-def tiny_stage2_args(root: Path, cache: Path, trainer: str | None = None) -> list[str]:
-    """The tiny stage 2 on 2 processes under ``configs/trainer/<trainer>``, or on one without it."""
-    stacked = ["--config", str(CONFIGS / "trainer" / trainer), "--trainer.devices=2"] if trainer else ["--trainer.devices=1"]
-    return ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"), *stacked, *TINY_RUN,
-            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}"]  # fmt: skip
+def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = None) -> list[str]:
+    """A 4-step tiny ``stage`` fit logging its step losses to ``root/steps.jsonl``: on 2 processes at
+    batch 1 under ``configs/trainer/<trainer>``, or on one at batch 2 without it."""
+    if trainer:
+        stacked = ["--config", str(CONFIGS / "trainer" / trainer), "--trainer.devices=2", "--data.init_args.batch_size=1"]
+        if trainer == "fsdp.yaml":
+            stacked.append("--trainer.strategy.init_args.param_dtype=float32")  # exact comparison: no bf16 gather
+    else:
+        stacked = ["--trainer.devices=1", "--data.init_args.batch_size=2"]
+    if stage == "stage2":
+        specific = ["--model.init_args.init_checkpoint=none", "--trainer.val_check_interval=4", "--trainer.limit_val_batches=1"]
+    else:  # 4 history frames at 2 Hz and 8 poses at 2 Hz need 49 frames at 8 fps
+        specific = ["--model.init_args.video_checkpoint=none", "--data.init_args.synthetic.frames=49",
+                    "--model.init_args.normalizer_batches=2", "--trainer.limit_val_batches=0"]  # fmt: skip
+    return ["--config", str(CONFIGS / f"{stage}.yaml"), "--config", str(CONFIGS / "tiny.yaml"), *stacked,
+            "--trainer.accelerator=cpu", "--trainer.max_steps=4", "--data.init_args.num_workers=0",
+            *tiny_clip_overrides(), *specific, *EXACT,
+            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}",
+            "--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={root / 'steps.jsonl'}"]  # fmt: skip
 
 
-def fit_on_two_processes(args: list[str]) -> None:
+def fit(args: list[str]) -> None:
     drivelaw = Path(sys.executable).with_name("drivelaw")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline",
+           "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
     done = subprocess.run([str(drivelaw), "fit", *args], capture_output=True, text=True, timeout=240, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
 
 
-def test_fsdp_fit_on_two_processes_gives_a_checkpoint_that_predict_and_export_read(tmp_path):
+def global_steps(root: Path) -> dict[int, tuple[list[str], float]]:
+    """Per step: the global batch's keys (rank 0's first) and its loss (the mean over ranks)."""
+    records: dict[int, list[dict]] = {}
+    for record in map(json.loads, (root / "steps.jsonl").read_text().splitlines()):
+        records.setdefault(record["step"], []).append(record)
+    steps = {}
+    for step, ranks in records.items():
+        ranks.sort(key=lambda r: r["rank"])
+        steps[step] = ([key for r in ranks for key in r["keys"]], sum(r["loss"] for r in ranks) / len(ranks))
+    return steps
+
+
+def assert_same_training(root: Path, reference: Path) -> None:
+    ours, theirs = global_steps(root), global_steps(reference)
+    assert sorted(ours) == sorted(theirs) == [1, 2, 3, 4]
+    for step, (keys, loss) in theirs.items():
+        assert ours[step][0] == keys, step  # the same global batch
+        assert ours[step][1] == pytest.approx(loss, rel=1e-5), step
+    assert len({loss for _, loss in theirs.values()}) == 4  # it trained on 4 different batches
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    """The synthetic shards (and nothing else) all runs of this module share."""
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def single_runs(tmp_path_factory, cache):
+    """``stage -> root`` of the one-process reference fit, run on first use."""
+    base, roots = tmp_path_factory.mktemp("single"), {}
+
+    def run(stage: str) -> Path:
+        if stage not in roots:
+            roots[stage] = base / stage
+            fit(tiny_fit_args(stage, roots[stage], cache))
+        return roots[stage]
+
+    return run
+
+
+def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_and_export(tmp_path, cache, single_runs):
     from drivelaw.checkpoint_files import is_sharded_checkpoint
     from drivelaw.commands.main import main
 
-    cache = tmp_path / "cache"
-    fsdp = tiny_stage2_args(tmp_path / "fsdp", cache, "fsdp.yaml") + ["--trainer.strategy.init_args.param_dtype=float32"]
-    fit_on_two_processes(fsdp)
-    (folder,) = (tmp_path / "fsdp").rglob("last.ckpt")
+    root = tmp_path / "fsdp"
+    fit(tiny_fit_args("stage2", root, cache, "fsdp.yaml"))
+    assert_same_training(root, single_runs("stage2"))
+    (folder,) = root.rglob("last.ckpt")
     assert is_sharded_checkpoint(folder) and len(list(folder.glob("*.distcp"))) == 2  # one shard per rank
 
-    single = tiny_stage2_args(tmp_path / "fsdp", cache)
+    single = tiny_fit_args("stage2", root, cache)[:-2]  # without the step log
     assert main(["predict", *single, f"--ckpt_path={folder}", "--trainer.limit_predict_batches=1"]) == 0
-    assert list((tmp_path / "fsdp").rglob("predictions/*.png"))
+    assert list(root.rglob("predictions/*.png"))
     assert main(["export", "--ckpt", str(folder), "--out", str(tmp_path / "export")]) == 0
     assert (tmp_path / "export" / "transformer" / "config.json").is_file()
 
 
-def test_ddp_fit_on_two_processes(tmp_path):
-    fit_on_two_processes(tiny_stage2_args(tmp_path / "ddp", tmp_path / "cache", "ddp.yaml"))
+def test_ddp_stage2_fit_matches_one_process(tmp_path, cache, single_runs):
+    fit(tiny_fit_args("stage2", tmp_path / "ddp", cache, "ddp.yaml"))
+    assert_same_training(tmp_path / "ddp", single_runs("stage2"))
     (checkpoint,) = (tmp_path / "ddp").rglob("last.ckpt")
     assert checkpoint.is_file()
+
+
+@pytest.mark.parametrize("trainer", ["fsdp.yaml", "ddp.yaml"])
+def test_stage3_fit_on_two_processes_matches_one_process(tmp_path, cache, single_runs, trainer):
+    """The tiny planner with its Video DiT (video_mode: isolated: action and video losses)."""
+    fit(tiny_fit_args("stage3", tmp_path / "run", cache, trainer))
+    assert_same_training(tmp_path / "run", single_runs("stage3"))

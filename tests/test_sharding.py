@@ -78,9 +78,9 @@ def test_persistent_workers_see_each_new_epoch(shards):
     assert persistent[0] != persistent[1] != persistent[2]
 
 
-def rank_batches(shards, rank, world_size, batch_size, workers, epoch=0):
+def rank_batches(shards, rank, world_size, batch_size, workers, epoch=0, rank_split="shard"):
     stream = ClipStream(shards, key_only, shuffle=True, seed=3)
-    stream.set_distributed(rank, world_size, batch_size)
+    stream.set_distributed(rank, world_size, batch_size, rank_split)
     stream.set_epoch(epoch)
     loader = DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate_clips)
     return [list(batch["key"]) for batch in loader]
@@ -117,3 +117,18 @@ def test_one_rank_reads_every_sample_once_whatever_the_batch_size(shards):
     stream = ClipStream(shards, key_only)
     stream.set_distributed(0, 1, batch_size=5)
     assert stream.batches_per_rank is None and len(keys_of(stream, workers=0)) == 24
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_rank_split_batch_gives_the_ranks_slices_of_one_process_batches(shards, workers):
+    """2 ranks at batch 2 under rank_split: batch see exactly one process's batches of 4, in order."""
+    whole = rank_batches(shards, 0, 1, batch_size=4, workers=workers, epoch=1)
+    ranks = [rank_batches(shards, rank, 2, batch_size=2, workers=workers, epoch=1, rank_split="batch") for rank in range(2)]
+    complete = [batch for batch in whole if len(batch) == 4]  # 24 samples: 6 (no workers) or 3 + 3 whole batches
+    assert len(ranks[0]) == len(ranks[1]) == len(complete) >= 4
+    assert [a + b for a, b in zip(*ranks)] == complete
+
+
+def test_rank_split_must_be_shard_or_batch(shards):
+    with pytest.raises(ValueError, match="rank_split='sample'"):
+        ClipStream(shards, key_only).set_distributed(0, 2, 2, "sample")

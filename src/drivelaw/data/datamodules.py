@@ -18,7 +18,7 @@ import lightning as L
 import torch
 
 from drivelaw.data.collate import collate_clips
-from drivelaw.data.pipeline import ClipStream, EpochLoader, Transform, expand_shards
+from drivelaw.data.pipeline import RANK_SPLITS, ClipStream, EpochLoader, RankSplit, Transform, expand_shards
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
 from drivelaw.data.schema import SchemaError
@@ -88,6 +88,7 @@ class ClipDataModule(L.LightningDataModule):
         seed: int = 0,
         max_skip_fraction: float = 0.1,
         predict_split: Stage = "val",
+        rank_split: RankSplit = "shard",
     ) -> None:
         """
         Args:
@@ -104,6 +105,10 @@ class ClipDataModule(L.LightningDataModule):
             max_skip_fraction: Stop when more than this fraction of samples is bad.
             predict_split: Split that ``predict`` reads, always in the deterministic (validation)
                 view and in shard order: ``drivelaw cache-features --split train`` sets ``train``.
+            rank_split: How several ranks share a split: ``shard`` (each rank reads its own shards)
+                or ``batch`` (each reads one process's stream and keeps its slice of every global
+                batch: N ranks at ``batch_size`` b see exactly one process's batches at N x b, at N
+                times the reading; for checks against one process, see ``drivelaw.data.pipeline``).
         """
         super().__init__()
         if predict_split not in ("train", "val", "test"):
@@ -119,6 +124,8 @@ class ClipDataModule(L.LightningDataModule):
                 "source: synthetic generates its own shards and ignores %s; set data.init_args.source: shards to "
                 "read them", ", ".join(given),
             )
+        if rank_split not in RANK_SPLITS:
+            raise ValueError(f"rank_split must be 'shard' or 'batch', got {rank_split!r}")
         if batch_size < 1 or num_workers < 0:
             raise ValueError(f"batch_size={batch_size} must be >= 1 and num_workers={num_workers} >= 0")
         self.save_hyperparameters()
@@ -132,6 +139,7 @@ class ClipDataModule(L.LightningDataModule):
         self.seed = seed
         self.max_skip_fraction = max_skip_fraction
         self.predict_split: Stage = predict_split
+        self.rank_split: RankSplit = rank_split
         self.datasets: dict[str, ClipStream] = {}
         self.expand_examples = False
         """Set by tools whose view returns several examples per clip (``drivelaw cache-features --anchors all``)."""
@@ -180,7 +188,7 @@ class ClipDataModule(L.LightningDataModule):
                 max_skip_fraction=self.max_skip_fraction,
                 expand_examples=self.expand_examples,
             )
-            stream.set_distributed(rank, world_size, self.batch_size)
+            stream.set_distributed(rank, world_size, self.batch_size, self.rank_split)
             self.datasets["predict" if predicting else split] = stream
 
     def _loader(self, split: Stage) -> EpochLoader | list:
@@ -306,7 +314,7 @@ class PlanningDataModule(ClipDataModule):
         stream = ClipStream(self._shards("train"), view.trajectory_only, shuffle=True, shuffle_buffer=self.shuffle_buffer,
                             seed=self.seed, max_skip_fraction=self.max_skip_fraction)  # fmt: skip
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
-        stream.set_distributed(rank, world_size, self.batch_size)
+        stream.set_distributed(rank, world_size, self.batch_size, self.rank_split)
         trajectories = []
         for example in stream:
             trajectories.append(example["trajectory"])
@@ -338,6 +346,7 @@ class DerivedShardDataModule(ClipDataModule):
         seed: int = 0,
         max_skip_fraction: float = 0.1,
         predict_split: Stage = "val",
+        rank_split: RankSplit = "shard",
     ) -> None:
         """
         Args:
@@ -350,6 +359,7 @@ class DerivedShardDataModule(ClipDataModule):
             seed: Seed of the shard order and shuffling (mixed with the epoch).
             max_skip_fraction: Stop when more than this fraction of samples is bad.
             predict_split: Split that ``predict`` reads.
+            rank_split: How several ranks share a split (:class:`ClipDataModule`).
         """
         if not train_shards and not val_shards and not test_shards:
             raise ValueError(f"{type(self).__name__} needs train_shards/val_shards: shards written by `{self.made_by}`")
@@ -365,6 +375,7 @@ class DerivedShardDataModule(ClipDataModule):
             seed=seed,
             max_skip_fraction=max_skip_fraction,
             predict_split=predict_split,
+            rank_split=rank_split,
         )
         self.provenance: dict | None = None
         """The provenance record of the first sample (set in ``setup``); every sample must match it."""

@@ -17,6 +17,12 @@ batches per rank and pass at ``floor(samples / (world_size * batch_size))`` (sam
 indexes): a reader whose shards run out first reads them again, reshuffled, and the rest of a
 pass is dropped, as ``DistributedSampler`` pads and trims. One rank alone reads every sample once.
 
+``rank_split="batch"`` splits the other way, for checks against one process: every rank reads the
+stream one process would read and keeps its slice of each global batch (rank ``r`` of ``N`` at
+batch ``b``: the ``r``-th ``b`` examples of every ``N x b``; an incomplete last global batch is
+dropped). N ranks then train on exactly the batches of one process at batch ``N x b``, at N times
+the reading.
+
 A sample whose reading or transform raises a data error (see :data:`~drivelaw.data.skips.DATA_ERRORS`)
 is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
 """
@@ -30,6 +36,7 @@ import os
 import random
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from braceexpand import braceexpand
@@ -40,6 +47,9 @@ from drivelaw.data.shard_index import read_index, split_samples
 from drivelaw.data.skips import DATA_ERRORS, SkipCounter, SkipLedger
 
 log = logging.getLogger("drivelaw.data")
+
+RankSplit = Literal["shard", "batch"]
+RANK_SPLITS = ("shard", "batch")
 
 Transform = Callable[[dict, int], dict]
 """``transform(raw_sample, epoch) -> example``; raises a data error for a bad sample."""
@@ -160,6 +170,7 @@ class ClipStream(IterableDataset):
         self.batch_size: int | None = None
         self.batches_per_rank: int | None = None
         """Batches of ``batch_size`` every rank yields per pass on several ranks (None: every sample once)."""
+        self.rank_split: RankSplit = "shard"
         self.skips = SkipCounter(max_skip_fraction, min_samples_before_check, SkipLedger(self.urls))
 
     # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
@@ -184,14 +195,21 @@ class ClipStream(IterableDataset):
         each pass, not by each worker). Call before the workers start."""
         self.skips.ledger.share()
 
-    def set_distributed(self, rank: int, world_size: int, batch_size: int | None = None) -> None:
+    def set_distributed(
+        self, rank: int, world_size: int, batch_size: int | None = None, rank_split: RankSplit = "shard"
+    ) -> None:
         """This stream's rank; with ``batch_size`` on several ranks, also the equal batches per rank
-        (module docstring). Raises when the split has fewer samples than one batch on every rank."""
+        (module docstring). Raises when the split has fewer samples than one batch on every rank.
+        ``rank_split="batch"``: each rank keeps its slice of the global batches of one process's stream."""
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world size {world_size}")
-        self.rank, self.world_size = rank, world_size
+        if rank_split not in RANK_SPLITS:
+            raise ValueError(f"rank_split={rank_split!r}; choose shard (each rank its own shards) or batch (slices of one stream)")
+        if rank_split == "batch" and batch_size is None:
+            raise ValueError("rank_split: batch slices global batches, so it needs the batch size")
+        self.rank, self.world_size, self.rank_split = rank, world_size, rank_split
         self.batch_size, self.batches_per_rank = batch_size, None
-        if batch_size is None or world_size == 1:
+        if batch_size is None or world_size == 1 or rank_split == "batch":
             return
         samples, unindexed = split_samples(self.urls)
         if unindexed:
@@ -206,11 +224,18 @@ class ClipStream(IterableDataset):
 
     # -- iteration ------------------------------------------------------------------------------
 
+    @property
+    def reader_rank(self) -> tuple[int, int]:
+        """``(rank, world size)`` whose share of the shards this stream reads: its own, or under
+        ``rank_split="batch"`` a single process's (every rank reads that stream)."""
+        return (0, 1) if self.rank_split == "batch" else (self.rank, self.world_size)
+
     def sample_share(self, worker: int, num_workers: int) -> tuple[int, int] | None:
         """``(reader, readers)`` when there are fewer shards than readers, so that every reader
         reads every shard and keeps every ``readers``-th sample; None when shards are split."""
-        readers = self.world_size * num_workers
-        return (self.rank * num_workers + worker, readers) if len(self.urls) < readers else None
+        rank, world_size = self.reader_rank
+        readers = world_size * num_workers
+        return (rank * num_workers + worker, readers) if len(self.urls) < readers else None
 
     def shards_for_reader(self, worker: int, num_workers: int, cycle: int = 0) -> list[str]:
         """The shards this (rank, worker) reads in the current epoch (its ``cycle``-th time through
@@ -221,8 +246,8 @@ class ClipStream(IterableDataset):
             random.Random(f"{self.seed}-{self.epoch}" + (f"-{cycle}" if cycle else "")).shuffle(urls)
         if self.sample_share(worker, num_workers) is not None:
             return urls
-        readers = self.world_size * num_workers
-        return urls[self.rank * num_workers + worker::readers]
+        rank, world_size = self.reader_rank
+        return urls[rank * num_workers + worker :: world_size * num_workers]
 
     def _raw_samples(self, urls: list[str], share: tuple[int, int] | None = None) -> Iterator[tuple[str, dict]]:
         """``(url, raw sample)`` of ``urls`` in order; unreadable tar parts are skipped and counted.
@@ -260,7 +285,7 @@ class ClipStream(IterableDataset):
             # of mp4 bytes is some 50x smaller than one of decoded clips (64 clips of 121 uint8 frames
             # at 1280x704 would hold 21 GB per worker), and each clip is batched while its frames
             # are still in the cache.
-            name = f"{self.seed}-{self.epoch}-{self.rank}-{worker}" + (f"-{cycle}" if cycle else "")
+            name = f"{self.seed}-{self.epoch}-{self.reader_rank[0]}-{worker}" + (f"-{cycle}" if cycle else "")
             raw = _buffer_shuffle(raw, self.shuffle_buffer, random.Random(name))
         yield from self._transformed(raw)
 
@@ -281,11 +306,23 @@ class ClipStream(IterableDataset):
                 return
             cycle += 1
 
+    def _batch_slices(self, worker: int, num_workers: int) -> Iterator[dict]:
+        """This rank's slice of every complete global batch of one process's stream (``rank_split="batch"``)."""
+        size, block, mine = self.batch_size, self.batch_size * self.world_size, []
+        for position, example in enumerate(self._reader_pass(worker, num_workers)):
+            if (position % block) // size == self.rank:
+                mine.append(example)
+            if position % block == block - 1:
+                yield from mine
+                mine = []
+
     def __iter__(self) -> Iterator[dict]:
         worker, num_workers = reader_index()
         if not self.skips.ledger.shared:
             self.skips.ledger.reset()  # a pass of its own; a shared ledger is reset by its loader
-        if self.batches_per_rank is None:
+        if self.rank_split == "batch" and self.world_size > 1:
+            yield from self._batch_slices(worker, num_workers)
+        elif self.batches_per_rank is None:
             yield from self._reader_pass(worker, num_workers)
         else:
             yield from self._equal_pass(worker, num_workers)

@@ -107,6 +107,7 @@ def sample_token_sigmas(
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
+    uniform: Tensor | None = None,
 ) -> TokenSigmas:
     """Draw a noise level per latent token, independently, from U[0, 1); conditioning frames get 0.
 
@@ -115,13 +116,19 @@ def sample_token_sigmas(
         clean_frames: number of leading latent frames that hold the conditioning past frames; an int
             or a ``(B,)`` integer tensor.
         generator: random source; ``device`` defaults to the generator's device (else CPU).
+        uniform: the ``(B, F, h, w)`` draws to use instead (e.g. keyed per sample).
 
     Returns:
         :class:`TokenSigmas` with ``sigma`` and ``loss_mask``, both ``(B, F, h, w)``.
     """
     if device is None:
         device = generator.device if generator is not None else "cpu"
-    sigma = torch.rand(batch_shape, generator=generator, device=device, dtype=dtype)  # (B, F, h, w)
+    if uniform is not None:
+        if tuple(uniform.shape) != tuple(batch_shape):
+            raise ValueError(f"uniform draws of shape {tuple(uniform.shape)} for latents {tuple(batch_shape)}")
+        sigma = uniform.to(device=device, dtype=dtype)
+    else:
+        sigma = torch.rand(batch_shape, generator=generator, device=device, dtype=dtype)  # (B, F, h, w)
     is_clean = conditioning_frame_mask(batch_shape, clean_frames, device=device)  # (B, F, h, w)
     sigma = sigma.masked_fill(is_clean, 0.0)
     loss_mask = (~is_clean).to(dtype)

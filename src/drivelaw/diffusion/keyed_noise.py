@@ -4,14 +4,28 @@ Evaluation and prediction draw the planner's action noise (and the Video DiT's f
 with :func:`keyed_randn`: every row comes from its own generator seeded by a hash of
 ``(salt, key)``. A test run then gives the same plan for a sample at any batch size, in any order,
 on any number of ranks, and ``drivelaw predict`` writes exactly the plans ``drivelaw test`` scored.
+
+Training does the same with ``training_noise: keyed`` (:class:`KeyedDraws`, salted with the step):
+N ranks at batch ``b`` then draw exactly the noise one process draws at batch ``N x b``.
 """
 
 from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
+
+from drivelaw.errors import ConfigError
+
+TRAINING_NOISE = ("batch", "keyed")
+"""The ``training_noise`` choices: torch's generator once per batch, or :class:`KeyedDraws`."""
+
+
+def check_training_noise(value: str) -> None:
+    if value not in TRAINING_NOISE:
+        raise ConfigError(f"training_noise={value!r}; choose batch (torch's generator) or keyed (per sample key and step)")
 
 
 def key_seed(key: str, salt: str) -> int:
@@ -33,3 +47,40 @@ def keyed_randn(
     """
     rows = [torch.randn(shape, generator=torch.Generator().manual_seed(key_seed(str(key), salt))) for key in keys]
     return torch.stack(rows).to(device=device, dtype=dtype)
+
+
+def keyed_rand(
+    keys: Sequence[str],
+    shape: tuple[int, ...],
+    salt: str,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """Uniform noise in [0, 1) ``(len(keys), *shape)``, row ``i`` seeded by ``(salt, keys[i])``."""
+    rows = [torch.rand(shape, generator=torch.Generator().manual_seed(key_seed(str(key), salt))) for key in keys]
+    return torch.stack(rows).to(device=device, dtype=dtype)
+
+
+@dataclass(frozen=True)
+class KeyedDraws:
+    """The random draws of one training step, each sample's from its own generators.
+
+    Draw ``name`` of sample ``keys[i]`` is seeded by ``(salt, name, keys[i])``; ``salt`` names the
+    step (``train-<global step>``), so a sample seen again in a later epoch gets new noise.
+    """
+
+    keys: Sequence[str]
+    salt: str
+
+    def rand(self, name: str, shape: tuple[int, ...], device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """``(B, *shape)`` uniform in [0, 1)."""
+        return keyed_rand(self.keys, shape, f"{self.salt}/{name}", device, dtype)
+
+    def randn(self, name: str, shape: tuple[int, ...], device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """``(B, *shape)`` standard normal."""
+        return keyed_randn(self.keys, shape, f"{self.salt}/{name}", device, dtype)
+
+
+def training_draws(mode: str, keys: Sequence, step: int) -> KeyedDraws | None:
+    """A training step's :class:`KeyedDraws` under ``training_noise: keyed``; None under ``batch``."""
+    return KeyedDraws([str(key) for key in keys], f"train-{step}") if mode == "keyed" else None

@@ -32,7 +32,7 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
-from drivelaw.diffusion.keyed_noise import keyed_randn
+from drivelaw.diffusion.keyed_noise import KeyedDraws, check_training_noise, keyed_randn, training_draws
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
@@ -91,6 +91,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         lr_scheduler: LRSchedulerCallable | None = None,
         seed: int = 0,
         max_nonfinite_steps: int = 10,
+        training_noise: Literal["batch", "keyed"] = "batch",
     ) -> None:
         """
         Args:
@@ -150,10 +151,15 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             seed: Seed of random initializations.
             max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
                 skips its step; ``drivelaw.lit.nonfinite``).
+            training_noise: How training draws the flow times, action noise, feature dropout and the
+                Video DiT's noise: ``batch`` (torch's generator, once per batch) or ``keyed`` (per sample
+                key and step, ``drivelaw.diffusion.keyed_noise``): with ``data.init_args.rank_split:
+                batch``, N ranks at batch b then train exactly as one process at batch N x b.
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         check_max_nonfinite_steps(max_nonfinite_steps)
+        check_training_noise(training_noise)
         if action_steps < 1 or normalizer_batches < 1:
             raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
         if not 0.0 <= feature_dropout < 1.0:
@@ -223,11 +229,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     # -- features -----------------------------------------------------------------------------
 
     def compute_features(
-        self, batch: dict, generator: torch.Generator | None = None, keyed: bool = False
+        self, batch: dict, generator: torch.Generator | None = None, keyed: bool = False, draws: KeyedDraws | None = None
     ) -> list[torch.Tensor]:
         """Per-level features ``[(B, N, C)]``: from the batch (feature shards) or the source.
 
-        ``keyed`` draws the Video DiT's future-latent noise per sample key (evaluation, prediction)."""
+        ``keyed`` draws the Video DiT's future-latent noise per sample key (evaluation, prediction);
+        ``draws`` per sample key and training step (``training_noise: keyed``)."""
         if "features" in batch:
             return [f.to(self.dtype) for f in batch["features"]]
         with_grad = self.hparams.video_mode == "joint" and self.training
@@ -240,7 +247,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                     prompt_embeds=batch.get("prompt_embeds"),
                     prompt_mask=batch.get("prompt_mask"),
                     generator=generator,
-                    noise_keys=list(batch["key"]) if keyed else None,
+                    noise_keys=list(batch["key"]) if keyed or draws is not None else None,
+                    noise_salt=f"{draws.salt}/video-features" if draws is not None else "video-features",
                 )
             else:
                 features = self.features(batch["history"])
@@ -257,27 +265,39 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             return [torch.zeros_like(f) for f in features]
         return self.feature_normalizer.blank(features)
 
-    def drop_features(self, features: list[torch.Tensor], generator: torch.Generator | None = None) -> list[torch.Tensor]:
+    def drop_features(
+        self, features: list[torch.Tensor], generator: torch.Generator | None = None, draws: KeyedDraws | None = None
+    ) -> list[torch.Tensor]:
         """In training, each sample's features ``[(B, N, C)]`` replaced by :meth:`blank_features` with
         probability ``feature_dropout``; unchanged in evaluation."""
         share = self.hparams.feature_dropout
         if not self.training or share == 0:
             return features
-        keep = torch.rand(features[0].shape[0], generator=generator, device=features[0].device) >= share  # (B,)
+        if draws is not None:
+            keep = draws.rand("feature_dropout", (), features[0].device) >= share  # (B,)
+        else:
+            keep = torch.rand(features[0].shape[0], generator=generator, device=features[0].device) >= share
         return [torch.where(keep[:, None, None], f, blank) for f, blank in zip(features, self.blank_features(features))]
 
     # -- losses ---------------------------------------------------------------------------------
 
-    def action_loss(self, batch: dict, features: list[torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+    def action_loss(
+        self, batch: dict, features: list[torch.Tensor], generator: torch.Generator | None = None, draws: KeyedDraws | None = None
+    ) -> torch.Tensor:
+        """The flow-matching loss of the Action DiT; noise from ``draws`` (keyed) when given, else ``generator``."""
         a0 = self.normalizer.normalize(batch["trajectory"].to(self.dtype))  # (B, H, 3)
-        t = torch.rand(a0.shape[0], generator=generator, device=a0.device, dtype=a0.dtype)  # (B,)
-        noise = torch.randn(a0.shape, generator=generator, device=a0.device, dtype=a0.dtype)
+        if draws is not None:
+            t = draws.rand("t", (), a0.device, a0.dtype)  # (B,)
+            noise = draws.randn("action_noise", a0.shape[1:], a0.device, a0.dtype)
+        else:
+            t = torch.rand(a0.shape[0], generator=generator, device=a0.device, dtype=a0.dtype)  # (B,)
+            noise = torch.randn(a0.shape, generator=generator, device=a0.device, dtype=a0.dtype)
         a_t = add_noise(a0, noise, t)
-        features = self.scene_features(self.drop_features(features, generator))
+        features = self.scene_features(self.drop_features(features, generator, draws))
         velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), features)  # (B, H, 3)
         return F.mse_loss(velocity.float(), velocity_target(a0, noise).float())
 
-    def video_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+    def video_loss(self, batch: dict, generator: torch.Generator | None = None, draws: KeyedDraws | None = None) -> torch.Tensor:
         """The Video DiT's own flow loss on history + future frames (one latent frame each)."""
         if "future" not in batch and "future_latents" not in batch:
             raise ValueError(
@@ -296,17 +316,23 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 prompt_embeds, prompt_mask = source.text(list(batch["prompt"]))
         latents = torch.cat([history, future], dim=2).to(self.dtype)
         batch_size, _, frames, height, width = latents.shape
-        sigma, loss_mask = sample_token_sigmas((batch_size, frames, height, width), history.shape[2], generator, device=latents.device)
-        noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+        token_shape = (batch_size, frames, height, width)
+        uniform = draws.rand("video_sigma", token_shape[1:], latents.device) if draws is not None else None
+        sigma, loss_mask = sample_token_sigmas(token_shape, history.shape[2], generator, device=latents.device, uniform=uniform)
+        if draws is not None:
+            noise = draws.randn("video_noise", latents.shape[1:], latents.device, latents.dtype)
+        else:
+            noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
         velocity = source.dit(add_noise(latents, noise, sigma), sigma.to(latents.dtype), prompt_embeds.to(latents.dtype), prompt_mask, source.fps)
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        features = self.compute_features(batch)
-        loss = self.action_loss(batch, features)
+        draws = training_draws(self.hparams.get("training_noise", "batch"), batch["key"], self.global_step)
+        features = self.compute_features(batch, draws=draws)
+        loss = self.action_loss(batch, features, draws=draws)
         self.log("train/action_loss", loss, prog_bar=True, batch_size=len(batch["key"]))
         if self.hparams.representation == "video" and self.hparams.video_mode in ("isolated", "joint") and "features" not in batch:
-            video = self.video_loss(batch)
+            video = self.video_loss(batch, draws=draws)
             self.log("train/video_loss", video, batch_size=len(batch["key"]))
             loss = loss + self.hparams.video_loss_weight * video
         loss = self.finite_loss(loss, batch)

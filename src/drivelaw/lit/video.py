@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Sequence
+from typing import Literal
 
 import lightning as L
 import torch
@@ -31,6 +32,7 @@ from drivelaw.diffusion.flow import (
     sample_token_sigmas,
     velocity_target,
 )
+from drivelaw.diffusion.keyed_noise import KeyedDraws, check_training_noise, training_draws
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
@@ -68,6 +70,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         hybrid_noise_scale: float | None = None,
         seed: int = 0,
         max_nonfinite_steps: int = 10,
+        training_noise: Literal["batch", "keyed"] = "batch",
     ) -> None:
         """
         Args:
@@ -96,10 +99,15 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             seed: Seed of the random initialization when ``pretrained`` is null.
             max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
                 skips its step; ``drivelaw.lit.nonfinite``).
+            training_noise: How training draws its noise levels, noise and prompt dropout: ``batch``
+                (torch's generator, once per batch) or ``keyed`` (per sample key and step,
+                ``drivelaw.diffusion.keyed_noise``): with ``data.init_args.rank_split: batch``, N ranks
+                at batch b then train exactly as one process at batch N x b.
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         check_max_nonfinite_steps(max_nonfinite_steps)
+        check_training_noise(training_noise)
         if history_frames < 1:
             raise ValueError(f"history_frames must be >= 1, got {history_frames}")
         if not 0.0 <= prompt_dropout < 1.0:
@@ -153,8 +161,11 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
 
     # -- inputs --------------------------------------------------------------------------------
 
-    def encode_batch(self, batch: dict, drop_prompts: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(latents (B, C, F, h, w), prompt embeds (B, L, D), prompt mask (B, L)) from raw or cached inputs."""
+    def encode_batch(
+        self, batch: dict, drop_prompts: bool = False, draws: KeyedDraws | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(latents (B, C, F, h, w), prompt embeds (B, L, D), prompt mask (B, L)) from raw or cached inputs;
+        ``draws`` (keyed training noise) decides the prompt dropout per sample."""
         latents = batch["latents"] if "latents" in batch else self.vae.encode(batch["video"])
         if "prompt_embeds" in batch:
             embeds, mask = batch["prompt_embeds"], batch["prompt_mask"]
@@ -162,7 +173,10 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             embeds, mask = self.text(list(batch["prompt"]))
         if drop_prompts and self.hparams.prompt_dropout > 0:
             empty_embeds, empty_mask = self.text([""] * latents.shape[0])
-            drop = torch.rand(latents.shape[0], device=latents.device) < self.hparams.prompt_dropout
+            if draws is not None:
+                drop = draws.rand("prompt_dropout", (), latents.device) < self.hparams.prompt_dropout
+            else:
+                drop = torch.rand(latents.shape[0], device=latents.device) < self.hparams.prompt_dropout
             embeds = torch.where(drop.view(-1, 1, 1), empty_embeds.to(embeds.dtype), embeds)
             mask = torch.where(drop.view(-1, 1), empty_mask.to(mask.dtype), mask)
         return latents.to(self.dtype), embeds.to(self.dtype), mask
@@ -174,24 +188,33 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
 
     # -- training ------------------------------------------------------------------------------
 
-    def flow_loss(self, batch: dict, generator: torch.Generator | None = None, drop_prompts: bool = False) -> torch.Tensor:
-        latents, embeds, mask = self.encode_batch(batch, drop_prompts=drop_prompts)
+    def flow_loss(
+        self, batch: dict, generator: torch.Generator | None = None, drop_prompts: bool = False, draws: KeyedDraws | None = None
+    ) -> torch.Tensor:
+        """The masked flow-matching loss; noise from ``draws`` (keyed) when given, else ``generator``."""
+        latents, embeds, mask = self.encode_batch(batch, drop_prompts=drop_prompts, draws=draws)
         batch_size, _, frames, height, width = latents.shape
         if self.history_latent_frames >= frames:
             raise ValueError(
                 f"history_frames={self.hparams.history_frames} fill all {frames} latent frames; "
                 "lower history_frames or raise the data's num_frames"
             )
+        token_shape = (batch_size, frames, height, width)
+        uniform = draws.rand("sigma", token_shape[1:], latents.device) if draws is not None else None
         sigma, loss_mask = sample_token_sigmas(
-            (batch_size, frames, height, width), self.history_latent_frames, generator=generator, device=latents.device
+            token_shape, self.history_latent_frames, generator=generator, device=latents.device, uniform=uniform
         )
-        noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+        if draws is not None:
+            noise = draws.randn("noise", latents.shape[1:], latents.device, latents.dtype)
+        else:
+            noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
         noisy = add_noise(latents, noise, sigma)
         velocity = self.dit(noisy, sigma.to(latents.dtype), embeds, mask, self.batch_fps(batch))
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        loss = self.finite_loss(self.flow_loss(batch, drop_prompts=True), batch)
+        draws = training_draws(self.hparams.get("training_noise", "batch"), batch["key"], self.global_step)
+        loss = self.finite_loss(self.flow_loss(batch, drop_prompts=True, draws=draws), batch)
         if loss is not None:
             self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
         return loss

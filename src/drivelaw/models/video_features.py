@@ -136,13 +136,15 @@ class VideoDiTFeatures(nn.Module):
         prompt_mask: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         noise_keys: Sequence[str] | None = None,
+        noise_salt: str = "video-features",
     ) -> list[torch.Tensor]:
         """Per-block features at the denoise step.
 
         Takes raw ``history`` frames ``(B, 3, T, H, W)`` and ``prompts``, or their cached encodings
         ``history_latents`` ``(B, C, T, h, w)`` and ``prompt_embeds`` / ``prompt_mask``. With
         ``noise_keys`` (one per sample) the future latents' noise is drawn per key
-        (:func:`~drivelaw.diffusion.keyed_noise.keyed_randn`), else from ``generator``.
+        (:func:`~drivelaw.diffusion.keyed_noise.keyed_randn`, salted with ``noise_salt``), else from
+        ``generator``.
         """
         if history_latents is None:
             history_latents = self.encode_history(history)
@@ -153,7 +155,7 @@ class VideoDiTFeatures(nn.Module):
         history_latents = history_latents.to(dtype)
         noise_shape = (channels, self.future_frames, height, width)
         if noise_keys is not None:
-            noise = keyed_randn(noise_keys, noise_shape, "video-features", history_latents.device, dtype)
+            noise = keyed_randn(noise_keys, noise_shape, noise_salt, history_latents.device, dtype)
         else:
             noise = torch.randn((batch, *noise_shape), generator=generator, device=history_latents.device, dtype=dtype)
         latents = torch.cat([history_latents, noise], dim=2)  # (B, C, T + F, h, w)

@@ -2,11 +2,14 @@
 # if you use that), e.g.
 #   drivelaw fit --config configs/stage2.yaml --config configs/trainer/fsdp.yaml
 # Each Video DiT / Action DiT block is one FSDP unit (drivelaw.distributed.parallelize), gathered in
-# bf16 with gradients reduced in float32. Checkpoints are folders with one shard per rank
+# bf16 with gradients reduced in float32. Only rank 0 builds the Video DiT's weights; the other ranks
+# build it on the meta device and receive their shards from rank 0. Checkpoints are folders with one shard per rank
 # (torch.distributed.checkpoint); `drivelaw predict` / `drivelaw export` on one device read them.
 # Several nodes: launch one process per GPU with SLURM (scripts/slurm/stage2.sbatch) or torchrun and
 # set trainer.num_nodes; Lightning reads the ranks from the environment.
 # One machine without GPUs (gloo): add --trainer.accelerator cpu --trainer.devices 2.
+# Exactly one process's training on N ranks (for checks): --data.init_args.rank_split=batch
+# --model.init_args.training_noise=keyed, at data.init_args.batch_size / N per rank.
 trainer:
   num_nodes: 1
   strategy:

@@ -81,6 +81,26 @@ class KeyedDraws:
         return keyed_randn(self.keys, shape, f"{self.salt}/{name}", device, dtype)
 
 
+def draw_rand(
+    shape: tuple[int, ...], name: str, draws: KeyedDraws | None = None, generator: torch.Generator | None = None,
+    device=None, dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """Uniform ``shape`` (batch first): draw ``name`` of ``draws`` when given, else ``generator``'s."""
+    if draws is not None:
+        return draws.rand(name, tuple(shape[1:]), device, dtype)
+    return torch.rand(shape, generator=generator, device=device, dtype=dtype)
+
+
+def draw_randn(
+    shape: tuple[int, ...], name: str, draws: KeyedDraws | None = None, generator: torch.Generator | None = None,
+    device=None, dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """Standard normal ``shape`` (batch first): draw ``name`` of ``draws`` when given, else ``generator``'s."""
+    if draws is not None:
+        return draws.randn(name, tuple(shape[1:]), device, dtype)
+    return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+
+
 def training_draws(mode: str, keys: Sequence, step: int) -> KeyedDraws | None:
     """A training step's :class:`KeyedDraws` under ``training_noise: keyed``; None under ``batch``."""
     return KeyedDraws([str(key) for key in keys], f"train-{step}") if mode == "keyed" else None

@@ -32,7 +32,14 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
-from drivelaw.diffusion.keyed_noise import KeyedDraws, check_training_noise, keyed_randn, training_draws
+from drivelaw.diffusion.keyed_noise import (
+    KeyedDraws,
+    check_training_noise,
+    draw_rand,
+    draw_randn,
+    keyed_randn,
+    training_draws,
+)
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
@@ -273,10 +280,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         share = self.hparams.feature_dropout
         if not self.training or share == 0:
             return features
-        if draws is not None:
-            keep = draws.rand("feature_dropout", (), features[0].device) >= share  # (B,)
-        else:
-            keep = torch.rand(features[0].shape[0], generator=generator, device=features[0].device) >= share
+        keep = draw_rand((features[0].shape[0],), "feature_dropout", draws, generator, features[0].device) >= share  # (B,)
         return [torch.where(keep[:, None, None], f, blank) for f, blank in zip(features, self.blank_features(features))]
 
     # -- losses ---------------------------------------------------------------------------------
@@ -286,12 +290,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     ) -> torch.Tensor:
         """The flow-matching loss of the Action DiT; noise from ``draws`` (keyed) when given, else ``generator``."""
         a0 = self.normalizer.normalize(batch["trajectory"].to(self.dtype))  # (B, H, 3)
-        if draws is not None:
-            t = draws.rand("t", (), a0.device, a0.dtype)  # (B,)
-            noise = draws.randn("action_noise", a0.shape[1:], a0.device, a0.dtype)
-        else:
-            t = torch.rand(a0.shape[0], generator=generator, device=a0.device, dtype=a0.dtype)  # (B,)
-            noise = torch.randn(a0.shape, generator=generator, device=a0.device, dtype=a0.dtype)
+        t = draw_rand((a0.shape[0],), "t", draws, generator, a0.device, a0.dtype)  # (B,)
+        noise = draw_randn(a0.shape, "action_noise", draws, generator, a0.device, a0.dtype)
         a_t = add_noise(a0, noise, t)
         features = self.scene_features(self.drop_features(features, generator, draws))
         velocity = self.action_dit(a_t, t, batch["ego_status"].to(a0.dtype), features)  # (B, H, 3)
@@ -317,12 +317,9 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         latents = torch.cat([history, future], dim=2).to(self.dtype)
         batch_size, _, frames, height, width = latents.shape
         token_shape = (batch_size, frames, height, width)
-        uniform = draws.rand("video_sigma", token_shape[1:], latents.device) if draws is not None else None
-        sigma, loss_mask = sample_token_sigmas(token_shape, history.shape[2], generator, device=latents.device, uniform=uniform)
-        if draws is not None:
-            noise = draws.randn("video_noise", latents.shape[1:], latents.device, latents.dtype)
-        else:
-            noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+        uniform = draw_rand(token_shape, "video_sigma", draws, generator, latents.device)
+        sigma, loss_mask = sample_token_sigmas(token_shape, history.shape[2], device=latents.device, uniform=uniform)
+        noise = draw_randn(latents.shape, "video_noise", draws, generator, latents.device, latents.dtype)
         velocity = source.dit(add_noise(latents, noise, sigma), sigma.to(latents.dtype), prompt_embeds.to(latents.dtype), prompt_mask, source.fps)
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 

@@ -32,7 +32,13 @@ from drivelaw.diffusion.flow import (
     sample_token_sigmas,
     velocity_target,
 )
-from drivelaw.diffusion.keyed_noise import KeyedDraws, check_training_noise, training_draws
+from drivelaw.diffusion.keyed_noise import (
+    KeyedDraws,
+    check_training_noise,
+    draw_rand,
+    draw_randn,
+    training_draws,
+)
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
@@ -173,10 +179,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             embeds, mask = self.text(list(batch["prompt"]))
         if drop_prompts and self.hparams.prompt_dropout > 0:
             empty_embeds, empty_mask = self.text([""] * latents.shape[0])
-            if draws is not None:
-                drop = draws.rand("prompt_dropout", (), latents.device) < self.hparams.prompt_dropout
-            else:
-                drop = torch.rand(latents.shape[0], device=latents.device) < self.hparams.prompt_dropout
+            drop = draw_rand((latents.shape[0],), "prompt_dropout", draws, device=latents.device) < self.hparams.prompt_dropout
             embeds = torch.where(drop.view(-1, 1, 1), empty_embeds.to(embeds.dtype), embeds)
             mask = torch.where(drop.view(-1, 1), empty_mask.to(mask.dtype), mask)
         return latents.to(self.dtype), embeds.to(self.dtype), mask
@@ -200,14 +203,9 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
                 "lower history_frames or raise the data's num_frames"
             )
         token_shape = (batch_size, frames, height, width)
-        uniform = draws.rand("sigma", token_shape[1:], latents.device) if draws is not None else None
-        sigma, loss_mask = sample_token_sigmas(
-            token_shape, self.history_latent_frames, generator=generator, device=latents.device, uniform=uniform
-        )
-        if draws is not None:
-            noise = draws.randn("noise", latents.shape[1:], latents.device, latents.dtype)
-        else:
-            noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+        uniform = draw_rand(token_shape, "sigma", draws, generator, latents.device)
+        sigma, loss_mask = sample_token_sigmas(token_shape, self.history_latent_frames, device=latents.device, uniform=uniform)
+        noise = draw_randn(latents.shape, "noise", draws, generator, latents.device, latents.dtype)
         noisy = add_noise(latents, noise, sigma)
         velocity = self.dit(noisy, sigma.to(latents.dtype), embeds, mask, self.batch_fps(batch))
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)

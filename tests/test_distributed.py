@@ -83,7 +83,8 @@ def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = Non
     else:
         stacked = ["--trainer.devices=1", "--data.init_args.batch_size=2"]
     if stage == "stage2":
-        specific = ["--model.init_args.init_checkpoint=none", "--trainer.val_check_interval=4", "--trainer.limit_val_batches=1"]
+        specific = ["--model.init_args.init_checkpoint=none", "--trainer.val_check_interval=4", "--trainer.limit_val_batches=1",
+                    "--model.init_args.ema_decay=0.9"]  # fmt: skip
     else:  # 4 history frames at 2 Hz and 8 poses at 2 Hz need 49 frames at 8 fps
         specific = ["--model.init_args.video_checkpoint=none", "--data.init_args.synthetic.frames=49",
                     "--model.init_args.normalizer_batches=2", "--trainer.limit_val_batches=0"]  # fmt: skip
@@ -144,7 +145,7 @@ def single_runs(tmp_path_factory, cache):
 
 
 def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_and_export(tmp_path, cache, single_runs):
-    from drivelaw.checkpoint_files import is_sharded_checkpoint
+    from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint
     from drivelaw.commands.main import main
 
     root = tmp_path / "fsdp"
@@ -152,6 +153,14 @@ def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_a
     assert_same_training(root, single_runs("stage2"))
     (folder,) = root.rglob("last.ckpt")
     assert is_sharded_checkpoint(folder) and len(list(folder.glob("*.distcp"))) == 2  # one shard per rank
+    # The EMA of the Video DiT, sharded like it, ends where one process's does (Adam turns the
+    # gradients' summation order into weight differences of ~4e-5 here; EMA and DiT differ by ~2e-3).
+    (reference,) = single_runs("stage2").rglob("last.ckpt")
+    ours, theirs = (torch.load(checkpoint_file(str(path)), map_location="cpu", weights_only=True)["state_dict"]
+                    for path in (folder, reference))  # fmt: skip
+    ema = [key for key in theirs if key.startswith("ema.module.")]
+    assert ema and int(ours["ema.n_averaged"]) == int(theirs["ema.n_averaged"]) == 4
+    assert all(torch.allclose(ours[key], theirs[key], atol=2e-4) for key in ema)
 
     single = tiny_fit_args("stage2", root, cache)[:-2]  # without the step log
     assert main(["predict", *single, f"--ckpt_path={folder}", "--trainer.limit_predict_batches=1"]) == 0

@@ -271,3 +271,16 @@ def test_ema_follows_the_dit_and_is_used_for_sampling():
     assert model.sampling_dit is model.ema.module
     raw, ema = next(model.dit.parameters()), next(model.ema.module.parameters())
     torch.testing.assert_close(raw - ema, torch.full_like(raw, 0.5))
+
+
+def test_frozen_parts_in_bfloat16_give_float32_outputs_and_nearly_the_same_loss():
+    batch = video_batch()
+    model, reference = tiny_model(frozen_dtype="bfloat16"), tiny_model()
+    assert {p.dtype for p in (*model.vae.parameters(), *model.text.parameters())} == {torch.bfloat16}
+    assert {p.dtype for p in model.dit.parameters()} == {torch.float32}  # the trained part keeps its master weights
+    losses = [m.flow_loss(batch, generator=torch.Generator().manual_seed(0)).item() for m in (model, reference)]
+    assert losses[0] == pytest.approx(losses[1], rel=0.02)
+    out = model.generate(batch, steps=2)
+    assert out["video"].dtype == out["latents"].dtype == torch.float32 and out["video"].isfinite().all()
+    with pytest.raises(ValueError, match="frozen_dtype='half'"):
+        tiny_model(frozen_dtype="half")

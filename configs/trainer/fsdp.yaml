@@ -8,6 +8,7 @@
 # Several nodes: launch one process per GPU with SLURM (scripts/slurm/stage2.sbatch) or torchrun and
 # set trainer.num_nodes; Lightning reads the ranks from the environment.
 # One machine without GPUs (gloo): add --trainer.accelerator cpu --trainer.devices 2.
+# Half the memory of the frozen VAE and T5 (stages 1-3): --model.init_args.frozen_dtype=bfloat16.
 # Exactly one process's training on N ranks (for checks): --data.init_args.rank_split=batch
 # --model.init_args.training_noise=keyed, at data.init_args.batch_size / N per rank.
 trainer:

@@ -99,6 +99,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         seed: int = 0,
         max_nonfinite_steps: int = 10,
         training_noise: Literal["batch", "keyed"] = "batch",
+        frozen_dtype: Literal["float32", "bfloat16"] = "float32",
     ) -> None:
         """
         Args:
@@ -162,6 +163,9 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 Video DiT's noise: ``batch`` (torch's generator, once per batch) or ``keyed`` (per sample
                 key and step, ``drivelaw.diffusion.keyed_noise``): with ``data.init_args.rank_split:
                 batch``, N ranks at batch b then train exactly as one process at batch N x b.
+            frozen_dtype: Dtype of the frozen VAE and T5 encoder of ``representation: video`` (``bfloat16`` halves their memory on
+                the host and on every GPU; a VAE in another dtype makes other latents, so latent
+                shards written by the float32 VAE no longer match its fingerprint).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
@@ -190,12 +194,13 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         if hp.representation == "video":
             from drivelaw.lit.vae_cache import resolve_vae
             from drivelaw.lit.video import check_same_vae, checkpoint_path_or_none, load_dit_weights
-            from drivelaw.models.build import build_video_models
+            from drivelaw.models.build import build_video_models, frozen_torch_dtype
 
             # An FSDP2 rank but 0 builds the DiT on the meta device; configure_model fills it from rank 0.
             dit_device = sharded_init_device()
             models = build_video_models(
-                hp.preset, hp.pretrained, seed=hp.seed, vae=resolve_vae(hp.vae, hp.preset), dit_device=dit_device
+                hp.preset, hp.pretrained, seed=hp.seed, vae=resolve_vae(hp.vae, hp.preset), dit_device=dit_device,
+                frozen_dtype=frozen_torch_dtype(hp.frozen_dtype),
             )
             video_checkpoint = checkpoint_path_or_none(hp.video_checkpoint, "video_checkpoint")
             if video_checkpoint and dit_device is None:

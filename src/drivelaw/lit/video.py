@@ -46,7 +46,7 @@ from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.vae_cache import resolve_vae
-from drivelaw.models.build import build_video_models
+from drivelaw.models.build import build_video_models, frozen_torch_dtype
 from drivelaw.models.fingerprint import check_latent_provenance, model_fingerprint
 from drivelaw.models.presets import PresetName
 
@@ -77,6 +77,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         seed: int = 0,
         max_nonfinite_steps: int = 10,
         training_noise: Literal["batch", "keyed"] = "batch",
+        frozen_dtype: Literal["float32", "bfloat16"] = "float32",
     ) -> None:
         """
         Args:
@@ -109,11 +110,15 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
                 (torch's generator, once per batch) or ``keyed`` (per sample key and step,
                 ``drivelaw.diffusion.keyed_noise``): with ``data.init_args.rank_split: batch``, N ranks
                 at batch b then train exactly as one process at batch N x b.
+            frozen_dtype: Dtype of the frozen VAE and T5 encoder (``bfloat16`` halves their memory on
+                the host and on every GPU; a VAE in another dtype makes other latents, so latent
+                shards written by the float32 VAE no longer match its fingerprint).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         check_max_nonfinite_steps(max_nonfinite_steps)
         check_training_noise(training_noise)
+        frozen_torch_dtype(frozen_dtype)
         if history_frames < 1:
             raise ValueError(f"history_frames must be >= 1, got {history_frames}")
         if not 0.0 <= prompt_dropout < 1.0:
@@ -124,7 +129,10 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"hybrid_noise_scale must be in [0, 1), got {hybrid_noise_scale}")
         # An FSDP2 rank but 0 builds the DiT on the meta device; configure_model fills it from rank 0.
         dit_device = sharded_init_device()
-        models = build_video_models(preset, pretrained, seed=seed, vae=resolve_vae(vae, preset), dit_device=dit_device)
+        models = build_video_models(
+            preset, pretrained, seed=seed, vae=resolve_vae(vae, preset), dit_device=dit_device,
+            frozen_dtype=frozen_torch_dtype(frozen_dtype),
+        )
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
         if hybrid_t1 is not None and not self.vae.timestep_conditioning:
             raise ValueError(

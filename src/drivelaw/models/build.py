@@ -28,6 +28,16 @@ from drivelaw.models.video_dit import VideoDiT
 PRETRAINED_PARTS = ("vae", "transformer", "text_encoder", "tokenizer")
 
 
+FROZEN_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def frozen_torch_dtype(name: str) -> torch.dtype:
+    """The ``frozen_dtype`` setting as a torch dtype; another name is refused, naming the choices."""
+    if name not in FROZEN_DTYPES:
+        raise ValueError(f"frozen_dtype={name!r}; choose one of {sorted(FROZEN_DTYPES)}")
+    return FROZEN_DTYPES[name]
+
+
 @dataclass
 class VideoModels:
     vae: VideoVAE
@@ -62,16 +72,20 @@ def check_vae_folder(folder: str | Path) -> Path:
     return path
 
 
-def build_vae(preset: VideoModelPreset, pretrained: str | None = None, vae: str | Path | None = None) -> VideoVAE:
-    """The VAE of the ``vae`` folder if given, else of ``pretrained``, else random ``preset`` weights."""
+def build_vae(
+    preset: VideoModelPreset, pretrained: str | None = None, vae: str | Path | None = None, dtype: torch.dtype | None = None
+) -> VideoVAE:
+    """The VAE of the ``vae`` folder if given, else of ``pretrained``, else random ``preset`` weights;
+    in ``dtype`` (a folder is read in it directly; None: as stored, float32 for random weights)."""
     from diffusers import AutoencoderKLLTXVideo
 
     if vae:
-        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(check_vae_folder(vae), local_files_only=True))
+        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(check_vae_folder(vae), local_files_only=True, torch_dtype=dtype))
     if pretrained:
         folder = check_pretrained_folder(pretrained, ("vae",))
-        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder / "vae", local_files_only=True))
-    return VideoVAE(AutoencoderKLLTXVideo(**preset.vae))
+        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder / "vae", local_files_only=True, torch_dtype=dtype))
+    autoencoder = AutoencoderKLLTXVideo(**preset.vae)
+    return VideoVAE(autoencoder if dtype is None else autoencoder.to(dtype))
 
 
 def build_dit(
@@ -96,17 +110,20 @@ def build_dit(
     return VideoDiT(transformer, spatial_compression=spatial, temporal_compression=temporal)
 
 
-def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None) -> PromptEncoder:
+def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None, dtype: torch.dtype | None = None) -> PromptEncoder:
+    """The T5 encoder of ``pretrained`` (read in ``dtype``), else random ``preset`` weights (cast to it)."""
     from transformers import AutoTokenizer, T5Config, T5EncoderModel
 
     if pretrained:
         folder = check_pretrained_folder(pretrained, ("text_encoder", "tokenizer"))
         tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer", local_files_only=True)
-        encoder = T5EncoderModel.from_pretrained(folder / "text_encoder", local_files_only=True)
+        as_stored = {} if dtype is None else {"dtype": dtype}
+        encoder = T5EncoderModel.from_pretrained(folder / "text_encoder", local_files_only=True, **as_stored)
     else:
         tokenizer = prompt_tokenizer()
         config = T5Config(vocab_size=len(tokenizer), pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id, **preset.text_encoder)
         encoder = T5EncoderModel(config)
+        encoder = encoder if dtype is None else encoder.to(dtype)
     return PromptEncoder(encoder, tokenizer, max_tokens=preset.max_prompt_tokens)
 
 
@@ -116,10 +133,12 @@ def build_video_models(
     seed: int | None = 0,
     vae: str | Path | None = None,
     dit_device: torch.device | None = None,
+    frozen_dtype: torch.dtype | None = None,
 ) -> VideoModels:
     """The VAE, Video DiT and prompt encoder: random ``preset`` weights (seeded) or ``pretrained``;
     ``vae`` (a diffusers VAE folder) replaces the VAE. ``dit_device: meta`` builds the Video DiT's
-    structure only (:func:`build_dit`); the other two are built as usual.
+    structure only (:func:`build_dit`); the other two are built as usual, in ``frozen_dtype`` when
+    given (they stay frozen; their outputs are float32 whatever it is).
 
     The prompt encoder draws from its own seeded stream, so building the DiT on the meta device
     (which draws nothing) leaves its random weights those of every other rank."""
@@ -129,12 +148,12 @@ def build_video_models(
     with torch.random.fork_rng(enabled=seed is not None):
         if seed is not None:
             torch.manual_seed(seed)
-        autoencoder = build_vae(spec, pretrained, vae)
+        autoencoder = build_vae(spec, pretrained, vae, frozen_dtype)
         dit = build_dit(spec, pretrained, autoencoder, device=dit_device)
     with torch.random.fork_rng(enabled=seed is not None):
         if seed is not None:
             torch.manual_seed(seed)
-        text = build_text_encoder(spec, pretrained)
+        text = build_text_encoder(spec, pretrained, frozen_dtype)
     if dit.transformer.config.in_channels != autoencoder.latent_channels:
         raise ValueError(
             f"the transformer takes {dit.transformer.config.in_channels} latent channels, the VAE makes "

@@ -87,7 +87,7 @@ class PromptEncoder(nn.Module):
         self.encoder_calls += 1
         # As LTX-Video's pipeline: T5 runs over the padded ids without an attention mask (its DiT was
         # trained on those states); the mask goes to the DiT's cross-attention instead.
-        return self.encoder(input_ids=ids).last_hidden_state, mask
+        return self.encoder(input_ids=ids).last_hidden_state.float(), mask  # float32 whatever T5's dtype
 
     @torch.no_grad()
     def forward(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:

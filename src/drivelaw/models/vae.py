@@ -60,15 +60,16 @@ class VideoVAE(nn.Module):
 
     @torch.no_grad()
     def encode(self, video: torch.Tensor) -> torch.Tensor:
-        """``(B, 3, T, H, W)`` in [-1, 1] -> normalized latents ``(B, C, F, h, w)`` (posterior mean)."""
-        latents = self.vae.encode(video.to(self.vae.dtype)).latent_dist.mode()  # (B, C, F, h, w)
+        """``(B, 3, T, H, W)`` in [-1, 1] -> normalized float32 latents ``(B, C, F, h, w)`` (posterior
+        mean), whatever the VAE's own dtype."""
+        latents = self.vae.encode(video.to(self.vae.dtype)).latent_dist.mode().float()  # (B, C, F, h, w)
         mean, std = self._stats(latents)
         return (latents - mean) / std
 
     def denormalize(self, latents: torch.Tensor) -> torch.Tensor:
         """Normalized latents -> the VAE's raw latent space (LTX's ``_denormalize_latents``)."""
         mean, std = self._stats(latents)
-        return latents.to(self.vae.dtype) * std + mean
+        return (latents * std + mean).to(self.vae.dtype)
 
     @torch.no_grad()
     def decode(
@@ -102,4 +103,5 @@ class VideoVAE(nn.Module):
             temb = torch.full((raw.shape[0],), float(timestep), dtype=raw.dtype, device=raw.device)
         elif self.timestep_conditioning:
             temb = torch.zeros(raw.shape[0], dtype=raw.dtype, device=raw.device)
-        return self.vae.decode(raw, temb=temb).sample.clamp(-1.0, 1.0)  # (B, 3, T, H, W)
+        video = self.vae.decode(raw, temb=temb).sample  # (B, 3, T, H, W), in the VAE's dtype
+        return video.to(latents.dtype if latents.is_floating_point() else torch.float32).clamp(-1.0, 1.0)

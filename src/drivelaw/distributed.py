@@ -43,9 +43,10 @@ from torch import nn
 
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
 
-FORWARD_METHODS = ("project_features",)
-"""Methods that run outside ``forward`` (the Action DiT's once-per-plan key/value projection, on the
-root and on each block) and so must gather parameters as ``forward`` does."""
+FORWARD_METHODS = ("project_features", "encode", "decode")
+"""Methods that run outside ``forward`` and so must gather parameters as ``forward`` does: the
+Action DiT's once-per-plan key/value projection (on the root and on each block), and the VAE's
+``encode`` / ``decode`` (stage 0 trains the diffusers VAE through them)."""
 
 
 @dataclass(frozen=True)
@@ -143,8 +144,24 @@ def enable_activation_checkpointing(module: nn.Module) -> None:
         module.set_gradient_checkpointing(True)
     elif hasattr(module, "enable_gradient_checkpointing"):
         module.enable_gradient_checkpointing()
+    elif getattr(module, "gradient_checkpointing", False):
+        return  # a diffusers submodule whose model switched it on (VideoAutoencoder.configure_model)
     else:
         raise TypeError(f"{type(module).__name__} has no gradient-checkpointing switch; set activation_checkpointing: false")
+
+
+def average_replicated_grads(module: nn.Module) -> None:
+    """Average over the ranks the gradients of the parameters :func:`parallelize` left whole on
+    every rank (0-d ones); call it from ``on_after_backward``, when FSDP2 has reduced the rest, so
+    every rank issues it at the same point. Nothing happens for a module that is not sharded."""
+    import torch.distributed as dist
+
+    names, mesh = getattr(module, "_replicated", ((), None))
+    for name in names:
+        parameter = module.get_parameter(name)
+        if parameter.grad is not None:
+            dist.all_reduce(parameter.grad, group=mesh.get_group())  # a sum: gloo has no average
+            parameter.grad.div_(mesh.size())
 
 
 def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: ParallelConfig) -> nn.Module:
@@ -160,14 +177,20 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
         return module
     policy = MixedPrecisionPolicy(param_dtype=DTYPES[config.param_dtype], reduce_dtype=DTYPES[config.reduce_dtype])
     blocks = list(blocks)
+    # FSDP2 cannot shard 0-d parameters (the LTX VAE decoder's timestep_scale_multiplier): each rank
+    # keeps them whole; average_replicated_grads averages their gradients after each backward.
+    scalars = {p for p in module.parameters() if p.dim() == 0}
+    # By name: materializing a meta-device module (load_from_rank0) replaces these parameter objects.
+    module._replicated = ([name for name, p in module.named_parameters() if p.dim() == 0 and p.requires_grad], mesh)
     if config.activation_checkpointing and blocks:
         enable_activation_checkpointing(module)
     for block in blocks:
         if config.compile:
             block.compile()
-        fully_shard(block, mesh=mesh, mp_policy=policy, reshard_after_forward=config.reshard_after_forward)
+        fully_shard(block, mesh=mesh, mp_policy=policy, reshard_after_forward=config.reshard_after_forward,
+                    ignored_params=scalars or None)  # fmt: skip
     # The root's parameters are gathered for its whole forward and kept for the backward.
-    fully_shard(module, mesh=mesh, mp_policy=policy, reshard_after_forward=False)
+    fully_shard(module, mesh=mesh, mp_policy=policy, reshard_after_forward=False, ignored_params=scalars or None)
     # On the root too, so that a plan's first call initializes FSDP from the root.
     for unit in (*blocks, module):
         for name in FORWARD_METHODS:
@@ -188,21 +211,36 @@ def load_from_rank0(module: nn.Module, full_state: dict[str, torch.Tensor], devi
         raise RuntimeError(f"{type(module).__name__}: {left[:3]} stayed on the meta device after loading rank 0's weights")
 
 
-def parallelize_for_trainer(trainer, modules: Iterable[tuple[nn.Module, Iterable[nn.Module]]]) -> None:
+def parallel_config(trainer) -> ParallelConfig | None:
+    """The :class:`ParallelConfig` when ``trainer`` runs an :class:`FSDP2Strategy`, else None."""
+    strategy = getattr(trainer, "strategy", None)
+    return strategy.parallel_config if isinstance(strategy, FSDP2Strategy) else None
+
+
+def parallelize_for_trainer(
+    trainer, modules: Iterable[tuple[nn.Module, Iterable[nn.Module]]], whole: nn.Module | None = None
+) -> None:
     """Apply :func:`parallelize` to each ``(module, blocks)`` when ``trainer`` (a LightningModule's
     ``_trainer``) runs an :class:`FSDP2Strategy`, then give every rank rank 0's weights
-    (:func:`load_from_rank0`); do nothing under any other strategy or without a trainer
-    (``load_from_checkpoint`` calls ``configure_model`` too)."""
+    (:func:`load_from_rank0`): of each module, or of ``whole`` at once, a module that holds them all
+    and tensors of its own (the VAE's latent statistics beside its sharded encoder and decoder).
+    Nothing happens under any other strategy or without a trainer (``load_from_checkpoint`` calls
+    ``configure_model`` too), nor to modules already sharded (``configure_model`` runs again for
+    ``test`` after ``fit``)."""
     strategy = getattr(trainer, "strategy", None)
     if not isinstance(strategy, FSDP2Strategy):
         return
+    modules = [(module, blocks) for module, blocks in modules if not is_sharded(module)]
+    if not modules:
+        return
     mesh = strategy.device_mesh["data_parallel"]
+    loaded = [whole] if whole is not None else [module for module, _ in modules]
+    full_states = [part.state_dict() if strategy.global_rank == 0 else {} for part in loaded]
+    for part, state in zip(loaded, full_states):
+        if any(tensor.is_meta for tensor in state.values()):
+            raise RuntimeError(f"rank 0 built {type(part).__name__} on the meta device; it must hold the weights every rank loads")
     for module, blocks in modules:
-        if is_sharded(module):  # configure_model runs again for ``test`` after ``fit``
-            continue
-        full_state = module.state_dict() if strategy.global_rank == 0 else {}
-        if any(tensor.is_meta for tensor in full_state.values()):
-            raise RuntimeError(f"rank 0 built {type(module).__name__} on the meta device; it must hold the weights every rank loads")
         parallelize(module, blocks, mesh, strategy.parallel_config)
-        load_from_rank0(module, full_state, strategy.root_device)
-        del full_state
+    for part, state in zip(loaded, full_states):
+        load_from_rank0(part, state, strategy.root_device)
+    del full_states

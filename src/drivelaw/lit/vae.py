@@ -43,7 +43,12 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from drivelaw.distributed import parallelize_for_trainer
+from drivelaw.distributed import (
+    average_replicated_grads,
+    parallel_config,
+    parallelize_for_trainer,
+    sharded_init_device,
+)
 from drivelaw.lit.lr_schedules import scheduler_config
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.vae_cache import resolve_vae
@@ -141,7 +146,8 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
         self.automatic_optimization = False
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            start = build_vae(video_preset(preset), pretrained, resolve_vae(vae, preset))
+            # An FSDP2 rank but 0 builds the VAE on the meta device; configure_model fills it from rank 0.
+            start = build_vae(video_preset(preset), pretrained, resolve_vae(vae, preset), device=sharded_init_device())
             self.vae = start.vae.requires_grad_(True)  # the diffusers model itself, trainable
             if not pretrained and not vae:
                 zero_timestep_embeddings(self.vae)
@@ -172,6 +178,8 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
     def update_latent_stats(self, means: torch.Tensor) -> None:
         """EMA of the per-channel mean / std of posterior means ``(B, C, F, h, w)`` into the VAE's buffers
         (the first update copies; later ones average with ``latent_stats_momentum``)."""
+        if self._trainer is not None and self.trainer.world_size > 1:  # the same statistics on every rank: those of the global batch
+            means = self.all_gather(means).flatten(0, 1)
         per_channel = means.float().transpose(0, 1).flatten(1)  # (C, N)
         mean, std = per_channel.mean(dim=1), per_channel.std(dim=1).clamp_min(1e-6)
         weight = 1.0 if int(self.latent_stats_updates) == 0 else 1.0 - self.hparams.latent_stats_momentum
@@ -280,12 +288,19 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
 
     def configure_model(self) -> None:
         """Under :class:`~drivelaw.distributed.FSDP2Strategy`: one FSDP unit per encoder down block and
-        decoder up block of the VAE, the discriminator whole."""
-        blocks = [*self.vae.encoder.down_blocks, *self.vae.decoder.up_blocks]
-        sharded = [(self.vae, blocks)]
+        decoder up block of the VAE, the encoder and the decoder each a root (the training step
+        calls them through ``vae.encode`` / ``vae.decode``, not one ``forward``), the discriminator whole."""
+        config = parallel_config(self._trainer)
+        if config is not None and config.activation_checkpointing:
+            self.vae.enable_gradient_checkpointing()  # diffusers' own switch, on the encoder and the decoder
+        sharded = [(self.vae.encoder, list(self.vae.encoder.down_blocks)), (self.vae.decoder, list(self.vae.decoder.up_blocks))]
+        parallelize_for_trainer(self._trainer, sharded, whole=self.vae)  # with the latent statistics
         if self.discriminator is not None:
-            sharded.append((self.discriminator, []))
-        parallelize_for_trainer(self._trainer, sharded)
+            parallelize_for_trainer(self._trainer, [(self.discriminator, [])])
+
+    def on_after_backward(self) -> None:
+        # Under FSDP2 the decoder's 0-d parameters stay whole on every rank: average their gradients.
+        average_replicated_grads(self.vae.decoder)
 
     def configure_optimizers(self):
         vae_optimizer = self.optimizer(self.vae.parameters())

@@ -73,18 +73,30 @@ def check_vae_folder(folder: str | Path) -> Path:
 
 
 def build_vae(
-    preset: VideoModelPreset, pretrained: str | None = None, vae: str | Path | None = None, dtype: torch.dtype | None = None
+    preset: VideoModelPreset,
+    pretrained: str | None = None,
+    vae: str | Path | None = None,
+    dtype: torch.dtype | None = None,
+    device: torch.device | None = None,
 ) -> VideoVAE:
     """The VAE of the ``vae`` folder if given, else of ``pretrained``, else random ``preset`` weights;
-    in ``dtype`` (a folder is read in it directly; None: as stored, float32 for random weights)."""
+    in ``dtype`` (a folder is read in it directly; None: as stored, float32 for random weights).
+    On ``device: meta`` only its structure (a folder's config, no weights read), as :func:`build_dit`."""
     from diffusers import AutoencoderKLLTXVideo
 
+    folder = None
     if vae:
-        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(check_vae_folder(vae), local_files_only=True, torch_dtype=dtype))
-    if pretrained:
-        folder = check_pretrained_folder(pretrained, ("vae",))
-        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder / "vae", local_files_only=True, torch_dtype=dtype))
-    autoencoder = AutoencoderKLLTXVideo(**preset.vae)
+        folder = check_vae_folder(vae)
+    elif pretrained:
+        folder = check_pretrained_folder(pretrained, ("vae",)) / "vae"
+    if folder is not None and device is not None and torch.device(device).type == "meta":
+        with torch.device("meta"):
+            autoencoder = AutoencoderKLLTXVideo.from_config(AutoencoderKLLTXVideo.load_config(folder))
+    elif folder is not None:
+        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder, local_files_only=True, torch_dtype=dtype))
+    else:
+        with torch.device(device) if device is not None else nullcontext():
+            autoencoder = AutoencoderKLLTXVideo(**preset.vae)
     return VideoVAE(autoencoder if dtype is None else autoencoder.to(dtype))
 
 

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+
 from helpers import tiny_clip_overrides
 
 HERE = Path(__file__).parent
@@ -44,6 +46,9 @@ def test_a_killed_fit_resumes_with_the_same_batches_and_losses(tmp_path):
     assert killed.returncode == -9, killed.stderr[-3000:]  # SIGKILL at the start of step 6
     folder = tmp_path / "run" / "stage2" / "resume"
     assert (folder / "last.ckpt").is_file() and not list(folder.glob(".*partial"))
+    loops = torch.load(folder / "last.ckpt", map_location="cpu", weights_only=True)["loops"]
+    loader_state = loops["fit_loop"]["state_dict"]["combined_loader"][0]
+    assert loader_state["positions"] == [{0: (3, 0, 3)}]  # step 4: the resumed pass starts after the 4th clip
 
     resumed = fit(tmp_path / "run", tmp_path / "resumed.jsonl", cache, "--ckpt_path=last")
     assert resumed.returncode == 0, resumed.stderr[-3000:]

@@ -132,3 +132,44 @@ def test_rank_split_batch_gives_the_ranks_slices_of_one_process_batches(shards, 
 def test_rank_split_must_be_shard_or_batch(shards):
     with pytest.raises(ValueError, match="rank_split='sample'"):
         ClipStream(shards, key_only).set_distributed(0, 2, 2, "sample")
+
+
+class CountingKeys:
+    """``key_only`` that counts its calls: the samples a pass decodes."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, sample, epoch):
+        self.calls += 1
+        return key_only(sample, epoch)
+
+
+def stateful_loader(shards, transform, workers, trained):
+    stream = ClipStream(shards, transform, shuffle=True, seed=3)
+    return EpochLoader(stream, batch_size=2, num_workers=workers, collate_fn=collate_clips,
+                       persistent_workers=workers > 0, progress_source=lambda: trained)  # fmt: skip
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_resumed_pass_starts_each_reader_after_its_position_without_decoding_what_came_before(shards, workers):
+    whole = stateful_loader(shards, key_only, workers, 0)
+    reference, next_pass = ([list(batch["key"]) for batch in whole] for _ in range(2))
+    whole.shutdown_workers()
+    trained = 5
+    interrupted = stateful_loader(shards, key_only, workers, trained)
+    batches = iter(interrupted)
+    for _ in range(trained + 1):  # Lightning has fetched one batch more than it trained on
+        next(batches)
+    state = interrupted.state_dict()
+    interrupted.shutdown_workers()
+    assert sorted(state["positions"][0]) == list(range(max(workers, 1)))  # every reader's position
+
+    counting = CountingKeys()
+    resumed = stateful_loader(shards, counting, workers, trained)
+    resumed.load_state_dict(state)
+    assert [list(batch["key"]) for batch in resumed] == reference[trained:]
+    assert [list(batch["key"]) for batch in resumed] == next_pass  # and the next pass as it was
+    resumed.shutdown_workers()
+    if workers == 0:  # in this process: only the samples after the position were decoded (then a pass)
+        assert counting.calls == 24 - 2 * trained + 24

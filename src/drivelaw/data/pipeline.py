@@ -23,6 +23,12 @@ batch ``b``: the ``r``-th ``b`` examples of every ``N x b``; an incomplete last 
 dropped). N ranks then train on exactly the batches of one process at batch ``N x b``, at N times
 the reading.
 
+Positions for exact resume (``track_positions``, the train split): every example carries
+``stream_position`` ``(reader, raw, sub, ordinal)``: its reader (DataLoader worker), the raw sample
+of the reader's pass it came from, its index among that sample's examples, and its index among
+the reader's examples. A resumed pass (``resume_positions``: each reader's last example trained
+on) reads the raw samples before that point without decoding them and continues after it.
+
 A sample whose reading or transform raises a data error (see :data:`~drivelaw.data.skips.DATA_ERRORS`)
 is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
 """
@@ -166,11 +172,20 @@ class ClipStream(IterableDataset):
         self.min_samples_before_check = min_samples_before_check
         self._epoch = 0
         self._shared_epoch = None
+        self._rotation = 0
+        self._shared_rotation = None
         self.rank, self.world_size = default_rank()
         self.batch_size: int | None = None
         self.batches_per_rank: int | None = None
         """Batches of ``batch_size`` every rank yields per pass on several ranks (None: every sample once)."""
         self.rank_split: RankSplit = "shard"
+        self.track_positions = False
+        """Tag each example with its ``stream_position`` (set by the stateful :class:`EpochLoader`)."""
+        self.resume_positions: dict[int, tuple[int, int, int]] | None = None
+        """Per reader, ``(raw, sub, ordinal)`` of the last example a resumed pass must not yield again;
+        each reader takes its entry on its next pass (set by :class:`EpochLoader`)."""
+        self._position: list[int] = [0, 0]  # this reader's (raw samples, examples) so far in the pass
+        self._resume_at: tuple[int, int, int] | None = None
         self.skips = SkipCounter(max_skip_fraction, min_samples_before_check, SkipLedger(self.urls))
 
     # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
@@ -185,10 +200,24 @@ class ClipStream(IterableDataset):
             self._shared_epoch.value = self._epoch
 
     def share_epoch(self) -> None:
-        """Keep the epoch in shared memory, so persistent DataLoader workers (which hold their own
-        copy of this stream for the whole run) see each new epoch. Call before the workers start."""
+        """Keep the epoch (and the reader rotation) in shared memory, so persistent DataLoader
+        workers (which hold their own copy of this stream for the whole run) see each new epoch.
+        Call before the workers start."""
         if self._shared_epoch is None:
             self._shared_epoch = multiprocessing.Value("q", self._epoch, lock=False)
+            self._shared_rotation = multiprocessing.Value("q", self._rotation, lock=False)
+
+    @property
+    def rotation(self) -> int:
+        return self._rotation if self._shared_rotation is None else int(self._shared_rotation.value)
+
+    def set_rotation(self, rotation: int) -> None:
+        """DataLoader worker ``w`` reads as reader ``(w + rotation) % workers`` in the next pass.
+        The loader takes batches from its workers in turn, starting with worker 0; a resumed pass
+        whose next batch is reader ``r``'s sets ``r`` here, so the turns continue as they were."""
+        self._rotation = int(rotation)
+        if self._shared_rotation is not None:
+            self._shared_rotation.value = self._rotation
 
     def share_skips(self) -> None:
         """Count the skips of all DataLoader workers in one shared ledger (reset by the loader at
@@ -264,18 +293,29 @@ class ClipStream(IterableDataset):
                     if share is None or (position - 1) % share[1] == share[0]:
                         yield url, sample
 
-    def _transformed(self, raw: Iterator[tuple[str, dict]]) -> Iterator[dict]:
+    def _transformed(self, raw: Iterator[tuple[str, dict]], worker: int = 0) -> Iterator[dict]:
+        """The examples of ``raw``; a resumed pass does not decode the raw samples before its
+        position (``_resume_at``) and drops the examples up to it."""
+        resume = self._resume_at
         for url, sample in raw:
+            position = self._position[0]
+            self._position[0] += 1
+            if resume is not None and (position < resume[0] or (position == resume[0] and not self.expand_examples)):
+                continue  # trained on before the interruption: read, not decoded (one example per sample)
             try:
                 item = self.transform(sample, self.epoch)
             except DATA_ERRORS as exn:
                 self.skips.skip(url, sample.get("__key__"), _error_text(exn))
                 continue
             self.skips.ok()
-            if self.expand_examples and isinstance(item, dict) and "examples" in item:
-                yield from item["examples"]
-            else:
-                yield item
+            many = self.expand_examples and isinstance(item, dict) and "examples" in item
+            for sub, example in enumerate(item["examples"] if many else [item]):
+                if resume is not None and position == resume[0] and sub <= resume[1]:
+                    continue
+                if self.track_positions:
+                    example["stream_position"] = torch.tensor([worker, position, sub, self._position[1]])
+                self._position[1] += 1
+                yield example
 
     def _reader_pass(self, worker: int, num_workers: int, cycle: int = 0) -> Iterator[dict]:
         """The examples of one pass of this reader over its shards."""
@@ -287,14 +327,14 @@ class ClipStream(IterableDataset):
             # are still in the cache.
             name = f"{self.seed}-{self.epoch}-{self.reader_rank[0]}-{worker}" + (f"-{cycle}" if cycle else "")
             raw = _buffer_shuffle(raw, self.shuffle_buffer, random.Random(name))
-        yield from self._transformed(raw)
+        yield from self._transformed(raw, worker)
 
     def _equal_pass(self, worker: int, num_workers: int) -> Iterator[dict]:
         """Exactly this worker's share of ``batches_per_rank`` full batches: its shards read again
         (reshuffled) while short, the rest dropped. The DataLoader batches each worker's examples
         on their own, so a share of whole batches per worker gives the rank its exact count."""
         batches = self.batches_per_rank // num_workers + (worker < self.batches_per_rank % num_workers)
-        wanted, given, cycle = batches * self.batch_size, 0, 0
+        wanted, given, cycle = batches * self.batch_size, self._position[1], 0  # a resumed pass: already given
         while given < wanted:
             before = given
             for example in self._reader_pass(worker, num_workers, cycle):
@@ -309,7 +349,8 @@ class ClipStream(IterableDataset):
     def _batch_slices(self, worker: int, num_workers: int) -> Iterator[dict]:
         """This rank's slice of every complete global batch of one process's stream (``rank_split="batch"``)."""
         size, block, mine = self.batch_size, self.batch_size * self.world_size, []
-        for position, example in enumerate(self._reader_pass(worker, num_workers)):
+        for example in self._reader_pass(worker, num_workers):
+            position = self._position[1] - 1  # the example's index in the shared stream
             if (position % block) // size == self.rank:
                 mine.append(example)
             if position % block == block - 1:
@@ -318,8 +359,14 @@ class ClipStream(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         worker, num_workers = reader_index()
+        worker = (worker + self.rotation) % num_workers  # the reader this worker plays in this pass
         if not self.skips.ledger.shared:
             self.skips.ledger.reset()  # a pass of its own; a shared ledger is reset by its loader
+        # Each reader takes its resume position once: a persistent worker keeps this object (its own
+        # copy) and may play another reader in the next pass.
+        self._resume_at = (self.resume_positions or {}).get(worker)
+        self.resume_positions = None
+        self._position = [0, 0] if self._resume_at is None else [0, self._resume_at[2] + 1]
         if self.rank_split == "batch" and self.world_size > 1:
             yield from self._batch_slices(worker, num_workers)
         elif self.batches_per_rank is None:
@@ -330,17 +377,23 @@ class ClipStream(IterableDataset):
             self.skips.check()
 
 
+def gathered(value) -> list:
+    """``value`` of every rank, indexed by rank (``[value]`` on one process): a checkpoint is
+    written by rank 0, and each rank resumes with its own entry."""
+    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return [value]
+    values: list = [None] * torch.distributed.get_world_size()
+    torch.distributed.all_gather_object(values, value)  # every rank saves a checkpoint at the same step
+    return values
+
+
 def random_states() -> list[dict]:
     """torch's global random state (CPU, and the CUDA devices when there are any) of every rank,
     indexed by rank: a checkpoint is written by rank 0, and each rank resumes with its own."""
     state = {"cpu": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
-    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-        return [state]
-    states: list = [None] * torch.distributed.get_world_size()
-    torch.distributed.all_gather_object(states, state)  # every rank saves a checkpoint at the same step
-    return states
+    return gathered(state)
 
 
 def set_random_state(states: list[dict]) -> None:
@@ -377,10 +430,11 @@ class EpochLoader(DataLoader):
     once per run, see it change.
 
     Exact resume: with ``progress_source`` (the batches of the current pass the trainer has
-    trained on), the loader is stateful. Lightning stores :meth:`state_dict` (the epoch, that count
-    and torch's random state on every rank) in each checkpoint and hands it to :meth:`load_state_dict` when a
-    run resumes, so the resumed pass skips the batches already trained on (they are read and
-    dropped: the same order at the cost of reading them once more) and the first new batch meets
+    trained on), the loader is stateful. Lightning stores :meth:`state_dict` in each checkpoint and
+    hands it to :meth:`load_state_dict` when a run resumes. It holds the epoch, that count, and on
+    every rank torch's random state and each reader's position (the ``stream_position`` of the last
+    example trained on, see :class:`ClipStream`). The resumed pass starts each reader after its
+    position, reading the samples before it without decoding them, and the first new batch meets
     the random state the interrupted run had there, so the noise the steps draw is the same too.
     """
 
@@ -399,8 +453,11 @@ class EpochLoader(DataLoader):
             dataset.share_skips()
         self._epoch_source = epoch_source
         self._progress_source = progress_source
+        dataset.track_positions = progress_source is not None
         self._resume: dict | None = None
         self._passes = 0
+        self._positions: list[torch.Tensor] = []  # per batch of this pass: its last example's stream_position
+        self._resumed_from: tuple[int, dict] = (0, {})  # batches trained before _positions[0], the readers' positions then
 
     def __iter__(self):
         epoch = self._epoch_source() if self._epoch_source is not None else self._passes
@@ -411,13 +468,33 @@ class EpochLoader(DataLoader):
         resume, self._resume = self._resume, None
         if resume is not None and resume["epoch"] != epoch:
             resume = None  # the checkpoint ended its pass: this one starts from the beginning
-        return self._checked(super().__iter__(), resume)
+        self._positions, self._resumed_from = [], (0, {})
+        self.dataset.set_rotation(0)
+        if resume is not None and "positions" in resume:
+            self.dataset.set_rotation(resume["batches"] % max(self.num_workers, 1))  # whose turn it was
+            rank = default_rank()[0] if len(resume["positions"]) > 1 else 0
+            self.dataset.resume_positions = dict(resume["positions"][rank])  # the readers start after these
+            self._resumed_from = (resume["batches"], dict(resume["positions"][rank]))
+        batches = super().__iter__()
+        if self.num_workers > 0:  # the workers hold their copies now; workers started later must not resume
+            self.dataset.resume_positions = None
+        return self._checked(batches, resume)
 
     def _checked(self, batches: Iterator, resume: dict | None = None):
         """The pass's batches (after those a resumed run trained on), then the stop decision on the
         whole pass's counts (all workers)."""
-        skip = resume["batches"] if resume is not None else 0
+        # A checkpoint without reader positions (older drivelaw): read and drop the trained batches.
+        skip = resume["batches"] if resume is not None and "positions" not in resume else 0
+        resumed_at = dict(self._resumed_from[1])
         for index, batch in enumerate(batches):
+            if isinstance(batch, dict) and "stream_position" in batch:
+                self._positions.append(batch["stream_position"][-1].clone())
+                reader, _, _, ordinal = self._positions[-1].tolist()
+                if ordinal <= resumed_at.pop(reader, (0, 0, -1))[2]:
+                    raise RuntimeError(
+                        f"resuming: reader {reader} yielded its example {ordinal} again, so its position did not "
+                        "reach the DataLoader worker (were the workers started before the checkpoint was loaded?)"
+                    )
             if index < skip:
                 continue
             if index == skip and resume is not None:
@@ -430,7 +507,13 @@ class EpochLoader(DataLoader):
     def state_dict(self) -> dict:
         if self._progress_source is None:
             return {}
-        return {"epoch": self.dataset.epoch, "batches": int(self._progress_source()), "random_states": random_states()}
+        trained = int(self._progress_source())
+        before, positions = self._resumed_from[0], dict(self._resumed_from[1])
+        # Only the batches trained on: Lightning has fetched one more than it trained.
+        for worker, raw, sub, ordinal in (p.tolist() for p in self._positions[: trained - before]):
+            positions[worker] = (raw, sub, ordinal)  # a reader's batches come in order: the last one counts
+        return {"epoch": self.dataset.epoch, "batches": trained, "positions": gathered(positions),
+                "random_states": random_states()}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         self._resume = dict(state) if state else None

@@ -173,3 +173,25 @@ def test_a_resumed_pass_starts_each_reader_after_its_position_without_decoding_w
     resumed.shutdown_workers()
     if workers == 0:  # in this process: only the samples after the position were decoded (then a pass)
         assert counting.calls == 24 - 2 * trained + 24
+
+
+def test_a_pass_resumed_after_its_readers_reread_their_shards_still_gives_every_rank_its_batches(tmp_path):
+    """Equal batches per rank make a short reader read its shards again; resuming in that second
+    reading skips the whole first one without stopping early."""
+    shards = []
+    for index, count in enumerate((5, 2, 4)):
+        shards += write_clip_shards(tmp_path / f"s{index}", shards=1, per_shard=count, num_frames=9)
+    for rank in range(2):
+        def loader(trained, rank=rank):
+            stream = ClipStream(shards, key_only, shuffle=True, seed=3)
+            stream.set_distributed(rank, 2, 1)  # 5 batches of 1 per rank; one rank holds 2 samples
+            return EpochLoader(stream, batch_size=1, num_workers=0, collate_fn=collate_clips, progress_source=lambda: trained)
+
+        reference = [list(batch["key"]) for batch in loader(0)]
+        interrupted = loader(4)
+        batches = iter(interrupted)
+        for _ in range(5):
+            next(batches)
+        resumed = loader(4)
+        resumed.load_state_dict(interrupted.state_dict())
+        assert [list(batch["key"]) for batch in resumed] == reference[4:] and len(reference) == 5

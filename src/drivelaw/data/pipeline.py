@@ -335,14 +335,16 @@ class ClipStream(IterableDataset):
         on their own, so a share of whole batches per worker gives the rank its exact count."""
         batches = self.batches_per_rank // num_workers + (worker < self.batches_per_rank % num_workers)
         wanted, given, cycle = batches * self.batch_size, self._position[1], 0  # a resumed pass: already given
+        resumed_after = self._resume_at[0] if self._resume_at is not None else -1  # raw samples trained on
         while given < wanted:
-            before = given
+            before, read_before = given, self._position[0]
             for example in self._reader_pass(worker, num_workers, cycle):
                 yield example
                 given += 1
                 if given == wanted:
                     return
-            if given == before:  # nothing readable at all: the skip check says why
+            only_skipped = read_before < self._position[0] <= resumed_after + 1  # a cycle trained on before resuming
+            if given == before and not only_skipped:  # nothing readable at all: the skip check says why
                 return
             cycle += 1
 

@@ -43,10 +43,9 @@ from torch import nn
 
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
 
-FORWARD_METHODS = ("project_features", "encode", "decode")
-"""Methods that run outside ``forward`` and so must gather parameters as ``forward`` does: the
-Action DiT's once-per-plan key/value projection (on the root and on each block), and the VAE's
-``encode`` / ``decode`` (stage 0 trains the diffusers VAE through them)."""
+FORWARD_METHODS = ("project_features",)
+"""Methods that run outside ``forward`` (the Action DiT's once-per-plan key/value projection, on the
+root and on each block) and so must gather parameters as ``forward`` does."""
 
 
 @dataclass(frozen=True)
@@ -204,11 +203,13 @@ def load_from_rank0(module: nn.Module, full_state: dict[str, torch.Tensor], devi
     (rank 0's whole state dict; ``{}`` on the other ranks, whose ``module`` may be on the meta device)."""
     from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
 
+    # A non-persistent buffer is in no state dict: built on the meta device, nothing could fill it.
+    unfillable = [f"{prefix}.{name}".lstrip(".") for prefix, sub in module.named_modules()
+                  for name in sub._non_persistent_buffers_set if getattr(sub, name, None) is not None and getattr(sub, name).is_meta]  # fmt: skip
+    if unfillable:
+        raise RuntimeError(f"{type(module).__name__}: non-persistent buffers {unfillable[:3]} were built on the meta device")
     module.to_empty(device=device)
     set_model_state_dict(module, full_state, options=StateDictOptions(full_state_dict=True, broadcast_from_rank0=True))
-    left = [name for name, tensor in (*module.named_parameters(), *module.named_buffers()) if tensor.is_meta]
-    if left:  # a non-persistent buffer is in no state dict, so nothing can fill it
-        raise RuntimeError(f"{type(module).__name__}: {left[:3]} stayed on the meta device after loading rank 0's weights")
 
 
 def parallel_config(trainer) -> ParallelConfig | None:

@@ -35,9 +35,7 @@ def rebuild(module_class, checkpoint: dict, path: str | Path, **overrides):
     accepted = inspect.signature(module_class.__init__).parameters
     hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if k in accepted}  # LightningCLI adds e.g. _class_path
     model = module_class(**{**hparams, **overrides})
-    missing, unexpected = model.load_state_dict(checkpoint["state_dict"], strict=False)
-    frozen = getattr(module_class, "FROZEN_PREFIXES", ())
-    missing = [k for k in missing if not k.startswith(frozen)] if frozen else missing
+    missing, unexpected = model.load_state_dict(checkpoint["state_dict"], strict=False)  # frozen parts are never missing
     if missing or unexpected:
         raise ValueError(f"{str(path)!r} does not fit its own model: missing {missing[:3]}, unexpected {unexpected[:3]}")
     return model.eval()

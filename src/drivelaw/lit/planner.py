@@ -23,7 +23,7 @@ fit and saved in the checkpoint as buffers.
 from __future__ import annotations
 
 import itertools
-from typing import Any, Literal
+from typing import Literal
 
 import lightning as L
 import torch
@@ -43,6 +43,7 @@ from drivelaw.diffusion.keyed_noise import (
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
+from drivelaw.lit.frozen_parts import keep_out_of_state_dict
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.metrics.planning.reliance import derangement
@@ -181,6 +182,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"video_mode={video_mode!r} needs representation: video; image and vlm features are frozen")
         torch.manual_seed(seed)
         self.features = self._build_features()
+        if representation == "video":  # the frozen VAE and T5 are rebuilt from the config, not saved
+            keep_out_of_state_dict(self, ("features.vae.", "features.text."))
         self.action_dit = build_action_dit(action_preset or preset, feature_dims=self.features.feature_dims)
         self.normalizer = TrajectoryNormalizer(horizon=self.action_dit.config.horizon)
         self.feature_normalizer = FeatureNormalizer(len(self.features.feature_dims)) if feature_norm else None
@@ -494,14 +497,3 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         parameters = [p for p in self.parameters() if p.requires_grad]
         return step_schedule(self.optimizer(parameters), self.lr_scheduler, self.trainer.max_steps)
 
-    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        # The frozen VAE and T5 are rebuilt from the preset / pretrained folder, not saved.
-        state = checkpoint["state_dict"]
-        for key in [k for k in state if k.startswith(("features.vae.", "features.text."))]:
-            del state[key]
-
-    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        state = checkpoint["state_dict"]
-        for key, value in self.state_dict().items():
-            if key.startswith(("features.vae.", "features.text.")):
-                state.setdefault(key, value)

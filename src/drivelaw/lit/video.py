@@ -43,6 +43,7 @@ from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
+from drivelaw.lit.frozen_parts import keep_out_of_state_dict
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.vae_cache import resolve_vae
@@ -134,6 +135,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             frozen_dtype=frozen_torch_dtype(frozen_dtype),
         )
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
+        keep_out_of_state_dict(self, FROZEN_PREFIXES)
         if hybrid_t1 is not None and not self.vae.timestep_conditioning:
             raise ValueError(
                 f"hybrid_t1={hybrid_t1} needs a timestep-conditioned VAE decoder, and this VAE has "
@@ -325,16 +327,8 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
     # -- checkpoints: the frozen VAE and T5 are rebuilt, not saved -----------------------------
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # The VAE and T5 are out of the state dict (keep_out_of_state_dict); the VAE is named here.
         checkpoint["drivelaw"] = {"vae_fingerprint": model_fingerprint(self.vae)}
-        state = checkpoint["state_dict"]
-        for key in [k for k in state if k.startswith(FROZEN_PREFIXES)]:
-            del state[key]
-
-    def on_load_checkpoint(self, checkpoint: dict) -> None:
-        state = checkpoint["state_dict"]
-        for key, value in self.state_dict().items():
-            if key.startswith(FROZEN_PREFIXES):
-                state.setdefault(key, value)
 
 
 def checkpoint_path_or_none(value: str | None, parameter: str) -> str | None:

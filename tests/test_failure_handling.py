@@ -98,3 +98,36 @@ def test_a_save_that_dies_midway_leaves_the_previous_checkpoint_whole(tmp_path, 
         io.save_checkpoint({"step": 2}, target)
     assert torch.load(target, weights_only=True) == {"step": 1}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]  # no partial file left behind
+
+
+def sharded_folder(path, content: str):
+    path.mkdir(parents=True)
+    (path / ".metadata").write_text(content)  # what makes a folder a sharded checkpoint
+    return path
+
+
+def test_a_sharded_checkpoint_replaced_midway_is_put_back_whole(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from drivelaw.checkpoint_files import recover_replaced_folders, replace_folder
+    from drivelaw.commands.lightning import newest_checkpoint
+
+    target = sharded_folder(tmp_path / "ckpts" / "last.ckpt", "old")
+    replace_folder(sharded_folder(tmp_path / "ckpts" / ".last.ckpt.partial", "new"), target)
+    assert (target / ".metadata").read_text() == "new" and sorted(p.name for p in target.parent.iterdir()) == ["last.ckpt"]
+
+    # A kill between moving the old folder aside and renaming the new one into place:
+    real_rename = Path.rename
+
+    def killed_on_second_rename(self, destination):
+        if self.name.endswith(".partial"):
+            raise KeyboardInterrupt("killed")
+        return real_rename(self, destination)
+
+    monkeypatch.setattr(Path, "rename", killed_on_second_rename)
+    with pytest.raises(KeyboardInterrupt):
+        replace_folder(sharded_folder(tmp_path / "ckpts" / ".last.ckpt.partial", "newer"), target)
+    monkeypatch.undo()
+    assert not target.exists()
+    assert newest_checkpoint(tmp_path) == target  # --ckpt_path last puts the old one back and finds it
+    assert (target / ".metadata").read_text() == "new" and recover_replaced_folders(tmp_path) == []

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 from pathlib import Path
 
 import torch
@@ -25,6 +26,33 @@ DCP_METADATA = ".metadata"  # torch.distributed.checkpoint's index of the shards
 def is_sharded_checkpoint(path: str | os.PathLike) -> bool:
     path = Path(path)
     return path.is_dir() and (path / DCP_METADATA).is_file()
+
+
+def replace_folder(new: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Put the complete checkpoint folder ``new`` in the place of ``target``: ``target`` moves
+    aside to ``.<name>.old``, ``new`` takes its name, the old one is deleted. A kill between the
+    two renames leaves ``.<name>.old`` whole, and :func:`recover_replaced_folders` puts it back."""
+    new, target = Path(new), Path(target)
+    aside = target.with_name(f".{target.name}.old")
+    if aside.exists():
+        shutil.rmtree(aside)
+    if target.exists():
+        target.rename(aside)
+    new.rename(target)
+    if aside.exists():
+        shutil.rmtree(aside)
+
+
+def recover_replaced_folders(root: str | os.PathLike) -> list[Path]:
+    """Under ``root``, put back every ``.<name>.old`` checkpoint folder whose ``<name>`` is missing
+    (a kill inside :func:`replace_folder`); returns the folders put back."""
+    recovered = []
+    for aside in Path(root).rglob(".*.old"):
+        target = aside.with_name(aside.name[1 : -len(".old")])
+        if is_sharded_checkpoint(aside) and not target.exists():
+            aside.rename(target)
+            recovered.append(target)
+    return recovered
 
 
 def consolidated_path(folder: str | os.PathLike) -> Path:

@@ -29,10 +29,12 @@ own launcher for ``devices: N`` on one machine).
 from __future__ import annotations
 
 import contextvars
+import shutil
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import timedelta
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -101,6 +103,25 @@ class FSDP2Strategy(ModelParallelStrategy):
             save_distributed_checkpoint=save_distributed_checkpoint, process_group_backend=process_group_backend, timeout=timeout
         )
         self.parallel_config = ParallelConfig(param_dtype, reduce_dtype, activation_checkpointing, compile, reshard_after_forward)
+
+    def save_checkpoint(self, checkpoint: dict, filepath, storage_options=None) -> None:
+        """A sharded checkpoint is written whole into a hidden sibling folder first, then put in
+        place (:func:`~drivelaw.checkpoint_files.replace_folder`): Lightning writes the shards over
+        the old folder's, so a kill while saving would leave a mix of two checkpoints."""
+        if not self._save_distributed_checkpoint:
+            return super().save_checkpoint(checkpoint, filepath, storage_options)
+        from drivelaw.checkpoint_files import replace_folder
+
+        path = Path(self.broadcast(str(filepath)))
+        partial = path.with_name(f".{path.name}.partial")
+        if self.global_rank == 0 and partial.exists():
+            shutil.rmtree(partial)  # left by a kill during an earlier save
+        self.barrier()
+        super().save_checkpoint(checkpoint, partial, storage_options)
+        self.barrier()
+        if self.global_rank == 0:
+            replace_folder(partial, path)
+        self.barrier()
 
     def setup_environment(self) -> None:
         # Known only once the cluster environment is: every process of every node shards the model.

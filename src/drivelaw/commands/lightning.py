@@ -35,7 +35,7 @@ from pathlib import Path
 import lightning as L
 from lightning.pytorch.cli import LightningCLI
 
-from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint
+from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint, recover_replaced_folders
 from drivelaw.errors import ConfigError
 
 log = logging.getLogger("drivelaw")
@@ -50,7 +50,11 @@ class StartupError(ConfigError):
 
 
 def newest_checkpoint(folder: Path) -> Path | None:
-    """The newest ``last*.ckpt`` under ``folder``: a file, or the folder of a sharded (FSDP2) run."""
+    """The newest ``last*.ckpt`` under ``folder``: a file, or the folder of a sharded (FSDP2) run
+    (one that a kill left aside while it was being replaced is put back first)."""
+    if folder.is_dir():
+        for recovered in recover_replaced_folders(folder):
+            log.warning("put back %s: the run was killed while it replaced that checkpoint", recovered)
     candidates = [p for p in folder.rglob("last*.ckpt") if p.is_file() or is_sharded_checkpoint(p)] if folder.is_dir() else []
     return max(candidates, key=lambda p: p.stat().st_mtime) if candidates else None
 

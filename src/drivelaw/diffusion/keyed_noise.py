@@ -40,25 +40,21 @@ def keyed_randn(
     salt: str,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
+    kind: str = "randn",
 ) -> torch.Tensor:
-    """Standard normal noise ``(len(keys), *shape)``, row ``i`` seeded by ``(salt, keys[i])``.
+    """Standard normal noise ``(len(keys), *shape)``, row ``i`` seeded by ``(salt, keys[i])``
+    (``kind="rand"``: uniform in [0, 1)).
 
     Drawn on the CPU in float32 (the same numbers on every device), then moved and cast.
     """
-    rows = [torch.randn(shape, generator=torch.Generator().manual_seed(key_seed(str(key), salt))) for key in keys]
+    draw = getattr(torch, kind)
+    rows = [draw(shape, generator=torch.Generator().manual_seed(key_seed(str(key), salt))) for key in keys]
     return torch.stack(rows).to(device=device, dtype=dtype)
 
 
-def keyed_rand(
-    keys: Sequence[str],
-    shape: tuple[int, ...],
-    salt: str,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> torch.Tensor:
+def keyed_rand(keys: Sequence[str], shape: tuple[int, ...], salt: str, device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """Uniform noise in [0, 1) ``(len(keys), *shape)``, row ``i`` seeded by ``(salt, keys[i])``."""
-    rows = [torch.rand(shape, generator=torch.Generator().manual_seed(key_seed(str(key), salt))) for key in keys]
-    return torch.stack(rows).to(device=device, dtype=dtype)
+    return keyed_randn(keys, shape, salt, device, dtype, kind="rand")
 
 
 @dataclass(frozen=True)
@@ -81,24 +77,23 @@ class KeyedDraws:
         return keyed_randn(self.keys, shape, f"{self.salt}/{name}", device, dtype)
 
 
-def draw_rand(
-    shape: tuple[int, ...], name: str, draws: KeyedDraws | None = None, generator: torch.Generator | None = None,
-    device=None, dtype: torch.dtype = torch.float32,
+def draw(
+    kind: str, shape: tuple[int, ...], name: str, draws: KeyedDraws | None = None,
+    generator: torch.Generator | None = None, device=None, dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
-    """Uniform ``shape`` (batch first): draw ``name`` of ``draws`` when given, else ``generator``'s."""
+    """``kind`` (``rand``: uniform in [0, 1); ``randn``: standard normal) noise of ``shape`` (batch
+    first): draw ``name`` of ``draws`` when given, else one draw from ``generator``."""
     if draws is not None:
-        return draws.rand(name, tuple(shape[1:]), device, dtype)
-    return torch.rand(shape, generator=generator, device=device, dtype=dtype)
+        return getattr(draws, kind)(name, tuple(shape[1:]), device, dtype)
+    return getattr(torch, kind)(shape, generator=generator, device=device, dtype=dtype)
 
 
-def draw_randn(
-    shape: tuple[int, ...], name: str, draws: KeyedDraws | None = None, generator: torch.Generator | None = None,
-    device=None, dtype: torch.dtype = torch.float32,
-) -> torch.Tensor:
-    """Standard normal ``shape`` (batch first): draw ``name`` of ``draws`` when given, else ``generator``'s."""
-    if draws is not None:
-        return draws.randn(name, tuple(shape[1:]), device, dtype)
-    return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+def draw_rand(shape: tuple[int, ...], name: str, *args, **kwargs) -> torch.Tensor:
+    return draw("rand", shape, name, *args, **kwargs)
+
+
+def draw_randn(shape: tuple[int, ...], name: str, *args, **kwargs) -> torch.Tensor:
+    return draw("randn", shape, name, *args, **kwargs)
 
 
 def training_draws(mode: str, keys: Sequence, step: int) -> KeyedDraws | None:

@@ -52,11 +52,6 @@ def keyed_randn(
     return torch.stack(rows).to(device=device, dtype=dtype)
 
 
-def keyed_rand(keys: Sequence[str], shape: tuple[int, ...], salt: str, device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Uniform noise in [0, 1) ``(len(keys), *shape)``, row ``i`` seeded by ``(salt, keys[i])``."""
-    return keyed_randn(keys, shape, salt, device, dtype, kind="rand")
-
-
 @dataclass(frozen=True)
 class KeyedDraws:
     """The random draws of one training step, each sample's from its own generators.
@@ -70,7 +65,7 @@ class KeyedDraws:
 
     def rand(self, name: str, shape: tuple[int, ...], device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``(B, *shape)`` uniform in [0, 1)."""
-        return keyed_rand(self.keys, shape, f"{self.salt}/{name}", device, dtype)
+        return keyed_randn(self.keys, shape, f"{self.salt}/{name}", device, dtype, kind="rand")
 
     def randn(self, name: str, shape: tuple[int, ...], device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``(B, *shape)`` standard normal."""

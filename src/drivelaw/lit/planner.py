@@ -332,7 +332,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        draws = training_draws(self.hparams.get("training_noise", "batch"), batch["key"], self.global_step)
+        draws = training_draws(self.hparams.training_noise, batch["key"], self.global_step)
         features = self.compute_features(batch, draws=draws)
         loss = self.action_loss(batch, features, draws=draws)
         self.log("train/action_loss", loss, prog_bar=True, batch_size=len(batch["key"]))

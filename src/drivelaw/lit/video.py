@@ -119,7 +119,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
         check_max_nonfinite_steps(max_nonfinite_steps)
         check_training_noise(training_noise)
-        frozen_torch_dtype(frozen_dtype)
+        frozen = frozen_torch_dtype(frozen_dtype)
         if history_frames < 1:
             raise ValueError(f"history_frames must be >= 1, got {history_frames}")
         if not 0.0 <= prompt_dropout < 1.0:
@@ -132,7 +132,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         dit_device = sharded_init_device()
         models = build_video_models(
             preset, pretrained, seed=seed, vae=resolve_vae(vae, preset), dit_device=dit_device,
-            frozen_dtype=frozen_torch_dtype(frozen_dtype),
+            frozen_dtype=frozen,
         )
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
         keep_out_of_state_dict(self, FROZEN_PREFIXES)
@@ -221,7 +221,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        draws = training_draws(self.hparams.get("training_noise", "batch"), batch["key"], self.global_step)
+        draws = training_draws(self.hparams.training_noise, batch["key"], self.global_step)
         loss = self.finite_loss(self.flow_loss(batch, drop_prompts=True, draws=draws), batch)
         if loss is not None:
             self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))

@@ -72,6 +72,16 @@ def check_vae_folder(folder: str | Path) -> Path:
     return path
 
 
+def _is_meta(device: torch.device | None) -> bool:
+    return device is not None and torch.device(device).type == "meta"
+
+
+def _structure_only(model_class, folder: Path):
+    """A diffusers model of ``folder``'s config on the meta device: its shapes, no weights read."""
+    with torch.device("meta"):
+        return model_class.from_config(model_class.load_config(folder))
+
+
 def build_vae(
     preset: VideoModelPreset,
     pretrained: str | None = None,
@@ -89,9 +99,8 @@ def build_vae(
         folder = check_vae_folder(vae)
     elif pretrained:
         folder = check_pretrained_folder(pretrained, ("vae",)) / "vae"
-    if folder is not None and device is not None and torch.device(device).type == "meta":
-        with torch.device("meta"):
-            autoencoder = AutoencoderKLLTXVideo.from_config(AutoencoderKLLTXVideo.load_config(folder))
+    if folder is not None and _is_meta(device):
+        autoencoder = _structure_only(AutoencoderKLLTXVideo, folder)
     elif folder is not None:
         return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder, local_files_only=True, torch_dtype=dtype))
     else:
@@ -107,12 +116,10 @@ def build_dit(
     structure (the pretrained config, no weights read), to be filled later (an FSDP2 rank but 0)."""
     from diffusers import LTXVideoTransformer3DModel
 
-    meta = device is not None and torch.device(device).type == "meta"
     if pretrained:
         folder = check_pretrained_folder(pretrained, ("transformer",)) / "transformer"
-        if meta:
-            with torch.device("meta"):
-                transformer = LTXVideoTransformer3DModel.from_config(LTXVideoTransformer3DModel.load_config(folder))
+        if _is_meta(device):
+            transformer = _structure_only(LTXVideoTransformer3DModel, folder)
         else:
             transformer = LTXVideoTransformer3DModel.from_pretrained(folder, local_files_only=True)
     else:

@@ -100,6 +100,15 @@ def test_stage3_auto_finds_the_stage2_checkpoint_of_the_same_root(run):
     assert args["video_checkpoint"] == str(newest)
 
 
+def test_run_dir_moves_the_run_but_auto_still_finds_the_stage2_checkpoint(run, tmp_path):
+    root, _ = run
+    newest = max(root.rglob("last*.ckpt"), key=lambda p: p.stat().st_mtime)
+    cli = ResolveOnly(args=["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                            f"--trainer.default_root_dir={root}", f"--run_dir={tmp_path / 'sweep' / 'run-0'}"], run=False)
+    assert cli.config["model"]["init_args"]["video_checkpoint"] == str(newest)
+    assert cli.config["trainer"]["default_root_dir"] == str(tmp_path / "sweep" / "run-0")
+
+
 def test_tiny_stage3_without_stage2_says_it_plans_on_an_untrained_dit(tmp_path, caplog):
     args = resolved_model_args("--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
                                f"--trainer.default_root_dir={tmp_path}")

@@ -93,3 +93,18 @@ def test_sweep_style_overrides_parse():
     config = parse(CONFIGS / "stage2.yaml", CONFIGS / "tiny.yaml", extra=["--model.init_args.guidance_scale=3.0", "--model.init_args.hybrid_t1=0.05"])
     assert config["model"]["init_args"]["guidance_scale"] == 3.0
     assert config["model"]["init_args"]["preset"] == "tiny"
+
+
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_reinjection_off_keeps_every_other_callback_of_the_stage(stage):
+    def callbacks(*files):
+        return [(c.class_path, dict(c.get("init_args") or {})) for c in parse(*files)["trainer"]["callbacks"]]
+
+    full = callbacks(CONFIGS / f"{stage}.yaml")
+    off = callbacks(CONFIGS / f"{stage}.yaml", CONFIGS / "ablations" / "reinjection_off.yaml")
+    assert off == [c for c in full if not c[0].endswith("NoiseReinjection")]
+
+
+def test_without_stage1_writes_beside_stage2_not_into_it():
+    config = parse(CONFIGS / "stage2.yaml", CONFIGS / "ablations" / "without_stage1.yaml")
+    assert config["stage"] == "stage2_without_stage1" and config["model"]["init_args"]["init_checkpoint"] == "none"

@@ -18,6 +18,11 @@ What this subclass adds to LightningCLI:
   for the ablations);
 - errors a user makes at start-up (paths, checkpoints, values) print as one line, not a traceback;
 - ``--ckpt_path last`` names the newest ``last*.ckpt`` under the stage's root (resume after a kill);
+- ``--run_dir DIR`` writes the whole run (checkpoints, logs, ``test_metrics.json``) under ``DIR``
+  while ``auto`` still finds the previous stage under ``<default_root_dir>/<previous stage>``:
+  ``drivelaw sweep`` gives every run a folder of its own this way;
+- ``--test_after_fit true`` runs ``test`` on the fitted model (its ``last.ckpt``) in the same
+  process and W&B run, so that one ``fit`` command reports the test metrics a sweep ranks on;
 - the checkpoint (fit) and the prediction folder (predict) are printed at the end.
 """
 
@@ -101,6 +106,15 @@ class DriveLawCLI(LightningCLI):
             "--stage", type=str | None, default=None,
             help="Name of the stage (set by the stage configs): outputs go to <trainer.default_root_dir>/<stage>",
         )
+        parser.add_argument(
+            "--run_dir", type=str | None, default=None,
+            help="Write this run under RUN_DIR instead of <trainer.default_root_dir>/<stage>; "
+            "'auto' checkpoints are still looked up beside <trainer.default_root_dir>/<stage>",
+        )
+        parser.add_argument(
+            "--test_after_fit", type=bool, default=False,
+            help="fit only: then test the fitted model (its last.ckpt) in the same run",
+        )
 
     # -- before the classes exist ----------------------------------------------------------------
 
@@ -111,6 +125,9 @@ class DriveLawCLI(LightningCLI):
         root = Path(trainer.get("default_root_dir") or ".")
         if stage and root.name != stage:
             root = root / stage
+        self.stage_root = root  # where this stage's runs live; `auto` looks beside it
+        if config.get("run_dir"):
+            root = Path(config["run_dir"])
         trainer["default_root_dir"] = str(root)
         # Loggers without a ``save_dir`` write under the run's root, and so do checkpoints.
         loggers = trainer.get("logger")
@@ -161,7 +178,7 @@ class DriveLawCLI(LightningCLI):
     def resolve_parent_checkpoint(self) -> None:
         """Turn ``auto`` / ``auto:<stage>`` into a checkpoint path (or ``none`` on tiny runs); see the module docstring."""
         config = self.config[self.subcommand] if self.subcommand else self.config
-        stage, root = config.get("stage"), Path(config["trainer"]["default_root_dir"])
+        stage, root = config.get("stage"), self.stage_root
         init_args = getattr(config.get("model"), "init_args", None)
         if init_args is None or stage not in PREVIOUS_STAGE:
             return
@@ -250,6 +267,16 @@ class DriveLawCLI(LightningCLI):
             path = callback.last_model_path or callback.best_model_path
             if path:
                 print(f"checkpoint: {path}", flush=True)
+        if self.config[self.subcommand].get("test_after_fit"):
+            self.test_after_fit()
+
+    def test_after_fit(self) -> None:
+        """``drivelaw test --ckpt_path <this run's last.ckpt>``, in this process and W&B run."""
+        callback = self.trainer.checkpoint_callback
+        ckpt_path = (callback.last_model_path or callback.best_model_path or None) if callback is not None else None
+        if self.trainer.is_global_zero:
+            print(f"test after fit: {ckpt_path or 'the weights in memory (no checkpoint was saved)'}", flush=True)
+        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=ckpt_path)
 
     def after_predict(self) -> None:
         if not self.trainer.is_global_zero:

@@ -37,11 +37,18 @@ def cache_features_main(argv: list[str]) -> int:
     return run(argv)
 
 
+def sweep_main(argv: list[str]) -> int:
+    from drivelaw.commands.sweep import sweep_main as run
+
+    return run(argv)
+
+
 TOOLS: dict[str, Callable[[list[str]], int]] = {
     "data": data_main,
     "preprocess": preprocess_main,
     "cache-features": cache_features_main,
     "export": export_main,
+    "sweep": sweep_main,
 }
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
@@ -52,7 +59,8 @@ USAGE = """usage: drivelaw {{{commands}}} ...
   data                              make and check drivelaw.clip/1 shards (synth, inspect, convert)
   preprocess                        encode clip shards into latent shards (VAE latents + prompt embeddings)
   cache-features                    write the planner's Video DiT features at the denoise step to feature shards
-  export                            write a trained video model as a diffusers folder"""
+  export                            write a trained video model as a diffusers folder
+  sweep                             run a W&B sweep spec offline (sweeps/*.yaml); sweep report DIR: its table"""
 
 
 def main(argv: list[str] | None = None) -> int:

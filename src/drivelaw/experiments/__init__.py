@@ -1,0 +1,1 @@
+"""Experiment operations: W&B sweep specs expanded and run offline, and their result tables."""

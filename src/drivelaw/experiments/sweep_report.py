@@ -1,0 +1,122 @@
+"""``drivelaw sweep report``: a finished sweep's runs as the paper's ablation table.
+
+The values come from each run's own ``test_metrics.json`` (what ``drivelaw test``, or
+``fit --test_after_fit``, logged under ``test/``: planning metrics under ``planning.metrics``,
+FID / FVD under ``video``), read from the run folders the sweep ledger names, so no W&B server
+is needed. One row per configuration, one column per parameter and per metric; written as
+Markdown (printed), CSV and a PNG bar chart beside the ledger.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivelaw.experiments.sweep_runner import read_ledger
+from drivelaw.experiments.sweep_spec import short_value
+
+PLANNING_COLUMNS = (
+    "test/l2_stp3_1s", "test/l2_stp3_2s", "test/l2_stp3_3s", "test/collision_stp3_3s",
+    "test/reliance/deranged_features/l2_uniad_3s", "test/pdms_local/score",
+)  # fmt: skip
+VIDEO_COLUMNS = ("test/fid", "test/fvd", "test/video_clips")
+
+
+def logged_metrics(run_folder: Path) -> dict[str, float]:
+    """``{"test/<name>": value}`` from a run's ``test_metrics.json`` (empty when it has none)."""
+    path = run_folder / "test_metrics.json"
+    if not path.is_file():
+        return {}
+    report = json.loads(path.read_text())
+    values = {f"test/{k}": v for k, v in report.get("planning", {}).get("metrics", {}).items()}
+    video = report.get("video", {})
+    for name in ("fid", "fvd"):
+        if video.get(name) is not None:
+            values[f"test/{name}"] = video[name]
+    if "n_clips" in video:
+        values["test/video_clips"] = float(video["n_clips"])
+    return {k: float(v) for k, v in values.items() if isinstance(v, (int, float))}
+
+
+def metric_columns(metric: str, runs_metrics: list[dict[str, float]], requested: list[str] | None) -> list[str]:
+    """The sweep's own metric first, then the requested ones or the usual table's."""
+    if requested:
+        columns = requested
+    else:
+        seen = set().union(*runs_metrics) if runs_metrics else set()
+        columns = [c for c in PLANNING_COLUMNS if c in seen] or [c for c in VIDEO_COLUMNS if c in seen]
+    return [metric, *[c for c in columns if c != metric]]
+
+
+def _cell(value) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def build_table(sweep_dir: Path, metrics: list[str] | None = None) -> tuple[list[str], list[list]]:
+    """Header and rows: run, parameters, metrics, status, folder."""
+    ledger = read_ledger(sweep_dir)
+    runs = ledger["runs"]
+    found = [logged_metrics(sweep_dir / run["folder"]) for run in runs]
+    columns = metric_columns(ledger["metric"]["name"], found, metrics)
+    parameters = ledger["parameters"]
+    header = ["run", *parameters, *columns, "status", "folder"]
+    rows = [[run["index"], *[run["params"].get(p) for p in parameters], *[values.get(c) for c in columns],
+             run.get("status", "?"), run["folder"]] for run, values in zip(runs, found)]  # fmt: skip
+    return header, rows
+
+
+def markdown(header: list[str], rows: list[list]) -> str:
+    """A Markdown table; parameter columns are named by their last part (``denoise_step``)."""
+    names = [name if name.startswith("test/") else name.rsplit(".", 1)[-1] for name in header]
+    lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_cell(value) for value in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def bar_chart(title: str, labels: list[str], values: list[float | None], width: int = 720, bar_height: int = 28) -> np.ndarray:
+    """A horizontal bar chart (H, W, 3) uint8 RGB: one bar per run, its value written beside it."""
+    margin, label_width = 10, 260
+    height = 40 + bar_height * max(1, len(labels)) + margin
+    image = np.full((height, width, 3), 255, np.uint8)
+    cv2.putText(image, title, (margin, 26), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    scale = max((abs(v) for v in finite), default=1.0) or 1.0
+    span = width - label_width - 90
+    for row, (label, value) in enumerate(zip(labels, values)):
+        top = 40 + row * bar_height
+        cv2.putText(image, label[:34], (margin, top + bar_height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        if value is None or not math.isfinite(value):
+            text, length = "n/a", 0
+        else:
+            text, length = f"{value:.4g}", int(span * abs(value) / scale)
+            cv2.rectangle(image, (label_width, top + 4), (label_width + max(length, 1), top + bar_height - 4), (66, 120, 200), -1)
+        cv2.putText(image, text, (label_width + length + 6, top + bar_height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)  # fmt: skip
+    return image
+
+
+def write_report(sweep_dir: str | Path, metrics: list[str] | None = None) -> tuple[str, dict[str, Path]]:
+    """Write ``report.md``, ``report.csv`` and ``report.png`` into ``sweep_dir``; the Markdown and the paths."""
+    sweep_dir = Path(sweep_dir)
+    header, rows = build_table(sweep_dir, metrics)
+    text = markdown(header, rows)
+    paths = {"markdown": sweep_dir / "report.md", "csv": sweep_dir / "report.csv", "png": sweep_dir / "report.png"}
+    paths["markdown"].write_text(text + "\n")
+    with open(paths["csv"], "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        writer.writerows([["" if v is None else v for v in row] for row in rows])
+    parameters = read_ledger(sweep_dir)["parameters"]
+    labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters)) for row in rows]
+    metric_count = len(header) - len(parameters) - 3
+    panels = [bar_chart(header[1 + len(parameters) + m], labels, [row[1 + len(parameters) + m] for row in rows])
+              for m in range(min(metric_count, 3))]  # fmt: skip
+    cv2.imwrite(str(paths["png"]), cv2.cvtColor(np.concatenate(panels, axis=0), cv2.COLOR_RGB2BGR))
+    return text, paths

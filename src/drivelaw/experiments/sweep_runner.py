@@ -1,0 +1,104 @@
+"""Run a sweep's commands one after another, offline, each in a folder of its own.
+
+``drivelaw sweep SPEC`` is the serverless stand-in for ``wandb sweep`` + ``wandb agent``: the
+runs are the ones :func:`~drivelaw.experiments.sweep_spec.expand` lists, W&B logs offline, and
+``drivelaw`` Lightning commands get ``--run_dir <sweep>/runs/<run>`` so that each run's
+checkpoints, W&B files and ``test_metrics.json`` stay apart. The ledger ``<sweep>/sweep.json``
+is rewritten after every run: parameters, command, folder, status (``ok`` / ``failed``), exit
+code and seconds. A failed run is recorded and the sweep goes on; running the same sweep into
+the same folder again keeps the runs that finished and repeats the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from drivelaw.errors import ConfigError
+from drivelaw.experiments.sweep_spec import SweepRun, SweepSpec
+
+LEDGER = "sweep.json"
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
+def with_run_dir(command: list[str], folder: Path) -> list[str]:
+    """``command`` with ``--run_dir folder`` when it is a ``drivelaw`` Lightning command."""
+    for position, part in enumerate(command[:-1]):
+        if Path(part).name == "drivelaw" and command[position + 1] in LIGHTNING_COMMANDS:
+            return [*command, f"--run_dir={folder}"]
+    return list(command)
+
+
+def read_ledger(sweep_dir: Path) -> dict:
+    path = Path(sweep_dir) / LEDGER
+    if not path.is_file():
+        raise ConfigError(f"{sweep_dir} holds no {LEDGER}; give the folder a `drivelaw sweep SPEC --out DIR` wrote")
+    return json.loads(path.read_text())
+
+
+def write_ledger(sweep_dir: Path, ledger: dict) -> None:
+    path = sweep_dir / LEDGER
+    partial = path.with_name(f".{LEDGER}.partial")
+    partial.write_text(json.dumps(ledger, indent=1))
+    partial.replace(path)  # a kill mid-write never leaves half a ledger
+
+
+def child_environment() -> dict[str, str]:
+    """W&B offline (unless the user set a mode), and this interpreter's ``bin`` first on the PATH
+    so that ``drivelaw`` in a spec's command is the one running the sweep."""
+    env = dict(os.environ)
+    env.setdefault("WANDB_MODE", "offline")
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    return env
+
+
+def run_one(command: list[str], log_path: Path, echo: bool) -> int:
+    """Run ``command``, writing its output (stdout and stderr) to ``log_path`` and, with ``echo``,
+    to this terminal as it comes (progress bars included); the exit code (127: not found)."""
+    with open(log_path, "wb") as log:
+        try:
+            process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=child_environment())
+        except OSError as error:
+            log.write(f"could not start {command[0]}: {error}\n".encode())
+            return 127
+        assert process.stdout is not None
+        while chunk := process.stdout.read1(65536):
+            log.write(chunk)
+            if echo:
+                sys.stdout.buffer.write(chunk)
+                sys.stdout.flush()
+        return process.wait()
+
+
+def run_sweep(spec: SweepSpec, runs: list[SweepRun], sweep_dir: Path, echo: bool = True) -> dict:
+    """Run ``runs`` in order into ``sweep_dir``; the ledger, also written to ``sweep_dir/sweep.json``."""
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    previous = json.loads((sweep_dir / LEDGER).read_text()) if (sweep_dir / LEDGER).is_file() else {}
+    done = {entry["name"]: entry for entry in previous.get("runs", []) if entry.get("status") == "ok"}
+    ledger = {"spec": str(spec.path), "name": spec.name, "method": spec.method, "metric": spec.metric,
+              "parameters": list(spec.parameters), "runs": []}  # fmt: skip
+    for number, run in enumerate(runs, start=1):
+        folder = sweep_dir / "runs" / run.name
+        command = with_run_dir(run.command, folder.resolve())
+        entry = {"index": run.index, "name": run.name, "params": run.params, "folder": str(folder.relative_to(sweep_dir)),
+                 "command": shlex.join(command)}  # fmt: skip
+        if run.name in done and done[run.name]["command"] == entry["command"]:
+            print(f"[{number}/{len(runs)}] {run.name}: finished before, kept", flush=True)
+            ledger["runs"].append(done[run.name])
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        print(f"[{number}/{len(runs)}] {run.name}: {entry['command']}", flush=True)
+        started = time.monotonic()
+        code = run_one(command, folder / "run.log", echo)
+        entry.update(status="ok" if code == 0 else "failed", returncode=code, seconds=round(time.monotonic() - started, 1))
+        ledger["runs"].append(entry)
+        write_ledger(sweep_dir, ledger)
+        verdict = "ok" if code == 0 else f"FAILED (exit {code}; its output: {folder / 'run.log'}); going on"
+        print(f"[{number}/{len(runs)}] {run.name}: {verdict} after {entry['seconds']:.0f} s", flush=True)
+    write_ledger(sweep_dir, ledger)
+    return ledger

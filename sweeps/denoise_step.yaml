@@ -1,0 +1,22 @@
+# Denoise-step ablation (paper Table 6): the planner on Video DiT features taken at denoise step
+# 1, 5 or 10 of the video sampler's schedule. Stage 3 on the stage-2 checkpoint that
+# `video_checkpoint: auto` finds under outputs/stage2 (train stages 1 and 2 first).
+#   wandb sweep sweeps/denoise_step.yaml && wandb agent ENTITY/PROJECT/SWEEP_ID   (from the repo root)
+#   drivelaw sweep sweeps/denoise_step.yaml                                      (offline, no server)
+#   drivelaw sweep sweeps/denoise_step.yaml --extra-config configs/tiny.yaml     (CPU, tiny models)
+name: denoise_step
+method: grid
+metric:
+  name: test/l2_stp3_3s
+  goal: minimize
+parameters:
+  model.init_args.denoise_step:
+    values: [1, 5, 10]
+command:
+  - ${env}
+  - drivelaw
+  - fit
+  - --config
+  - configs/stage3.yaml
+  - --test_after_fit=true
+  - ${args}

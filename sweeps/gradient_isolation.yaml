@@ -1,0 +1,19 @@
+# Gradient-isolation ablation (paper sec. 3.5): the Video DiT frozen, trained on its own video
+# loss with the action loss kept out of it (isolated, the paper's stage 3), or trained jointly
+# with the action loss flowing into it.
+name: gradient_isolation
+method: grid
+metric:
+  name: test/l2_stp3_3s
+  goal: minimize
+parameters:
+  model.init_args.video_mode:
+    values: [frozen, isolated, joint]
+command:
+  - ${env}
+  - drivelaw
+  - fit
+  - --config
+  - configs/stage3.yaml
+  - --test_after_fit=true
+  - ${args}

@@ -1,0 +1,22 @@
+# Noise-reinjection ablation (paper Table 9): stage 2 with and without the NoiseReinjection
+# callback, ranked on the FVD of `drivelaw test` (set the callbacks' i3d_weights / inception_weights
+# to local files, or FID and FVD are skipped and said so). Reinjection acts at inference only, so
+# both runs train the same model; the rows differ in how the test clips are generated.
+name: noise_reinjection
+method: grid
+metric:
+  name: test/fvd
+  goal: minimize
+parameters:
+  config:
+    values:
+      - configs/ablations/reinjection_on.yaml
+      - configs/ablations/reinjection_off.yaml
+command:
+  - ${env}
+  - drivelaw
+  - fit
+  - --config
+  - configs/stage2.yaml
+  - --test_after_fit=true
+  - ${args}

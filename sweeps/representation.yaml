@@ -1,0 +1,23 @@
+# Representation ablation (paper Table 5): the same planner on Video DiT latents, perspective
+# ("BEV") features of a ResNet, or a VLM's hidden states. Each row is an overlay under
+# configs/ablations/; the BEV and VLM rows need local weights (image_pretrained / vlm_pretrained)
+# off the tiny preset, e.g. `-- --model.init_args.vlm_pretrained=/models/Qwen2.5-VL-3B` offline.
+name: representation
+method: grid
+metric:
+  name: test/l2_stp3_3s
+  goal: minimize
+parameters:
+  config:
+    values:
+      - configs/ablations/representation_video.yaml
+      - configs/ablations/representation_bev.yaml
+      - configs/ablations/representation_vlm.yaml
+command:
+  - ${env}
+  - drivelaw
+  - fit
+  - --config
+  - configs/stage3.yaml
+  - --test_after_fit=true
+  - ${args}

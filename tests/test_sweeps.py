@@ -1,0 +1,132 @@
+"""W&B sweep specs, the offline expander and runner, and the report table (``drivelaw sweep``)."""
+
+import csv
+import json
+import math
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from drivelaw.commands.lightning import DriveLawCLI
+from drivelaw.commands.main import main
+from drivelaw.errors import ConfigError
+from drivelaw.experiments.sweep_spec import configurations, expand, load_spec
+
+ROOT = Path(__file__).parents[1]
+SPECS = sorted((ROOT / "sweeps").glob("*.yaml"))
+
+
+class ParseOnly(DriveLawCLI):
+    def instantiate_classes(self) -> None:
+        pass
+
+
+def write_spec(tmp_path, **fields) -> Path:
+    import yaml
+
+    spec = {"method": "grid", "metric": {"name": "test/x", "goal": "minimize"},
+            "parameters": {"model.init_args.a": {"values": [1, 2]}}, "command": ["${env}", "drivelaw", "fit", "${args}"]}  # fmt: skip
+    spec.update(fields)
+    path = tmp_path / "spec.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def test_the_papers_ablations_have_sweep_specs():
+    names = {p.stem for p in SPECS}
+    assert {"representation", "denoise_step", "noise_reinjection", "training_strategy", "pretraining_size",
+            "gradient_isolation", "stage3_lr"} <= names  # fmt: skip
+
+
+@pytest.mark.parametrize("spec_path", SPECS, ids=lambda p: p.stem)
+def test_every_spec_dry_runs_into_commands_that_lightningcli_parses(spec_path, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)  # the specs name configs/ relative to the repository, as wandb agent runs them
+    spec = load_spec(spec_path)
+    assert spec.metric["name"].startswith("test/")
+    assert main(["sweep", str(spec_path), "--dry-run", "--extra-config", "configs/tiny.yaml"]) == 0
+    printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("/usr/bin/env drivelaw")]
+    runs = expand(spec, extra_configs=["configs/tiny.yaml"])
+    assert printed == [shlex.join(run.command) for run in runs] and len(runs) >= 2
+    for extra in ([], ["configs/tiny.yaml"]):
+        for run in expand(spec, extra_configs=extra):
+            assert run.command[:3] == ["/usr/bin/env", "drivelaw", "fit"] and "--test_after_fit=true" in run.command
+            config = ParseOnly(args=[*run.command[3:], "--run_dir=/tmp/x"], run=False).config
+            for name, value in run.params.items():
+                if name != "config":
+                    node = config
+                    for part in name.split("."):
+                        node = node[part]
+                    assert node == value, (name, node, value)
+
+
+def test_grid_is_the_cartesian_product_in_spec_order(tmp_path):
+    spec = load_spec(write_spec(tmp_path, parameters={"a": {"values": [1, 2]}, "b": {"values": ["x", "y"]}, "c": {"value": 0}}))
+    assert configurations(spec) == [{"a": 1, "b": "x", "c": 0}, {"a": 1, "b": "y", "c": 0},
+                                    {"a": 2, "b": "x", "c": 0}, {"a": 2, "b": "y", "c": 0}]  # fmt: skip
+    assert len(configurations(spec, max_runs=3)) == 3
+    assert [run.command[-2:] for run in expand(spec, max_runs=1, extra_configs=["t.yaml"])] == [["--b=x", "--c=0"]]
+    assert expand(spec, max_runs=1, extra_configs=["t.yaml"], extra_args=["--k=1"])[0].command == [
+        "/usr/bin/env", "drivelaw", "fit", "--config", "t.yaml", "--k=1", "--a=1", "--b=x", "--c=0"]  # fmt: skip
+
+
+def test_random_draws_are_seeded_and_follow_their_distributions(tmp_path):
+    spec = load_spec(write_spec(tmp_path, method="random", run_cap=200, parameters={
+        "lr": {"distribution": "log_uniform_values", "min": 1e-5, "max": 1e-3},
+        "n": {"min": 2, "max": 4}, "kind": {"values": ["a", "b"], "probabilities": [0.9, 0.1]}}))  # fmt: skip
+    draws = configurations(spec, seed=3)
+    assert draws == configurations(spec, seed=3) and draws != configurations(spec, seed=4)
+    assert len(draws) == 200 and all(1e-5 <= d["lr"] <= 1e-3 and d["n"] in (2, 3, 4) for d in draws)
+    logs = sorted(math.log10(d["lr"]) for d in draws)
+    assert -4.4 < logs[100] < -3.6  # log-uniform: the median is near 1e-4, not near 5e-4
+    assert 150 < sum(d["kind"] == "a" for d in draws) < 200
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"method": "bayes"}, "needs W&B's sweep server"),
+    ({"method": "random"}, "set run_cap in the spec or pass --max-runs"),
+    ({"command": ["drivelaw", "fit"]}, "no ${args}"),
+    ({"command": ["${python}", "${args}"]}, "macro ${python}"),
+    ({"parameters": {"lr": {"min": 0.1, "max": 0.2}}}, "grid needs discrete values"),
+    ({"metric": {"goal": "minimize"}}, "metric must be a mapping with a name"),
+])  # fmt: skip
+def test_bad_specs_are_refused_with_the_fix(tmp_path, fields, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        configurations(load_spec(write_spec(tmp_path, **fields)))
+
+
+def test_a_failed_run_is_recorded_and_the_sweep_goes_on(tmp_path, capsys):
+    spec = write_spec(tmp_path, parameters={"code": {"values": [3, 0]}},
+                      command=["${interpreter}", "-c", "import sys; sys.exit(int(sys.argv[1].split('=')[1]))", "${args}"])  # fmt: skip
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1
+    ledger = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [(r["params"]["code"], r["status"], r["returncode"]) for r in ledger["runs"]] == [(3, "failed", 3), (0, "ok", 0)]
+    assert "failed: 000-code=3" in capsys.readouterr().out
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1  # again: the ok run is kept
+    assert "001-code=0: finished before, kept" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)
+    sweep = tmp_path / "sweep"
+    assert main(["sweep", "sweeps/denoise_step.yaml", "--extra-config", "configs/tiny.yaml", "--out", str(sweep), "--quiet",
+                 "--", "--trainer.max_steps=2", "--model.init_args.vae=null",  # the preset's random VAE: nothing to train
+                 "--model.init_args.video_checkpoint=none"]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["sweep", "report", str(sweep)]) == 0
+    table = capsys.readouterr().out
+    rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| run")]
+    assert len(rows) == 3
+    with open(sweep / "report.csv") as handle:
+        records = list(csv.DictReader(handle))
+    assert [int(r["model.init_args.denoise_step"]) for r in records] == [1, 5, 10]
+    for record in records:
+        folder = sweep / record["folder"]
+        # Lightning's own printout of what the run logged under test/ (its test-metrics table)
+        logged = re.search(r"test/l2_stp3_3s\s*│\s*([0-9.eE+-]+)", (folder / "run.log").read_text())
+        assert logged and float(record["test/l2_stp3_3s"]) == pytest.approx(float(logged.group(1)), rel=1e-6)
+        saved = json.loads((folder / "test_metrics.json").read_text())["planning"]["metrics"]["l2_stp3_3s"]
+        assert float(record["test/l2_stp3_3s"]) == pytest.approx(saved, rel=1e-9)
+    assert (sweep / "report.png").stat().st_size > 0 and (sweep / "report.md").read_text().startswith("| run")

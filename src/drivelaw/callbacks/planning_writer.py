@@ -59,8 +59,11 @@ def box_corners(x: float, y: float, yaw: float, length: float, width: float) -> 
     return half @ rotation.T + [x, y]
 
 
-def draw_bev(plan: np.ndarray, truth: np.ndarray | None, history: np.ndarray | None, agents: np.ndarray | None, map_data: dict | None) -> np.ndarray:
-    """RGB BEV plot of one planning sample (arrays in the anchor ego frame)."""
+def draw_bev(plan: np.ndarray | None, truth: np.ndarray | None, history: np.ndarray | None, agents: np.ndarray | None,
+             map_data: dict | None) -> np.ndarray:  # fmt: skip
+    """RGB BEV plot ``uint8 (H, W, 3)`` of one planning sample, arrays in the anchor ego frame: map
+    (drivable area grey, centerlines light), agents at the anchor (blue), ego (white), history
+    poses (black dots), ground truth (green) and plan (red); ``None`` leaves a part out."""
     canvas = BEVCanvas()
     for polygon in (map_data or {}).get("drivable_area", []):
         canvas.polygon(polygon, (90, 90, 90))
@@ -77,9 +80,22 @@ def draw_bev(plan: np.ndarray, truth: np.ndarray | None, history: np.ndarray | N
     if truth is not None:
         canvas.line(np.vstack([[0, 0], truth[:, :2]]), (0, 200, 0), 2)
         canvas.dots(truth[:, :2], (0, 200, 0))
-    canvas.line(np.vstack([[0, 0], plan[:, :2]]), (230, 30, 30), 2)
-    canvas.dots(plan[:, :2], (230, 30, 30))
+    if plan is not None:
+        canvas.line(np.vstack([[0, 0], plan[:, :2]]), (230, 30, 30), 2)
+        canvas.dots(plan[:, :2], (230, 30, 30))
     return canvas.image
+
+
+def draw_batch_bev(batch: dict, row: int, plan: np.ndarray | None = None) -> np.ndarray:
+    """:func:`draw_bev` of sample ``row`` of a planning batch: its ground truth, history poses,
+    agents at the anchor and map, with ``plan`` ``(H, 3)`` if given."""
+
+    def array(name: str):
+        value = batch.get(name)
+        return None if value is None else value[row].float().cpu().numpy()
+
+    agents = batch["agents"][row, 0].cpu().numpy() if "agents" in batch else None
+    return draw_bev(plan, array("trajectory"), array("history_poses"), agents, batch["map"][row] if "map" in batch else None)
 
 
 class PlanningPredictionWriter(BasePredictionWriter):
@@ -110,10 +126,7 @@ class PlanningPredictionWriter(BasePredictionWriter):
             truth = truths[row].float().cpu().numpy() if truths is not None else None
             self.records[key] = {"plan": plans[row].round(4).tolist(), "ground_truth": None if truth is None else truth.round(4).tolist()}
             if self.plots:
-                agents = batch["agents"][row, 0].cpu().numpy() if "agents" in batch else None
-                history = batch["history_poses"][row].cpu().numpy() if "history_poses" in batch else None
-                map_data = batch["map"][row] if "map" in batch else None
-                image = draw_bev(plans[row], truth, history, agents, map_data)
+                image = draw_batch_bev(batch, row, plans[row])
                 cv2.imwrite(str(folder / f"{key.replace('/', '_')}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
 
     def on_predict_epoch_end(self, trainer, pl_module) -> None:

@@ -168,7 +168,7 @@ def cache_features_main(argv: list[str]) -> int:
         )
     # Only this split's shards (rendered first when synthetic): prepare_data() outside a trainer
     # would render the train and val splits too.
-    if not datamodule._shards(args.split):
+    if not datamodule.split_shards(args.split):
         return _fail(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
 
     # The deterministic view of the chosen split, tagged with the anchor; no future frames.

@@ -60,7 +60,7 @@ def split_urls(args: argparse.Namespace, datamodule, out: Path, source: str) -> 
         )
     datamodule.prepare_data()
     # Only the chosen split is resolved: setup("fit") would also insist on the val shards.
-    patterns = datamodule._shards(args.split)
+    patterns = datamodule.split_shards(args.split)
     if not patterns:
         raise UsageError(f"the data config has no {args.split}_shards (set --data.init_args.{args.split}_shards)")
     urls = expand_shards(patterns)

@@ -153,7 +153,8 @@ class ClipDataModule(L.LightningDataModule):
 
     # -- Lightning hooks ------------------------------------------------------------------------
 
-    def _shards(self, split: Stage) -> list[str] | None:
+    def split_shards(self, split: Stage) -> list[str] | None:
+        """The shard patterns ``split`` reads (synthetic ones are rendered first, once)."""
         if self.source == "synthetic":  # each split, test included, has scenes of its own
             return synthetic_shards(self.synthetic.spec(split), self.cache_dir, self.synthetic.workers)
         return self.shards[split]
@@ -164,7 +165,7 @@ class ClipDataModule(L.LightningDataModule):
             fn = str(getattr(getattr(state, "fn", None), "value", "fit"))
             splits = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}.get(fn, (self.predict_split,))
             for split in splits:
-                self._shards(split)
+                self.split_shards(split)
 
     def setup(self, stage: str | None = None) -> None:
         predicting = stage == "predict"
@@ -173,7 +174,7 @@ class ClipDataModule(L.LightningDataModule):
         )
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         for split in splits:
-            shards = self._shards(split)
+            shards = self.split_shards(split)
             if not shards:
                 if split == "train" and not predicting:
                     raise ValueError("training needs train_shards (or source: synthetic)")
@@ -311,7 +312,7 @@ class PlanningDataModule(ClipDataModule):
         (the training view's anchors, epoch 0), read from ``ego.npy`` and ``json`` only: fitting the
         planner's trajectory statistics decodes no frame."""
         view = self.make_view("train")
-        stream = ClipStream(self._shards("train"), view.trajectory_only, shuffle=True, shuffle_buffer=self.shuffle_buffer,
+        stream = ClipStream(self.split_shards("train"), view.trajectory_only, shuffle=True, shuffle_buffer=self.shuffle_buffer,
                             seed=self.seed, max_skip_fraction=self.max_skip_fraction)  # fmt: skip
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         stream.set_distributed(rank, world_size, self.batch_size, self.rank_split)

@@ -1,0 +1,266 @@
+"""``drivelaw.api``: the facade for notebooks and scripts, on the code the CLI runs.
+
+::
+
+    from drivelaw import api
+
+    world = api.DriveLaW.from_config("configs/stage2.yaml", "configs/tiny.yaml")      # as `drivelaw fit` builds it
+    world = api.DriveLaW.from_checkpoint("outputs/tiny/stage2/.../last.ckpt")        # as `drivelaw predict` loads it
+    batch = next(world.batches("val"))
+    out = world.generate(batch, reinjection=True)          # video (B, 3, T, H, W) in [-1, 1], pixel masks
+    planner = api.DriveLaW.from_config("configs/stage3.yaml", "configs/tiny.yaml")
+    features = planner.features(batch)                      # [(B, N, C)] per block, at the denoise step
+    plan = planner.plan(batch)                              # (B, 8, 3): x, y (m), heading (rad)
+    image = api.draw_batch_bev(batch, 0, plan[0].numpy())       # BEV: map, agents, truth, plan
+
+A model is built by :class:`~drivelaw.commands.lightning.DriveLawCLI` (configs stack as on the
+command line, ``auto`` checkpoints resolve the same way) or loaded by Lightning's
+``load_from_checkpoint`` from the hyperparameters the checkpoint holds; batches come from the
+model's own DataModule, so what a notebook shows is what ``fit`` / ``test`` / ``predict`` see.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.fabric.utilities.apply_func import move_data_to_device
+from webdataset.tariterators import tarfile_samples
+
+from drivelaw.callbacks.noise_reinjection import NoiseReinjection
+from drivelaw.callbacks.planning_writer import draw_batch_bev, draw_bev
+from drivelaw.callbacks.video_writer import to_uint8_frames
+from drivelaw.checkpoint_files import checkpoint_file
+from drivelaw.data.clip import Clip, parse_clip
+from drivelaw.data.pipeline import expand_shards
+from drivelaw.errors import ConfigError
+
+__all__ = ["DriveLaW", "open_clips", "frames_grid", "draw_bev", "draw_batch_bev", "pca_rgb", "token_grid", "newest_checkpoint"]
+
+PARENT_CHECKPOINTS = ("video_checkpoint", "init_checkpoint")
+"""Hyperparameters that name a parent stage's checkpoint; its weights are in the child's state dict too."""
+
+
+def _import_drivelaw_class(class_path: str | None, checkpoint: str | Path) -> None:
+    """Import the module of a drivelaw class a checkpoint names, so that Lightning, which only
+    instantiates classes already imported, accepts it; classes from elsewhere the caller imports."""
+    if class_path is None:
+        return
+    if not class_path.startswith("drivelaw."):
+        raise ConfigError(f"checkpoint {checkpoint} names {class_path}, not a drivelaw class; import its module "
+                          "yourself and load it with Lightning's load_from_checkpoint")  # fmt: skip
+    importlib.import_module(class_path.rpartition(".")[0])
+
+
+def newest_checkpoint(folder: str | Path) -> Path | None:
+    """The newest ``last*.ckpt`` under ``folder`` (what ``--ckpt_path last`` and ``auto`` pick), or None."""
+    from drivelaw.commands.lightning import newest_checkpoint as newest
+
+    return newest(Path(folder))
+
+
+@dataclass
+class DriveLaW:
+    """A drivelaw LightningModule (video model, planner or baseline) with its DataModule, on ``device``."""
+
+    model: L.LightningModule
+    datamodule: L.LightningDataModule | None = None
+
+    # -- building -------------------------------------------------------------------------------
+
+    @classmethod
+    def from_config(cls, *configs: str | Path, overrides: Sequence[str] = (), checkpoint: str | Path | None = None,
+                    device: str = "cpu") -> DriveLaW:  # fmt: skip
+        """Model and DataModule from stacked configs (later ones win) and ``--key=value`` overrides,
+        exactly as ``drivelaw fit --config A --config B ...`` builds them (untrained unless the config
+        loads weights); ``checkpoint`` then loads a Lightning checkpoint's weights into the model."""
+        from drivelaw.commands.lightning import DriveLawCLI
+
+        args = [part for config in configs for part in ("--config", str(config))]
+        cli = DriveLawCLI(args=[*args, *overrides, "--trainer.logger=false"], run=False)
+        world = cls(cli.model, cli.datamodule)
+        if checkpoint is not None:
+            world.load_weights(checkpoint)
+        return world.to(device)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **overrides) -> DriveLaW:
+        """Model and DataModule from a Lightning checkpoint (a file, or an FSDP2 folder of shards), by
+        the hyperparameters saved in it; ``overrides`` replace some (``action_noise_scale=1.0``). A
+        parent checkpoint the hyperparameters name is not read: its weights are in this one's."""
+        file = checkpoint_file(path) if Path(path).exists() else None
+        if file is None:
+            raise ConfigError(f"checkpoint {path} does not exist; give a last.ckpt (api.newest_checkpoint(folder) finds one)")
+        saved = torch.load(file, map_location="cpu", weights_only=True)
+        hparams = saved.get("hyper_parameters", {})
+        if "_class_path" not in hparams:
+            raise ConfigError(f"checkpoint {path} has no _class_path in its hyper_parameters: it was not written by drivelaw fit")
+        for section in ("hyper_parameters", "datamodule_hyper_parameters"):
+            _import_drivelaw_class(saved.get(section, {}).get("_class_path"), path)
+        defaults = {name: "none" for name in PARENT_CHECKPOINTS if hparams.get(name) not in (None, "none")}
+        model = L.LightningModule.load_from_checkpoint(file, map_location="cpu", weights_only=True, **{**defaults, **overrides})
+        datamodule = None
+        if "datamodule_hyper_parameters" in saved:
+            datamodule = L.LightningDataModule.load_from_checkpoint(file, map_location="cpu", weights_only=True)
+        return cls(model, datamodule).to(device)
+
+    def load_weights(self, checkpoint: str | Path) -> None:
+        """Load a Lightning checkpoint's state dict into the model as Lightning's trainer does."""
+        saved = torch.load(checkpoint_file(checkpoint), map_location="cpu", weights_only=True)
+        self.model.on_load_checkpoint(saved)
+        self.model.load_state_dict(saved["state_dict"], strict=self.model.strict_loading)
+
+    def to(self, device: str | torch.device) -> DriveLaW:
+        self.model.to(device).eval()
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.device
+
+    # -- data -----------------------------------------------------------------------------------
+
+    def shards(self, split: str = "val") -> list[str]:
+        """The shard files ``split`` reads (synthetic shards are rendered on first use)."""
+        patterns = self.datamodule.split_shards(split) if self.datamodule is not None else None
+        if not patterns:
+            raise ConfigError(f"the DataModule has no {split} shards; set data.init_args.{split}_shards")
+        return [str(p) for p in expand_shards(patterns)]
+
+    def batches(self, split: str = "val", limit: int | None = None) -> Iterator[dict]:
+        """Batches of ``split`` as the trainer sees them (the model's view, on the model's device)."""
+        datamodule = self.datamodule
+        datamodule.prepare_data()
+        datamodule.setup({"train": "fit", "val": "validate", "test": "test"}.get(split, "predict"))
+        loader = {"train": datamodule.train_dataloader, "val": datamodule.val_dataloader,
+                  "test": datamodule.test_dataloader}.get(split, datamodule.predict_dataloader)()  # fmt: skip
+        for index, batch in enumerate(loader):
+            if limit is not None and index >= limit:
+                break
+            yield datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0)
+
+    def example(self, clip: Clip, anchor: int | None = None) -> dict:
+        """A planning DataModule's example of one clip at frame ``anchor`` (default: the first valid
+        anchor) as a batch of one on the model's device: history frames, ego status, trajectory,
+        agents and map in the anchor's ego frame, command and prompt, as the loaders build it."""
+        from drivelaw.data.collate import collate_clips
+
+        view = self.datamodule.make_view("val") if self.datamodule is not None else None
+        if not hasattr(view, "valid_anchors"):
+            raise ConfigError("example() needs a planning DataModule (a stage-3 config); use batches() for video clips")
+        if anchor is None:
+            anchors = view.valid_anchors(clip.timestamps_us)
+            if not len(anchors):
+                raise ConfigError(f"clip {clip.key} is too short for the planning view (it has no valid anchor)")
+            anchor = int(anchors[0])
+        batch = collate_clips([view.example(clip, anchor)])
+        return self.datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0)
+
+    # -- models ---------------------------------------------------------------------------------
+
+    def _need(self, method: str) -> None:
+        if not hasattr(self.model, method):
+            raise ConfigError(f"{type(self.model).__name__} has no {method}(): load a "
+                              f"{'video model (stage 1/2)' if method == 'generate' else 'planner (stage 3)'}")  # fmt: skip
+
+    def generate(self, batch: dict, reinjection: bool | NoiseReinjection = False, steps: int | None = None, seed: int = 0) -> dict:
+        """Frames after the batch's conditioning frames: ``video`` ``(B, 3, T, H, W)`` in [-1, 1]
+        (the first ``history_frames`` are the decoded conditioning frames), ``latents``, ``dit_calls``;
+        with ``reinjection`` (True: the paper's beta 1, strength 0.3, 3 steps; or a configured
+        :class:`NoiseReinjection`) also ``pixel_masks``: the high-frequency masks of its steps."""
+        self._need("generate")
+        callback = NoiseReinjection() if reinjection is True else reinjection or None
+        generator = torch.Generator(self.device).manual_seed(seed)
+        hook = callback.install(self.model) if callback is not None else None
+        try:
+            out = self.model.generate(batch, steps=steps, generator=generator,
+                                      hooks=[hook] if hook is not None else [])  # fmt: skip
+        finally:
+            if callback is not None:
+                callback.remove(self.model)
+        if hook is not None:
+            out["pixel_masks"] = hook.pixel_masks
+        return out
+
+    @torch.no_grad()
+    def features(self, batch: dict) -> list[torch.Tensor]:
+        """The planner's scene features ``[(B, N, C)]`` per level (Video DiT blocks at the denoise
+        step, or the ResNet / VLM / pixel source), with the future noise drawn per sample key as in
+        ``drivelaw test``; raw, before ``feature_norm``."""
+        self._need("compute_features")
+        return self.model.compute_features(batch, keyed=True)
+
+    def feature_maps(self, batch: dict) -> list[torch.Tensor]:
+        """:meth:`features` as per-frame grids ``[(B, T, h, w, C)]``: Video DiT tokens over the
+        history and future latent frames it keeps, ResNet / pixel tokens over the history frames."""
+        self._need("compute_features")
+        representation = self.model.hparams.representation
+        if representation == "vlm":
+            raise ConfigError("a VLM's hidden states are a token sequence, not a grid over the frames")
+        history = batch["history"].shape[2]  # (B, 3, T, H, W)
+        frames = history
+        if representation == "video":
+            source = self.model.features
+            frames = {"all": history + source.future_frames, "history": history, "future": source.future_frames}[source.tokens]
+        aspect = batch["history"].shape[-1] / batch["history"].shape[-2]
+        return [torch.stack([token_grid(sample, frames, aspect) for sample in level]) for level in self.features(batch)]
+
+    def plan(self, batch: dict) -> torch.Tensor:
+        """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame), the plans
+        ``drivelaw test`` scores."""
+        self._need("plan")
+        return self.model.plan(batch)
+
+
+def open_clips(shards: str | Sequence[str], limit: int | None = None) -> Iterator[Clip]:
+    """The clips of ``shards`` (files, folders, globs or brace patterns) in order; ``clip.frames()``
+    decodes the video, ``clip.ego`` / ``clip.agents`` / ``clip.map`` / ``clip.meta`` hold the rest."""
+    count = 0
+    for url in expand_shards([shards] if isinstance(shards, (str, Path)) else list(shards)):
+        for sample in tarfile_samples([{"url": str(url)}]):
+            if limit is not None and count >= limit:
+                return
+            yield parse_clip(sample)
+            count += 1
+
+
+def frames_grid(frames: np.ndarray | torch.Tensor, columns: int = 8, pad: int = 2) -> np.ndarray:
+    """A grid image ``uint8 (H', W', 3)`` of frames given as ``uint8 (T, H, W, 3)`` or as a model
+    video ``(3, T, H, W)`` in [-1, 1]; ``columns`` frames per row."""
+    if isinstance(frames, torch.Tensor):
+        frames = to_uint8_frames(frames)
+    frames = np.asarray(frames)
+    rows = -(-len(frames) // columns)
+    height, width = frames.shape[1:3]
+    grid = np.full((rows * (height + 2 * pad), columns * (width + 2 * pad), 3), 255, np.uint8)
+    for index, frame in enumerate(frames):
+        top, left = (index // columns) * (height + 2 * pad) + pad, (index % columns) * (width + 2 * pad) + pad
+        grid[top : top + height, left : left + width] = frame
+    return grid
+
+
+def token_grid(tokens: torch.Tensor, frames: int, aspect: float) -> torch.Tensor:
+    """Feature tokens ``(N, C)`` ordered (frame, row, column) -> ``(frames, h, w, C)``, the per-frame
+    grid taken as the factorization of ``N / frames`` closest to ``aspect`` = width / height."""
+    per_frame = tokens.shape[0] // frames
+    if per_frame * frames != tokens.shape[0]:
+        raise ValueError(f"{tokens.shape[0]} tokens do not split into {frames} frames")
+    rows = min((r for r in range(1, per_frame + 1) if per_frame % r == 0), key=lambda r: abs(per_frame / r / r - aspect))
+    return tokens.reshape(frames, rows, per_frame // rows, tokens.shape[-1])
+
+
+def pca_rgb(features: torch.Tensor) -> np.ndarray:
+    """The top 3 principal components of features ``(..., C)`` as RGB in [0, 1] ``(..., 3)``
+    (paper Fig. 6): each component min-max scaled over all the tokens given."""
+    flat = features.reshape(-1, features.shape[-1]).double()
+    centered = flat - flat.mean(0)
+    _, _, components = torch.linalg.svd(centered, full_matrices=False)
+    projected = centered @ components[:3].T  # (N, 3)
+    low, high = projected.min(0).values, projected.max(0).values
+    rgb = (projected - low) / (high - low).clamp_min(1e-12)
+    return rgb.reshape(*features.shape[:-1], 3).float().numpy()

@@ -44,13 +44,14 @@ def logged_metrics(run_folder: Path) -> dict[str, float]:
 
 
 def metric_columns(metric: str, runs_metrics: list[dict[str, float]], requested: list[str] | None) -> list[str]:
-    """The sweep's own metric first, then the requested ones or the usual table's."""
+    """The requested columns or the usual table's (planning or video, whichever the runs logged),
+    with the sweep's own metric first unless it is one of them."""
     if requested:
-        columns = requested
+        columns = list(requested)
     else:
         seen = set().union(*runs_metrics) if runs_metrics else set()
         columns = [c for c in PLANNING_COLUMNS if c in seen] or [c for c in VIDEO_COLUMNS if c in seen]
-    return [metric, *[c for c in columns if c != metric]]
+    return columns if metric in columns else [metric, *columns]
 
 
 def _cell(value) -> str:

@@ -90,30 +90,35 @@ class DriveLaW:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", **overrides) -> DriveLaW:
-        """Model and DataModule from a Lightning checkpoint (a file, or an FSDP2 folder of shards), by
-        the hyperparameters saved in it; ``overrides`` replace some (``action_noise_scale=1.0``). A
-        parent checkpoint the hyperparameters name is not read: its weights are in this one's."""
-        file = checkpoint_file(path) if Path(path).exists() else None
-        if file is None:
+        """Model and DataModule from a Lightning checkpoint (a file, or an FSDP2 folder of shards),
+        built from the hyperparameters saved in it with Lightning's own instantiator (what
+        ``load_from_checkpoint`` does), read once; ``overrides`` replace some
+        (``action_noise_scale=1.0``). A parent checkpoint they name is not read: its weights are in this one's."""
+        from lightning.pytorch.cli import instantiate_module
+
+        if not Path(path).exists():
             raise ConfigError(f"checkpoint {path} does not exist; give a last.ckpt (api.newest_checkpoint(folder) finds one)")
-        saved = torch.load(file, map_location="cpu", weights_only=True)
-        hparams = saved.get("hyper_parameters", {})
+        saved = torch.load(checkpoint_file(path), map_location="cpu", weights_only=True)
+        hparams = {k: v for k, v in saved.get("hyper_parameters", {}).items() if k != "_instantiator"}
         if "_class_path" not in hparams:
             raise ConfigError(f"checkpoint {path} has no _class_path in its hyper_parameters: it was not written by drivelaw fit")
-        for section in ("hyper_parameters", "datamodule_hyper_parameters"):
-            _import_drivelaw_class(saved.get(section, {}).get("_class_path"), path)
+        _import_drivelaw_class(hparams["_class_path"], path)
         defaults = {name: "none" for name in PARENT_CHECKPOINTS if hparams.get(name) not in (None, "none")}
-        model = L.LightningModule.load_from_checkpoint(file, map_location="cpu", weights_only=True, **{**defaults, **overrides})
-        datamodule = None
-        if "datamodule_hyper_parameters" in saved:
-            datamodule = L.LightningDataModule.load_from_checkpoint(file, map_location="cpu", weights_only=True)
-        return cls(model, datamodule).to(device)
+        world = cls(instantiate_module(L.LightningModule, {**hparams, **defaults, **overrides}))
+        world.load_weights(saved)
+        data = {k: v for k, v in saved.get("datamodule_hyper_parameters", {}).items() if k != "_instantiator"}
+        if "_class_path" in data:
+            _import_drivelaw_class(data["_class_path"], path)
+            world.datamodule = instantiate_module(L.LightningDataModule, data)
+        return world.to(device)
 
-    def load_weights(self, checkpoint: str | Path) -> None:
-        """Load a Lightning checkpoint's state dict into the model as Lightning's trainer does."""
-        saved = torch.load(checkpoint_file(checkpoint), map_location="cpu", weights_only=True)
-        self.model.on_load_checkpoint(saved)
-        self.model.load_state_dict(saved["state_dict"], strict=self.model.strict_loading)
+    def load_weights(self, checkpoint: str | Path | dict) -> None:
+        """Load a Lightning checkpoint (a path, or the loaded dict) into the model as Lightning's
+        trainer restores one: ``on_load_checkpoint``, then ``load_state_dict`` with ``strict_loading``."""
+        if not isinstance(checkpoint, dict):
+            checkpoint = torch.load(checkpoint_file(checkpoint), map_location="cpu", weights_only=True)
+        self.model.on_load_checkpoint(checkpoint)
+        self.model.load_state_dict(checkpoint["state_dict"], strict=self.model.strict_loading)
 
     def to(self, device: str | torch.device) -> DriveLaW:
         self.model.to(device).eval()
@@ -177,6 +182,8 @@ class DriveLaW:
         callback = NoiseReinjection() if reinjection is True else reinjection or None
         generator = torch.Generator(self.device).manual_seed(seed)
         hook = callback.install(self.model) if callback is not None else None
+        if hook is not None:
+            hook.keep_masks = True
         try:
             out = self.model.generate(batch, steps=steps, generator=generator,
                                       hooks=[hook] if hook is not None else [])  # fmt: skip

@@ -110,9 +110,10 @@ class ReinjectionHook:
             no previous velocity and falls back to an extra pass.
 
     After each call, ``last_mask_fraction`` is the fraction of generated (non-conditioning) latent
-    tokens that received noise (None before the first reinjection), and ``pixel_masks`` holds the
-    pixel masks ``(B, 1, T, H, W)`` bool of the current sample's reinjected steps, in step order
-    (what ``drivelaw.api`` shows).
+    tokens that received noise (None before the first reinjection). With ``keep_masks`` (what
+    ``drivelaw.api`` sets to show them; off in evaluation, where they would hold device memory),
+    ``pixel_masks`` holds the pixel masks ``(B, 1, T, H, W)`` bool of the last sample's reinjected
+    steps, in step order.
     """
 
     def __init__(
@@ -131,6 +132,7 @@ class ReinjectionHook:
         self.steps = steps
         self.x0_from = x0_from
         self.last_mask_fraction: float | None = None
+        self.keep_masks = False
         self.pixel_masks: list[Tensor] = []
 
     def estimate_x0(self, state: StepState) -> Tensor:
@@ -149,7 +151,8 @@ class ReinjectionHook:
         x0_hat = self.estimate_x0(state)
         frames = self.decode(x0_hat)  # (B, 3, T, H, W)
         pixel_mask = high_frequency_mask(frames, self.beta)  # (B, 1, T, H, W)
-        self.pixel_masks = [*self.pixel_masks, pixel_mask] if state.index > 0 else [pixel_mask]
+        if self.keep_masks:
+            self.pixel_masks = [*self.pixel_masks, pixel_mask] if state.index > 0 else [pixel_mask]
         mask = to_latent_mask(pixel_mask, tuple(latents.shape[-3:])).to(latents.dtype)  # (B, 1, F, h, w)
         generated = torch.ones_like(mask, dtype=torch.bool)
         if state.clean_mask is not None:

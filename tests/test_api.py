@@ -55,6 +55,11 @@ def test_weights_load_into_a_model_built_from_the_config(planner_run):
     assert [m.shape[0] for m in maps] == [f.shape[0] for f in features]
     for grid, tokens in zip(maps, features):
         torch.testing.assert_close(grid.flatten(1, 3), tokens)  # the grid is a reshape of the tokens
+    later = built.features(batch, denoise_step=10)
+    assert not torch.allclose(later[0], features[0]) and built.model.features.denoise_step == 1
+    torch.testing.assert_close(built.features(batch)[0], features[0])
+    with pytest.raises(ConfigError, match="must be in 1..30"):
+        built.features(batch, denoise_step=31)
 
 
 def test_an_example_is_the_planning_view_of_a_clip(planner_run):

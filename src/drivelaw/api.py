@@ -195,14 +195,26 @@ class DriveLaW:
         return out
 
     @torch.no_grad()
-    def features(self, batch: dict) -> list[torch.Tensor]:
+    def features(self, batch: dict, denoise_step: int | None = None) -> list[torch.Tensor]:
         """The planner's scene features ``[(B, N, C)]`` per level (Video DiT blocks at the denoise
         step, or the ResNet / VLM / pixel source), with the future noise drawn per sample key as in
-        ``drivelaw test``; raw, before ``feature_norm``."""
+        ``drivelaw test``; raw, before ``feature_norm``. ``denoise_step`` takes the Video DiT's
+        features at another step of the same schedule (1 = the first) for this call only."""
         self._need("compute_features")
-        return self.model.compute_features(batch, keyed=True)
+        if denoise_step is None:
+            return self.model.compute_features(batch, keyed=True)
+        source = getattr(self.model, "features", None)
+        if not hasattr(source, "denoise_step") or "features" in batch:
+            raise ConfigError("denoise_step applies to Video DiT features computed from frames, not to this source or to feature shards")
+        if not 1 <= denoise_step <= source.sampling_steps:
+            raise ConfigError(f"denoise_step={denoise_step} must be in 1..{source.sampling_steps} (the schedule's steps)")
+        kept, source.denoise_step = source.denoise_step, denoise_step
+        try:
+            return self.model.compute_features(batch, keyed=True)
+        finally:
+            source.denoise_step = kept
 
-    def feature_maps(self, batch: dict) -> list[torch.Tensor]:
+    def feature_maps(self, batch: dict, denoise_step: int | None = None) -> list[torch.Tensor]:
         """:meth:`features` as per-frame grids ``[(B, T, h, w, C)]``: Video DiT tokens over the
         history and future latent frames it keeps, ResNet / pixel tokens over the history frames."""
         self._need("compute_features")
@@ -215,7 +227,8 @@ class DriveLaW:
             source = self.model.features
             frames = {"all": history + source.future_frames, "history": history, "future": source.future_frames}[source.tokens]
         aspect = batch["history"].shape[-1] / batch["history"].shape[-2]
-        return [torch.stack([token_grid(sample, frames, aspect) for sample in level]) for level in self.features(batch)]
+        levels = self.features(batch, denoise_step)
+        return [torch.stack([token_grid(sample, frames, aspect) for sample in level]) for level in levels]
 
     def plan(self, batch: dict) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame), the plans

@@ -58,6 +58,8 @@ class SweepRun:
 
 @dataclass
 class SweepSpec:
+    """A checked sweep spec: W&B's keys, with ``raw`` the whole YAML mapping."""
+
     path: Path
     method: str
     metric: dict[str, str]
@@ -73,6 +75,8 @@ class SweepSpec:
 
 
 def short_value(value: Any) -> str:
+    """A value as a run's name and the report's labels show it: 3 significant digits for floats,
+    the file stem for an overlay path (``configs/ablations/representation_bev.yaml`` -> ``representation_bev``)."""
     if isinstance(value, float):
         return f"{value:.3g}"
     text = str(value)
@@ -202,8 +206,8 @@ def configurations(spec: SweepSpec, max_runs: int | None = None, seed: int = 0) 
     names = list(spec.parameters)
     if spec.method == "grid":
         grid = [dict(zip(names, values)) for values in itertools.product(*(grid_values(spec.parameters[n]) for n in names))]
-        cap = min(c for c in (max_runs, spec.run_cap) if c is not None) if (max_runs or spec.run_cap) else None
-        return grid[:cap] if cap else grid
+        caps = [cap for cap in (max_runs, spec.run_cap) if cap is not None]
+        return grid[: min(caps)] if caps else grid
     count = max_runs or spec.run_cap
     if not count:
         raise ConfigError(f"sweep spec {spec.path}: a random sweep runs until stopped; set run_cap in the spec or pass --max-runs N")

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from drivelaw.commands.lightning import DriveLawCLI
 from drivelaw.commands.main import main
@@ -107,6 +108,27 @@ def test_run_dir_moves_the_run_but_auto_still_finds_the_stage2_checkpoint(run, t
                             f"--trainer.default_root_dir={root}", f"--run_dir={tmp_path / 'sweep' / 'run-0'}"], run=False)
     assert cli.config["model"]["init_args"]["video_checkpoint"] == str(newest)
     assert cli.config["trainer"]["default_root_dir"] == str(tmp_path / "sweep" / "run-0")
+
+
+class ParseOnly(DriveLawCLI):
+    def instantiate_classes(self) -> None:
+        pass
+
+    def _run_subcommand(self, subcommand) -> None:
+        pass
+
+
+def test_model_arguments_on_the_command_line_win_over_the_checkpoints_hyperparameters(run):
+    root, base = run
+    checkpoint = next(root.rglob("last.ckpt"))
+    saved = torch.load(checkpoint, weights_only=True)["hyper_parameters"]
+    stage2 = ["test", "--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"), f"--ckpt_path={checkpoint}"]
+    # the checkpoint's values replace the config files' (LightningCLI) ...
+    kept = ParseOnly(args=[*stage2, "--model.init_args.hybrid_t1=0.05"]).config["test"]["model"]["init_args"]
+    assert kept["sampling_steps"] == saved["sampling_steps"] and kept["hybrid_t1"] == 0.05
+    # ... but not what the command line names
+    given = ParseOnly(args=[*stage2, "--model.init_args.sampling_steps", "3"]).config["test"]["model"]["init_args"]
+    assert given["sampling_steps"] == 3 != saved["sampling_steps"]
 
 
 def test_tiny_stage3_without_stage2_says_it_plans_on_an_untrained_dit(tmp_path, caplog):

@@ -23,6 +23,9 @@ What this subclass adds to LightningCLI:
   ``drivelaw sweep`` gives every run a folder of its own this way;
 - ``--test_after_fit true`` runs ``test`` on the fitted model (its ``last.ckpt``) in the same
   process and W&B run, so that one ``fit`` command reports the test metrics a sweep ranks on;
+- ``--model.init_args.X=V`` given on the command line beside ``--ckpt_path`` wins over the
+  checkpoint's saved hyperparameters (LightningCLI lets the checkpoint's win, so test-time settings
+  such as ``action_noise_scale`` or ``denoise_step`` could not be changed against a checkpoint);
 - the checkpoint (fit) and the prediction folder (predict) are printed at the end.
 """
 
@@ -82,6 +85,17 @@ def root_cause(error: BaseException) -> str:
     return re.sub(r"^Problem with given class_path '[^']*':\s*", "", texts[0])
 
 
+def model_arguments(args: list[str]) -> list[str]:
+    """The ``--model.<name>=<value>`` / ``--model.<name> <value>`` arguments of a command line, as ``--k=v``."""
+    found = []
+    for index, arg in enumerate(args):
+        if arg.startswith("--model.") and "=" in arg:
+            found.append(arg)
+        elif arg.startswith("--model.") and index + 1 < len(args):
+            found.append(f"{arg}={args[index + 1]}")
+    return found
+
+
 class DriveLawCLI(LightningCLI):
     def __init__(self, args: list[str] | None = None, run: bool = True, **kwargs) -> None:
         # Nothing may wait for a W&B login: without an API key, log offline.
@@ -100,6 +114,22 @@ class DriveLawCLI(LightningCLI):
                 run=run,
                 **kwargs,
             )
+
+    def parse_arguments(self, parser, args) -> None:
+        self.command_line = list(sys.argv[1:] if args is None else args)
+        super().parse_arguments(parser, args)
+
+    def _parse_ckpt_path(self) -> None:
+        """LightningCLI's: the checkpoint's hyperparameters replace the config's; then the model
+        arguments the command line names explicitly are applied again over them."""
+        subcommand = self.config.get("subcommand")
+        before = self.config[subcommand].get("model") if subcommand else None
+        super()._parse_ckpt_path()
+        explicit = model_arguments(self.command_line)
+        if not explicit or self.config[subcommand].get("model") is before:
+            return
+        self.config = self.parser.parse_args([subcommand, *explicit], namespace=self.config)
+        log.info("given on the command line over the checkpoint's hyperparameters: %s", " ".join(explicit))
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument(

@@ -123,7 +123,9 @@ class DriveLawCLI(LightningCLI):
         """LightningCLI's: the checkpoint's hyperparameters replace the config's; then the model
         arguments the command line names explicitly are applied again over them."""
         subcommand = self.config.get("subcommand")
-        before = self.config[subcommand].get("model") if subcommand else None
+        if not subcommand:  # run=False (preprocess, cache-features, the api): no --ckpt_path to read
+            return
+        before = self.config[subcommand].get("model")
         super()._parse_ckpt_path()
         explicit = model_arguments(self.command_line)
         if not explicit or self.config[subcommand].get("model") is before:

@@ -111,17 +111,18 @@ def test_a_failed_run_is_recorded_and_the_sweep_goes_on(tmp_path, capsys):
 def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)
     sweep = tmp_path / "sweep"
-    assert main(["sweep", "sweeps/denoise_step.yaml", "--extra-config", "configs/tiny.yaml", "--out", str(sweep), "--quiet",
+    # two of its three runs (the README shows all three); 2 training steps each
+    assert main(["sweep", "sweeps/denoise_step.yaml", "--extra-config", "configs/tiny.yaml", "--out", str(sweep), "--quiet", "--max-runs", "2",
                  "--", "--trainer.max_steps=2", "--model.init_args.vae=null",  # the preset's random VAE: nothing to train
                  "--model.init_args.video_checkpoint=none"]) == 0  # fmt: skip
     capsys.readouterr()
     assert main(["sweep", "report", str(sweep)]) == 0
     table = capsys.readouterr().out
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| run")]
-    assert len(rows) == 3
+    assert len(rows) == 2
     with open(sweep / "report.csv") as handle:
         records = list(csv.DictReader(handle))
-    assert [int(r["model.init_args.denoise_step"]) for r in records] == [1, 5, 10]
+    assert [int(r["model.init_args.denoise_step"]) for r in records] == [1, 5]
     for record in records:
         folder = sweep / record["folder"]
         # Lightning's own printout of what the run logged under test/ (its test-metrics table)

@@ -30,14 +30,14 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.fabric.utilities.apply_func import move_data_to_device
-from webdataset.tariterators import tarfile_samples
 
 from drivelaw.callbacks.noise_reinjection import NoiseReinjection
 from drivelaw.callbacks.planning_writer import draw_batch_bev, draw_bev
 from drivelaw.callbacks.video_writer import to_uint8_frames
-from drivelaw.checkpoint_files import checkpoint_file
-from drivelaw.data.clip import Clip, parse_clip
+from drivelaw.checkpoint_files import read_checkpoint
+from drivelaw.data.clip import Clip
 from drivelaw.data.pipeline import expand_shards
+from drivelaw.data.preview import iter_clips as open_clips
 from drivelaw.errors import ConfigError
 
 __all__ = ["DriveLaW", "open_clips", "frames_grid", "draw_bev", "draw_batch_bev", "pca_rgb", "token_grid", "newest_checkpoint"]
@@ -98,7 +98,7 @@ class DriveLaW:
 
         if not Path(path).exists():
             raise ConfigError(f"checkpoint {path} does not exist; give a last.ckpt (api.newest_checkpoint(folder) finds one)")
-        saved = torch.load(checkpoint_file(path), map_location="cpu", weights_only=True)
+        saved = read_checkpoint(path)
         hparams = {k: v for k, v in saved.get("hyper_parameters", {}).items() if k != "_instantiator"}
         if "_class_path" not in hparams:
             raise ConfigError(f"checkpoint {path} has no _class_path in its hyper_parameters: it was not written by drivelaw fit")
@@ -116,7 +116,7 @@ class DriveLaW:
         """Load a Lightning checkpoint (a path, or the loaded dict) into the model as Lightning's
         trainer restores one: ``on_load_checkpoint``, then ``load_state_dict`` with ``strict_loading``."""
         if not isinstance(checkpoint, dict):
-            checkpoint = torch.load(checkpoint_file(checkpoint), map_location="cpu", weights_only=True)
+            checkpoint = read_checkpoint(checkpoint)
         self.model.on_load_checkpoint(checkpoint)
         self.model.load_state_dict(checkpoint["state_dict"], strict=self.model.strict_loading)
 
@@ -147,7 +147,7 @@ class DriveLaW:
         for index, batch in enumerate(loader):
             if limit is not None and index >= limit:
                 break
-            yield datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0)
+            yield self._on_device(batch)
 
     def example(self, clip: Clip, anchor: int | None = None) -> dict:
         """A planning DataModule's example of one clip at frame ``anchor`` (default: the first valid
@@ -163,7 +163,11 @@ class DriveLaW:
             if not len(anchors):
                 raise ConfigError(f"clip {clip.key} is too short for the planning view (it has no valid anchor)")
             anchor = int(anchors[0])
-        batch = collate_clips([view.example(clip, anchor)])
+        return self._on_device(collate_clips([view.example(clip, anchor)]))
+
+    def _on_device(self, batch: dict) -> dict:
+        """A collated batch as the trainer hands it to the model: on its device, then the
+        DataModule's ``on_after_batch_transfer`` (uint8 frames to [-1, 1] floats)."""
         return self.datamodule.on_after_batch_transfer(move_data_to_device(batch, self.device), 0)
 
     # -- models ---------------------------------------------------------------------------------
@@ -235,18 +239,6 @@ class DriveLaW:
         ``drivelaw test`` scores."""
         self._need("plan")
         return self.model.plan(batch)
-
-
-def open_clips(shards: str | Sequence[str], limit: int | None = None) -> Iterator[Clip]:
-    """The clips of ``shards`` (files, folders, globs or brace patterns) in order; ``clip.frames()``
-    decodes the video, ``clip.ego`` / ``clip.agents`` / ``clip.map`` / ``clip.meta`` hold the rest."""
-    count = 0
-    for url in expand_shards([shards] if isinstance(shards, (str, Path)) else list(shards)):
-        for sample in tarfile_samples([{"url": str(url)}]):
-            if limit is not None and count >= limit:
-                return
-            yield parse_clip(sample)
-            count += 1
 
 
 def frames_grid(frames: np.ndarray | torch.Tensor, columns: int = 8, pad: int = 2) -> np.ndarray:

@@ -97,3 +97,12 @@ def checkpoint_file(path: str | os.PathLike) -> str:
     if not output.is_file() or output.stat().st_mtime < newest_part:
         consolidate(folder, output)
     return str(output)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """A Lightning checkpoint file, or a sharded (FSDP2) checkpoint folder through its consolidated
+    copy, loaded on the CPU with ``weights_only=True``."""
+    file = Path(checkpoint_file(path))
+    if not file.is_file():
+        raise FileNotFoundError(f"checkpoint {str(file)!r} does not exist")
+    return torch.load(file, map_location="cpu", weights_only=True)

@@ -17,17 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-import torch
-
-
-def read_checkpoint(checkpoint_path: str | Path) -> dict:
-    """A Lightning checkpoint file, or a sharded (FSDP2) checkpoint folder through its consolidated copy."""
-    from drivelaw.checkpoint_files import checkpoint_file
-
-    path = Path(checkpoint_file(checkpoint_path))
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    return torch.load(path, map_location="cpu", weights_only=True)
+from drivelaw.checkpoint_files import read_checkpoint
 
 
 def rebuild(module_class, checkpoint: dict, path: str | Path, **overrides):

@@ -85,10 +85,10 @@ def run_main(argv: list[str]) -> int:
 
 
 def report_main(argv: list[str]) -> int:
-    from drivelaw.experiments.sweep_report import write_report
+    from drivelaw.experiments.sweep_report import write_sweep_report
 
     args = _report_parser().parse_args(argv)
-    text, paths = write_report(args.sweep_dir, args.metrics)
+    text, paths = write_sweep_report(args.sweep_dir, args.metrics)
     print(text)
     print("written: " + ", ".join(str(path) for path in paths.values()))
     return 0

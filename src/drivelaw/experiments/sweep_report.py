@@ -60,9 +60,8 @@ def _cell(value) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
-def build_table(sweep_dir: Path, metrics: list[str] | None = None) -> tuple[list[str], list[list]]:
-    """Header and rows: run, parameters, metrics, status, folder."""
-    ledger = read_ledger(sweep_dir)
+def build_table(sweep_dir: Path, ledger: dict, metrics: list[str] | None = None) -> tuple[list[str], list[list]]:
+    """Header and rows of the runs ``ledger`` lists: run, parameters, metrics, status, folder."""
     runs = ledger["runs"]
     found = [logged_metrics(sweep_dir / run["folder"]) for run in runs]
     columns = metric_columns(ledger["metric"]["name"], found, metrics)
@@ -103,10 +102,11 @@ def bar_chart(title: str, labels: list[str], values: list[float | None], width: 
     return image
 
 
-def write_report(sweep_dir: str | Path, metrics: list[str] | None = None) -> tuple[str, dict[str, Path]]:
+def write_sweep_report(sweep_dir: str | Path, metrics: list[str] | None = None) -> tuple[str, dict[str, Path]]:
     """Write ``report.md``, ``report.csv`` and ``report.png`` into ``sweep_dir``; the Markdown and the paths."""
     sweep_dir = Path(sweep_dir)
-    header, rows = build_table(sweep_dir, metrics)
+    ledger = read_ledger(sweep_dir)
+    header, rows = build_table(sweep_dir, ledger, metrics)
     text = markdown(header, rows)
     paths = {"markdown": sweep_dir / "report.md", "csv": sweep_dir / "report.csv", "png": sweep_dir / "report.png"}
     paths["markdown"].write_text(text + "\n")
@@ -114,7 +114,7 @@ def write_report(sweep_dir: str | Path, metrics: list[str] | None = None) -> tup
         writer = csv.writer(handle)
         writer.writerow(header)
         writer.writerows([["" if v is None else v for v in row] for row in rows])
-    parameters = read_ledger(sweep_dir)["parameters"]
+    parameters = ledger["parameters"]
     labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters)) for row in rows]
     metric_count = len(header) - len(parameters) - 3
     panels = [bar_chart(header[1 + len(parameters) + m], labels, [row[1 + len(parameters) + m] for row in rows])

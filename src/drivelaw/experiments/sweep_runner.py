@@ -78,7 +78,7 @@ def run_one(command: list[str], log_path: Path, echo: bool) -> int:
 def run_sweep(spec: SweepSpec, runs: list[SweepRun], sweep_dir: Path, echo: bool = True) -> dict:
     """Run ``runs`` in order into ``sweep_dir``; the ledger, also written to ``sweep_dir/sweep.json``."""
     sweep_dir.mkdir(parents=True, exist_ok=True)
-    previous = json.loads((sweep_dir / LEDGER).read_text()) if (sweep_dir / LEDGER).is_file() else {}
+    previous = read_ledger(sweep_dir) if (sweep_dir / LEDGER).is_file() else {}
     done = {entry["name"]: entry for entry in previous.get("runs", []) if entry.get("status") == "ok"}
     ledger = {"spec": str(spec.path), "name": spec.name, "method": spec.method, "metric": spec.metric,
               "parameters": list(spec.parameters), "runs": []}  # fmt: skip

@@ -8,7 +8,9 @@ decay 1e-5, a cosine to 1e-5, batch 32, clipping at 1, deterministic plans), one
 - ``latents``: the same planner on the VAE latents of the history frames (no Video DiT);
 - ``pixels``: the same planner on raw 16x16 patches of the history frames (no VAE: the control);
 - ``mlp``: the ego-status MLP (NAVSIM's baseline, L1 loss; ``--loss l2`` for MSE);
-- ``oracle``: the ego-status MLP with the true event kinds of each clip's future added to its input.
+- ``oracle``: the ego-status MLP with the true event kinds of each clip's future added to its input;
+- ``oracle_onset``: the same with each kind's onset time as well (``--clips``; the clips' ``json``
+  events): what reading every event exactly, and when it starts, is worth.
 
 and prints L2 at 1 / 2 / 3 s on the test shards, on the eyes-needed / no-event subsets, per event
 kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with its standard error::
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import json
 import math
 import time
 
@@ -49,7 +52,7 @@ POSE_OF = {"1s": 1, "2s": 3, "3s": 5}  # pose index of each horizon (8 poses at 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--features", required=True, help="folder of {train,test}-features-*.tar from drivelaw cache-features")
-    p.add_argument("--kind", choices=("planner", "latents", "pixels", "mlp", "oracle"), default="planner")
+    p.add_argument("--kind", choices=("planner", "latents", "pixels", "mlp", "oracle", "oracle_onset"), default="planner")
     p.add_argument("--clips", nargs=2, metavar=("TRAIN_DIR", "TEST_DIR"), help="synthetic shard folders (pixels, latents)")
     p.add_argument("--vae", help="VAE folder for --kind latents")
     p.add_argument("--history", type=int, default=4, help="history frames of each example (the anchor's and before)")
@@ -58,6 +61,10 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--loss", choices=("l1", "l2"), default="l1", help="loss of the MLP kinds")
     p.add_argument("--feature-dropout", type=float, default=0.0, help="the planner's feature_dropout (planner kinds)")
+    p.add_argument("--weight-decay", type=float, default=1e-5, help="AdamW weight decay (the recipe's 1e-5)")
+    p.add_argument("--dropout", type=float, default=0.0, help="the Action DiT's attention and MLP dropout (planner kinds)")
+    p.add_argument("--feature-noise", type=float, default=0.0,
+                   help="training only: Gaussian noise of this many feature standard deviations added to the features")
     p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
     p.add_argument("--standardize-ego", action="store_true",
                    help="standardize velocity and acceleration by their training mean and std (command one-hot as is)")
@@ -97,6 +104,21 @@ def read_history_frames(folder: str, keys: list[str], history: int) -> torch.Ten
     frames = {sample["__key__"]: decode_mp4(sample["mp4"], stop_after=history)[:history] for sample in shard_samples(f"{folder}/*.tar")}
     clips = np.stack([frames[key.rsplit("-a", 1)[0]] for key in keys])  # (N, T, H, W, 3)
     return torch.from_numpy(clips).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
+
+
+def future_onsets(folder: str, keys: list[str], anchor_s: float, horizon_s: float = 4.0) -> torch.Tensor:
+    """Per sample and event kind: (happens in the future, its first onset after the anchor / horizon) ``(N, 2K)``."""
+    events = {sample["__key__"]: json.loads(sample["json"])["events"] for sample in shard_samples(f"{folder}/*.tar")}
+    rows = []
+    for key in keys:
+        row = [0.0, 1.0] * len(EVENT_KINDS)
+        for event in events[key.rsplit("-a", 1)[0]]:
+            delay = event["t0"] - anchor_s
+            index = EVENT_KINDS.index(event["kind"])
+            if 0 < delay <= horizon_s and row[2 * index] == 0.0:
+                row[2 * index:2 * index + 2] = [1.0, delay / horizon_s]
+        rows.append(row)
+    return torch.tensor(rows)
 
 
 def vae_latent_tokens(vae_folder: str, history: torch.Tensor) -> torch.Tensor:
@@ -140,6 +162,12 @@ def main() -> None:
             history = read_history_frames(folder, split["key"], args.history)
             split["features"] = PixelPatchFeatures()(history)[0][:, None] if args.kind == "pixels" else vae_latent_tokens(args.vae, history)
 
+    if args.kind == "oracle_onset":
+        if not args.clips:
+            raise SystemExit("--kind oracle_onset needs --clips TRAIN_DIR TEST_DIR (the clips' json events)")
+        for split, folder in zip((train, test), args.clips):
+            split["onsets"] = future_onsets(folder, split["key"], (args.history - 1) / 2.0)
+
     if args.standardize_ego:
         standardize_ego_status(train, test)
     if args.blank_features:
@@ -152,24 +180,26 @@ def main() -> None:
         model = ChainedPlanner(preset="tiny", video_mode="frozen", feature_norm=True, feature_tokens="history", action_noise_scale=0.0,
                                feature_dropout=args.feature_dropout, seed=args.seed)
         dims = tuple(train["features"].shape[-1] for _ in range(train["features"].shape[1]))
-        model.action_dit = build_action_dit("tiny", feature_dims=dims)
+        model.action_dit = build_action_dit("tiny", feature_dims=dims, dropout=args.dropout)
         model.feature_normalizer = FeatureNormalizer(len(dims))
         model.normalizer.fit(train["trajectory"])
         model.feature_normalizer.fit_moments(FeatureNormalizer.summed_moments([levels(train["features"])]))
         parameters = list(model.action_dit.parameters())
     else:
-        extra = len(EVENT_KINDS) if args.kind == "oracle" else 0
+        extra = {"oracle": len(EVENT_KINDS), "oracle_onset": 2 * len(EVENT_KINDS)}.get(args.kind, 0)
         model = EgoStatusMLP(input_dim=8 + extra, loss=args.loss)
         parameters = list(model.parameters())
 
     def mlp_input(split: dict, rows) -> torch.Tensor:
         ego = split["ego_status"][rows]
+        if args.kind == "oracle_onset":
+            return torch.cat([ego, split["onsets"][rows]], -1)
         if args.kind != "oracle":
             return ego
         events = [split["events"][i] for i in torch.arange(len(split["key"]))[rows].tolist()]
         return torch.cat([ego, torch.tensor([[float(k in e) for k in EVENT_KINDS] for e in events])], -1)
 
-    optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=1e-5)
+    optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=args.weight_decay)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.steps, eta_min=1e-5)
     generator = torch.Generator().manual_seed(1000 + args.seed)
     order, position, start = torch.randperm(len(train["key"]), generator=generator), 0, time.time()
@@ -180,7 +210,11 @@ def main() -> None:
         position += args.batch_size
         if flow:  # the planner's own flow-matching loss, its noise from this loop's generator
             batch = {"trajectory": train["trajectory"][rows], "ego_status": train["ego_status"][rows]}
-            loss = model.action_loss(batch, levels(train["features"][rows]), generator)
+            features = levels(train["features"][rows])
+            if args.feature_noise:
+                features = [f + args.feature_noise * getattr(model.feature_normalizer, f"std_{i}")
+                            * torch.randn(f.shape, generator=generator) for i, f in enumerate(features)]
+            loss = model.action_loss(batch, features, generator)
         else:
             loss = model.loss({"ego_status": mlp_input(train, rows), "trajectory": train["trajectory"][rows]})
         optimizer.zero_grad()
@@ -194,18 +228,24 @@ def main() -> None:
     model.eval()
 
     @torch.no_grad()
-    def errors(features: list[torch.Tensor]) -> torch.Tensor:
-        """L2 (m) of every test plan at every pose ``(N, H)``."""
+    def offsets(features: list[torch.Tensor]) -> torch.Tensor:
+        """Plan minus truth, x and y (m, the anchor's ego frame) of every test plan at every pose ``(N, H, 2)``."""
         if flow:
             plan = model.plan({"ego_status": test["ego_status"], "key": test["key"]}, features=features)
         else:
             plan = model(mlp_input(test, slice(None)))
-        return (plan[..., :2] - test["trajectory"][..., :2]).norm(dim=-1)
+        return plan[..., :2] - test["trajectory"][..., :2]
 
-    error = errors(levels(test["features"]))
+    def errors(features: list[torch.Tensor]) -> torch.Tensor:
+        """L2 (m) of every test plan at every pose ``(N, H)``."""
+        return offsets(features).norm(dim=-1)
+
+    offset = offsets(levels(test["features"]))
+    error = offset.norm(dim=-1)
     eyes = torch.tensor([bool(e) for e in test["events"]])
     print(f"{args.kind}, {args.steps} steps: L2 " + " / ".join(f"{error[:, i].mean():.3f}" for i in POSE_OF.values())
           + f" m at 1 / 2 / 3 s; eyes needed {error[eyes, 5].mean():.3f} ({int(eyes.sum())}), no event {error[~eyes, 5].mean():.3f}")
+    print(f"  at 3 s: |along| {offset[:, 5, 0].abs().mean():.3f} m, |across| {offset[:, 5, 1].abs().mean():.3f} m (ego frame)")
     for kind in EVENT_KINDS:
         rows = torch.tensor([kind in e for e in test["events"]])
         if rows.any():

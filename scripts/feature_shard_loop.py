@@ -106,13 +106,16 @@ def read_history_frames(folder: str, keys: list[str], history: int) -> torch.Ten
     return torch.from_numpy(clips).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
 
 
-def future_onsets(folder: str, keys: list[str], anchor_s: float, horizon_s: float = 4.0) -> torch.Tensor:
-    """Per sample and event kind: (happens in the future, its first onset after the anchor / horizon) ``(N, 2K)``."""
-    events = {sample["__key__"]: json.loads(sample["json"])["events"] for sample in shard_samples(f"{folder}/*.tar")}
+def future_onsets(folder: str, keys: list[str], horizon_s: float = 4.0) -> torch.Tensor:
+    """Per sample and event kind: (happens in the ``horizon_s`` after the anchor, its first onset
+    after the anchor / ``horizon_s``) ``(N, 2K)``; the anchor is the key's ``-a<frame>`` at the clip's fps."""
+    clips = {sample["__key__"]: json.loads(sample["json"]) for sample in shard_samples(f"{folder}/*.tar")}
     rows = []
     for key in keys:
+        clip, anchor_frame = key.rsplit("-a", 1)
+        anchor_s = int(anchor_frame) / clips[clip]["fps"]
         row = [0.0, 1.0] * len(EVENT_KINDS)
-        for event in events[key.rsplit("-a", 1)[0]]:
+        for event in clips[clip]["events"]:
             delay = event["t0"] - anchor_s
             index = EVENT_KINDS.index(event["kind"])
             if 0 < delay <= horizon_s and row[2 * index] == 0.0:
@@ -166,7 +169,7 @@ def main() -> None:
         if not args.clips:
             raise SystemExit("--kind oracle_onset needs --clips TRAIN_DIR TEST_DIR (the clips' json events)")
         for split, folder in zip((train, test), args.clips):
-            split["onsets"] = future_onsets(folder, split["key"], (args.history - 1) / 2.0)
+            split["onsets"] = future_onsets(folder, split["key"])
 
     if args.standardize_ego:
         standardize_ego_status(train, test)

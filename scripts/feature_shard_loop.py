@@ -61,10 +61,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--loss", choices=("l1", "l2"), default="l1", help="loss of the MLP kinds")
     p.add_argument("--feature-dropout", type=float, default=0.0, help="the planner's feature_dropout (planner kinds)")
-    p.add_argument("--weight-decay", type=float, default=1e-5, help="AdamW weight decay (the recipe's 1e-5)")
     p.add_argument("--dropout", type=float, default=0.0, help="the Action DiT's attention and MLP dropout (planner kinds)")
-    p.add_argument("--feature-noise", type=float, default=0.0,
-                   help="training only: Gaussian noise of this many feature standard deviations added to the features")
     p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
     p.add_argument("--standardize-ego", action="store_true",
                    help="standardize velocity and acceleration by their training mean and std (command one-hot as is)")
@@ -99,10 +96,16 @@ def read_feature_shards(pattern: str) -> dict:
     }
 
 
+def clip_and_anchor(key: str) -> tuple[str, int]:
+    """The clip key and anchor frame of a feature sample's key (the inverse of ``drivelaw.data.features.feature_key``)."""
+    clip, anchor = key.rsplit("-a", 1)
+    return clip, int(anchor)
+
+
 def read_history_frames(folder: str, keys: list[str], history: int) -> torch.Tensor:
     """The first ``history`` frames of each sample's clip ``(N, 3, T, H, W)`` in [-1, 1] (one anchor per clip)."""
     frames = {sample["__key__"]: decode_mp4(sample["mp4"], stop_after=history)[:history] for sample in shard_samples(f"{folder}/*.tar")}
-    clips = np.stack([frames[key.rsplit("-a", 1)[0]] for key in keys])  # (N, T, H, W, 3)
+    clips = np.stack([frames[clip_and_anchor(key)[0]] for key in keys])  # (N, T, H, W, 3)
     return torch.from_numpy(clips).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
 
 
@@ -112,8 +115,8 @@ def future_onsets(folder: str, keys: list[str], horizon_s: float = 4.0) -> torch
     clips = {sample["__key__"]: json.loads(sample["json"]) for sample in shard_samples(f"{folder}/*.tar")}
     rows = []
     for key in keys:
-        clip, anchor_frame = key.rsplit("-a", 1)
-        anchor_s = int(anchor_frame) / clips[clip]["fps"]
+        clip, anchor_frame = clip_and_anchor(key)
+        anchor_s = anchor_frame / clips[clip]["fps"]
         row = [0.0, 1.0] * len(EVENT_KINDS)
         for event in clips[clip]["events"]:
             delay = event["t0"] - anchor_s
@@ -202,7 +205,7 @@ def main() -> None:
         events = [split["events"][i] for i in torch.arange(len(split["key"]))[rows].tolist()]
         return torch.cat([ego, torch.tensor([[float(k in e) for k in EVENT_KINDS] for e in events])], -1)
 
-    optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=args.weight_decay)
+    optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=1e-5)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.steps, eta_min=1e-5)
     generator = torch.Generator().manual_seed(1000 + args.seed)
     order, position, start = torch.randperm(len(train["key"]), generator=generator), 0, time.time()
@@ -213,11 +216,7 @@ def main() -> None:
         position += args.batch_size
         if flow:  # the planner's own flow-matching loss, its noise from this loop's generator
             batch = {"trajectory": train["trajectory"][rows], "ego_status": train["ego_status"][rows]}
-            features = levels(train["features"][rows])
-            if args.feature_noise:
-                features = [f + args.feature_noise * getattr(model.feature_normalizer, f"std_{i}")
-                            * torch.randn(f.shape, generator=generator) for i, f in enumerate(features)]
-            loss = model.action_loss(batch, features, generator)
+            loss = model.action_loss(batch, levels(train["features"][rows]), generator)
         else:
             loss = model.loss({"ego_status": mlp_input(train, rows), "trajectory": train["trajectory"][rows]})
         optimizer.zero_grad()

@@ -243,7 +243,8 @@ def test_synthetic_vae_is_trained_once_cached_and_survives_cli_instantiation(tmp
         folder = synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path)
     assert "training the tiny VAE once" in caplog.text
     record = json.loads((folder / RECORD).read_text())
-    assert record["steps"] == 3 and record["recipe"]["steps"] == 3 and {"val_psnr_db", "val_detail_psnr_db"} <= record.keys()
+    assert record["steps"] == 3 and record["recipe"]["steps"] == 3 and {"val_psnr_db", "val_detail_psnr_db", "val_object_psnr_db"} <= record.keys()
+    assert set(record["val_object_psnr_db"]) == {"objects", "vehicle", "signal", "stop_line"}
     assert AutoencoderKLLTXVideo.from_pretrained(folder).config.latent_channels == video_preset("tiny").vae["latent_channels"]
     caplog.clear()
     assert synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path) == folder  # cached: no second training

@@ -46,6 +46,13 @@ class SyntheticVAE:
     preset, 640 scenes: 1500 steps at lr 5e-4 reached 25.7 / 22.8 dB in 15 minutes, 500 steps at
     5e-4 23.2 / 21.1 dB, 400 steps at 1e-3 23.2 / 21.4 dB in 3.5 minutes of training (the
     default: the test suite trains it once, and a first run waits for it).
+
+    Neither keeps the objects: on the pixels that show a vehicle, the signal or a stop line
+    (``val_object_psnr_db``, :mod:`drivelaw.lit.vae_objects`) the default scores 12.8 dB and the
+    1500-step one 14.3 dB, what keeping only each 16 x 16 / 8 x 8 cell's mean colour scores (12.8 /
+    14.0 dB; the shards' mp4 codec: 26.2 dB). Weighting the object pixels 21x in the L1 loss
+    (an in-memory copy of this recipe, 400 steps) moved them by -0.2 to +0.5 dB
+    (``scripts/vae_objects.py``; README, "Where the scene is lost").
     """
 
     steps: int = 400
@@ -117,7 +124,10 @@ def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = Non
         return folder
     shutil.rmtree(folder, ignore_errors=True)  # a folder without its record is incomplete
     partial.rename(folder)
-    log.warning("vae: synthetic: held-out reconstruction PSNR %.1f dB; saved to %s", record["val_psnr_db"], folder)
+    log.warning(
+        "vae: synthetic: held-out reconstruction PSNR %.1f dB, %.1f dB on the object pixels; saved to %s",
+        record["val_psnr_db"], record["val_object_psnr_db"]["objects"] or float("nan"), folder,
+    )
     return folder
 
 
@@ -127,7 +137,10 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
     import torch
 
     from drivelaw.data.datamodules import VideoClipDataModule
+    from drivelaw.data.synth.render import OBJECT_CLASSES
     from drivelaw.lit.vae import VideoAutoencoder
+    from drivelaw.lit.vae_objects import object_reconstruction
+    from drivelaw.models.vae import VideoVAE
 
     data = VideoClipDataModule(
         num_frames=recipe.num_frames, width=recipe.width, height=recipe.height, history_frames=1,
@@ -154,8 +167,11 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
     )[0]
     out.mkdir(parents=True, exist_ok=True)
     model.vae.save_pretrained(out, safe_serialization=True)
+    objects = object_reconstruction(VideoVAE(model.vae.eval()), recipe.data)["vae"]
     record = {"recipe": asdict(recipe), "preset": preset, "val_psnr_db": float(metrics["val/psnr"]),
-              "val_detail_psnr_db": float(metrics["val/detail_psnr"]), "steps": trainer.global_step}
+              "val_detail_psnr_db": float(metrics["val/detail_psnr"]), "steps": trainer.global_step,
+              # The same held-out clips, on the pixels that show a vehicle, the signal or a stop line.
+              "val_object_psnr_db": {name: objects[name] for name in ("objects", *OBJECT_CLASSES)}}
     (out / RECORD).write_text(json.dumps(record, indent=1, default=str))
     return record
 

@@ -23,11 +23,16 @@ from drivelaw.data.synth.world import LIGHT_GREEN, LIGHT_RED, LIGHT_YELLOW, Road
 
 VARIANTS = ("day", "dusk", "night")
 WEATHERS = ("clear", "fog", "rain")
+OBJECT_CLASSES = ("vehicle", "signal", "stop_line")
+"""What :meth:`Renderer.render_with_labels` labels: what a planner must see and an empty road lacks."""
 LAMP_FOG_REACH = 4.0
 """A lit lamp's fog distance as a multiple of the haze distance (see ``Renderer._lamp_fog``)."""
 
 _SHIFT = 3  # sub-pixel bits for cv2 polygon drawing
 _SCALE = float(1 << _SHIFT)
+_LABEL_MIN_CHANGE = 12
+"""An object changes a pixel it covers by more than this (RGB levels summed; anti-aliased edges
+less)."""
 _FADE_LEVELS = (1.0, 0.6, 0.3)  # colour weights of faded polygons; below the last: not drawn
 
 
@@ -464,6 +469,7 @@ class _Drawable:
     distance: float
     boxes: list
     lamps: list  # (world point (3,), radius m, colour, glows, face normal (3,))
+    kind: str  # one of OBJECT_CLASSES
 
 
 def _box(center_xy, yaw: float, length: float, width: float, z0: float, z1: float) -> tuple[np.ndarray, np.ndarray]:
@@ -535,6 +541,15 @@ class Renderer:
         body colour indices; ``agent_accel`` (A,) m/s^2 for brake lights; ``light_state`` 0/1/2
         (ignored without a light); ``frame_index`` seeds the rain streaks.
         """
+        return self.render_with_labels(ego, agents, paints, agent_accel, light_state, frame_index)[0]
+
+    def render_with_labels(self, ego: np.ndarray, agents: np.ndarray, paints: list[int], agent_accel: np.ndarray,
+                           light_state: int, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`render`'s frame and its object labels ``(H, W)`` uint8: which of
+        :data:`OBJECT_CLASSES` each pixel shows (its index + 1; 0: road, ground or sky). A pixel is
+        labelled by the nearest object drawn over it, where that object changed it by more than
+        ``_LABEL_MIN_CHANGE``; stop lines wherever they are drawn, fog or not; lamp glow halos and
+        rain streaks are not labelled."""
         camera, look, params = self.camera, self.look, self.params
         image = self.background.copy()
         pose = ego[:3].astype(np.float64)
@@ -546,6 +561,9 @@ class Renderer:
         fade = (look.road, params.line_width_m)
         self.layers.markings.draw(image, look.marking, camera, pose, self.planes, far, fade)
         self.layers.stop_lines.draw(image, look.marking, camera, pose, self.planes, far)
+        labels = np.zeros(image.shape[:2], dtype=np.uint8)
+        self.layers.stop_lines.draw(labels, 255, camera, pose, self.planes, far)
+        labels = np.where(labels > 127, np.uint8(OBJECT_CLASSES.index("stop_line") + 1), np.uint8(0))
 
         ground = image[self.first_ground_row :].astype(np.float32)
         image[self.first_ground_row :] = np.clip(ground * self.ground_gain + self.ground_haze, 0, 255).astype(np.uint8)
@@ -555,12 +573,15 @@ class Renderer:
             drawables.append(self._signal(pose, light_state))
         glows = []
         for drawable in sorted(drawables, key=lambda d: -d.distance):
+            before = image.copy()
             glows += self._draw_object(image, pose, drawable)
+            changed = np.abs(image.astype(np.int16) - before).sum(axis=2) > _LABEL_MIN_CHANGE
+            labels[changed] = OBJECT_CLASSES.index(drawable.kind) + 1
         if glows and look.glow > 0:
             self._add_glow(image, glows)
         if look.rain:
             self._add_rain(image, frame_index)
-        return image
+        return image, labels
 
     def _fog(self, distance: float) -> float:
         return 1.0 - math.exp(-distance / self.look.haze_distance_m)
@@ -612,7 +633,7 @@ class Renderer:
                     normal = body[1] @ np.array([end, 0.0, 0.0])
                     lamp_color = _shade(color, 1.0 if glows else gain, look.haze, self._lamp_fog(distance) if glows else fog)
                     lamps.append((world, params.lamp_radius_m, lamp_color, glows, normal))
-            drawables.append(_Drawable(distance, boxes, lamps))
+            drawables.append(_Drawable(distance, boxes, lamps, "vehicle"))
         return drawables
 
     def _signal(self, pose, state: int) -> _Drawable:
@@ -636,7 +657,7 @@ class Renderer:
             lamp_fog = self._lamp_fog(distance) if lit else fog
             color = _shade(_SIGNAL_COLORS[lamp_state] if lit else _LAMP_OFF, 1.0, look.haze, lamp_fog)
             lamps.append((world, params.signal_lamp_radius_m, color, lit, normal))
-        return _Drawable(distance, boxes, lamps)
+        return _Drawable(distance, boxes, lamps, "signal")
 
     def _draw_object(self, image: np.ndarray, pose: np.ndarray, drawable: _Drawable) -> list:
         camera, planes = self.camera, self.planes

@@ -42,6 +42,10 @@ class SyntheticScene:
     events: list = None  # type: ignore[assignment]
     """``[{"kind", "t0"}]``: when the ego's motion changed and why (:mod:`drivelaw.data.synth.events`)."""
     ego_shape: EgoShape = SYNTHETIC_EGO
+    object_labels: np.ndarray | None = None
+    """uint8 [T, H, W] when asked for (``make_scene(object_labels=True)``): per pixel, the index + 1
+    in :data:`~drivelaw.data.synth.render.OBJECT_CLASSES` of the vehicle, signal or stop line it
+    shows, else 0 (``Renderer.render_with_labels``)."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,7 @@ def make_scene(
     render_params: RenderParams | None = None,
     look_params: LookParams | None = None,
     events: EventMix | None = None,
+    object_labels: bool = False,
 ) -> SyntheticScene:
     """Build, drive and render one clip, deterministically from ``seed``.
 
@@ -81,6 +86,7 @@ def make_scene(
     ``events`` (default :class:`~drivelaw.data.synth.events.EventMix`) builds a share of the
     scenes around one event whose effect only the camera shows (its scenario keys come first,
     ``scenario`` overrides them); every scene reports the events that happened in it.
+    ``object_labels`` also returns which object each pixel of each frame shows.
     """
     if num_frames < 1 or fps <= 0 or width < 1 or height < 1:
         raise ValueError(f"need num_frames, fps, width, height > 0; got {num_frames}, {fps}, {width}, {height}")
@@ -112,8 +118,9 @@ def make_scene(
     renderer = Renderer(world.roads, world.light, camera, look, render_params, seed=render_seed)
     paints = [vehicle.paint for vehicle in world.vehicles[1:]] or [0]
     frames = np.empty((num_frames, height, width, 3), dtype=np.uint8)
+    labels = np.empty((num_frames, height, width), dtype=np.uint8)
     for frame in range(num_frames):
-        frames[frame] = renderer.render(
+        frames[frame], labels[frame] = renderer.render_with_labels(
             trajectory.ego[frame], trajectory.agents[frame], paints, trajectory.agent_accel[frame],
             int(trajectory.light_states[frame]), frame,
         )
@@ -142,6 +149,7 @@ def make_scene(
         info=info,
         events=detect_events(trajectory, fps),
         ego_shape=EgoShape(world_params.ego_length_m, world_params.ego_width_m, 0.0),
+        object_labels=labels if object_labels else None,
     )
 
 

@@ -65,6 +65,11 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
     p.add_argument("--standardize-ego", action="store_true",
                    help="standardize velocity and acceleration by their training mean and std (command one-hot as is)")
+    p.add_argument("--residual", choices=("cv", "ca"),
+                   help="learn the trajectory minus the constant-velocity (cv) or constant-deceleration-to-a-stop (ca) one "
+                        "(from ego status), add it back to the plan")
+    p.add_argument("--plan-samples", type=int, default=1,
+                   help="planner kinds: plan K times from unit noise and take the per-coordinate median (1: the noise's mean)")
     p.add_argument("--blank-features", action="store_true", help="planner kinds on all-zero features: ego status only")
     p.add_argument("--threads", type=int, default=2)
     return p.parse_args()
@@ -147,6 +152,23 @@ def standardize_ego_status(train: dict, test: dict) -> None:
         split["ego_status"] = torch.cat([(split["ego_status"][:, :4] - mean) / std, split["ego_status"][:, 4:]], -1)
 
 
+def kinematic_prior(ego_status: torch.Tensor, horizon: int, decelerate: bool, step_s: float = 0.5) -> torch.Tensor:
+    """The ego's poses ``(N, H, 3)`` at its present velocity (ego_status[:, :2], m/s, ego frame), heading 0;
+    with ``decelerate``, a negative longitudinal acceleration (ego_status[:, 2:4]) is kept until the ego stops."""
+    times = step_s * torch.arange(1, horizon + 1, dtype=ego_status.dtype)[None]  # (1, H)
+    velocity, accel = ego_status[:, :2], ego_status[:, 2:4]
+    speed = velocity.norm(dim=-1, keepdim=True)  # (N, 1)
+    direction = velocity / speed.clamp_min(1e-3)
+    distance = speed * times
+    if decelerate:
+        brake = (accel * direction).sum(-1, keepdim=True).clamp(max=0.0)  # (N, 1) m/s^2, <= 0
+        stop = torch.where(brake < 0, -speed / brake.clamp(max=-1e-3), torch.full_like(speed, float("inf")))
+        until = torch.minimum(times, stop)
+        distance = speed * until + 0.5 * brake * until ** 2
+    xy = direction[:, None, :] * distance[..., None]  # (N, H, 2)
+    return torch.cat([xy, torch.zeros_like(xy[..., :1])], -1)
+
+
 def levels(features: torch.Tensor) -> list[torch.Tensor]:
     return list(features.unbind(1))  # L x (N, T, C)
 
@@ -159,6 +181,7 @@ def main() -> None:
     from drivelaw.models.baselines import EgoStatusMLP
     from drivelaw.models.feature_norm import FeatureNormalizer
     from drivelaw.models.pixel_features import PixelPatchFeatures
+    from drivelaw.models.planning_policy import euler_plan
 
     train, test = (read_feature_shards(f"{args.features}/{split}-features-*.tar") for split in ("train", "test"))
     if args.kind in ("pixels", "latents"):
@@ -174,6 +197,11 @@ def main() -> None:
         for split, folder in zip((train, test), args.clips):
             split["onsets"] = future_onsets(folder, split["key"])
 
+    if args.residual:
+        for split in (train, test):
+            split["cv"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual == "ca")
+            split["truth"] = split["trajectory"]
+            split["trajectory"] = split["trajectory"] - split["cv"]
     if args.standardize_ego:
         standardize_ego_status(train, test)
     if args.blank_features:
@@ -233,9 +261,17 @@ def main() -> None:
     def offsets(features: list[torch.Tensor]) -> torch.Tensor:
         """Plan minus truth, x and y (m, the anchor's ego frame) of every test plan at every pose ``(N, H, 2)``."""
         if flow:
-            plan = model.plan({"ego_status": test["ego_status"], "key": test["key"]}, features=features)
+            if args.plan_samples > 1:
+                draws = torch.Generator().manual_seed(7)
+                plans = [euler_plan(model.action_dit, model.normalizer, model.scene_features(features), test["ego_status"],
+                                    model.hparams.action_steps, 1.0, generator=draws) for _ in range(args.plan_samples)]
+                plan = torch.stack(plans).median(0).values
+            else:
+                plan = model.plan({"ego_status": test["ego_status"], "key": test["key"]}, features=features)
         else:
             plan = model(mlp_input(test, slice(None)))
+        if args.residual:
+            return (plan + test["cv"])[..., :2] - test["truth"][..., :2]
         return plan[..., :2] - test["trajectory"][..., :2]
 
     def errors(features: list[torch.Tensor]) -> torch.Tensor:

@@ -260,3 +260,31 @@ def test_synthetic_vae_digest_follows_the_world_version(monkeypatch):
     monkeypatch.setattr(vae_cache, "WORLD_VERSION", vae_cache.WORLD_VERSION + 1)
     assert recipe.digest("tiny") != before  # a VAE of an older world is retrained, not reused
     assert recipe.digest("paper") != recipe.digest("tiny")
+
+
+def test_long_synthetic_vae_overlay_trains_from_scratch_on_its_schedule_and_exports(tmp_path):
+    """configs/vae_synthetic_long.yaml (the GPU route to a VAE that keeps the objects) runs through
+    the CLI: from scratch, SyntheticVAE's losses, lr 3e-4 that falls to a tenth at its milestone."""
+    from pathlib import Path
+
+    from drivelaw.commands.main import main
+
+    configs = Path(__file__).parents[1] / "configs"
+    root = tmp_path / "runs"
+    args = ["fit", *[a for f in ("stage0_vae", "tiny", "vae_synthetic_long") for a in ("--config", str(configs / f"{f}.yaml"))],
+            "--trainer.max_steps=3", "--trainer.limit_val_batches=0", "--trainer.enable_progress_bar=false",
+            "--model.init_args.lr_scheduler.init_args.milestones=[2]", "--data.init_args.num_workers=0",
+            "--data.init_args.width=64", "--data.init_args.height=32", "--data.init_args.synthetic.width=64",
+            "--data.init_args.synthetic.height=32", "--data.init_args.synthetic.train_scenes=4",
+            "--data.init_args.synthetic.val_scenes=1", "--data.init_args.synthetic.scenes_per_shard=2",
+            "--data.init_args.synthetic.workers=1", f"--data.init_args.cache_dir={tmp_path / 'cache'}",
+            f"--trainer.default_root_dir={root}"]  # fmt: skip
+    assert main(args) == 0
+    (checkpoint,) = root.rglob("last.ckpt")
+    saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    hparams = saved["hyper_parameters"]
+    assert hparams["vae"] is None and hparams["detail_weight"] == 4.0 and hparams["sample_posterior"] is False
+    (scheduler,) = saved["lr_schedulers"]
+    assert scheduler["_last_lr"][0] == pytest.approx(3e-5)  # 3e-4, a tenth after step 2
+    assert main(["export", "--ckpt", str(checkpoint), "--out", str(tmp_path / "vae")]) == 0
+    assert AutoencoderKLLTXVideo.from_pretrained(tmp_path / "vae" / "vae").config.latent_channels == video_preset("tiny").vae["latent_channels"]

@@ -68,3 +68,27 @@ def test_object_reconstruction_scores_a_vae_on_held_out_clips():
     assert report["vae"]["frame"] < 20  # an untrained VAE
     video = torch.rand(1, 3, 9, 64, 128) * 2 - 1
     assert reconstruct(vae, video, single_frames=True).shape == reconstruct(vae, video).shape == video.shape
+
+
+def test_latent_probe_measures_what_the_features_know_beyond_the_position():
+    """scripts/latent_probe.py: cell shares of a label mask, and a probe's R^2 that is near 1 on
+    features that hold the target, near or below 0 on noise."""
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "scripts" / "latent_probe.py"
+    spec = importlib.util.spec_from_file_location("latent_probe", script)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+
+    mask = torch.zeros(1, 32, 64, dtype=torch.bool)
+    mask[0, :16, :8] = True  # half of the first 16 x 16 cell
+    assert torch.equal(probe.cell_share(mask), torch.tensor([[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]))
+
+    generator = torch.Generator().manual_seed(0)
+    target = torch.rand(200, 8, generator=generator)
+    train = torch.arange(200) < 160
+    informative = torch.stack([target, torch.randn(200, 8, generator=generator)], -1)  # (F, cells, 2)
+    noise = torch.randn(200, 8, 2, generator=generator)
+    assert probe.probe_r2(informative, target, train, steps=300) > 0.9
+    assert probe.probe_r2(noise, target, train, steps=300) < 0.1

@@ -20,6 +20,8 @@ kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with i
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --steps 16000
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --standardize-ego
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --blank-features
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --standardize-ego --residual ca
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --plan-samples 16
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind pixels \\
         --clips "$DRIVELAW_CACHE/synthetic/train-*" "$DRIVELAW_CACHE/synthetic/test-*"
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind latents --clips ... --vae DIR
@@ -199,9 +201,9 @@ def main() -> None:
 
     if args.residual:
         for split in (train, test):
-            split["cv"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual == "ca")
+            split["prior"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual == "ca")
             split["truth"] = split["trajectory"]
-            split["trajectory"] = split["trajectory"] - split["cv"]
+            split["trajectory"] = split["trajectory"] - split["prior"]
     if args.standardize_ego:
         standardize_ego_status(train, test)
     if args.blank_features:
@@ -271,7 +273,7 @@ def main() -> None:
         else:
             plan = model(mlp_input(test, slice(None)))
         if args.residual:
-            return (plan + test["cv"])[..., :2] - test["truth"][..., :2]
+            return (plan + test["prior"])[..., :2] - test["truth"][..., :2]
         return plan[..., :2] - test["trajectory"][..., :2]
 
     def errors(features: list[torch.Tensor]) -> torch.Tensor:

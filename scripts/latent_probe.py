@@ -4,8 +4,8 @@
 
 Renders ``--scenes`` held-out clips of ``vae: synthetic``'s own data with their object labels
 (``drivelaw.lit.vae_objects``), encodes every frame on its own (as the planner's history frames are
-encoded) and trains a small MLP probe, per latent cell, to tell how much of the cell's 16 x 16
-patch shows a vehicle (and any object). It prints the probe's R^2 on the last fifth of the clips,
+encoded) and trains a small MLP probe, per latent cell, to tell how much of the cell's patch (16 x 16
+pixels in the tiny preset) shows a vehicle (and any object). It prints the probe's R^2 on the last fifth of the clips,
 measured against the per-position mean (0: the probe knows no more than where objects usually
 are), for the latent cell (64 numbers), the cell's raw pixels (768: what a lossless encoder would
 give) and its mean colour (3: what a blur keeps).
@@ -22,13 +22,11 @@ from drivelaw.lit.vae_cache import SyntheticVAE
 from drivelaw.lit.vae_objects import labelled_clips, to_model
 from drivelaw.models.build import build_video_models
 
-CELL = 16  # pixels per latent cell side (the tiny preset's 16x spatial compression)
 
-
-def cell_share(mask: torch.Tensor) -> torch.Tensor:
-    """``(F, H, W)`` bool -> the share of each 16 x 16 cell's pixels that are set ``(F, h * w)``."""
+def cell_share(mask: torch.Tensor, cell: int) -> torch.Tensor:
+    """``(F, H, W)`` bool -> the share of each ``cell`` x ``cell`` patch's pixels that are set ``(F, h * w)``."""
     frames, height, width = mask.shape
-    return mask.float().reshape(frames, height // CELL, CELL, width // CELL, CELL).mean((2, 4)).flatten(1)
+    return mask.float().reshape(frames, height // cell, cell, width // cell, cell).mean((2, 4)).flatten(1)
 
 
 def probe_r2(features: torch.Tensor, target: torch.Tensor, train: torch.Tensor, steps: int = 1500) -> float:
@@ -69,19 +67,20 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
+    vaes = {folder: build_video_models(args.preset, None, seed=0, vae=None if folder == "random" else folder).vae for folder in args.vae}
+    cell = next(iter(vaes.values())).spatial_compression  # pixels per latent cell side (16 for the tiny preset)
     _, coded, labels = labelled_clips(replace(SyntheticVAE().data, val_scenes=args.scenes))
     video = to_model(coded)  # (N, 3, T, H, W)
     n, channels, length, height, width = video.shape
     frames = video.transpose(1, 2).reshape(n * length, channels, 1, height, width)
     labels = torch.from_numpy(labels).reshape(n * length, height, width)
-    targets = {"vehicle": cell_share(labels == 1), "objects": cell_share(labels > 0)}
+    targets = {"vehicle": cell_share(labels == 1, cell), "objects": cell_share(labels > 0, cell)}
     train = torch.arange(n).repeat_interleave(length) < int(0.8 * n)
-    patches = frames[:, :, 0].reshape(n * length, channels, height // CELL, CELL, width // CELL, CELL)
-    patches = patches.permute(0, 2, 4, 1, 3, 5).flatten(1, 2).flatten(2)  # (F, cells, 3 * 16 * 16)
+    patches = frames[:, :, 0].reshape(n * length, channels, height // cell, cell, width // cell, cell)
+    patches = patches.permute(0, 2, 4, 1, 3, 5).flatten(1, 2).flatten(2)  # (F, cells, 3 * cell * cell)
     sources = {"the cell's mean colour (3)": patches.reshape(*patches.shape[:2], channels, -1).mean(-1),
-               "the cell's raw pixels (768)": patches}
-    for folder in args.vae:
-        vae = build_video_models(args.preset, None, seed=0, vae=None if folder == "random" else folder).vae
+               f"the cell's raw pixels ({patches.shape[-1]})": patches}
+    for folder, vae in vaes.items():
         with torch.no_grad():
             latents = torch.cat([vae.encode(frames[i : i + 64]) for i in range(0, len(frames), 64)])  # (F, C, 1, h, w)
         sources[f"{folder}: latent cell ({latents.shape[1]})"] = latents[:, :, 0].flatten(2).transpose(1, 2)

@@ -83,7 +83,7 @@ def test_latent_probe_measures_what_the_features_know_beyond_the_position():
 
     mask = torch.zeros(1, 32, 64, dtype=torch.bool)
     mask[0, :16, :8] = True  # half of the first 16 x 16 cell
-    assert torch.equal(probe.cell_share(mask), torch.tensor([[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]))
+    assert torch.equal(probe.cell_share(mask, 16), torch.tensor([[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]))
 
     generator = torch.Generator().manual_seed(0)
     target = torch.rand(200, 8, generator=generator)

@@ -541,7 +541,7 @@ class Renderer:
         body colour indices; ``agent_accel`` (A,) m/s^2 for brake lights; ``light_state`` 0/1/2
         (ignored without a light); ``frame_index`` seeds the rain streaks.
         """
-        return self.render_with_labels(ego, agents, paints, agent_accel, light_state, frame_index)[0]
+        return self._render(ego, agents, paints, agent_accel, light_state, frame_index, with_labels=False)[0]
 
     def render_with_labels(self, ego: np.ndarray, agents: np.ndarray, paints: list[int], agent_accel: np.ndarray,
                            light_state: int, frame_index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -550,6 +550,11 @@ class Renderer:
         labelled by the nearest object drawn over it, where that object changed it by more than
         ``_LABEL_MIN_CHANGE``; stop lines wherever they are drawn, fog or not; lamp glow halos and
         rain streaks are not labelled."""
+        return self._render(ego, agents, paints, agent_accel, light_state, frame_index, with_labels=True)
+
+    def _render(self, ego: np.ndarray, agents: np.ndarray, paints: list[int], agent_accel: np.ndarray, light_state: int,
+                frame_index: int, with_labels: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """The frame, and its labels when ``with_labels`` (else None: shards never pay for them)."""
         camera, look, params = self.camera, self.look, self.params
         image = self.background.copy()
         pose = ego[:3].astype(np.float64)
@@ -561,9 +566,11 @@ class Renderer:
         fade = (look.road, params.line_width_m)
         self.layers.markings.draw(image, look.marking, camera, pose, self.planes, far, fade)
         self.layers.stop_lines.draw(image, look.marking, camera, pose, self.planes, far)
-        labels = np.zeros(image.shape[:2], dtype=np.uint8)
-        self.layers.stop_lines.draw(labels, 255, camera, pose, self.planes, far)
-        labels = np.where(labels > 127, np.uint8(OBJECT_CLASSES.index("stop_line") + 1), np.uint8(0))
+        labels = None
+        if with_labels:
+            labels = np.zeros(image.shape[:2], dtype=np.uint8)
+            self.layers.stop_lines.draw(labels, 255, camera, pose, self.planes, far)
+            labels = np.where(labels > 127, np.uint8(OBJECT_CLASSES.index("stop_line") + 1), np.uint8(0))
 
         ground = image[self.first_ground_row :].astype(np.float32)
         image[self.first_ground_row :] = np.clip(ground * self.ground_gain + self.ground_haze, 0, 255).astype(np.uint8)
@@ -573,10 +580,11 @@ class Renderer:
             drawables.append(self._signal(pose, light_state))
         glows = []
         for drawable in sorted(drawables, key=lambda d: -d.distance):
-            before = image.copy()
+            before = image.copy() if with_labels else None
             glows += self._draw_object(image, pose, drawable)
-            changed = np.abs(image.astype(np.int16) - before).sum(axis=2) > _LABEL_MIN_CHANGE
-            labels[changed] = OBJECT_CLASSES.index(drawable.kind) + 1
+            if with_labels:
+                changed = np.abs(image.astype(np.int16) - before).sum(axis=2) > _LABEL_MIN_CHANGE
+                labels[changed] = OBJECT_CLASSES.index(drawable.kind) + 1
         if glows and look.glow > 0:
             self._add_glow(image, glows)
         if look.rain:

@@ -118,12 +118,14 @@ def make_scene(
     renderer = Renderer(world.roads, world.light, camera, look, render_params, seed=render_seed)
     paints = [vehicle.paint for vehicle in world.vehicles[1:]] or [0]
     frames = np.empty((num_frames, height, width, 3), dtype=np.uint8)
-    labels = np.empty((num_frames, height, width), dtype=np.uint8)
+    labels = np.empty((num_frames, height, width), dtype=np.uint8) if object_labels else None
     for frame in range(num_frames):
-        frames[frame], labels[frame] = renderer.render_with_labels(
-            trajectory.ego[frame], trajectory.agents[frame], paints, trajectory.agent_accel[frame],
-            int(trajectory.light_states[frame]), frame,
-        )
+        args = (trajectory.ego[frame], trajectory.agents[frame], paints, trajectory.agent_accel[frame],
+                int(trajectory.light_states[frame]), frame)
+        if object_labels:
+            frames[frame], labels[frame] = renderer.render_with_labels(*args)
+        else:
+            frames[frame] = renderer.render(*args)
 
     reached = world.pieces_reached(trajectory.ego[-1, :2].astype(np.float64), world_params.curve_lookahead_m)
     info = {
@@ -149,7 +151,7 @@ def make_scene(
         info=info,
         events=detect_events(trajectory, fps),
         ego_shape=EgoShape(world_params.ego_length_m, world_params.ego_width_m, 0.0),
-        object_labels=labels if object_labels else None,
+        object_labels=labels,
     )
 
 

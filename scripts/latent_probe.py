@@ -19,7 +19,7 @@ from dataclasses import replace
 import torch
 
 from drivelaw.lit.vae_cache import SyntheticVAE
-from drivelaw.lit.vae_objects import labelled_clips, to_model
+from drivelaw.lit.vae_objects import as_single_frames, labelled_clips, to_model
 from drivelaw.models.build import build_video_models
 
 
@@ -72,7 +72,7 @@ def main() -> None:
     _, coded, labels = labelled_clips(replace(SyntheticVAE().data, val_scenes=args.scenes))
     video = to_model(coded)  # (N, 3, T, H, W)
     n, channels, length, height, width = video.shape
-    frames = video.transpose(1, 2).reshape(n * length, channels, 1, height, width)
+    frames = as_single_frames(video)  # (N * T, 3, 1, H, W)
     labels = torch.from_numpy(labels).reshape(n * length, height, width)
     targets = {"vehicle": cell_share(labels == 1, cell), "objects": cell_share(labels > 0, cell)}
     train = torch.arange(n).repeat_interleave(length) < int(0.8 * n)

@@ -65,12 +65,18 @@ def to_model(frames: np.ndarray) -> torch.Tensor:
     return torch.stack([to_model_video(clip) for clip in frames])
 
 
+def as_single_frames(video: torch.Tensor) -> torch.Tensor:
+    """``(N, 3, T, H, W)`` -> every frame as a one-frame clip ``(N * T, 3, 1, H, W)``."""
+    n, channels, frames, height, width = video.shape
+    return video.transpose(1, 2).reshape(n * frames, channels, 1, height, width)
+
+
 @torch.no_grad()
 def reconstruct(vae, video: torch.Tensor, single_frames: bool = False, batch_size: int = 8) -> torch.Tensor:
     """``vae`` (:class:`~drivelaw.models.vae.VideoVAE`) encode + decode of ``video`` ``(N, 3, T, H, W)``:
     whole clips, or (``single_frames``) every frame as a one-frame clip."""
     n, channels, frames, height, width = video.shape
-    clips = video.transpose(1, 2).reshape(n * frames, channels, 1, height, width) if single_frames else video
+    clips = as_single_frames(video) if single_frames else video
     out = torch.cat([vae.decode(vae.encode(clips[i : i + batch_size])) for i in range(0, len(clips), batch_size)])
     return out.reshape(n, frames, channels, height, width).transpose(1, 2) if single_frames else out
 

@@ -13,7 +13,8 @@ decay 1e-5, a cosine to 1e-5, batch 32, clipping at 1, deterministic plans), one
   events): what reading every event exactly, and when it starts, is worth.
 
 and prints L2 at 1 / 2 / 3 s on the test shards, on the eyes-needed / no-event subsets, per event
-kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with its standard error::
+kind, L2 at 3 s on as many training samples (what was fitted, against what generalized), and for
+planners the paired derangement penalty at 3 s (i -> i + 1) with its standard error::
 
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 2000
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --steps 8000 --feature-dropout 0.3
@@ -22,6 +23,10 @@ kind, and for planners the paired derangement penalty at 3 s (i -> i + 1) with i
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --blank-features
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind mlp --standardize-ego --residual ca
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --plan-samples 16
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --plan-samples 32 --plan-reduce mean
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --action-steps 1 5 20
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --batch-size 128 --width 256
+    python scripts/feature_shard_loop.py --features outputs/tiny/features --kind planner --residual mlp
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind pixels \\
         --clips "$DRIVELAW_CACHE/synthetic/train-*" "$DRIVELAW_CACHE/synthetic/test-*"
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind latents --clips ... --vae DIR
@@ -67,11 +72,18 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="initialization, data order and flow noise")
     p.add_argument("--standardize-ego", action="store_true",
                    help="standardize velocity and acceleration by their training mean and std (command one-hot as is)")
-    p.add_argument("--residual", choices=("cv", "ca"),
+    p.add_argument("--residual", choices=("cv", "ca", "mlp"),
                    help="learn the trajectory minus the constant-velocity (cv) or constant-deceleration-to-a-stop (ca) one "
-                        "(from ego status), add it back to the plan")
+                        "(from ego status), or minus the plan of an ego-status MLP trained first on the ca residual with "
+                        "standardized ego status (mlp, the 1.198 m baseline); add it back to the plan")
     p.add_argument("--plan-samples", type=int, default=1,
                    help="planner kinds: plan K times from unit noise and take the per-coordinate median (1: the noise's mean)")
+    p.add_argument("--action-steps", type=int, nargs="+", default=[5],
+                   help="planner kinds: Euler steps of each evaluation (one report per value; 1 from the noise's mean: "
+                        "the flow's conditional-mean plan)")
+    p.add_argument("--plan-reduce", choices=("median", "mean"), default="median",
+                   help="how --plan-samples K plans become one: per-coordinate median, or mean (the flow's expected plan)")
+    p.add_argument("--width", type=int, help="planner kinds: the Action DiT's width (default: the tiny preset's)")
     p.add_argument("--blank-features", action="store_true", help="planner kinds on all-zero features: ego status only")
     p.add_argument("--threads", type=int, default=2)
     return p.parse_args()
@@ -171,6 +183,32 @@ def kinematic_prior(ego_status: torch.Tensor, horizon: int, decelerate: bool, st
     return torch.cat([xy, torch.zeros_like(xy[..., :1])], -1)
 
 
+def ego_mlp_plans(train: dict, test: dict, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Plans ``(N, H, 3)`` for both splits of an ego-status MLP (L1, standardized ego status) trained for
+    ``steps`` at batch 32 on the training split's trajectory minus its ``ca`` prior (``split["prior"]``)."""
+    from drivelaw.models.baselines import EgoStatusMLP
+
+    ego = {"train": train["ego_status"].clone(), "test": test["ego_status"].clone()}
+    mean, std = ego["train"][:, :4].mean(0), ego["train"][:, :4].std(0).clamp_min(1e-3)
+    for name in ego:
+        ego[name][:, :4] = (ego[name][:, :4] - mean) / std
+    torch.manual_seed(seed)
+    mlp = EgoStatusMLP()
+    optimizer = torch.optim.AdamW(mlp.parameters(), lr=1e-3, weight_decay=1e-5)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps, eta_min=1e-5)
+    generator = torch.Generator().manual_seed(2000 + seed)
+    target = train["trajectory"] - train["prior"]
+    for _ in range(steps):
+        rows = torch.randint(len(target), (32,), generator=generator)
+        loss = mlp.loss({"ego_status": ego["train"][rows], "trajectory": target[rows]})
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+    with torch.no_grad():
+        return mlp(ego["train"]), mlp(ego["test"])
+
+
 def levels(features: torch.Tensor) -> list[torch.Tensor]:
     return list(features.unbind(1))  # L x (N, T, C)
 
@@ -201,7 +239,11 @@ def main() -> None:
 
     if args.residual:
         for split in (train, test):
-            split["prior"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual == "ca")
+            split["prior"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual != "cv")
+        if args.residual == "mlp":
+            for split, plan in zip((train, test), ego_mlp_plans(train, test, args.steps, args.seed)):
+                split["prior"] = split["prior"] + plan
+        for split in (train, test):
             split["truth"] = split["trajectory"]
             split["trajectory"] = split["trajectory"] - split["prior"]
     if args.standardize_ego:
@@ -216,7 +258,8 @@ def main() -> None:
         model = ChainedPlanner(preset="tiny", video_mode="frozen", feature_norm=True, feature_tokens="history", action_noise_scale=0.0,
                                feature_dropout=args.feature_dropout, seed=args.seed)
         dims = tuple(train["features"].shape[-1] for _ in range(train["features"].shape[1]))
-        model.action_dit = build_action_dit("tiny", feature_dims=dims, dropout=args.dropout)
+        model.action_dit = build_action_dit("tiny", feature_dims=dims, dropout=args.dropout,
+                                            **({"width": args.width} if args.width else {}))
         model.feature_normalizer = FeatureNormalizer(len(dims))
         model.normalizer.fit(train["trajectory"])
         model.feature_normalizer.fit_moments(FeatureNormalizer.summed_moments([levels(train["features"])]))
@@ -260,41 +303,54 @@ def main() -> None:
     model.eval()
 
     @torch.no_grad()
-    def offsets(features: list[torch.Tensor]) -> torch.Tensor:
-        """Plan minus truth, x and y (m, the anchor's ego frame) of every test plan at every pose ``(N, H, 2)``."""
+    def offsets(features: list[torch.Tensor], split: dict | None = None) -> torch.Tensor:
+        """Plan minus truth, x and y (m, the anchor's ego frame) of every plan of ``split`` (default: the
+        test split) at every pose ``(N, H, 2)``."""
+        split = test if split is None else split
         if flow:
             if args.plan_samples > 1:
                 draws = torch.Generator().manual_seed(7)
-                plans = [euler_plan(model.action_dit, model.normalizer, model.scene_features(features), test["ego_status"],
+                plans = [euler_plan(model.action_dit, model.normalizer, model.scene_features(features), split["ego_status"],
                                     model.hparams.action_steps, 1.0, generator=draws) for _ in range(args.plan_samples)]
-                plan = torch.stack(plans).median(0).values
+                plans = torch.stack(plans)
+                plan = plans.median(0).values if args.plan_reduce == "median" else plans.mean(0)
             else:
-                plan = model.plan({"ego_status": test["ego_status"], "key": test["key"]}, features=features)
+                plan = model.plan({"ego_status": split["ego_status"], "key": split["key"]}, features=features)
         else:
-            plan = model(mlp_input(test, slice(None)))
+            plan = model(mlp_input(split, slice(None)))
         if args.residual:
-            return (plan + test["prior"])[..., :2] - test["truth"][..., :2]
-        return plan[..., :2] - test["trajectory"][..., :2]
+            return (plan + split["prior"])[..., :2] - split["truth"][..., :2]
+        return plan[..., :2] - split["trajectory"][..., :2]
 
     def errors(features: list[torch.Tensor]) -> torch.Tensor:
         """L2 (m) of every test plan at every pose ``(N, H)``."""
         return offsets(features).norm(dim=-1)
 
-    offset = offsets(levels(test["features"]))
-    error = offset.norm(dim=-1)
-    eyes = torch.tensor([bool(e) for e in test["events"]])
-    print(f"{args.kind}, {args.steps} steps: L2 " + " / ".join(f"{error[:, i].mean():.3f}" for i in POSE_OF.values())
-          + f" m at 1 / 2 / 3 s; eyes needed {error[eyes, 5].mean():.3f} ({int(eyes.sum())}), no event {error[~eyes, 5].mean():.3f}")
-    print(f"  at 3 s: |along| {offset[:, 5, 0].abs().mean():.3f} m, |across| {offset[:, 5, 1].abs().mean():.3f} m (ego frame)")
-    for kind in EVENT_KINDS:
-        rows = torch.tensor([kind in e for e in test["events"]])
-        if rows.any():
-            print(f"  {kind:15s} {int(rows.sum()):4d} clips  L2 3 s {error[rows, 5].mean():.3f}")
-    if flow:
-        deranged = torch.roll(test["features"], 1, dims=0)
-        penalty = errors(levels(deranged))[:, 5] - error[:, 5]
-        print(f"  derangement penalty at 3 s {penalty.mean():+.3f} +- {penalty.std() / math.sqrt(len(penalty)):.3f} m")
+    seen = {name: value[:len(test["key"])] for name, value in train.items()}  # as many training samples as test ones
 
+    def report(label: str) -> None:
+        offset = offsets(levels(test["features"]))
+        error = offset.norm(dim=-1)
+        eyes = torch.tensor([bool(e) for e in test["events"]])
+        print(f"{label}: L2 " + " / ".join(f"{error[:, i].mean():.3f}" for i in POSE_OF.values())
+              + f" m at 1 / 2 / 3 s; eyes needed {error[eyes, 5].mean():.3f} ({int(eyes.sum())}), no event {error[~eyes, 5].mean():.3f}")
+        fitted = offsets(levels(seen["features"]), seen).norm(dim=-1)[:, 5].mean()
+        print(f"  on {len(seen['key'])} training samples: L2 3 s {fitted:.3f} m (the gap to the test split is what did not generalize)")
+        print(f"  at 3 s: |along| {offset[:, 5, 0].abs().mean():.3f} m, |across| {offset[:, 5, 1].abs().mean():.3f} m (ego frame)")
+        for kind in EVENT_KINDS:
+            rows = torch.tensor([kind in e for e in test["events"]])
+            if rows.any():
+                print(f"  {kind:15s} {int(rows.sum()):4d} clips  L2 3 s {error[rows, 5].mean():.3f}")
+        if flow:
+            deranged = torch.roll(test["features"], 1, dims=0)
+            penalty = errors(levels(deranged))[:, 5] - error[:, 5]
+            print(f"  derangement penalty at 3 s {penalty.mean():+.3f} +- {penalty.std() / math.sqrt(len(penalty)):.3f} m")
+
+    if not flow:
+        report(f"{args.kind}, {args.steps} steps")
+    for action_steps in args.action_steps if flow else ():
+        model.hparams.action_steps = action_steps
+        report(f"{args.kind}, {args.steps} steps, {action_steps} Euler steps")
 
 if __name__ == "__main__":
     main()

@@ -243,6 +243,8 @@ def main() -> None:
         if args.residual == "mlp":
             for split, plan in zip((train, test), ego_mlp_plans(train, test, args.steps, args.seed)):
                 split["prior"] = split["prior"] + plan
+            alone = (test["prior"][:, 5, :2] - test["trajectory"][:, 5, :2]).norm(dim=-1).mean()
+            print(f"the ego-status MLP's plan alone (the prior): L2 3 s {alone:.3f} m on the test split")
         for split in (train, test):
             split["truth"] = split["trajectory"]
             split["trajectory"] = split["trajectory"] - split["prior"]

@@ -79,8 +79,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--plan-samples", type=int, default=1,
                    help="planner kinds: plan K times from unit noise and take the per-coordinate median (1: the noise's mean)")
     p.add_argument("--action-steps", type=int, nargs="+", default=[5],
-                   help="planner kinds: Euler steps of each evaluation (one report per value; 1 from the noise's mean: "
-                        "the flow's conditional-mean plan)")
+                   help="planner kinds: Euler steps of each evaluation (one report per value; 1 step from the noise's mean "
+                        "is the flow's conditional mean, if the flow were learned exactly at t = 1)")
     p.add_argument("--plan-reduce", choices=("median", "mean"), default="median",
                    help="how --plan-samples K plans become one: per-coordinate median, or mean (the flow's expected plan)")
     p.add_argument("--width", type=int, help="planner kinds: the Action DiT's width (default: the tiny preset's)")

@@ -188,10 +188,9 @@ def ego_mlp_plans(train: dict, test: dict, steps: int, seed: int) -> tuple[torch
     ``steps`` at batch 32 on the training split's trajectory minus its ``ca`` prior (``split["prior"]``)."""
     from drivelaw.models.baselines import EgoStatusMLP
 
-    ego = {"train": train["ego_status"].clone(), "test": test["ego_status"].clone()}
-    mean, std = ego["train"][:, :4].mean(0), ego["train"][:, :4].std(0).clamp_min(1e-3)
-    for name in ego:
-        ego[name][:, :4] = (ego[name][:, :4] - mean) / std
+    ego = {"train": {"ego_status": train["ego_status"]}, "test": {"ego_status": test["ego_status"]}}
+    standardize_ego_status(ego["train"], ego["test"])  # on these copies, not on the splits
+    ego = {name: split["ego_status"] for name, split in ego.items()}
     torch.manual_seed(seed)
     mlp = EgoStatusMLP()
     optimizer = torch.optim.AdamW(mlp.parameters(), lr=1e-3, weight_decay=1e-5)

@@ -21,6 +21,7 @@ import torch
 from drivelaw.lit.vae_cache import SyntheticVAE
 from drivelaw.lit.vae_objects import as_single_frames, labelled_clips, to_model
 from drivelaw.models.build import build_video_models
+from drivelaw.models.pixel_features import PixelPatchFeatures
 
 
 def cell_share(mask: torch.Tensor, cell: int) -> torch.Tensor:
@@ -76,8 +77,7 @@ def main() -> None:
     labels = torch.from_numpy(labels).reshape(n * length, height, width)
     targets = {"vehicle": cell_share(labels == 1, cell), "objects": cell_share(labels > 0, cell)}
     train = torch.arange(n).repeat_interleave(length) < int(0.8 * n)
-    patches = frames[:, :, 0].reshape(n * length, channels, height // cell, cell, width // cell, cell)
-    patches = patches.permute(0, 2, 4, 1, 3, 5).flatten(1, 2).flatten(2)  # (F, cells, 3 * cell * cell)
+    patches = PixelPatchFeatures(cell)(frames)[0]  # (F, cells, 3 * cell * cell)
     sources = {"the cell's mean colour (3)": patches.reshape(*patches.shape[:2], channels, -1).mean(-1),
                f"the cell's raw pixels ({patches.shape[-1]})": patches}
     for folder, vae in vaes.items():

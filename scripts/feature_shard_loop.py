@@ -84,6 +84,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--plan-reduce", choices=("median", "mean"), default="median",
                    help="how --plan-samples K plans become one: per-coordinate median, or mean (the flow's expected plan)")
     p.add_argument("--width", type=int, help="planner kinds: the Action DiT's width (default: the tiny preset's)")
+    p.add_argument("--ego-prior", action="store_true",
+                   help="planner kinds: ChainedPlanner(ego_prior=True), the ego prior trained jointly with the flow on its residual")
     p.add_argument("--blank-features", action="store_true", help="planner kinds on all-zero features: ego status only")
     p.add_argument("--threads", type=int, default=2)
     return p.parse_args()
@@ -257,14 +259,18 @@ def main() -> None:
     torch.manual_seed(args.seed)
     if flow:
         model = ChainedPlanner(preset="tiny", video_mode="frozen", feature_norm=True, feature_tokens="history", action_noise_scale=0.0,
-                               feature_dropout=args.feature_dropout, seed=args.seed)
+                               feature_dropout=args.feature_dropout, ego_prior=args.ego_prior, seed=args.seed)
         dims = tuple(train["features"].shape[-1] for _ in range(train["features"].shape[1]))
         model.action_dit = build_action_dit("tiny", feature_dims=dims, dropout=args.dropout,
                                             **({"width": args.width} if args.width else {}))
         model.feature_normalizer = FeatureNormalizer(len(dims))
-        model.normalizer.fit(train["trajectory"])
+        if model.ego_prior is not None:  # as ChainedPlanner.fit_trajectory_statistics
+            model.ego_prior.fit(train["ego_status"])
+            model.normalizer.fit(train["trajectory"] - model.ego_prior.kinematic(train["ego_status"]))
+        else:
+            model.normalizer.fit(train["trajectory"])
         model.feature_normalizer.fit_moments(FeatureNormalizer.summed_moments([levels(train["features"])]))
-        parameters = list(model.action_dit.parameters())
+        parameters = list(model.action_dit.parameters()) + (list(model.ego_prior.parameters()) if model.ego_prior else [])
     else:
         extra = {"oracle": len(EVENT_KINDS), "oracle_onset": 2 * len(EVENT_KINDS)}.get(args.kind, 0)
         model = EgoStatusMLP(input_dim=8 + extra, loss=args.loss)
@@ -312,7 +318,8 @@ def main() -> None:
             if args.plan_samples > 1:
                 draws = torch.Generator().manual_seed(7)
                 plans = [euler_plan(model.action_dit, model.normalizer, model.scene_features(features), split["ego_status"],
-                                    model.hparams.action_steps, 1.0, generator=draws) for _ in range(args.plan_samples)]
+                                    model.hparams.action_steps, 1.0, generator=draws, ego_prior=model.ego_prior)
+                         for _ in range(args.plan_samples)]
                 plans = torch.stack(plans)
                 plan = plans.median(0).values if args.plan_reduce == "median" else plans.mean(0)
             else:

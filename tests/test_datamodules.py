@@ -111,7 +111,9 @@ def test_synthetic_source_says_it_ignores_given_shards(tmp_path, caplog, shards)
 def test_trajectory_statistics_read_no_frames(shards, monkeypatch):
     dm = PlanningDataModule(width=64, height=32, train_shards=shards, batch_size=2, num_workers=0, shuffle_buffer=1)
     dm.setup("fit")
-    expected = {key: trajectory for batch in dm.train_dataloader() for key, trajectory in zip(batch["key"], batch["trajectory"])}
+    batches = list(dm.train_dataloader())
+    expected = {key: trajectory for batch in batches for key, trajectory in zip(batch["key"], batch["trajectory"])}
+    expected_ego = [status for batch in batches for status in batch["ego_status"]]
 
     import drivelaw.data.clip as clip_module
 
@@ -119,6 +121,8 @@ def test_trajectory_statistics_read_no_frames(shards, monkeypatch):
         raise AssertionError("fit_trajectories decoded a frame")
 
     monkeypatch.setattr(clip_module, "decode_mp4", no_decoding)
-    trajectories = dm.fit_trajectories(4)
-    assert trajectories.shape == (4, 8, 3)
+    fitted = dm.fit_trajectories(4)
+    trajectories = fitted["trajectory"]
+    assert trajectories.shape == (4, 8, 3) and fitted["ego_status"].shape == (4, 8)
     assert any(torch.equal(trajectories[0], value) for value in expected.values())  # the training view's anchors
+    assert any(torch.equal(fitted["ego_status"][0], value) for value in expected_ego)

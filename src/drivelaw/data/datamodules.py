@@ -9,6 +9,7 @@ synthetic parameters, so ``drivelaw fit --config configs/tiny.yaml`` needs no da
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -307,23 +308,19 @@ class PlanningDataModule(ClipDataModule):
         )
         super().__init__(**kwargs)
 
-    def fit_trajectories(self, count: int) -> torch.Tensor:
-        """Future trajectories ``(N <= count, future_poses, 3)`` of this rank's first training examples
-        (the training view's anchors, epoch 0), read from ``ego.npy`` and ``json`` only: fitting the
-        planner's trajectory statistics decodes no frame."""
+    def fit_trajectories(self, count: int) -> dict[str, torch.Tensor]:
+        """``trajectory`` ``(N <= count, future_poses, 3)`` and ``ego_status`` ``(N, 8)`` of this rank's
+        first training examples (the training view's anchors, epoch 0), read from ``ego.npy`` and
+        ``json`` only: fitting the planner's trajectory statistics decodes no frame."""
         view = self.make_view("train")
         stream = ClipStream(self.split_shards("train"), view.trajectory_only, shuffle=True, shuffle_buffer=self.shuffle_buffer,
                             seed=self.seed, max_skip_fraction=self.max_skip_fraction)  # fmt: skip
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         stream.set_distributed(rank, world_size, self.batch_size, self.rank_split)
-        trajectories = []
-        for example in stream:
-            trajectories.append(example["trajectory"])
-            if len(trajectories) >= count:
-                break
-        if not trajectories:
+        examples = list(itertools.islice(stream, count))
+        if not examples:
             raise ValueError("no training example to fit the trajectory statistics on: check data.init_args.train_shards")
-        return torch.stack(trajectories)
+        return {name: torch.stack([example[name] for example in examples]) for name in ("trajectory", "ego_status")}
 
 
 class DerivedShardDataModule(ClipDataModule):

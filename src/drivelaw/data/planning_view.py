@@ -90,11 +90,19 @@ class PlanningView:
         return self.example(clip, self.anchor_index(clip.timestamps_us, clip.key, epoch))
 
     def trajectory_only(self, sample: dict, epoch: int = 0) -> dict:
-        """``key`` and ``trajectory`` ``(future_poses, 3)`` of the example at the same anchor as
-        ``self(sample, epoch)``, from ``ego.npy`` and ``json`` alone (no frame is decoded)."""
+        """``key``, ``trajectory`` ``(future_poses, 3)`` and ``ego_status`` ``(8,)`` of the example at the
+        same anchor as ``self(sample, epoch)``, from ``ego.npy`` and ``json`` alone (no frame is decoded)."""
         clip = self.parse(sample)
         anchor = self.anchor_index(clip.timestamps_us, clip.key, epoch)
-        return {"key": clip.key, "trajectory": torch.from_numpy(self.trajectory(clip, anchor).astype(np.float32))}
+        return {"key": clip.key, "trajectory": torch.from_numpy(self.trajectory(clip, anchor).astype(np.float32)),
+                "ego_status": torch.from_numpy(self.ego_status(clip, anchor))}  # fmt: skip
+
+    def ego_status(self, clip: Clip, anchor: int) -> np.ndarray:
+        """Velocity (2, m/s), acceleration (2, m/s^2) and command one-hot (4) at ``anchor``: ``(8,)`` float32."""
+        status = clip.ego[anchor]
+        command = np.zeros(len(COMMANDS), np.float32)
+        command[int(clip.meta["command"][anchor])] = 1.0
+        return np.concatenate([status[[EGO["vx"], EGO["vy"]]], status[[EGO["ax"], EGO["ay"]]], command]).astype(np.float32)
 
     def trajectory(self, clip: Clip, anchor: int) -> np.ndarray:
         """Future poses ``(future_poses, 3)`` in the anchor's ego frame (x, y in m, heading in rad)."""
@@ -136,11 +144,8 @@ class PlanningView:
         frames = resize_cover(decoded[history_index], self.width, self.height)
         trajectory = self.trajectory(clip, anchor)
         history_poses = to_ego_frame(poses[history_index], anchor_pose)
-        status = clip.ego[anchor]
-        command = np.zeros(len(COMMANDS), np.float32)
-        command[int(clip.meta["command"][anchor])] = 1.0
-        velocity = status[[EGO["vx"], EGO["vy"]]]
-        acceleration = status[[EGO["ax"], EGO["ay"]]]
+        ego_status = self.ego_status(clip, anchor)
+        velocity, acceleration, command = ego_status[:2], ego_status[2:4], ego_status[4:]
         history_ego = clip.ego[history_index]
         now_s = (float(timestamps[anchor]) - float(timestamps[0])) / 1e6
         future_events = [e["kind"] for e in clip.meta.get("events", []) if now_s < float(e["t0"]) <= now_s + self.horizon_s + 1e-6]
@@ -150,8 +155,8 @@ class PlanningView:
             "history_poses": torch.from_numpy(history_poses.astype(np.float32)),  # (history_frames, 3)
             "velocity": torch.from_numpy(velocity.copy()),  # (2,)
             "acceleration": torch.from_numpy(acceleration.copy()),  # (2,)
-            "command": torch.from_numpy(command),  # (4,)
-            "ego_status": torch.from_numpy(np.concatenate([velocity, acceleration, command]).astype(np.float32)),
+            "command": torch.from_numpy(command.copy()),  # (4,)
+            "ego_status": torch.from_numpy(ego_status),
             "trajectory": torch.from_numpy(trajectory.astype(np.float32)),  # (future_poses, 3)
             "agents": torch.from_numpy(self._agents(clip, np.concatenate([[anchor], future_index]), anchor_pose)),
             "ego_shape": torch.from_numpy(clip.ego_shape.as_array()),  # (3,) length, width, pose_to_center (m)

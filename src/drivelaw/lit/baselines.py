@@ -6,6 +6,10 @@
   anchor speed with heading 0; nothing to train either.
 - ``ego_status_mlp``: NAVSIM's Ego Status MLP, an MLP from velocity, acceleration and command to
   the 8 poses, trained with an L1 loss on the poses.
+- ``ego_prior``: the planner's own ego pathway alone (``ChainedPlanner(ego_prior=True)``):
+  :class:`~drivelaw.models.ego_prior.EgoPrior`, the same MLP on standardized velocity and
+  acceleration correcting a kinematic plan. It is the baseline a planner with ``ego_prior`` has
+  to beat to show that its features add anything.
 """
 
 from __future__ import annotations
@@ -19,21 +23,23 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
-from drivelaw.lit.planner import l2_at_horizons
+from drivelaw.lit.planner import first_training_examples, l2_at_horizons
 from drivelaw.models.baselines import ConstantVelocity, ConstantVelocityNavsim, EgoStatusMLP
+from drivelaw.models.ego_prior import EgoPrior
 
-KINDS = ("constant_velocity", "constant_velocity_navsim", "ego_status_mlp")
-TRAINABLE = ("ego_status_mlp",)
+KINDS = ("constant_velocity", "constant_velocity_navsim", "ego_status_mlp", "ego_prior")
+TRAINABLE = ("ego_status_mlp", "ego_prior")
 """The kinds with parameters; the others skip the optimizer step."""
 
 
 class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
     def __init__(
         self,
-        kind: Literal["constant_velocity", "constant_velocity_navsim", "ego_status_mlp"] = "ego_status_mlp",
+        kind: Literal["constant_velocity", "constant_velocity_navsim", "ego_status_mlp", "ego_prior"] = "ego_status_mlp",
         hidden_dim: int = 512,
         dt: float = 0.5,
         horizon: int = 8,
+        normalizer_batches: int = 50,
         optimizer: OptimizerCallable = torch.optim.AdamW,
         lr_scheduler: LRSchedulerCallable | None = None,
         max_nonfinite_steps: int = 10,
@@ -41,11 +47,13 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
         """
         Args:
             kind: ``constant_velocity`` (velocity vector, heading of travel),
-                ``constant_velocity_navsim`` (NAVSIM's agent: speed straight ahead, heading 0) or
-                ``ego_status_mlp``.
+                ``constant_velocity_navsim`` (NAVSIM's agent: speed straight ahead, heading 0),
+                ``ego_status_mlp`` or ``ego_prior`` (the planner's ego pathway alone).
             hidden_dim: Width of the Ego Status MLP.
             dt: Time between poses (s).
             horizon: Number of poses.
+            normalizer_batches: Training batches whose ego status fits ``ego_prior``'s
+                standardization (the planner's option of the same name, so the two fit alike).
             optimizer: Optimizer of the MLP.
             lr_scheduler: Optional scheduler, stepped every optimizer step (the planner's, so that
                 the two train alike).
@@ -61,6 +69,8 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
             self.model = ConstantVelocityNavsim(dt=dt, horizon=horizon)
         elif kind == "ego_status_mlp":
             self.model = EgoStatusMLP(hidden_dim=hidden_dim, horizon=horizon)
+        elif kind == "ego_prior":
+            self.model = EgoPrior(horizon=horizon, dt=dt, hidden_dim=hidden_dim)
         else:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
@@ -68,12 +78,22 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
 
     def plan(self, batch: dict) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` in the anchor ego frame."""
+        if isinstance(self.model, EgoPrior):
+            return self.model(batch["ego_status"].float())
         return self.model.plan(batch)
+
+    def on_fit_start(self) -> None:
+        if isinstance(self.model, EgoPrior) and not bool(self.model.fitted):
+            self.model.fit(first_training_examples(self, self.hparams.normalizer_batches)["ego_status"]).to(self.device)
 
     def training_step(self, batch: dict, batch_idx: int):
         if not self.automatic_optimization:
             return None  # the constant-velocity baselines have nothing to learn
-        loss = self.finite_loss(self.model.loss(batch), batch)
+        if isinstance(self.model, EgoPrior):
+            loss = self.model.loss(batch["ego_status"].float(), batch["trajectory"])
+        else:
+            loss = self.model.loss(batch)
+        loss = self.finite_loss(loss, batch)
         if loss is not None:
             self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
         return loss
@@ -90,7 +110,7 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
         """L2 metrics, the plan, and (ego MLP) the plan from zeroed ego status, for the reliance table."""
         plan = self.plan(batch)
         out = {**self._evaluate(batch, "test"), "plan": plan}
-        if self.hparams.kind == "ego_status_mlp":
+        if self.hparams.kind in TRAINABLE:
             out["variants"] = {"zero_ego_status": self.plan({**batch, "ego_status": torch.zeros_like(batch["ego_status"])})}
         return out
 

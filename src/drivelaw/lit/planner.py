@@ -45,6 +45,7 @@ from drivelaw.lit.frozen_parts import keep_out_of_state_dict
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.metrics.planning.reliance import derangement
+from drivelaw.models.ego_prior import EgoPrior
 from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.official_action import OfficialActionExpert
 from drivelaw.models.planning_policy import (
@@ -68,6 +69,21 @@ def l2_at_horizons(prediction: torch.Tensor, target: torch.Tensor, steps: tuple[
     out = {f"l2_{(i + 1) / 2:g}s": error[:, i].mean() for i in steps}
     out["l2_avg"] = torch.stack(list(out.values())).mean()
     return out
+
+
+def first_training_examples(module: L.LightningModule, batches: int) -> dict[str, torch.Tensor]:
+    """``trajectory`` ``(N, H, 3)`` and ``ego_status`` ``(N, 8)`` of the first ``batches`` training
+    batches of every rank, gathered (on CPU), so that statistics fitted on them agree across ranks.
+
+    A datamodule with ``fit_trajectories`` reads them from ``ego.npy`` / ``json`` alone (no frame or
+    feature decoded); derived shards (features, latents) carry them in their batches."""
+    datamodule = module.trainer.datamodule
+    if callable(getattr(datamodule, "fit_trajectories", None)):
+        local = datamodule.fit_trajectories(batches * int(getattr(datamodule, "batch_size", 1)))
+    else:
+        loaded = list(itertools.islice(datamodule.train_dataloader(), batches))
+        local = {name: torch.cat([batch[name] for batch in loaded]) for name in ("trajectory", "ego_status")}
+    return {name: module.all_gather(value.to(module.device)).reshape(-1, *value.shape[1:]).cpu() for name, value in local.items()}
 
 
 class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
@@ -100,6 +116,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         action_arch: ActionArch = "paper",
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
+        ego_prior: bool = False,
         video_loss_weight: float = 1.0,
         normalizer_batches: int = 50,
         reliance_checks: bool = True,
@@ -167,8 +184,14 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 deterministic plan near the distribution's centre. L2 scores a sample with the
                 distribution's spread added (about sqrt(2) x the error of its mean where the future is
                 uncertain), so the two settings answer different questions; the test report says which.
+            ego_prior: Plan ego prior + flow residual: an :class:`~drivelaw.models.ego_prior.EgoPrior`
+                (kinematic plan + an Ego Status MLP on standardized ego status, its own L1 loss)
+                plans from ego status, and the Action DiT's flow learns only the rest
+                (``trajectory - prior``, the prior detached), so its job is what the scene adds.
+                Off (the paper): the flow learns the whole trajectory. ``action_arch: paper`` only.
             video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
-            normalizer_batches: Training batches used to fit the trajectory statistics.
+            normalizer_batches: Training batches used to fit the trajectory statistics (and the
+                ego prior's ego-status moments).
             reliance_checks: ``drivelaw test`` also plans with deranged / zeroed features and zeroed
                 ego status and reports the paired differences (feature reliance).
             optimizer: Optimizer over the trainable parameters (paper: AdamW, lr 3e-5, wd 1e-5).
@@ -202,9 +225,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             keep_out_of_state_dict(self, FROZEN_PARTS)
         if action_arch == "official" and feature_norm:
             raise ConfigError("action_arch: official reads the Video DiT's block outputs as they are; set feature_norm: false")
+        if action_arch == "official" and ego_prior:
+            raise ConfigError("action_arch: official samples the whole trajectory in its fixed range; set ego_prior: false")
         action_preset = action_preset or ("tiny" if preset == "tiny" else "paper")
         self.action_dit, self.normalizer = build_action_model(action_arch, action_preset, self.features.feature_dims)
         self.feature_normalizer = FeatureNormalizer(len(self.features.feature_dims)) if feature_norm else None
+        self.ego_prior = EgoPrior(self.action_dit.config.horizon, self.action_dit.config.pose_dim) if ego_prior else None
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
@@ -275,8 +301,16 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     def action_loss(
         self, batch: dict, features: list[torch.Tensor], generator: torch.Generator | None = None, draws: KeyedDraws | None = None
     ) -> torch.Tensor:
-        """The flow-matching loss of the Action DiT; noise from ``draws`` (keyed) when given, else ``generator``."""
-        a0 = self.normalizer.normalize(batch["trajectory"].to(self.dtype))  # (B, H, 3)
+        """The flow-matching loss of the Action DiT; noise from ``draws`` (keyed) when given, else ``generator``.
+        With ``ego_prior`` the flow's target is the trajectory minus the prior's plan, and the prior's L1
+        loss is added (the two share no parameter)."""
+        trajectory = batch["trajectory"].to(self.dtype)  # (B, H, 3)
+        prior_loss = 0.0
+        if self.ego_prior is not None:
+            prior = self.ego_prior(batch["ego_status"].to(self.dtype))  # (B, H, 3)
+            prior_loss = F.l1_loss(prior, trajectory)
+            trajectory = trajectory - prior.detach()
+        a0 = self.normalizer.normalize(trajectory)  # (B, H, 3)
         t = draw_rand((a0.shape[0],), "t", draws, generator, a0.device, a0.dtype)  # (B,)
         noise = draw_randn(a0.shape, "action_noise", draws, generator, a0.device, a0.dtype)
         a_t = add_noise(a0, noise, t)
@@ -289,7 +323,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             velocity = self.action_dit(a_t, timesteps, ego_status, features)  # (B, H, 3)
         else:
             velocity = self.action_dit(a_t, t, ego_status, features)  # (B, H, 3)
-        return F.mse_loss(velocity.float(), velocity_target(a0, noise).float())
+        return F.mse_loss(velocity.float(), velocity_target(a0, noise).float()) + prior_loss
 
     def video_loss(self, batch: dict, generator: torch.Generator | None = None, draws: KeyedDraws | None = None) -> torch.Tensor:
         """The Video DiT's own flow loss on history + future frames (one latent frame each)."""
@@ -389,7 +423,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         return euler_plan(
             self.action_dit, self.normalizer, self.scene_features(features), batch["ego_status"],
             steps or self.hparams.action_steps, self.hparams.action_noise_scale,
-            keys=list(batch["key"]) if keyed else None, generator=generator, refresh=refresh,
+            keys=list(batch["key"]) if keyed else None, generator=generator, refresh=refresh, ego_prior=self.ego_prior,
         )
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
@@ -459,27 +493,24 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         self.feature_normalizer.to(self.device)
 
     def fit_trajectory_statistics(self) -> None:
-        datamodule = self.trainer.datamodule
-        count = self.hparams.normalizer_batches * int(getattr(datamodule, "batch_size", 1))
-        if callable(getattr(datamodule, "fit_trajectories", None)):
-            local = datamodule.fit_trajectories(count)  # from ego.npy / json: no frame or feature decoded
-        else:  # derived shards (features, latents): their batches carry the trajectories
-            trajectories = []
-            for index, batch in enumerate(datamodule.train_dataloader()):
-                trajectories.append(batch["trajectory"])
-                if index + 1 >= self.hparams.normalizer_batches:
-                    break
-            local = torch.cat(trajectories)
-        local = local.to(self.device)
-        # Every rank fits on the same gathered set, so the statistics agree across ranks.
-        gathered = self.all_gather(local)
-        self.normalizer.fit(gathered.reshape(-1, *local.shape[1:]).cpu())
+        """Fit the trajectory normalizer (and the ego prior's moments) on the first training examples.
+
+        With ``ego_prior`` the normalizer standardizes the flow's target, so it is fitted on the
+        trajectories minus the prior's kinematic plan (its MLP is untrained yet and learns the rest)."""
+        examples = first_training_examples(self, self.hparams.normalizer_batches)
+        trajectories = examples["trajectory"]
+        if self.ego_prior is not None:
+            self.ego_prior.fit(examples["ego_status"]).to(self.device)
+            trajectories = trajectories - self.ego_prior.kinematic(examples["ego_status"])
+        self.normalizer.fit(trajectories)
         self.normalizer.to(self.device)
 
     def configure_model(self) -> None:
         """Under :class:`~drivelaw.distributed.FSDP2Strategy`: shard the Action DiT per block, and the
         Video DiT per block when this planner runs it (not on cached features alone)."""
         sharded = [(self.action_dit, self.action_dit.blocks)]
+        if self.ego_prior is not None:
+            sharded.append((self.ego_prior, []))
         if self.hparams.representation == "video":
             sharded.append((self.features.dit, self.features.dit.blocks))
         parallelize_for_trainer(self._trainer, sharded)

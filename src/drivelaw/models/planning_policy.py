@@ -22,6 +22,7 @@ from torch import nn
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.errors import ConfigError
 from drivelaw.models.action_dit import ActionDiT, build_action_dit
+from drivelaw.models.ego_prior import EgoPrior
 from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.official_action import (
     OFFICIAL_ACTION_PRESETS,
@@ -150,6 +151,7 @@ def euler_plan(
     keys: list[str] | None = None,
     generator: torch.Generator | None = None,
     refresh: Callable[[], list[torch.Tensor]] | None = None,
+    ego_prior: EgoPrior | None = None,
 ) -> torch.Tensor:
     """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame): ``steps`` Euler
     steps of the Action DiT's flow from t = 1 to 0 (uniform in t; an :class:`OfficialActionExpert`
@@ -158,7 +160,8 @@ def euler_plan(
     The start is ``noise_scale`` x noise drawn per sample key when ``keys`` are given (a sample's
     plan does not depend on its batch), else from ``generator``. ``scene_features`` are what the
     Action DiT reads (already standardized); their keys and values are projected once for all
-    steps, unless ``refresh`` gives new ones before every step after the first.
+    steps, unless ``refresh`` gives new ones before every step after the first. With ``ego_prior``
+    the flow plans the residual and the prior's plan is added to it.
     """
     dtype = next(action_dit.parameters()).dtype
     ego_status = ego_status.to(dtype)
@@ -171,6 +174,8 @@ def euler_plan(
     if isinstance(action_dit, OfficialActionExpert):  # the official schedule, clamp and range
         if refresh is not None:
             raise ValueError("action_arch: official reads the features of one Video DiT pass; reuse_features=False is not supported")
+        if ego_prior is not None:
+            raise ValueError("action_arch: official samples the whole trajectory; it takes no ego prior")
         return normalizer.denormalize(official_sample(action_dit, ego_status, scene_features, actions, steps))
     times = torch.linspace(1.0, 0.0, steps + 1, device=ego_status.device)
     projected = action_dit.project_features(scene_features)
@@ -180,14 +185,15 @@ def euler_plan(
         t = times[index].expand(shape[0]).to(dtype)
         velocity = action_dit(actions, t, ego_status, projected=projected)
         actions = actions + (times[index + 1] - times[index]) * velocity
-    return normalizer.denormalize(actions)
+    plan = normalizer.denormalize(actions)
+    return plan if ego_prior is None else plan + ego_prior(ego_status)
 
 
 class PlanningPolicy(nn.Module):
     """A trained planner for inference: ``plan(batch) -> (B, H, 3)``.
 
     Its submodules carry ``ChainedPlanner``'s names (``features``, ``action_dit``, ``normalizer``,
-    ``feature_normalizer``), so a planner checkpoint's state dict loads into it as it is.
+    ``feature_normalizer``, ``ego_prior``), so a planner checkpoint's state dict loads into it as it is.
     """
 
     def __init__(
@@ -199,10 +205,11 @@ class PlanningPolicy(nn.Module):
         representation: str = "video",
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
+        ego_prior: EgoPrior | None = None,
     ) -> None:
         super().__init__()
         self.features, self.action_dit, self.normalizer = features, action_dit, normalizer
-        self.feature_normalizer = feature_normalizer
+        self.feature_normalizer, self.ego_prior = feature_normalizer, ego_prior
         self.representation, self.action_steps, self.action_noise_scale = representation, action_steps, action_noise_scale
 
     @property
@@ -219,7 +226,7 @@ class PlanningPolicy(nn.Module):
             features = self.feature_normalizer.normalize(features)
         return euler_plan(
             self.action_dit, self.normalizer, features, batch["ego_status"], self.action_steps, self.action_noise_scale,
-            keys=keys, generator=generator,
+            keys=keys, generator=generator, ego_prior=self.ego_prior,
         )
 
 
@@ -244,8 +251,10 @@ def load_planning_policy(path: str | os.PathLike, device: str | torch.device = "
     action_preset = hp.get("action_preset") or ("tiny" if hp["preset"] == "tiny" else "paper")
     action_dit, normalizer = build_action_model(hp.get("action_arch", "paper"), action_preset, source.feature_dims)
     feature_normalizer = FeatureNormalizer(len(source.feature_dims)) if hp.get("feature_norm") else None
+    ego_prior = EgoPrior(action_dit.config.horizon, action_dit.config.pose_dim) if hp.get("ego_prior") else None
     policy = PlanningPolicy(
-        source, action_dit, normalizer, feature_normalizer, hp["representation"], hp["action_steps"], hp["action_noise_scale"]
+        source, action_dit, normalizer, feature_normalizer, hp["representation"], hp["action_steps"], hp["action_noise_scale"],
+        ego_prior,
     )
     frozen = FROZEN_PARTS if hp["representation"] == "video" else ()
     incompatible = policy.load_state_dict(checkpoint["state_dict"], strict=False)

@@ -1,0 +1,23 @@
+# Ego-pathway ablation (not in the paper): the planner as the paper builds it, the planner refining
+# an ego prior (model.init_args.ego_prior), and that prior alone (the baseline a planner with an
+# ego prior has to beat for its features to count). Read each planner run's derangement penalty
+# in test_metrics.json beside its L2.
+name: ego_prior
+method: grid
+metric:
+  name: test/l2_stp3_3s
+  goal: minimize
+parameters:
+  config:
+    values:
+      - configs/ablations/representation_video.yaml
+      - configs/ablations/ego_prior.yaml
+      - configs/ablations/baseline_ego_prior.yaml
+command:
+  - ${env}
+  - drivelaw
+  - fit
+  - --config
+  - configs/stage3.yaml
+  - --test_after_fit=true
+  - ${args}

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import logging
 import re
 import shlex
@@ -159,6 +160,17 @@ def test_feature_batches_train_the_planner_without_the_dit(workdir, no_video_mod
     trainer = fit_steps(tiny_planner(), FeatureDataModule(train_shards=folder, val_shards=folder, batch_size=2, num_workers=0))
     assert trainer.global_step == 2 and torch.isfinite(trainer.callback_metrics["train/action_loss"])
     assert "val/l2_avg" in trainer.callback_metrics
+
+
+def test_an_ego_prior_fits_its_moments_from_the_feature_batches(workdir, no_video_models):
+    folder = [str(workdir["a32"])]
+    dm = FeatureDataModule(train_shards=folder, val_shards=folder, batch_size=2, num_workers=0)
+    planner = tiny_planner(ego_prior=True)  # fitted on the first training batch
+    fit_steps(planner, dm)
+    dm.setup("fit")
+    ego = torch.cat([batch["ego_status"] for batch in itertools.islice(dm.train_dataloader(), 1)])
+    torch.testing.assert_close(planner.ego_prior.ego_mean, ego[:, :4].mean(0))
+    assert bool(planner.normalizer.fitted) and torch.isfinite(planner.ego_prior.ego_std).all()
 
 
 @pytest.mark.parametrize(

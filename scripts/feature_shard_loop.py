@@ -52,6 +52,7 @@ from drivelaw.data.features import FeatureView
 from drivelaw.data.pipeline import read_shard
 from drivelaw.data.synth.events import EVENT_KINDS
 from drivelaw.data.video_codec import decode_mp4
+from drivelaw.models.ego_prior import kinematic_plan
 
 POSE_OF = {"1s": 1, "2s": 3, "3s": 5}  # pose index of each horizon (8 poses at 0.5 s)
 
@@ -168,21 +169,12 @@ def standardize_ego_status(train: dict, test: dict) -> None:
         split["ego_status"] = torch.cat([(split["ego_status"][:, :4] - mean) / std, split["ego_status"][:, 4:]], -1)
 
 
-def kinematic_prior(ego_status: torch.Tensor, horizon: int, decelerate: bool, step_s: float = 0.5) -> torch.Tensor:
-    """The ego's poses ``(N, H, 3)`` at its present velocity (ego_status[:, :2], m/s, ego frame), heading 0;
-    with ``decelerate``, a negative longitudinal acceleration (ego_status[:, 2:4]) is kept until the ego stops."""
-    times = step_s * torch.arange(1, horizon + 1, dtype=ego_status.dtype)[None]  # (1, H)
-    velocity, accel = ego_status[:, :2], ego_status[:, 2:4]
-    speed = velocity.norm(dim=-1, keepdim=True)  # (N, 1)
-    direction = velocity / speed.clamp_min(1e-3)
-    distance = speed * times
-    if decelerate:
-        brake = (accel * direction).sum(-1, keepdim=True).clamp(max=0.0)  # (N, 1) m/s^2, <= 0
-        stop = torch.where(brake < 0, -speed / brake.clamp(max=-1e-3), torch.full_like(speed, float("inf")))
-        until = torch.minimum(times, stop)
-        distance = speed * until + 0.5 * brake * until ** 2
-    xy = direction[:, None, :] * distance[..., None]  # (N, H, 2)
-    return torch.cat([xy, torch.zeros_like(xy[..., :1])], -1)
+def kinematic_prior(ego_status: torch.Tensor, horizon: int, decelerate: bool) -> torch.Tensor:
+    """The ego's poses ``(N, H, 3)`` at its present velocity (the ego prior's ``kinematic_plan``); with
+    ``decelerate``, a present braking is kept until the ego stops."""
+    if not decelerate:
+        ego_status = torch.cat([ego_status[:, :2], torch.zeros_like(ego_status[:, 2:4]), ego_status[:, 4:]], -1)
+    return kinematic_plan(ego_status, horizon, dt=0.5)
 
 
 def ego_mlp_plans(train: dict, test: dict, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -264,11 +256,7 @@ def main() -> None:
         model.action_dit = build_action_dit("tiny", feature_dims=dims, dropout=args.dropout,
                                             **({"width": args.width} if args.width else {}))
         model.feature_normalizer = FeatureNormalizer(len(dims))
-        if model.ego_prior is not None:  # as ChainedPlanner.fit_trajectory_statistics
-            model.ego_prior.fit(train["ego_status"])
-            model.normalizer.fit(train["trajectory"] - model.ego_prior.kinematic(train["ego_status"]))
-        else:
-            model.normalizer.fit(train["trajectory"])
+        model.fit_plan_statistics({"trajectory": train["trajectory"], "ego_status": train["ego_status"]})
         model.feature_normalizer.fit_moments(FeatureNormalizer.summed_moments([levels(train["features"])]))
         parameters = list(model.action_dit.parameters()) + (list(model.ego_prior.parameters()) if model.ego_prior else [])
     else:

@@ -493,11 +493,15 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         self.feature_normalizer.to(self.device)
 
     def fit_trajectory_statistics(self) -> None:
-        """Fit the trajectory normalizer (and the ego prior's moments) on the first training examples.
+        """:meth:`fit_plan_statistics` on the first ``normalizer_batches`` training batches of every rank."""
+        self.fit_plan_statistics(first_training_examples(self, self.hparams.normalizer_batches))
+
+    def fit_plan_statistics(self, examples: dict[str, torch.Tensor]) -> None:
+        """Fit the trajectory normalizer (and the ego prior's moments) on ``trajectory`` ``(N, H, 3)``
+        and ``ego_status`` ``(N, 8)``.
 
         With ``ego_prior`` the normalizer standardizes the flow's target, so it is fitted on the
         trajectories minus the prior's kinematic plan (its MLP is untrained yet and learns the rest)."""
-        examples = first_training_examples(self, self.hparams.normalizer_batches)
         trajectories = examples["trajectory"]
         if self.ego_prior is not None:
             self.ego_prior.fit(examples["ego_status"]).to(self.device)

@@ -131,6 +131,27 @@ def test_model_arguments_on_the_command_line_win_over_the_checkpoints_hyperparam
     assert given["sampling_steps"] == 3 != saved["sampling_steps"]
 
 
+def test_planner_options_before_a_baseline_overlay_are_left_out_against_its_checkpoint(tmp_path, caplog):
+    import lightning as L
+
+    from drivelaw.lit.baselines import BaselinePlanner
+
+    checkpoint = tmp_path / "baseline.ckpt"
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(BaselinePlanner(kind="ego_prior", hidden_dim=16))
+    trainer.save_checkpoint(checkpoint)
+    saved = torch.load(checkpoint, weights_only=False)
+    saved["hyper_parameters"]["_class_path"] = "drivelaw.lit.baselines.BaselinePlanner"  # as a CLI fit saves it
+    torch.save(saved, checkpoint)
+    args = ["test", "--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+            "--model.init_args.video_checkpoint=none", "--config", str(CONFIGS / "ablations" / "baseline_ego_prior.yaml"),
+            "--model.init_args.normalizer_batches=7", f"--ckpt_path={checkpoint}"]  # fmt: skip
+    with caplog.at_level("INFO", logger="drivelaw"):
+        init_args = ParseOnly(args=args).config["test"]["model"]["init_args"]
+    assert init_args["normalizer_batches"] == 7 and init_args["hidden_dim"] == 16  # the baseline's own option wins
+    assert "video_checkpoint" not in init_args and "left out: --model.init_args.video_checkpoint=none" in caplog.text
+
+
 def test_tiny_stage3_without_stage2_says_it_plans_on_an_untrained_dit(tmp_path, caplog):
     args = resolved_model_args("--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
                                f"--trainer.default_root_dir={tmp_path}")

@@ -26,6 +26,8 @@ What this subclass adds to LightningCLI:
 - ``--model.init_args.X=V`` given on the command line beside ``--ckpt_path`` wins over the
   checkpoint's saved hyperparameters (LightningCLI lets the checkpoint's win, so test-time settings
   such as ``action_noise_scale`` or ``denoise_step`` could not be changed against a checkpoint);
+  options the checkpoint's model class lacks (a planner's, given before a baseline overlay) are
+  left out, as jsonargparse leaves them out when a later ``--config`` changes the class;
 - the checkpoint (fit) and the prediction folder (predict) are printed at the end.
 """
 
@@ -129,6 +131,17 @@ class DriveLawCLI(LightningCLI):
         super()._parse_ckpt_path()
         explicit = model_arguments(self.command_line)
         if not explicit or self.config[subcommand].get("model") is before:
+            return
+        # A later --config may have changed the model's class (a baseline stacked last drops the
+        # planner's options, as jsonargparse does): only this class's own options are applied again.
+        model = self.config[subcommand]["model"]
+        init_args = model.get("init_args")
+        options = set(vars(init_args)) if init_args is not None else set()  # top-level names of the Namespace
+        dropped = [arg for arg in explicit if arg.startswith("--model.init_args.") and arg.split(".")[2].split("=")[0] not in options]
+        explicit = [arg for arg in explicit if arg not in dropped]
+        if dropped:
+            log.info("not options of %s, left out: %s", model.get("class_path"), " ".join(dropped))
+        if not explicit:
             return
         self.config = self.parser.parse_args([subcommand, *explicit], namespace=self.config)
         log.info("given on the command line over the checkpoint's hyperparameters: %s", " ".join(explicit))

@@ -75,8 +75,8 @@ def parse_args() -> argparse.Namespace:
                    help="standardize velocity and acceleration by their training mean and std (command one-hot as is)")
     p.add_argument("--residual", choices=("cv", "ca", "mlp"),
                    help="learn the trajectory minus the constant-velocity (cv) or constant-deceleration-to-a-stop (ca) one "
-                        "(from ego status), or minus the plan of an ego-status MLP trained first on the ca residual with "
-                        "standardized ego status (mlp, the 1.198 m baseline); add it back to the plan")
+                        "(from ego status), or minus the plan of the planner's EgoPrior trained alone first (mlp: the ca plan plus "
+                        "an ego-status MLP on standardized ego status, the 1.198 m baseline); add it back to the plan")
     p.add_argument("--plan-samples", type=int, default=1,
                    help="planner kinds: plan K times from unit noise and take the per-coordinate median (1: the noise's mean)")
     p.add_argument("--action-steps", type=int, nargs="+", default=[5],
@@ -177,29 +177,26 @@ def kinematic_prior(ego_status: torch.Tensor, horizon: int, decelerate: bool) ->
     return kinematic_plan(ego_status, horizon, dt=0.5)
 
 
-def ego_mlp_plans(train: dict, test: dict, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Plans ``(N, H, 3)`` for both splits of an ego-status MLP (L1, standardized ego status) trained for
-    ``steps`` at batch 32 on the training split's trajectory minus its ``ca`` prior (``split["prior"]``)."""
-    from drivelaw.models.baselines import EgoStatusMLP
+def ego_prior_plans(train: dict, test: dict, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Plans ``(N, H, 3)`` for both splits of the planner's :class:`~drivelaw.models.ego_prior.EgoPrior`
+    (constant deceleration + an ego-status MLP on standardized ego status, L1) trained alone for
+    ``steps`` at batch 32."""
+    from drivelaw.models.ego_prior import EgoPrior
 
-    ego = {"train": {"ego_status": train["ego_status"]}, "test": {"ego_status": test["ego_status"]}}
-    standardize_ego_status(ego["train"], ego["test"])  # on these copies, not on the splits
-    ego = {name: split["ego_status"] for name, split in ego.items()}
     torch.manual_seed(seed)
-    mlp = EgoStatusMLP()
-    optimizer = torch.optim.AdamW(mlp.parameters(), lr=1e-3, weight_decay=1e-5)
+    prior = EgoPrior().fit(train["ego_status"])
+    optimizer = torch.optim.AdamW(prior.parameters(), lr=1e-3, weight_decay=1e-5)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps, eta_min=1e-5)
     generator = torch.Generator().manual_seed(2000 + seed)
-    target = train["trajectory"] - train["prior"]
     for _ in range(steps):
-        rows = torch.randint(len(target), (32,), generator=generator)
-        loss = mlp.loss({"ego_status": ego["train"][rows], "trajectory": target[rows]})
+        rows = torch.randint(len(train["trajectory"]), (32,), generator=generator)
+        loss = prior.loss({"ego_status": train["ego_status"][rows], "trajectory": train["trajectory"][rows]})
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         schedule.step()
     with torch.no_grad():
-        return mlp(ego["train"]), mlp(ego["test"])
+        return prior(train["ego_status"]), prior(test["ego_status"])
 
 
 def levels(features: torch.Tensor) -> list[torch.Tensor]:
@@ -231,13 +228,13 @@ def main() -> None:
             split["onsets"] = future_onsets(folder, split["key"])
 
     if args.residual:
-        for split in (train, test):
-            split["prior"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual != "cv")
         if args.residual == "mlp":
-            for split, plan in zip((train, test), ego_mlp_plans(train, test, args.steps, args.seed)):
-                split["prior"] = split["prior"] + plan
+            train["prior"], test["prior"] = ego_prior_plans(train, test, args.steps, args.seed)
             alone = (test["prior"][:, 5, :2] - test["trajectory"][:, 5, :2]).norm(dim=-1).mean()
             print(f"the ego-status MLP's plan alone (the prior): L2 3 s {alone:.3f} m on the test split")
+        else:
+            for split in (train, test):
+                split["prior"] = kinematic_prior(split["ego_status"], split["trajectory"].shape[1], args.residual == "ca")
         for split in (train, test):
             split["truth"] = split["trajectory"]
             split["trajectory"] = split["trajectory"] - split["prior"]

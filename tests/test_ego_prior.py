@@ -91,7 +91,7 @@ def test_the_planner_plans_the_prior_plus_what_its_flow_adds_and_trains_the_prio
     model.action_loss(batch, features, torch.Generator().manual_seed(0)).backward()
     together = [p.grad.clone() for p in model.ego_prior.parameters()]
     model.zero_grad()
-    model.ego_prior.loss(batch["ego_status"], batch["trajectory"]).backward()
+    model.ego_prior.loss(batch).backward()
     for joint, alone in zip(together, (p.grad for p in model.ego_prior.parameters())):
         torch.testing.assert_close(joint, alone)
 
@@ -117,9 +117,9 @@ def test_the_ego_prior_baseline_fits_its_moments_at_fit_start_and_learns(clips, 
     model = BaselinePlanner(kind="ego_prior", hidden_dim=32, normalizer_batches=2)
     batch = first_batch(clips)
     model.model.fit(batch["ego_status"])
-    before = model.model.loss(batch["ego_status"], batch["trajectory"]).item()
+    before = model.model.loss(batch).item()
     model = BaselinePlanner(kind="ego_prior", hidden_dim=32, normalizer_batches=2)
     fit(model, clips, tmp_path, steps=30)
     assert bool(model.model.fitted)
-    assert model.model.loss(batch["ego_status"], batch["trajectory"]).item() < before
+    assert model.model.loss(batch).item() < before
     assert model.plan(batch).shape == (2, 8, 3)

@@ -78,8 +78,6 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
 
     def plan(self, batch: dict) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` in the anchor ego frame."""
-        if isinstance(self.model, EgoPrior):
-            return self.model(batch["ego_status"].float())
         return self.model.plan(batch)
 
     def on_fit_start(self) -> None:
@@ -89,11 +87,7 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int):
         if not self.automatic_optimization:
             return None  # the constant-velocity baselines have nothing to learn
-        if isinstance(self.model, EgoPrior):
-            loss = self.model.loss(batch["ego_status"].float(), batch["trajectory"])
-        else:
-            loss = self.model.loss(batch)
-        loss = self.finite_loss(loss, batch)
+        loss = self.finite_loss(self.model.loss(batch), batch)
         if loss is not None:
             self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))
         return loss

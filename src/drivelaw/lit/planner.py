@@ -45,13 +45,13 @@ from drivelaw.lit.frozen_parts import keep_out_of_state_dict
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.metrics.planning.reliance import derangement
-from drivelaw.models.ego_prior import EgoPrior
 from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.official_action import OfficialActionExpert
 from drivelaw.models.planning_policy import (
     FROZEN_PARTS,
     ActionArch,
     build_action_model,
+    build_ego_prior,
     build_feature_source,
     euler_plan,
     source_features,
@@ -230,7 +230,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         action_preset = action_preset or ("tiny" if preset == "tiny" else "paper")
         self.action_dit, self.normalizer = build_action_model(action_arch, action_preset, self.features.feature_dims)
         self.feature_normalizer = FeatureNormalizer(len(self.features.feature_dims)) if feature_norm else None
-        self.ego_prior = EgoPrior(self.action_dit.config.horizon, self.action_dit.config.pose_dim) if ego_prior else None
+        self.ego_prior = build_ego_prior(ego_prior, self.action_dit)
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)

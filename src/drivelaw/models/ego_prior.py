@@ -16,6 +16,8 @@ command one-hot (4).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -86,10 +88,14 @@ class EgoPrior(nn.Module):
         """The prior's plan ``(B, H, 3)`` (m, rad)."""
         return self.kinematic(ego_status) + self.mlp(self.standardize(ego_status))
 
-    def loss(self, ego_status: Tensor, trajectory: Tensor) -> Tensor:
-        """L1 between the prior's plan and the ground-truth poses (NAVSIM's Ego Status MLP loss)."""
-        plan = self(ego_status)
-        return F.l1_loss(plan, trajectory.to(plan.dtype))
+    def plan(self, batch: Mapping) -> Tensor:
+        """The baselines' call convention: the plan ``(B, H, 3)`` of a planning batch's ``ego_status``."""
+        return self(batch["ego_status"].float())
+
+    def loss(self, batch: Mapping) -> Tensor:
+        """L1 between the prior's plan and the batch's ``trajectory`` (NAVSIM's Ego Status MLP loss)."""
+        plan = self.plan(batch)
+        return F.l1_loss(plan, batch["trajectory"].to(plan.dtype))
 
     def extra_repr(self) -> str:
         return f"horizon={self.horizon}, dt={self.dt}, fitted={bool(self.fitted)}"

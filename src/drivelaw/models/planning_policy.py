@@ -189,6 +189,11 @@ def euler_plan(
     return plan if ego_prior is None else plan + ego_prior(ego_status)
 
 
+def build_ego_prior(enabled: bool, action_dit: nn.Module) -> EgoPrior | None:
+    """The planner's ego prior (``ego_prior: true``) at its Action DiT's horizon, or None."""
+    return EgoPrior(action_dit.config.horizon, action_dit.config.pose_dim) if enabled else None
+
+
 class PlanningPolicy(nn.Module):
     """A trained planner for inference: ``plan(batch) -> (B, H, 3)``.
 
@@ -251,7 +256,7 @@ def load_planning_policy(path: str | os.PathLike, device: str | torch.device = "
     action_preset = hp.get("action_preset") or ("tiny" if hp["preset"] == "tiny" else "paper")
     action_dit, normalizer = build_action_model(hp.get("action_arch", "paper"), action_preset, source.feature_dims)
     feature_normalizer = FeatureNormalizer(len(source.feature_dims)) if hp.get("feature_norm") else None
-    ego_prior = EgoPrior(action_dit.config.horizon, action_dit.config.pose_dim) if hp.get("ego_prior") else None
+    ego_prior = build_ego_prior(bool(hp.get("ego_prior")), action_dit)
     policy = PlanningPolicy(
         source, action_dit, normalizer, feature_normalizer, hp["representation"], hp["action_steps"], hp["action_noise_scale"],
         ego_prior,

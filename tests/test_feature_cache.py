@@ -304,7 +304,7 @@ def test_caching_one_synthetic_split_renders_that_split_only(tmp_path, monkeypat
             "--data.init_args.num_workers=0", f"--trainer.default_root_dir={tmp_path}", "--out", str(out), "--split", "test"]  # fmt: skip
     with contextlib.redirect_stdout(io.StringIO()):
         assert cache_features_main(args) == 0
-    assert [p.name.split("-")[0] for p in (tmp_path / "cache" / "synthetic").iterdir()] == ["test"]
+    assert [p.name.split("-")[0] for p in (tmp_path / "cache" / "synthetic").iterdir() if p.is_dir()] == ["test"]
     samples = read_samples(out)
     assert sorted(samples) == ["test-s202-000000-a3", "test-s202-000001-a3"]  # 1.5 s of history at 2 Hz
     # feature_tokens: history: the 4 history latent frames of the 4x8 grid (128x64 at 16x), 4 blocks

@@ -404,5 +404,10 @@ def test_the_official_frame_preprocessing_is_the_official_agents():
     width, height = official["size"]
     out = official_frames(official["frames"], width, height)  # (3, T, 768, 1344)
     stride = official["stride"]
-    torch.testing.assert_close(out[:, :, ::stride, ::stride], official["sample"], atol=1e-6, rtol=0)
-    assert abs(float(out.double().sum()) - official["sum"]) < 1e-2
+    # Equal but for rounding ties: with another thread count the resize lands a few pixels on the
+    # other side of an 8-bit step (2 / 255 in [-1, 1]; one thread: 1 of the 48384 sampled, about 50
+    # of all 12.4 million).
+    step = 2 / 255
+    difference = (out[:, :, ::stride, ::stride] - official["sample"]).abs()
+    assert difference.max() <= step + 1e-6 and (difference > 1e-6).sum() <= 2
+    assert abs(float(out.double().sum()) - official["sum"]) < 1e-2 + step * 1e-5 * out.numel()  # 1e-5: 124 ties

@@ -1,5 +1,6 @@
 """`drivelaw data synth`: deterministic shards that pass inspect; the synthetic source of the DataModules."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ from drivelaw.data import SyntheticData, VideoClipDataModule
 from drivelaw.data.clip import parse_clip
 from drivelaw.data.schema import SYNTHETIC_EGO, ego_shape_of
 from drivelaw.data.synth.world import WorldParams
-from drivelaw.data.synthetic import SynthSpec, synthetic_shards, write_synthetic_shards
+from drivelaw.data.synthetic import MANIFEST, SynthSpec, synthetic_shards, write_synthetic_shards
 
 SMALL = dict(scenes=3, seed=7, split="train", frames=17, fps=8.0, width=64, height=32, scenes_per_shard=2)
 
@@ -64,6 +65,28 @@ def test_synthetic_source_generates_once_into_a_cache_keyed_by_parameters(tmp_pa
     assert synthetic_shards(spec, tmp_path) == shards  # reused, not regenerated
     assert Path(shards[0]).stat().st_mtime_ns == stamp
     assert synthetic_shards(SynthSpec(**{**SMALL, "width": 96}), tmp_path) != shards
+
+
+def test_a_second_process_waits_for_the_one_rendering_and_reuses_its_shards(tmp_path):
+    """Two jobs on one cache (sweep agents on a node): the second waits on the folder's lock
+    instead of rendering into the same files, then reads what the first wrote."""
+    import multiprocessing
+
+    from filelock import FileLock
+
+    spec = SynthSpec(**SMALL)
+    folder = tmp_path / "synthetic" / f"{spec.split}-{spec.digest()}"
+    folder.parent.mkdir(parents=True)
+    with FileLock(f"{folder}.lock"):  # this test is the job that is rendering
+        waiting = multiprocessing.get_context("spawn").Process(target=synthetic_shards, args=(spec, tmp_path))
+        waiting.start()
+        waiting.join(timeout=4)  # long enough to import and reach the lock
+        assert waiting.is_alive() and not folder.exists()  # it waits, and writes nothing meanwhile
+        shards = write_synthetic_shards(spec, folder, progress=False)
+        stamp = shards[0].stat().st_mtime_ns
+        (folder / MANIFEST).write_text(json.dumps({"shards": [p.name for p in shards]}))
+    waiting.join(timeout=60)
+    assert waiting.exitcode == 0 and shards[0].stat().st_mtime_ns == stamp  # reused, not rendered again
 
 
 def test_video_datamodule_on_the_synthetic_source(tmp_path):

@@ -249,7 +249,7 @@ def test_synthetic_vae_is_trained_once_cached_and_survives_cli_instantiation(tmp
     caplog.clear()
     assert synthetic_vae_folder("tiny", recipe, cache_dir=tmp_path) == folder  # cached: no second training
     assert "training" not in caplog.text
-    assert [p.name for p in (tmp_path / "vae").iterdir()] == [folder.name]  # no temporary folder left
+    assert [p.name for p in (tmp_path / "vae").iterdir() if p.suffix != ".lock"] == [folder.name]  # no temporary folder left
 
 
 def test_synthetic_vae_digest_follows_the_world_version(monkeypatch):

@@ -16,6 +16,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from filelock import FileLock
 from tqdm.auto import tqdm
 
 from drivelaw.data.ego import driving_commands
@@ -140,13 +141,17 @@ def synthetic_shards(spec: SynthSpec, cache_dir: str | os.PathLike | None = None
     """Shards for ``spec``, generated on first use into ``<cache_dir>/synthetic/<split>-<digest>``.
 
     The manifest is written last, so a folder without one (an interrupted run) is regenerated.
+    Processes that ask for the same folder at once (DDP ranks, parallel test workers) take turns
+    on a lock file beside it: one renders, the others then read its manifest.
     """
     folder = Path(cache_dir or default_cache_dir()) / "synthetic" / f"{spec.split}-{spec.digest()}"
-    manifest = folder / MANIFEST
-    if manifest.is_file():
-        shards = json.loads(manifest.read_text())["shards"]
-        if all((folder / name).is_file() for name in shards):
-            return [str(folder / name) for name in shards]
-    written = write_synthetic_shards(spec, folder, workers=workers)
-    manifest.write_text(json.dumps({"spec": asdict(spec), "shards": [p.name for p in written]}, indent=1))
-    return [str(p) for p in written]
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(f"{folder}.lock"):
+        manifest = folder / MANIFEST
+        if manifest.is_file():
+            shards = json.loads(manifest.read_text())["shards"]
+            if all((folder / name).is_file() for name in shards):
+                return [str(folder / name) for name in shards]
+        written = write_synthetic_shards(spec, folder, workers=workers)
+        manifest.write_text(json.dumps({"spec": asdict(spec), "shards": [p.name for p in written]}, indent=1))
+        return [str(p) for p in written]

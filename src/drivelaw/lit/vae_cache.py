@@ -9,7 +9,7 @@ VAE with ``save_pretrained`` into ``<cache>/vae/<preset>-<digest>/`` (a diffuser
 the digest covers the recipe, the preset's VAE config, the synthetic data spec and the world version), plus
 ``drivelaw_vae.json`` with the recipe and the held-out reconstruction PSNR. The folder is
 written under a temporary name and renamed when complete, so an interrupted run leaves nothing
-that a later run would trust.
+that a later run would trust, and processes that ask at once take turns on a lock file beside it.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+from filelock import FileLock
 
 from drivelaw.data.datamodules import SyntheticData
 from drivelaw.data.synthetic import WORLD_VERSION, default_cache_dir
@@ -113,6 +115,15 @@ def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = Non
     folder = root / f"{preset}-{recipe.digest(preset)}"
     if (folder / RECORD).is_file():
         return folder
+    root.mkdir(parents=True, exist_ok=True)
+    with FileLock(f"{folder}.lock"):  # one process trains; the others wait and then load its folder
+        if (folder / RECORD).is_file():
+            return folder
+        return _train_into(folder, preset, recipe)
+
+
+def _train_into(folder: Path, preset: str, recipe: SyntheticVAE) -> Path:
+    """Train under a temporary name, then rename to ``folder`` (the caller holds its lock)."""
     log.warning(
         "vae: synthetic: training the %s VAE once on synthetic clips (%d steps, a few minutes on a CPU); "
         "it is cached in %s", preset, recipe.steps, folder,
@@ -121,9 +132,6 @@ def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = Non
     # A fresh context: this often runs inside LightningCLI's instantiation of another module, whose
     # given-hyper-parameters context would otherwise become the VideoAutoencoder's hparams.
     record = contextvars.Context().run(train_synthetic_vae, preset, recipe, partial)
-    if (folder / RECORD).is_file():  # another process finished first: keep its folder
-        shutil.rmtree(partial, ignore_errors=True)
-        return folder
     shutil.rmtree(folder, ignore_errors=True)  # a folder without its record is incomplete
     partial.rename(folder)
     log.warning(

@@ -2,14 +2,14 @@
 
 Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the module, then:
 
-- `drivelaw predict` shows what it learned: the decoded conditioning frames match the ground truth
+- its training loss over the last 20 steps is clearly below its first-10-step mean, and
+  `drivelaw predict` shows what it learned: the decoded conditioning frames match the ground truth
   (PSNR >= 22 dB on held-out synthetic clips) and the generated frames beat pure noise by a wide
   margin; the repeat-last-frame reference is printed beside them.
 - stage 3 on that Video DiT (`configs/tiny_planner.yaml`: features cached, then fitted from them),
   trained on synthetic world seed 101 and scored on seed 202, plans better than constant velocity
-  and stays on the drivable area as often. It runs on CHAIN_CLIPS clips, two minutes of the
-  suite; the derangement penalty is printed, not asserted: at this size it is about one standard
-  error (+0.058 +- 0.055 m; 512 clips and 600 steps: +0.071 +- 0.037 m in 3.7 minutes). The
+  and stays on the drivable area as often. It runs on CHAIN_CLIPS clips, a minute and a half of
+  the suite; the derangement penalty is printed, not asserted: it is within noise at this size. The
   README's table (2048 clips, 2000 steps, the ego-status MLP beside it) is where the features
   count; it takes about 15 minutes on 2 cores, more than the suite's whole budget.
 
@@ -27,7 +27,7 @@ CONFIGS = Path(__file__).parents[1] / "configs"
 STAGE2 = ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml")]
 STAGE3 = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"), "--config", str(CONFIGS / "tiny_planner.yaml")]
 FROM_FEATURES = ["--data", "drivelaw.data.FeatureDataModule", "--data.train_shards=null", "--data.val_shards=null"]
-CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS = 256, 128, 400
+CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS = 192, 128, 300
 """The tiny chain's stage 3 at a suite's scale: train / test clips and steps (tiny_planner.yaml: 2048 / 512 / 2000)."""
 
 
@@ -35,7 +35,8 @@ CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS = 256, 128, 400
 def stage2(tmp_path_factory) -> tuple[Path, Path]:
     """The README's main job: its output root and the checkpoint it printed."""
     root = tmp_path_factory.mktemp("chain")
-    assert main(["fit", *STAGE2, f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false"]) == 0
+    steps = ["--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={root / 'steps.jsonl'}"]  # observes only
+    assert main(["fit", *STAGE2, f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false", *steps]) == 0
     (checkpoint,) = (root / "stage2").glob("drivelaw/*/checkpoints/last.ckpt")
     return root, checkpoint
 
@@ -43,6 +44,11 @@ def stage2(tmp_path_factory) -> tuple[Path, Path]:
 @pytest.mark.slow
 def test_readme_main_job_then_predict_shows_what_it_learned(stage2, capsys):
     root, checkpoint = stage2
+    losses = [json.loads(line)["loss"] for line in (root / "steps.jsonl").read_text().splitlines()]
+    first, last = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
+    with capsys.disabled():
+        print(f"\ntiny stage 2: first-10-step mean loss {first:.3f}, last-20-step mean {last:.3f} ({last / first:.2f}x)")
+    assert len(losses) == 200 and last < 0.8 * first
     assert main(["predict", *STAGE2, f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false",
                  f"--ckpt_path={checkpoint}", "--trainer.logger=false"]) == 0  # fmt: skip
     folder = root / "stage2" / "predictions"

@@ -274,7 +274,7 @@ def test_ema_follows_the_dit_and_is_used_for_sampling():
 
 
 def test_frozen_parts_in_bfloat16_give_float32_outputs_and_nearly_the_same_loss():
-    batch = video_batch()
+    batch = video_batch(batch_size=1, height=32, width=64)  # bfloat16 on a CPU is slow: 1 s here, 25 s at 2 x 128x64
     model, reference = tiny_model(frozen_dtype="bfloat16"), tiny_model()
     assert {p.dtype for p in (*model.vae.parameters(), *model.text.parameters())} == {torch.bfloat16}
     assert {p.dtype for p in model.dit.parameters()} == {torch.float32}  # the trained part keeps its master weights

@@ -1,6 +1,6 @@
-"""A test callback for subprocess runs (test_resume.py, test_distributed.py): the loss of every
-training step to a file (one line per step and rank), and optionally SIGKILL of its own process when
-step ``kill_at`` is about to start."""
+"""A test callback (test_resume.py, test_distributed.py, the README main job of
+test_tiny_chain_slow.py): the loss of every training step to a file (one line per step and rank),
+and optionally SIGKILL of its own process when step ``kill_at`` is about to start."""
 
 import json
 import os

@@ -141,8 +141,8 @@ def synthetic_shards(spec: SynthSpec, cache_dir: str | os.PathLike | None = None
     """Shards for ``spec``, generated on first use into ``<cache_dir>/synthetic/<split>-<digest>``.
 
     The manifest is written last, so a folder without one (an interrupted run) is regenerated.
-    Processes that ask for the same folder at once (DDP ranks, parallel test workers) take turns
-    on a lock file beside it: one renders, the others then read its manifest.
+    Processes that ask for the same folder at once (sweep agents sharing a node's cache) take
+    turns on a lock file beside it: one renders, the others then read its manifest.
     """
     folder = Path(cache_dir or default_cache_dir()) / "synthetic" / f"{spec.split}-{spec.digest()}"
     folder.parent.mkdir(parents=True, exist_ok=True)

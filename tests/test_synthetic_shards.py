@@ -11,7 +11,7 @@ from drivelaw.data import SyntheticData, VideoClipDataModule
 from drivelaw.data.clip import parse_clip
 from drivelaw.data.schema import SYNTHETIC_EGO, ego_shape_of
 from drivelaw.data.synth.world import WorldParams
-from drivelaw.data.synthetic import MANIFEST, SynthSpec, synthetic_shards, write_synthetic_shards
+from drivelaw.data.synthetic import MANIFEST, SynthSpec, cache_lock, synthetic_shards, write_synthetic_shards
 
 SMALL = dict(scenes=3, seed=7, split="train", frames=17, fps=8.0, width=64, height=32, scenes_per_shard=2)
 
@@ -72,12 +72,9 @@ def test_a_second_process_waits_for_the_one_rendering_and_reuses_its_shards(tmp_
     instead of rendering into the same files, then reads what the first wrote."""
     import multiprocessing
 
-    from filelock import FileLock
-
     spec = SynthSpec(**SMALL)
     folder = tmp_path / "synthetic" / f"{spec.split}-{spec.digest()}"
-    folder.parent.mkdir(parents=True)
-    with FileLock(f"{folder}.lock"):  # this test is the job that is rendering
+    with cache_lock(folder):  # this test is the job that is rendering
         waiting = multiprocessing.get_context("spawn").Process(target=synthetic_shards, args=(spec, tmp_path))
         waiting.start()
         waiting.join(timeout=4)  # long enough to import and reach the lock

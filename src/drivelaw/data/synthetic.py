@@ -137,21 +137,36 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("DRIVELAW_CACHE", Path.home() / ".cache" / "drivelaw"))
 
 
+def cache_lock(folder: Path) -> FileLock:
+    """The lock that processes building the cache folder ``folder`` take turns on (``<folder>.lock``
+    beside it): one builds, the others wait and then find it complete."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    return FileLock(f"{folder}.lock")
+
+
+def _complete_shards(folder: Path) -> list[str] | None:
+    """The shards listed by ``folder``'s manifest if it and all of them exist, else None."""
+    manifest = folder / MANIFEST
+    if not manifest.is_file():
+        return None
+    shards = json.loads(manifest.read_text())["shards"]
+    return [str(folder / name) for name in shards] if all((folder / name).is_file() for name in shards) else None
+
+
 def synthetic_shards(spec: SynthSpec, cache_dir: str | os.PathLike | None = None, workers: int = 1) -> list[str]:
     """Shards for ``spec``, generated on first use into ``<cache_dir>/synthetic/<split>-<digest>``.
 
     The manifest is written last, so a folder without one (an interrupted run) is regenerated.
-    Processes that ask for the same folder at once (sweep agents sharing a node's cache) take
-    turns on a lock file beside it: one renders, the others then read its manifest.
+    Processes that ask for a missing folder at once (sweep agents sharing a node's cache) take
+    turns on its :func:`cache_lock`: one renders, the others then read its manifest. A complete
+    folder is read without the lock (a read-only shared cache works).
     """
     folder = Path(cache_dir or default_cache_dir()) / "synthetic" / f"{spec.split}-{spec.digest()}"
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(f"{folder}.lock"):
-        manifest = folder / MANIFEST
-        if manifest.is_file():
-            shards = json.loads(manifest.read_text())["shards"]
-            if all((folder / name).is_file() for name in shards):
-                return [str(folder / name) for name in shards]
+    if (shards := _complete_shards(folder)) is not None:
+        return shards
+    with cache_lock(folder):
+        if (shards := _complete_shards(folder)) is not None:
+            return shards
         written = write_synthetic_shards(spec, folder, workers=workers)
-        manifest.write_text(json.dumps({"spec": asdict(spec), "shards": [p.name for p in written]}, indent=1))
+        (folder / MANIFEST).write_text(json.dumps({"spec": asdict(spec), "shards": [p.name for p in written]}, indent=1))
         return [str(p) for p in written]

@@ -23,10 +23,8 @@ import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from filelock import FileLock
-
 from drivelaw.data.datamodules import SyntheticData
-from drivelaw.data.synthetic import WORLD_VERSION, default_cache_dir
+from drivelaw.data.synthetic import WORLD_VERSION, cache_lock, default_cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +113,7 @@ def synthetic_vae_folder(preset: str = "tiny", recipe: SyntheticVAE | None = Non
     folder = root / f"{preset}-{recipe.digest(preset)}"
     if (folder / RECORD).is_file():
         return folder
-    root.mkdir(parents=True, exist_ok=True)
-    with FileLock(f"{folder}.lock"):  # one process trains; the others wait and then load its folder
+    with cache_lock(folder):  # one process trains; the others wait and then load its folder
         if (folder / RECORD).is_file():
             return folder
         return _train_into(folder, preset, recipe)

@@ -13,6 +13,7 @@ rain) change only colours and effects, never geometry.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -239,12 +240,19 @@ class Camera:
         left = -delta[:, 0] * math.sin(yaw) + delta[:, 1] * math.cos(yaw)
         up = delta[:, 2]
         cos_p, sin_p = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
-        return np.stack([-left, -(forward * sin_p + up * cos_p), forward * cos_p - up * sin_p], axis=1)
+        camera = np.empty_like(delta)
+        camera[:, 0] = -left
+        camera[:, 1] = -(forward * sin_p + up * cos_p)
+        camera[:, 2] = forward * cos_p - up * sin_p
+        return camera
 
     def project(self, camera_points: np.ndarray) -> np.ndarray:
         """Camera points (N, 3) with z > 0 to pixel coordinates (N, 2)."""
         z = camera_points[:, 2]
-        return np.stack([self.fx * camera_points[:, 0] / z + self.cx, self.fy * camera_points[:, 1] / z + self.cy], 1)
+        pixels = np.empty((len(camera_points), 2))
+        pixels[:, 0] = self.fx * camera_points[:, 0] / z + self.cx
+        pixels[:, 1] = self.fy * camera_points[:, 1] / z + self.cy
+        return pixels
 
     def clip_planes(self, margin: float) -> np.ndarray:
         """Half-spaces (5, 4) ``a.p + b >= 0``: near plane and a widened frustum."""
@@ -282,14 +290,23 @@ def clip_polygon(points: np.ndarray, planes: np.ndarray) -> np.ndarray:
             continue
         if not inside.any():
             return points[:0]
-        successor = np.r_[1 : len(points), 0]
+        successor = _successors(len(points))
         following, distance_next = points[successor], distance[successor]
         crosses = inside != inside[successor]
         denominator = np.where(crosses, distance - distance_next, 1.0)
-        crossing = points + (distance / denominator)[:, None] * (following - points)
-        keep = np.stack([inside, crosses], axis=1).reshape(-1)
-        points = np.stack([points, crossing], axis=1).reshape(-1, 3)[keep]
+        both = np.empty((len(points), 2, 3))  # each vertex, then where its edge crosses the plane
+        both[:, 0] = points
+        both[:, 1] = points + (distance / denominator)[:, None] * (following - points)
+        keep = np.empty((len(points), 2), dtype=bool)
+        keep[:, 0], keep[:, 1] = inside, crosses
+        points = both.reshape(-1, 3)[keep.reshape(-1)]
     return points
+
+
+@functools.cache
+def _successors(count: int) -> np.ndarray:
+    """Index of each polygon vertex's successor: 1, 2, ..., count - 1, 0."""
+    return np.r_[1:count, 0]
 
 
 def _to_cv(pixels: np.ndarray) -> np.ndarray:
@@ -312,6 +329,7 @@ class _PolygonSet:
         self.starts = np.concatenate([[0], np.cumsum(sizes)])
         self.centers = np.stack([np.r_[p.mean(axis=0), 0.0] for p in polygons])
         self.radii = np.array([np.linalg.norm(p - p.mean(axis=0), axis=1).max() for p in polygons])
+        self._vertices_then_centers = np.concatenate([self.vertices, self.centers])  # one transform a frame
 
     def draw(self, image: np.ndarray, color, camera: Camera, ego_pose: np.ndarray, planes: np.ndarray,
              far_m: float, fade: tuple | None = None) -> None:
@@ -320,13 +338,13 @@ class _PolygonSet:
         anti-aliasing paint them a full pixel wide (far lane markings)."""
         if self.count == 0:
             return
-        centers = camera.world_to_camera(self.centers, ego_pose)
+        transformed = camera.world_to_camera(self._vertices_then_centers, ego_pose)
+        points, centers = transformed[: len(self.vertices)], transformed[len(self.vertices) :]
         near_enough = (centers[:, 2] + self.radii > camera.near_m) & (
             np.linalg.norm(centers, axis=1) < far_m + self.radii
         )
         if not near_enough.any():
             return
-        points = camera.world_to_camera(self.vertices, ego_pose)
         inside = points @ planes[:, :3].T + planes[:, 3] >= 0  # (M, K)
         heads = self.starts[:-1]
         all_inside = np.logical_and.reduceat(inside.all(axis=1), heads)
@@ -334,20 +352,22 @@ class _PolygonSet:
         coverage = np.ones(self.count)
         if fade is not None:
             coverage = fade[1] * camera.fx / np.maximum(centers[:, 2], camera.near_m)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pixels = camera.project(points)
+        # Index of the first fade level each polygon's coverage reaches (len: not drawn).
+        level_index = (coverage[:, None] < np.array(_FADE_LEVELS)).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):  # vertices behind the camera: clipped below
+            vertex_pixels = _to_cv(camera.project(points))
         buckets: dict[float, list] = {}
-        for index in np.nonzero(near_enough & some_inside & (coverage >= _FADE_LEVELS[-1]))[0]:
-            a, b = self.starts[index], self.starts[index + 1]
+        starts = self.starts.tolist()
+        for index in np.nonzero(near_enough & some_inside & (level_index < len(_FADE_LEVELS)))[0].tolist():
+            a, b = starts[index], starts[index + 1]
             if all_inside[index]:
-                outline = _to_cv(pixels[a:b])
+                outline = vertex_pixels[a:b]
             else:
                 clipped = clip_polygon(points[a:b], planes)
                 if len(clipped) < 3:
                     continue
                 outline = _to_cv(camera.project(clipped))
-            level = next(level for level in _FADE_LEVELS if coverage[index] >= level)
-            buckets.setdefault(level, []).append(outline)
+            buckets.setdefault(_FADE_LEVELS[level_index[index]], []).append(outline)
         for level, outlines in buckets.items():
             shade = color if level >= 1.0 else _mix(fade[0], color, level)
             cv2.fillPoly(image, outlines, shade, lineType=cv2.LINE_AA, shift=_SHIFT)

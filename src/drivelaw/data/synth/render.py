@@ -324,11 +324,16 @@ class _PolygonSet:
         self.count = len(polygons)
         if not polygons:
             return
-        self.vertices = np.concatenate([np.column_stack([p, np.zeros(len(p))]) for p in polygons])
+        ground = np.concatenate(polygons)  # (M, 2)
         sizes = np.array([len(p) for p in polygons])
         self.starts = np.concatenate([[0], np.cumsum(sizes)])
-        self.centers = np.stack([np.r_[p.mean(axis=0), 0.0] for p in polygons])
-        self.radii = np.array([np.linalg.norm(p - p.mean(axis=0), axis=1).max() for p in polygons])
+        self.vertices = np.zeros((len(ground), 3))
+        self.vertices[:, :2] = ground
+        middles = np.stack([p.mean(axis=0) for p in polygons])  # (reduceat would sum in another order)
+        self.centers = np.zeros((self.count, 3))
+        self.centers[:, :2] = middles
+        spread = np.linalg.norm(ground - np.repeat(middles, sizes, axis=0), axis=1)
+        self.radii = np.maximum.reduceat(spread, self.starts[:-1])
         self._vertices_then_centers = np.concatenate([self.vertices, self.centers])  # one transform a frame
 
     def draw(self, image: np.ndarray, color, camera: Camera, ego_pose: np.ndarray, planes: np.ndarray,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import sys
 import tarfile
 from pathlib import Path
 
@@ -107,6 +108,18 @@ def raw_tar_bytes(members: dict[str, bytes]) -> bytes:
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))
     return buffer.getvalue()
+
+
+def drivelaw_command(*args: str, processes: int = 1) -> list[str]:
+    """The ``drivelaw`` command line with ``args``; with ``processes > 1`` started by torchrun, which
+    starts every rank at once. (With ``--trainer.devices=N`` alone Lightning starts rank 1 only once
+    rank 0 has imported the stack, parsed and built its model, so a 2-process start pays that twice
+    in a row: 37-40 s against 28 s for a tiny resume fit on 2 cores. ``test_ddp_stage2_fit_...`` and
+    ``test_fsdp_stage0_...`` keep Lightning's own launcher covered.)"""
+    drivelaw = str(Path(sys.executable).with_name("drivelaw"))
+    if processes == 1:
+        return [drivelaw, *args]
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}", drivelaw, *args]
 
 
 def tiny_clip_overrides(train_scenes: int = 4, val_scenes: int = 2) -> list[str]:

@@ -12,7 +12,7 @@ import torch
 
 from drivelaw.distributed import FSDP2Strategy, ParallelConfig
 
-from helpers import tiny_clip_overrides
+from helpers import drivelaw_command, tiny_clip_overrides
 
 HERE = Path(__file__).parent
 
@@ -95,11 +95,13 @@ def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = Non
             "--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={root / 'steps.jsonl'}"]  # fmt: skip
 
 
-def fit(args: list[str]) -> None:
-    drivelaw = Path(sys.executable).with_name("drivelaw")
+def fit(args: list[str], torchrun: bool = False) -> None:
+    """``drivelaw fit`` in a subprocess; ``torchrun``: its 2 processes started by torchrun, else
+    Lightning starts them itself from ``--trainer.devices``."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline",
            "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
-    done = subprocess.run([str(drivelaw), "fit", *args], capture_output=True, text=True, timeout=240, env=env)
+    command = drivelaw_command("fit", *args, processes=2 if torchrun else 1)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
 
 
@@ -137,8 +139,10 @@ def single_runs(tmp_path_factory, cache):
 
     def run(stage: str) -> Path:
         if stage not in roots:
+            from drivelaw.commands.main import main
+
             roots[stage] = base / stage
-            fit(tiny_fit_args(stage, roots[stage], cache))
+            assert main(["fit", *tiny_fit_args(stage, roots[stage], cache)]) == 0  # here: no second import of the stack
         return roots[stage]
 
     return run
@@ -149,7 +153,7 @@ def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_a
     from drivelaw.commands.main import main
 
     root = tmp_path / "fsdp"
-    fit(tiny_fit_args("stage2", root, cache, "fsdp.yaml"))
+    fit(tiny_fit_args("stage2", root, cache, "fsdp.yaml"), torchrun=True)
     assert_same_training(root, single_runs("stage2"))
     (folder,) = root.rglob("last.ckpt")
     assert is_sharded_checkpoint(folder) and len(list(folder.glob("*.distcp"))) == 2  # one shard per rank
@@ -170,6 +174,7 @@ def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_a
 
 
 def test_ddp_stage2_fit_matches_one_process(tmp_path, cache, single_runs):
+    """Launched as the README does: Lightning starts the second process from ``--trainer.devices=2``."""
     fit(tiny_fit_args("stage2", tmp_path / "ddp", cache, "ddp.yaml"))
     assert_same_training(tmp_path / "ddp", single_runs("stage2"))
     (checkpoint,) = (tmp_path / "ddp").rglob("last.ckpt")
@@ -179,7 +184,7 @@ def test_ddp_stage2_fit_matches_one_process(tmp_path, cache, single_runs):
 @pytest.mark.parametrize("trainer", ["fsdp.yaml", "ddp.yaml"])
 def test_stage3_fit_on_two_processes_matches_one_process(tmp_path, cache, single_runs, trainer):
     """The tiny planner with its Video DiT (video_mode: isolated: action and video losses)."""
-    fit(tiny_fit_args("stage3", tmp_path / "run", cache, trainer))
+    fit(tiny_fit_args("stage3", tmp_path / "run", cache, trainer), torchrun=True)
     assert_same_training(tmp_path / "run", single_runs("stage3"))
 
 

@@ -1,18 +1,17 @@
-"""Exact resume: a tiny fit on 2 processes under FSDP2, killed mid-epoch (SIGKILL) and resumed with
+"""Exact resume: a tiny fit on 2 processes under FSDP2 (started by torchrun), killed mid-epoch (SIGKILL) and resumed with
 ``--ckpt_path last``, trains on the same batches with the same losses, step for step and rank for
 rank, as the run that was never interrupted."""
 
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import torch
 
 from drivelaw.checkpoint_files import is_sharded_checkpoint
 
-from helpers import tiny_clip_overrides
+from helpers import drivelaw_command, tiny_clip_overrides
 
 HERE = Path(__file__).parent
 CONFIGS = HERE.parent / "configs"
@@ -32,8 +31,7 @@ def fit(root: Path, log: Path, cache: Path, *extra: str) -> subprocess.Completed
             "--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={log}", *extra]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
            "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}  # fmt: skip
-    return subprocess.run([str(Path(sys.executable).with_name("drivelaw")), "fit", *args], capture_output=True, text=True,
-                          timeout=300, env=env)  # fmt: skip
+    return subprocess.run(drivelaw_command("fit", *args, processes=2), capture_output=True, text=True, timeout=300, env=env)
 
 
 def steps(log: Path) -> dict[tuple[int, int], dict]:
@@ -49,7 +47,8 @@ def test_a_killed_sharded_fit_resumes_with_the_same_batches_and_losses(tmp_path)
     assert reference[(3, 0)]["epoch"] == 0 and reference[(6, 0)]["epoch"] == 1  # 5 clips a rank and pass
 
     killed = fit(tmp_path / "run", tmp_path / "run.jsonl", cache, "--trainer.callbacks.kill_at=3")
-    assert killed.returncode == -9, killed.stderr[-3000:]  # SIGKILL at the start of step 4, on both ranks
+    assert killed.returncode != 0 and "Signal 9 (SIGKILL)" in killed.stderr, killed.stderr[-3000:]  # at the start of step 4, on both ranks
+    assert sorted(steps(tmp_path / "run.jsonl")) == [(step, rank) for step in range(1, 4) for rank in (0, 1)]
     folder = tmp_path / "run" / "stage2" / "resume"
     assert is_sharded_checkpoint(folder / "last.ckpt") and not list(folder.glob(".*"))  # whole, nothing half-written
     meta = torch.load(folder / "last.ckpt" / "meta.pt", map_location="cpu", weights_only=True)

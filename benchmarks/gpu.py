@@ -32,12 +32,12 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 
-from drivelaw.callbacks import NoiseReinjection
-from drivelaw.lit.planner import ChainedPlanner
-from drivelaw.lit.video import VideoWorldModel
+if TYPE_CHECKING:  # imported where used: without a GPU the script says so in a second, not after importing Lightning
+    from drivelaw.lit.video import VideoWorldModel
 
 PROMPT = "A dashboard camera view, moving at moderate speed with steady motion."
 
@@ -97,6 +97,8 @@ def peak_gib(device: torch.device) -> float | None:
 
 
 def video_model(preset: str, device: torch.device, steps: int, history: int) -> VideoWorldModel:
+    from drivelaw.lit.video import VideoWorldModel
+
     with torch.device(device):  # random weights initialized on the device: seconds, not minutes
         model = VideoWorldModel(preset=preset, history_frames=history, sampling_steps=steps)
     freeze(device, model.vae, model.text)
@@ -140,6 +142,8 @@ def training_row(model: VideoWorldModel, args, device: torch.device, peak: float
 
 
 def generation_rows(model: VideoWorldModel, args, device: torch.device) -> list[dict]:
+    from drivelaw.callbacks import NoiseReinjection
+
     rows = []
     generated = args.frames - args.history
     for resolution in args.sample_sizes:
@@ -165,6 +169,8 @@ def generation_rows(model: VideoWorldModel, args, device: torch.device) -> list[
 
 
 def plan_row(args, device: torch.device) -> dict:
+    from drivelaw.lit.planner import ChainedPlanner
+
     width, height = size(args.plan_size)
     with torch.device(device):
         planner = ChainedPlanner(preset=args.preset, video_mode="frozen", denoise_step=1, sampling_steps=args.steps,

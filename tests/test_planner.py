@@ -149,7 +149,8 @@ def test_constant_velocity_navsim_baseline_is_selected_by_kind_and_learns_nothin
     model = BaselinePlanner(kind="constant_velocity_navsim")
     plan = model.plan(batch)
     torch.testing.assert_close(plan[:, :, 0], batch["trajectory"][:, :, 0], atol=1e-3, rtol=0)
-    assert torch.all(plan[:, :, 1:] == 0) and not model.automatic_optimization and model.training_step(batch, 0) is None
+    assert torch.all(plan[:, :, 1:] == 0)
+    assert model.training_step(batch, 0) is None and not list(model.parameters())  # fit counts one empty step (test_configs)
 
 
 def test_ego_status_mlp_baseline_trains(batch):

@@ -74,7 +74,6 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
         else:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
-        self.automatic_optimization = kind in TRAINABLE
 
     def plan(self, batch: dict) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` in the anchor ego frame."""
@@ -85,8 +84,10 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
             self.model.fit(first_training_examples(self, self.hparams.normalizer_batches)["ego_status"]).to(self.device)
 
     def training_step(self, batch: dict, batch_idx: int):
-        if not self.automatic_optimization:
-            return None  # the constant-velocity baselines have nothing to learn
+        if self.hparams.kind not in TRAINABLE:
+            # Nothing to learn. Automatic optimization with no optimizer still counts the step, so
+            # `fit` ends at max_steps (under manual optimization the step count never moved).
+            return None
         loss = self.finite_loss(self.model.loss(batch), batch)
         if loss is not None:
             self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["key"]))

@@ -1,7 +1,8 @@
 # Ego-pathway ablation (not in the paper): the planner as the paper builds it, the planner refining
-# an ego prior (model.init_args.ego_prior), and that prior alone (the baseline a planner with an
-# ego prior has to beat for its features to count). Read each planner run's derangement penalty
-# in test_metrics.json beside its L2.
+# an ego prior (model.init_args.ego_prior), that prior alone (the baseline a planner with an ego
+# prior has to beat for its features to count), and the paper's two baselines (ego-status MLP,
+# constant velocity). Read each planner run's derangement penalty in test_metrics.json beside its
+# L2. scripts/gpu_chain_check.sh runs it on cached features.
 name: ego_prior
 method: grid
 metric:
@@ -13,6 +14,8 @@ parameters:
       - configs/ablations/representation_video.yaml
       - configs/ablations/ego_prior.yaml
       - configs/ablations/baseline_ego_prior.yaml
+      - configs/ablations/baseline_ego_status_mlp.yaml
+      - configs/ablations/baseline_constant_velocity.yaml
 command:
   - ${env}
   - drivelaw

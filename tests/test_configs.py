@@ -128,7 +128,6 @@ def test_without_stage1_writes_beside_stage2_not_into_it():
     assert config["stage"] == "stage2_without_stage1" and config["model"]["init_args"]["init_checkpoint"] == "none"
 
 
-
 @pytest.mark.parametrize("overlay", ["baseline_constant_velocity", "baseline_constant_velocity_navsim"])
 def test_a_constant_velocity_baseline_fit_ends_at_its_one_step(overlay):
     """`drivelaw fit` of a baseline with nothing to train (`sweeps/ego_prior.yaml` fits every row,
@@ -141,8 +140,9 @@ def test_a_constant_velocity_baseline_fit_ends_at_its_one_step(overlay):
     config = parse(CONFIGS / "stage3.yaml", CONFIGS / "tiny.yaml", CONFIGS / "ablations" / f"{overlay}.yaml")
     trainer_config = {k: config["trainer"][k] for k in ("max_steps", "gradient_clip_val", "accelerator", "devices")}
     assert trainer_config["max_steps"] == 1 and trainer_config["gradient_clip_val"] == 1.0
+    # max_epochs: a fit that never counts its step fails here instead of running forever
     trainer = L.Trainer(**trainer_config, max_epochs=3, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False)  # fmt: skip  # max_epochs: a hang fails instead
+                        enable_model_summary=False)  # fmt: skip
     batches = [{"key": ["clip"]}] * 4
     trainer.fit(BaselinePlanner(kind=config["model"]["init_args"]["kind"]), train_dataloaders=batches)
     assert trainer.global_step == 1 and trainer.fit_loop.epoch_loop.batch_progress.total.completed == 1

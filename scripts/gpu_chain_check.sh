@@ -113,9 +113,10 @@ chain_phase() {
                    --model.init_args.normalizer_batches="$(( (CHAIN_CLIPS + 31) / 32 ))"
                    --model.init_args.video_checkpoint="$dit" "${on_vae[@]}")
     timed ego_prior_sweep drivelaw sweep sweeps/ego_prior.yaml --extra-config configs/tiny.yaml \
-        --extra-config configs/tiny_planner.yaml --quiet --out "$root/ego_prior" -- "${planner[@]}"
+        --extra-config configs/tiny_planner.yaml --quiet --out "$root/ego_prior" -- "${planner[@]}" \
+        || echo "== some runs failed: the table's status column names them; their run.log is in logs.tgz"
     drivelaw sweep report "$root/ego_prior" --metrics "${COLUMNS[@]}" | tee "$report/chain.md"
-    tar -czf "$report/logs.tgz" -C "$work" $(cd "$work" && ls ./*.log) "chain/ego_prior/sweep.json"
+    (cd "$work" && tar -czf "$report/logs.tgz" ./*.log chain/ego_prior/sweep.json chain/ego_prior/runs/*/run.log)
 }
 
 case $phase in

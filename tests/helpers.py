@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import sys
 import tarfile
 from pathlib import Path
@@ -108,6 +109,14 @@ def raw_tar_bytes(members: dict[str, bytes]) -> bytes:
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))
     return buffer.getvalue()
+
+
+def subprocess_env() -> dict[str, str]:
+    """The environment of a test's ``drivelaw`` / torchrun subprocess: one thread a process (2 ranks
+    on 2 cores), W&B offline, and this folder importable (``step_log.StepLog`` and the workers)."""
+    tests = str(Path(__file__).parent)
+    return {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline",
+            "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
 
 
 def drivelaw_command(*args: str, processes: int = 1) -> list[str]:

@@ -2,7 +2,6 @@
 sharded checkpoint serves the single-process commands."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ import torch
 
 from drivelaw.distributed import FSDP2Strategy, ParallelConfig
 
-from helpers import drivelaw_command, tiny_clip_overrides
+from helpers import drivelaw_command, subprocess_env, tiny_clip_overrides
 
 HERE = Path(__file__).parent
 
@@ -21,10 +20,9 @@ HERE = Path(__file__).parent
 def sharded_runs(tmp_path_factory) -> Path:
     """Both cases of ``distributed_worker.py`` on 2 gloo processes, in one launch."""
     out = tmp_path_factory.mktemp("sharded")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                str(HERE / "distributed_worker.py"), str(out)]  # fmt: skip
-    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=subprocess_env())
     assert done.returncode == 0, done.stderr[-3000:]
     return out
 
@@ -98,10 +96,8 @@ def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = Non
 def fit(args: list[str], torchrun: bool = False) -> None:
     """``drivelaw fit`` in a subprocess; ``torchrun``: its 2 processes started by torchrun, else
     Lightning starts them itself from ``--trainer.devices``."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline",
-           "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
     command = drivelaw_command("fit", *args, processes=2 if torchrun else 1)
-    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=subprocess_env())
     assert done.returncode == 0, done.stderr[-3000:]
 
 

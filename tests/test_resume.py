@@ -3,7 +3,6 @@
 rank, as the run that was never interrupted."""
 
 import json
-import os
 import subprocess
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import torch
 
 from drivelaw.checkpoint_files import is_sharded_checkpoint
 
-from helpers import drivelaw_command, tiny_clip_overrides
+from helpers import drivelaw_command, subprocess_env, tiny_clip_overrides
 
 HERE = Path(__file__).parent
 CONFIGS = HERE.parent / "configs"
@@ -29,9 +28,8 @@ def fit(root: Path, log: Path, cache: Path, *extra: str) -> subprocess.Completed
             f"--trainer.callbacks.dirpath={root / 'stage2' / 'resume'}", "--trainer.callbacks.every_n_train_steps=2",
             "--trainer.callbacks.save_last=true",
             "--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={log}", *extra]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
-           "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}  # fmt: skip
-    return subprocess.run(drivelaw_command("fit", *args, processes=2), capture_output=True, text=True, timeout=300, env=env)
+    command = drivelaw_command("fit", *args, processes=2)
+    return subprocess.run(command, capture_output=True, text=True, timeout=300, env=subprocess_env())
 
 
 def steps(log: Path) -> dict[tuple[int, int], dict]:

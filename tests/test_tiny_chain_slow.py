@@ -13,7 +13,7 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
   README's table (2048 clips, 2000 steps, the ego-status MLP beside it) is where the features
   count; it takes about 15 minutes on 2 cores, more than the suite's whole budget.
 
-The figures are printed (`-m slow -s`).
+The figures are printed in the run's "figures" section (tests/conftest.py).
 """
 
 import json
@@ -42,20 +42,19 @@ def stage2(tmp_path_factory) -> tuple[Path, Path]:
 
 
 @pytest.mark.slow
-def test_readme_main_job_then_predict_shows_what_it_learned(stage2, capsys):
+def test_readme_main_job_then_predict_shows_what_it_learned(stage2, capsys, record_property):
     root, checkpoint = stage2
     losses = [json.loads(line)["loss"] for line in (root / "steps.jsonl").read_text().splitlines()]
     first, last = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
-    with capsys.disabled():
-        print(f"\ntiny stage 2: first-10-step mean loss {first:.3f}, last-20-step mean {last:.3f} ({last / first:.2f}x)")
+    record_property("figure", f"tiny stage 2: first-10-step mean loss {first:.3f}, last-20-step mean {last:.3f} "
+                    f"({last / first:.2f}x)")
     assert len(losses) == 200 and last < 0.8 * first
     assert main(["predict", *STAGE2, f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false",
                  f"--ckpt_path={checkpoint}", "--trainer.logger=false"]) == 0  # fmt: skip
     folder = root / "stage2" / "predictions"
     assert f"predictions: {folder}" in capsys.readouterr().out
     summary = json.loads((folder / "predictions.json").read_text())["summary"]
-    with capsys.disabled():
-        print(f"\ntiny stage 2 after 200 steps, held-out synthetic clips, mean PSNR (dB): {summary}")
+    record_property("figure", f"tiny stage 2 after 200 steps, held-out synthetic clips, mean PSNR (dB): {summary}")
     assert summary["psnr_history_db"] >= 22.0  # the conditioning frames look like the ground truth
     assert summary["psnr_generated_db"] > summary["psnr_noise_db"] + 6.0
 
@@ -65,7 +64,7 @@ def planning_report(root: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, capsys):
+def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, record_property):
     root, checkpoint = stage2
     features = root / "features"
     common = [f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false",
@@ -86,10 +85,9 @@ def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, capsys):
 
     l2 = report["metrics"]["l2_uniad_3s"]
     penalty = report["feature_reliance"]["deranged_features"]["l2_uniad_3s"]
-    with capsys.disabled():
-        print(f"\ntiny chain, {CHAIN_CLIPS} clips of seed 101 -> {CHAIN_TEST_CLIPS} of seed 202: L2 at 3 s {l2:.3f} m "
-              f"(constant velocity {constant_velocity['metrics']['l2_uniad_3s']:.3f}), derangement penalty "
-              f"{penalty['mean']:+.3f} +- {penalty['se']:.3f} m, DAC {report['pdms_local']['DAC']:.3f} "
-              f"(constant velocity {constant_velocity['pdms_local']['DAC']:.3f}), comfort {report['pdms_local']['C']:.3f}")  # fmt: skip
+    record_property("figure", f"tiny chain, {CHAIN_CLIPS} clips of seed 101 -> {CHAIN_TEST_CLIPS} of seed 202: "
+                    f"L2 at 3 s {l2:.3f} m (constant velocity {constant_velocity['metrics']['l2_uniad_3s']:.3f}), derangement penalty "
+                    f"{penalty['mean']:+.3f} +- {penalty['se']:.3f} m, DAC {report['pdms_local']['DAC']:.3f} "
+                    f"(constant velocity {constant_velocity['pdms_local']['DAC']:.3f}), comfort {report['pdms_local']['C']:.3f}")  # fmt: skip
     assert l2 < constant_velocity["metrics"]["l2_uniad_3s"]
     assert report["pdms_local"]["DAC"] >= constant_velocity["pdms_local"]["DAC"]

@@ -14,13 +14,16 @@ os.environ.setdefault("DRIVELAW_CACHE", str(Path(__file__).parents[1] / ".pytest
 sys.path.insert(0, str(Path(__file__).parent))
 
 
-# Under pytest-xdist (the suite runs on 2 workers, see pyproject.toml) each worker gets its share
-# of the cores, so that two workers' torch threads do not fight over the same ones.
+# Under pytest-xdist (the suite runs on 2 workers, see pyproject.toml) each worker and the processes
+# it starts (notebook kernels, `drivelaw` and torchrun subprocesses) get the worker's share of the
+# cores: a process with more torch threads than that spins on cores the other worker needs.
 _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _workers > 1:
+    _share = max(1, len(os.sched_getaffinity(0)) // _workers)
+    os.environ["OMP_NUM_THREADS"] = str(_share)
     import torch
 
-    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // _workers))
+    torch.set_num_threads(_share)
 
 LONGEST_FIRST = ("test_tiny_chain_slow.py", "test_resume.py", "test_synth_world.py", "test_distributed.py",
                  "test_notebooks.py", "test_sweeps.py", "test_api.py")

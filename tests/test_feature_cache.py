@@ -312,7 +312,7 @@ def test_caching_one_synthetic_split_renders_that_split_only(tmp_path, monkeypat
 
 
 def test_feature_shards_of_another_schedule_are_refused():
-    from drivelaw.data.features import check_feature_provenance, feature_source_provenance
+    from drivelaw.lit.shard_provenance import check_feature_provenance, feature_source_provenance
 
     made = ChainedPlanner(preset="tiny", video_mode="frozen", sampling_steps=10)
     provenance = {"schema": "drivelaw.features/1", **feature_source_provenance(made)}

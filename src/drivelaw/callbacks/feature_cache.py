@@ -43,7 +43,6 @@ from drivelaw.data.features import (
     encode_features,
     feature_key,
     feature_sample,
-    feature_source_provenance,
 )
 from drivelaw.data.schema import SPLITS
 from drivelaw.data.writer import ShardSink, tar_writer
@@ -168,7 +167,10 @@ class DenoiseStepLatentCache(Callback):
             for path in old:
                 path.unlink(missing_ok=True)
         trainer.strategy.barrier("feature-cache-setup")
-        # Fingerprints of the models as the config built them, before the strategy moves or casts them.
+        # Fingerprints of the models as the config built them, before the strategy moves or casts them
+        # (imported here: the fingerprints import diffusers, which `import drivelaw.callbacks` need not).
+        from drivelaw.lit.shard_provenance import feature_source_provenance
+
         view = getattr(datamodule, "view", None)
         self.provenance = {
             "schema": FEATURE_SCHEMA,

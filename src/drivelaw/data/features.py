@@ -36,7 +36,7 @@ planning view (``history_frames``, ``width``, ``height``, ``future_poses``, ``fu
 and the trainer ``precision``. :class:`FeatureDataModule` takes the first sample's record as
 :attr:`~FeatureDataModule.provenance` and skips (and counts) samples whose record differs, naming the
 field; ``ChainedPlanner.setup`` refuses to train when the fields of :data:`PLANNER_FIELDS` are not
-its own (:func:`check_feature_provenance`).
+its own (:func:`drivelaw.lit.shard_provenance.check_feature_provenance`).
 
 The future-frame noise of the denoise step is drawn per sample key
 (``drivelaw.diffusion.keyed_noise``), so a sample's features do not depend on the batch, the rank
@@ -62,8 +62,7 @@ checked) but never runs.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -72,7 +71,6 @@ from drivelaw.data.datamodules import DerivedShardDataModule
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, ego_shape_of, encode_json, encode_npy
-from drivelaw.errors import ConfigError
 
 log = logging.getLogger("drivelaw.data")
 
@@ -118,70 +116,6 @@ def feature_key(clip_key: str, anchor_index: int | None) -> str:
     if "." in clip_key:
         raise ValueError(f"sample key {clip_key!r} must not contain '.' (WebDataset splits key and suffix there)")
     return clip_key if anchor_index is None else f"{clip_key}-a{int(anchor_index)}"
-
-
-def feature_source_provenance(planner: Any) -> dict:
-    """The :data:`PLANNER_FIELDS` of a ``ChainedPlanner``'s feature source, as they stand now."""
-    from drivelaw.models.fingerprint import fingerprint_config, model_fingerprint
-
-    hp, source = planner.hparams, planner.features
-    if hp.representation != "video":
-        return {"representation": hp.representation, "dit": model_fingerprint(source), "vae": None, "text_encoder": None,
-                "denoise_step": None, "sampling_steps": None, "blocks": None, "pool": None,
-                "future_latent_frames": None, "history_rate_hz": None, "sampling_shift": None, "schedule": None,
-                "feature_tokens": None, "constant_prompt": None}  # fmt: skip
-    dit = source.dit
-    dit_config = {**fingerprint_config(dit.transformer), "spatial_compression": dit.spatial_compression,
-                  "temporal_compression": dit.temporal_compression}  # fmt: skip
-    return {
-        "representation": "video",
-        "dit": model_fingerprint(dit, dit_config),
-        "vae": model_fingerprint(source.vae),
-        "text_encoder": model_fingerprint(source.text),
-        "denoise_step": int(source.denoise_step),
-        "sampling_steps": int(hp.sampling_steps),
-        "blocks": [int(b) for b in source.blocks],
-        "pool": int(source.pool),
-        "future_latent_frames": int(source.future_frames),
-        "history_rate_hz": float(source.history_rate_hz),
-        # The schedule the denoise step sits on (video generation's own): its config and shift rule.
-        "sampling_shift": None if source.sampling_shift is None else float(source.sampling_shift),
-        "schedule": asdict(source.sampler.schedule),
-        "feature_tokens": source.tokens,
-        "constant_prompt": source.constant_prompt,  # None (the batch's prompts) in caches written before it existed
-    }
-
-
-def check_feature_provenance(provenance: dict | None, planner: Any) -> None:
-    """Refuse feature shards (``provenance`` = their ``json["features"]``) of another feature source."""
-    if not provenance:
-        return
-    if provenance.get("schema") != FEATURE_SCHEMA:
-        raise ConfigError(
-            f"the data module's shards are {provenance.get('schema')!r}; ChainedPlanner reads {FEATURE_SCHEMA} "
-            "feature shards (drivelaw.data.FeatureDataModule) or clip shards (PlanningDataModule)"
-        )
-    if planner.hparams.video_mode != "frozen":
-        raise ConfigError(
-            f"video_mode={planner.hparams.video_mode!r} trains the Video DiT, which feature shards cannot: add "
-            "--config configs/ablations/video_mode_frozen.yaml (model.init_args.video_mode: frozen)"
-        )
-    mine = feature_source_provenance(planner)
-    differ = [name for name in PLANNER_FIELDS if provenance.get(name) != mine[name]]
-    if not differ:
-        return
-    wrong = "; ".join(f"{name} differs (shards: {provenance.get(name)}, this planner: {mine[name]})" for name in differ)
-    settings = [
-        f"--model.init_args.{PLANNER_FIELDS[name]}={'null' if provenance.get(name) is None else provenance[name]}".replace(" ", "")
-        for name in differ
-        if PLANNER_FIELDS[name] is not None
-    ]
-    fix = "rerun `drivelaw cache-features` with this model's config"
-    if any(PLANNER_FIELDS[name] is None for name in differ):
-        fix += " (a fingerprint differs: the cache was made with other weights or another model config)"
-    if settings:
-        fix += f", or train with the cache's settings: {' '.join(settings)}"
-    raise ConfigError(f"the feature shards were made by another feature source than this planner's: {wrong}. Fix: {fix}")
 
 
 def feature_provenance(meta: dict) -> dict:

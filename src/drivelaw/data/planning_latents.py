@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, fields
-from typing import Any
 
 import numpy as np
 import torch
@@ -56,7 +55,6 @@ from drivelaw.data.latents import typed_array
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, encode_json, encode_npy
-from drivelaw.errors import ConfigError
 
 log = logging.getLogger("drivelaw.data")
 
@@ -79,31 +77,6 @@ def check_same_provenance(found: dict, expected: dict) -> None:
     if other:
         differ = ", ".join(f"{k}={found.get(k)} (first shard: {expected.get(k)})" for k in other)
         raise SchemaError(f"planning latents of another provenance: {differ}; shards of two preprocess runs are mixed")
-
-
-def check_planner_provenance(record: dict, planner: Any) -> None:
-    """Refuse planning-latent shards that a ``ChainedPlanner`` would misread, saying which field and the fix."""
-    from drivelaw.models.fingerprint import model_fingerprint
-
-    hp = planner.hparams
-    if hp.representation != "video":
-        raise ConfigError(f"planning-latent shards feed the Video DiT; representation={hp.representation!r} reads clip shards")
-    source = planner.features
-    mine = {"vae": model_fingerprint(source.vae), "text_encoder": model_fingerprint(source.text),
-            "history_rate_hz": float(hp.history_rate_hz)}  # fmt: skip
-    differ = [name for name in mine if record.get(name) != mine[name]]
-    if differ:
-        wrong = "; ".join(f"{name} differs (shards: {record.get(name)}, this planner: {mine[name]})" for name in differ)
-        raise ConfigError(
-            f"the planning-latent shards were made by another model: {wrong}. Fix: rerun `drivelaw preprocess` "
-            "with this run's config (model preset / pretrained folder)"
-        )
-    if hp.video_mode != "frozen" and not record.get("future_frames"):
-        raise ConfigError(
-            f"video_mode={hp.video_mode!r} trains the Video DiT on future frames, and these shards have no "
-            "future_latent.npy: rerun `drivelaw preprocess` with --data.init_args.with_future_frames=true "
-            "(or use video_mode: frozen)"
-        )
 
 
 def read_provenance(urls: list[str]) -> dict:

@@ -462,13 +462,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         provenance = getattr(getattr(self._trainer, "datamodule", None), "provenance", None)
         if provenance is None:
             return
-        from drivelaw.data.planning_latents import PLANNING_LATENT_SCHEMA, check_planner_provenance
+        from drivelaw.data.planning_latents import PLANNING_LATENT_SCHEMA
+        from drivelaw.lit.shard_provenance import check_feature_provenance, check_planning_latent_provenance
 
         if provenance.get("schema") == PLANNING_LATENT_SCHEMA:
-            check_planner_provenance(provenance, self)
+            check_planning_latent_provenance(provenance, self)
         else:
-            from drivelaw.data.features import check_feature_provenance
-
             check_feature_provenance(provenance, self)
 
     def on_fit_start(self) -> None:

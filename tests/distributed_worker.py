@@ -129,6 +129,9 @@ def main() -> None:
     for case in CASES:
         (out / f"{case}-rank{rank}.json").write_text(json.dumps(run_case(case, rank, world)))
     (out / f"meta-rank{rank}.json").write_text(json.dumps(meta_case(rank, world)))
+    # Both ranks done before either tears gloo down: a rank that exits while its peer still has work
+    # in flight aborted once ("terminate called without an active exception", exit -6) under load.
+    dist.barrier()
     dist.destroy_process_group()
 
 

@@ -17,6 +17,7 @@ from drivelaw.models.vae_losses import (
     detail_weighted_l1,
     haar_dwt3d,
     hinge_discriminator_loss,
+    local_contrast,
     video_dwt_loss,
 )
 
@@ -126,6 +127,15 @@ def test_detail_weighted_l1_weighs_an_object_above_the_background():
     assert detail_weighted_l1(lamp_lost, target, 0.0).item() == pytest.approx(detail_weighted_l1(background_off, target, 0.0).item(), rel=1e-4)
     assert detail_weighted_l1(lamp_lost, target, 4.0) > 2 * detail_weighted_l1(background_off, target, 4.0)
     assert detail_weighted_l1(target, target, 4.0) == 0
+
+
+def test_local_contrast_is_the_distance_from_the_mean_of_the_replicate_padded_window():
+    video = torch.rand(2, 3, 4, 20, 36, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    frames = video.transpose(1, 2).reshape(8, 3, 20, 36)
+    window_mean = torch.nn.functional.avg_pool2d(torch.nn.functional.pad(frames, (4, 4, 4, 4), mode="replicate"), 9, stride=1)
+    expected = (frames - window_mean).abs().sum(dim=1, keepdim=True).reshape(2, 4, 1, 20, 36).transpose(1, 2)
+    torch.testing.assert_close(local_contrast(video), expected, rtol=0, atol=1e-5)
+    assert local_contrast(torch.full((1, 3, 2, 16, 16), 0.3)).abs().max() < 1e-6  # flat: zero
 
 
 def test_detail_psnr_scores_the_object_pixels_only():

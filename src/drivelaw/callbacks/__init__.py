@@ -1,4 +1,4 @@
-"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers, the skip and out-of-memory reports."""
+"""Lightning callbacks: prediction writers, noise reinjection, feature caches, test reports, loggers, the skip and out-of-memory reports, a step-counting progress bar."""
 
 from drivelaw.callbacks.evaluation import PlanningMetricsReport, VideoMetricsReport
 from drivelaw.callbacks.feature_cache import DenoiseStepLatentCache
@@ -6,6 +6,7 @@ from drivelaw.callbacks.loggers import FVDLogger, TrajectoryPlotLogger
 from drivelaw.callbacks.noise_reinjection import NoiseReinjection
 from drivelaw.callbacks.oom_report import OOMReport
 from drivelaw.callbacks.planning_writer import PlanningPredictionWriter
+from drivelaw.callbacks.progress import StepRichProgressBar, StepTQDMProgressBar
 from drivelaw.callbacks.skip_report import SkipReport
 from drivelaw.callbacks.video_writer import VideoPredictionWriter
 
@@ -17,6 +18,8 @@ __all__ = [
     "PlanningMetricsReport",
     "PlanningPredictionWriter",
     "SkipReport",
+    "StepRichProgressBar",
+    "StepTQDMProgressBar",
     "TrajectoryPlotLogger",
     "VideoMetricsReport",
     "VideoPredictionWriter",

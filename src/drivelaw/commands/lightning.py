@@ -28,6 +28,8 @@ What this subclass adds to LightningCLI:
   such as ``action_noise_scale`` or ``denoise_step`` could not be changed against a checkpoint);
   options the checkpoint's model class lacks (a planner's, given before a baseline overlay) are
   left out, as jsonargparse leaves them out when a later ``--config`` changes the class;
+- the default progress bar counts the fit's steps (``step: 193/200``,
+  :mod:`drivelaw.callbacks.progress`); a bar given in ``trainer.callbacks`` is used as it is;
 - the checkpoint (fit) and the prediction folder (predict) are printed at the end.
 """
 
@@ -303,6 +305,17 @@ class DriveLawCLI(LightningCLI):
                 super().instantiate_classes()
         except (FileNotFoundError, ValueError) as error:
             raise StartupError(root_cause(error)) from error
+
+    def instantiate_trainer(self, **kwargs) -> L.Trainer:
+        from lightning.pytorch.callbacks import ProgressBar
+
+        from drivelaw.callbacks.progress import use_step_progress_bar
+
+        trainer = super().instantiate_trainer(**kwargs)
+        configured = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+        if not any(isinstance(callback, ProgressBar) for callback in configured):
+            use_step_progress_bar(trainer)  # the default bar, counting steps (every stage is step-limited)
+        return trainer
 
     # -- after the run ---------------------------------------------------------------------------
 

@@ -143,6 +143,7 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
     import lightning as L
     import torch
 
+    from drivelaw.callbacks.progress import step_progress_bar
     from drivelaw.data.datamodules import VideoClipDataModule
     from drivelaw.data.synth.render import OBJECT_CLASSES
     from drivelaw.lit.vae import VideoAutoencoder
@@ -165,7 +166,7 @@ def train_synthetic_vae(preset: str, recipe: SyntheticVAE, out: Path) -> dict:
         seed=recipe.seed,
     )
     common = dict(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_model_summary=False, default_root_dir=str(out))
-    trainer = L.Trainer(max_steps=recipe.steps, limit_val_batches=0, **common)
+    trainer = L.Trainer(max_steps=recipe.steps, limit_val_batches=0, callbacks=[step_progress_bar()], **common)
     with torch.random.fork_rng():
         torch.manual_seed(recipe.seed)
         trainer.fit(model, datamodule=data)

@@ -1,0 +1,51 @@
+"""Progress bars that count a step-limited fit's steps.
+
+Every stage config bounds its fit by ``max_steps`` (``max_epochs: -1``), while Lightning's bars count
+the batches of one epoch: on the README's main job (16 scenes, batch 2) the bar restarts every few
+steps, and the rich bar reads "Epoch 24/-2" (``max_epochs - 1``). These bars put ``step: 193/200``
+in front of the metrics and drop the "/-2"; everything else is Lightning's bar as it is.
+"""
+
+from __future__ import annotations
+
+from lightning.pytorch.callbacks import ProgressBar, RichProgressBar, TQDMProgressBar
+from lightning.pytorch.callbacks.progress.rich_progress import _RICH_AVAILABLE
+
+
+class _StepCount:
+    """Adds the optimizer step out of ``max_steps`` to a bar's metrics while fitting."""
+
+    def get_metrics(self, trainer, pl_module) -> dict:
+        items = super().get_metrics(trainer, pl_module)
+        if trainer.state.fn == "fit" and trainer.max_steps > 0:
+            items = {"step": f"{trainer.global_step}/{trainer.max_steps}", **items}
+        return items
+
+
+class StepTQDMProgressBar(_StepCount, TQDMProgressBar):
+    """Lightning's tqdm bar with the step count."""
+
+
+class StepRichProgressBar(_StepCount, RichProgressBar):
+    """Lightning's rich bar with the step count, and "Epoch N" without "/-2" when no epoch limit is set."""
+
+    def _get_train_description(self, current_epoch: int) -> str:
+        max_epochs = self.trainer.max_epochs
+        if max_epochs is not None and max_epochs < 0:
+            return f"{f'Epoch {current_epoch}':{len(self.validation_description)}}"  # padded as Lightning pads it
+        return super()._get_train_description(current_epoch)
+
+
+def step_progress_bar() -> ProgressBar:
+    """The bar Lightning would choose (rich when installed, else tqdm), with the step count."""
+    return StepRichProgressBar() if _RICH_AVAILABLE else StepTQDMProgressBar()
+
+
+def use_step_progress_bar(trainer) -> None:
+    """Swap the default bar the trainer made for :func:`step_progress_bar`; a configured bar is kept.
+
+    Call it only when no progress bar was configured (the trainer adds its own then).
+    """
+    bar = trainer.progress_bar_callback
+    if type(bar) in (RichProgressBar, TQDMProgressBar):
+        trainer.callbacks[trainer.callbacks.index(bar)] = step_progress_bar()

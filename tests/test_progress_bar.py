@@ -50,6 +50,8 @@ def test_an_epoch_limited_fit_keeps_lightnings_epoch_total(tmp_path):
 def test_the_cli_swaps_only_the_default_bar(tmp_path):
     root = [f"--trainer.default_root_dir={tmp_path}"]
     assert type(DriveLawCLI(args=[*BORING, *root], run=False).trainer.progress_bar_callback) is type(step_progress_bar())
+    beside_other_callbacks = DriveLawCLI(args=[*BORING, *root, "--trainer.callbacks+=LearningRateMonitor"], run=False).trainer
+    assert type(beside_other_callbacks.progress_bar_callback) is type(step_progress_bar())  # as the stage configs have them
     configured = DriveLawCLI(args=[*BORING, *root, "--trainer.callbacks+=TQDMProgressBar"], run=False).trainer
     assert type(configured.progress_bar_callback) is TQDMProgressBar
     assert DriveLawCLI(args=[*BORING, *root, "--trainer.enable_progress_bar=false"], run=False).trainer.progress_bar_callback is None

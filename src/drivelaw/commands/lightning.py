@@ -311,8 +311,9 @@ class DriveLawCLI(LightningCLI):
 
         from drivelaw.callbacks.progress import use_step_progress_bar
 
+        # Read before the trainer is built: LightningCLI hands it this very list, which it extends.
+        configured = list(self._get(self.config_init, "trainer", default={}).get("callbacks") or [])
         trainer = super().instantiate_trainer(**kwargs)
-        configured = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
         if not any(isinstance(callback, ProgressBar) for callback in configured):
             use_step_progress_bar(trainer)  # the default bar, counting steps (every stage is step-limited)
         return trainer

@@ -42,9 +42,10 @@ def step_progress_bar() -> ProgressBar:
 
 
 def use_step_progress_bar(trainer) -> None:
-    """Swap the default bar the trainer made for :func:`step_progress_bar`; a configured bar is kept.
+    """Swap the bar the trainer made itself for :func:`step_progress_bar`; a subclass is left alone.
 
-    Call it only when no progress bar was configured (the trainer adds its own then).
+    A configured ``RichProgressBar`` or ``TQDMProgressBar`` looks the same as the trainer's own, so
+    the caller checks the configuration first (``DriveLawCLI.instantiate_trainer``).
     """
     bar = trainer.progress_bar_callback
     if type(bar) in (RichProgressBar, TQDMProgressBar):

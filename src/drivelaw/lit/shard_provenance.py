@@ -22,11 +22,8 @@ if TYPE_CHECKING:
 def feature_source_provenance(planner: ChainedPlanner) -> dict:
     """The :data:`PLANNER_FIELDS` of a ``ChainedPlanner``'s feature source, as they stand now."""
     hp, source = planner.hparams, planner.features
-    if hp.representation != "video":
-        return {"representation": hp.representation, "dit": model_fingerprint(source), "vae": None, "text_encoder": None,
-                "denoise_step": None, "sampling_steps": None, "blocks": None, "pool": None,
-                "future_latent_frames": None, "history_rate_hz": None, "sampling_shift": None, "schedule": None,
-                "feature_tokens": None, "constant_prompt": None}  # fmt: skip
+    if hp.representation != "video":  # no video fields: every other one None
+        return {**dict.fromkeys(PLANNER_FIELDS), "representation": hp.representation, "dit": model_fingerprint(source)}
     dit = source.dit
     dit_config = {**fingerprint_config(dit.transformer), "spatial_compression": dit.spatial_compression,
                   "temporal_compression": dit.temporal_compression}  # fmt: skip

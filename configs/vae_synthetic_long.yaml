@@ -2,7 +2,7 @@
 # Stack after configs/tiny.yaml: `vae: synthetic`'s recipe (drivelaw.lit.vae_cache.SyntheticVAE)
 # through the CLI, from scratch, on more scenes, at a lower rate and for as long as a GPU allows.
 # The 400-step `vae: synthetic` keeps no more of the vehicles, signals and stop lines than one mean
-# colour per latent cell (README, "Where the scene is lost"); that is what this run is for:
+# colour per latent cell (docs/tiny_chain.md, section 3); that is what this run is for:
 #   drivelaw fit --config configs/stage0_vae.yaml --config configs/tiny.yaml --config configs/vae_synthetic_long.yaml \
 #       --trainer.accelerator=gpu
 #   drivelaw export --ckpt outputs/tiny/stage0/drivelaw/<run>/checkpoints/last.ckpt --out outputs/tiny/vae_long

@@ -32,8 +32,8 @@ planners the paired derangement penalty at 3 s (i -> i + 1) with its standard er
     python scripts/feature_shard_loop.py --features outputs/tiny/features --kind latents --clips ... --vae DIR
 
 ``--clips`` names the synthetic shard folders of the train and test clips (for ``pixels`` and
-``latents``: their first ``history`` frames are decoded from the mp4s). The numbers in the README's
-"Where the tiny chain stands" that name this script came from it; its planner is the CLI's recipe
+``latents``: their first ``history`` frames are decoded from the mp4s). The numbers in docs/tiny_chain.md
+(section 2) that name this script came from it; its planner is the CLI's recipe
 in another data order and noise stream (1.352 m at 3 s here, 1.366-1.402 m through the CLI).
 """
 

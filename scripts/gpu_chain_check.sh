@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The tiny chain's open question on one GPU: does a VAE trained long enough to keep the vehicles,
-# lamps and stop lines give the planner features it relies on? (README, "Where the scene is lost")
+# lamps and stop lines give the planner features it relies on? (docs/tiny_chain.md, sections 2-3)
 #
 #   scripts/gpu_chain_check.sh vae   WORK REPORT            # train, export and score the long VAE
 #   scripts/gpu_chain_check.sh chain WORK REPORT VAE_DIR    # the README's chain on that VAE

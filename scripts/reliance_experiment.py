@@ -14,7 +14,7 @@ features, each with its standard error. Features are computed once through
 ``--source``: ``dit`` (the Video DiT's block features, ``--tokens``, ``--blocks``), ``latents`` (the
 VAE's latents of the history frames) or ``pixels`` (16x16 patches). ``--feature-norm`` fits the
 planner's own ``FeatureNormalizer``. Clips render at ``--fps`` (2 Hz: the planning view's own rate,
-3.5x faster than 8 Hz) into ``--cache``. The README's table "Where the tiny chain stands" came
+3.5x faster than 8 Hz) into ``--cache``. The table of docs/tiny_chain.md, section 4, came
 from this loop (2048 / 512 clips, 1500 steps). ``drivelaw cache-features`` + ``fit`` + ``test``
 is the same measurement through the CLI.
 """

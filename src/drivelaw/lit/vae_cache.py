@@ -52,7 +52,7 @@ class SyntheticVAE:
     1500-step one 14.3 dB, what keeping only each 16 x 16 / 8 x 8 cell's mean colour scores (12.8 /
     14.0 dB; the shards' mp4 codec: 26.2 dB). Weighting the object pixels 21x in the L1 loss
     (an in-memory copy of this recipe, 400 steps) moved them by -0.2 to +0.5 dB
-    (``scripts/vae_objects.py``; README, "Where the scene is lost"), and 2048 scenes at 3e-4 reach
+    (``scripts/vae_objects.py``; docs/tiny_chain.md, section 3), and 2048 scenes at 3e-4 reach
     14.6 dB after 3500 steps. ``configs/vae_synthetic_long.yaml`` runs this recipe through the CLI
     for 20000 steps (a GPU run).
     """

@@ -2,7 +2,7 @@
 
 On the synthetic world the Action DiT, fed raw ego status beside the scene features, plans worse
 from ego status than NAVSIM's Ego Status MLP with standardized inputs and a kinematic plan to
-correct (README, "Where the scene is lost": 1.38 m against 1.20 m at 3 s). :class:`EgoPrior` is
+correct (docs/tiny_chain.md, section 2: 1.38 m against 1.20 m at 3 s). :class:`EgoPrior` is
 that ego pathway as a module: the kinematic plan (present velocity, a present braking kept until
 standstill) plus an :class:`~drivelaw.models.baselines.EgoStatusMLP` correction read from
 standardized velocity and acceleration. ``ChainedPlanner(ego_prior=True)`` trains it with its own

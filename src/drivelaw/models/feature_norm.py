@@ -5,7 +5,7 @@ per-position constant (the mean road, sky and verge at each token). The Action D
 LayerNorm keeps that constant, so the planner can treat the features as a bias and plan from ego
 status alone. ``(feature - mean) / std`` with one mean and std per (token, channel) of each level,
 fitted on training features like :class:`~drivelaw.models.trajectory_norm.TrajectoryNormalizer`,
-removes it. Measured on the synthetic world (README, "Where the tiny chain stands"): the same VAE
+removes it. Measured on the synthetic world (docs/tiny_chain.md, section 4): the same VAE
 latents went from a derangement penalty of +0.01 +- 0.01 m to +0.11 +- 0.03 m; per channel alone
 (statistics shared over tokens) did not help (+0.01 +- 0.01 m).
 

@@ -8,7 +8,7 @@ hold nothing" apart from "the planner cannot use what they hold". Measured on th
 (train seed 101, 2048 clips; held-out seed 202, 512 clips; tiny Action DiT, 1500 steps at batch 32):
 16-pixel patches plan 1.39 m at 3 s against 1.46 m of an ego-status MLP, with a derangement
 penalty of +0.20 +- 0.04 m, where the latents of a 16x tiny VAE trained on reconstruction give
-+0.005 +- 0.013 m (README, "Where the tiny chain stands").
++0.005 +- 0.013 m (docs/tiny_chain.md, section 4).
 """
 
 from __future__ import annotations

@@ -8,8 +8,9 @@ import pytest
 
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.synth import make_scene
+from drivelaw.data.synth.dynamics import simulate
 from drivelaw.data.synth.events import EVENT_SCENARIOS, NO_EVENTS, EventMix, events_between
-from drivelaw.data.synth.world import build_world, simulate
+from drivelaw.data.synth.world import build_world
 
 
 def only(kind: str) -> EventMix:

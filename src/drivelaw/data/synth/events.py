@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from drivelaw.data.synth.world import Trajectory
+from drivelaw.data.synth.dynamics import Trajectory
 
 EVENT_SCENARIOS = ("red_light_stop", "lead_brake", "cross_traffic", "curve_at_speed")
 """Kinds of clip :class:`EventMix` can build around an event."""

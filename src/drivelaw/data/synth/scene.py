@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivelaw.data.schema import SYNTHETIC_EGO, EgoShape
+from drivelaw.data.synth.dynamics import simulate
 from drivelaw.data.synth.events import EventMix, detect_events, event_scenario
 from drivelaw.data.synth.render import VARIANTS, WEATHERS, Camera, Renderer, RenderParams, make_look
-from drivelaw.data.synth.world import SCENARIO_KEYS, World, WorldParams, build_world, simulate
+from drivelaw.data.synth.world import SCENARIO_KEYS, World, WorldParams, build_world
 
 LOOK_KEYS = ("variant", "weather")
 """Scenario keys that choose the picture only; see :func:`make_scene`."""

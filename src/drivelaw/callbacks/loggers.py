@@ -29,8 +29,9 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import move_data_to_device, rank_zero_info
 
-from drivelaw.callbacks.evaluation import build_frechet_metrics, frechet_result, plan_of
+from drivelaw.callbacks.planning_report import plan_of
 from drivelaw.callbacks.planning_writer import draw_bev
+from drivelaw.callbacks.video_report import build_frechet_metrics, frechet_result
 from drivelaw.callbacks.video_writer import side_by_side, to_uint8_frames
 from drivelaw.data.video_codec import encode_mp4
 

@@ -1,6 +1,7 @@
 """The README's main job, shrunk: fit -> checkpoint -> predict -> export through `drivelaw`."""
 
 import json
+import warnings
 from pathlib import Path
 
 import pytest
@@ -63,7 +64,11 @@ def test_fit_writes_under_the_stage_folder_and_prints_the_checkpoint(run, capsys
 def test_predict_writes_side_by_side_mp4s_and_a_json(run, capsys):
     root, base = run
     checkpoint = next(root.rglob("last.ckpt"))
-    assert main(["predict", *base, f"--ckpt_path={checkpoint}", "--trainer.logger=false"]) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["predict", *base, f"--ckpt_path={checkpoint}", "--trainer.logger=false"]) == 0
+    # The fit's checkpoint folder is not predict's: ModelCheckpoint's warning about it says nothing here.
+    assert not [w for w in caught if "dirpath has changed" in str(w.message)]
     folder = root / "stage2" / "predictions"
     assert f"predictions: {folder}" in capsys.readouterr().out
     record = json.loads((folder / "predictions.json").read_text())

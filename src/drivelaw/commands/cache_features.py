@@ -48,12 +48,12 @@ length, naming the field. The DiT is built but never runs.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 import warnings
 from dataclasses import fields
 from pathlib import Path
 
+from drivelaw.commands.logging_setup import configure_logging
 from drivelaw.data.schema import SPLITS
 
 OVERRIDE_PREFIXES = ("--model", "--data", "--trainer", "--seed_everything")
@@ -200,7 +200,7 @@ def cache_features_main(argv: list[str]) -> int:
 
 
 def main() -> int:  # pragma: no cover - `python -m drivelaw.commands.cache_features`
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging()
     return cache_features_main(sys.argv[1:])
 
 

@@ -318,6 +318,15 @@ class DriveLawCLI(LightningCLI):
             use_step_progress_bar(trainer)  # the default bar, counting steps (every stage is step-limited)
         return trainer
 
+    # -- before the run --------------------------------------------------------------------------
+
+    def before_validate(self) -> None:
+        # These commands save no checkpoint, and each run has a logger folder of its own, so
+        # ModelCheckpoint's warning that the folder differs from the checkpoint's tells nothing.
+        warnings.filterwarnings("ignore", message="The dirpath has changed from", category=UserWarning)
+
+    before_test = before_predict = before_validate
+
     # -- after the run ---------------------------------------------------------------------------
 
     def after_fit(self) -> None:

@@ -8,9 +8,10 @@ kind imports the other's stack.
 
 from __future__ import annotations
 
-import logging
 import sys
 from collections.abc import Callable
+
+from drivelaw.commands.logging_setup import configure_logging
 
 
 def data_main(argv: list[str]) -> int:
@@ -81,7 +82,7 @@ USAGE = """usage: drivelaw {{{commands}}} ...
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging()
     commands = (*LIGHTNING_COMMANDS, *TOOLS)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE.format(commands=", ".join(commands)))

@@ -31,7 +31,6 @@ first), so shards of two runs never mix.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -39,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from drivelaw.commands.logging_setup import configure_logging
 from drivelaw.commands.shard_encoding import (
     BatchedEncoder,
     UsageError,
@@ -253,7 +253,7 @@ def preprocess_main(argv: list[str]) -> int:
 
 
 def main() -> int:  # pragma: no cover - `python -m drivelaw.commands.preprocess`
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging()
     return preprocess_main(sys.argv[1:])
 
 

@@ -102,11 +102,20 @@ def build_vae(
     if folder is not None and _is_meta(device):
         autoencoder = _structure_only(AutoencoderKLLTXVideo, folder)
     elif folder is not None:
-        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder, local_files_only=True, torch_dtype=dtype))
+        return VideoVAE(AutoencoderKLLTXVideo.from_pretrained(folder, torch_dtype=dtype, **_diffusers_loading()))
     else:
         with torch.device(device) if device is not None else nullcontext():
             autoencoder = AutoencoderKLLTXVideo(**preset.vae)
     return VideoVAE(autoencoder if dtype is None else autoencoder.to(dtype))
+
+
+def _diffusers_loading() -> dict[str, bool]:
+    """``from_pretrained`` keywords of a diffusers model: local files only, and low-CPU-memory
+    loading only where accelerate is installed (without it diffusers falls back and warns at every
+    load, which on a CPU install is every run)."""
+    from diffusers.utils import is_accelerate_available
+
+    return {"local_files_only": True, "low_cpu_mem_usage": is_accelerate_available()}
 
 
 def build_dit(
@@ -121,7 +130,7 @@ def build_dit(
         if _is_meta(device):
             transformer = _structure_only(LTXVideoTransformer3DModel, folder)
         else:
-            transformer = LTXVideoTransformer3DModel.from_pretrained(folder, local_files_only=True)
+            transformer = LTXVideoTransformer3DModel.from_pretrained(folder, **_diffusers_loading())
     else:
         with torch.device(device) if device is not None else nullcontext():
             transformer = LTXVideoTransformer3DModel(**preset.transformer)

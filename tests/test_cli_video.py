@@ -28,12 +28,14 @@ def run(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     base = ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"), *SHRINK,
             f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}"]
-    assert main(["fit", *base]) == 0
-    return root, base
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["fit", *base]) == 0
+    return root, base, [str(w.message) for w in caught]
 
 
 def test_fit_writes_the_skip_ledger_of_each_epoch(run):
-    root, _ = run
+    root, _, _ = run
     ledgers = list(root.rglob("skipped.json"))
     assert len(ledgers) == 1, ledgers
     records = json.loads(ledgers[0].read_text())
@@ -41,8 +43,13 @@ def test_fit_writes_the_skip_ledger_of_each_epoch(run):
     assert all(record["skipped"] == 0 and record["seen"] > 0 for record in records)
 
 
+def test_fit_does_not_warn_that_the_frozen_models_are_in_eval_mode(run):
+    _, _, warned = run
+    assert not [message for message in warned if "in eval mode" in message]
+
+
 def test_fit_writes_a_checkpoint_under_the_root_dir(run):
-    root, _ = run
+    root, _, _ = run
     assert list(root.rglob("last.ckpt")), f"no checkpoint under {root}"
     assert list(root.rglob("wandb/offline-run-*")), "W&B must log offline on the tiny overlay"
 
@@ -56,13 +63,13 @@ def test_a_finished_command_ends_its_wandb_run(run):
 
 
 def test_fit_writes_under_the_stage_folder_and_prints_the_checkpoint(run, capsys):
-    root, _ = run
+    root, _, _ = run
     checkpoints = list(root.rglob("last.ckpt"))
     assert checkpoints and all(path.is_relative_to(root / "stage2") for path in checkpoints)
 
 
 def test_predict_writes_side_by_side_mp4s_and_a_json(run, capsys):
-    root, base = run
+    root, base, _ = run
     checkpoint = next(root.rglob("last.ckpt"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -81,7 +88,7 @@ def test_predict_writes_side_by_side_mp4s_and_a_json(run, capsys):
 
 
 def test_export_writes_a_diffusers_pipeline_folder(run, tmp_path):
-    root, _ = run
+    root, _, _ = run
     checkpoint = next(root.rglob("last.ckpt"))
     assert main(["export", "--ckpt", str(checkpoint), "--out", str(tmp_path / "out")]) == 0
     assert (tmp_path / "out" / "model_index.json").is_file()
@@ -99,7 +106,7 @@ def resolved_model_args(*argv) -> dict:
 
 
 def test_stage3_auto_finds_the_stage2_checkpoint_of_the_same_root(run):
-    root, _ = run
+    root, _, _ = run
     newest = max(root.rglob("last*.ckpt"), key=lambda p: p.stat().st_mtime)
     args = resolved_model_args("--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
                                f"--trainer.default_root_dir={root}")
@@ -107,7 +114,7 @@ def test_stage3_auto_finds_the_stage2_checkpoint_of_the_same_root(run):
 
 
 def test_run_dir_moves_the_run_but_auto_still_finds_the_stage2_checkpoint(run, tmp_path):
-    root, _ = run
+    root, _, _ = run
     newest = max(root.rglob("last*.ckpt"), key=lambda p: p.stat().st_mtime)
     cli = ResolveOnly(args=["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
                             f"--trainer.default_root_dir={root}", f"--run_dir={tmp_path / 'sweep' / 'run-0'}"], run=False)
@@ -124,7 +131,7 @@ class ParseOnly(DriveLawCLI):
 
 
 def test_model_arguments_on_the_command_line_win_over_the_checkpoints_hyperparameters(run):
-    root, base = run
+    root, base, _ = run
     checkpoint = next(root.rglob("last.ckpt"))
     saved = torch.load(checkpoint, weights_only=True)["hyper_parameters"]
     stage2 = ["test", "--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml"), f"--ckpt_path={checkpoint}"]

@@ -320,6 +320,12 @@ class DriveLawCLI(LightningCLI):
 
     # -- before the run --------------------------------------------------------------------------
 
+    def before_fit(self) -> None:
+        from lightning.pytorch.utilities.warnings import PossibleUserWarning
+
+        # The frozen VAE and T5 (and a frozen Video DiT) stay in eval mode on purpose: no dropout.
+        warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode", category=PossibleUserWarning)
+
     def before_validate(self) -> None:
         # These commands save no checkpoint, and each run has a logger folder of its own, so
         # ModelCheckpoint's warning that the folder differs from the checkpoint's tells nothing.

@@ -106,7 +106,8 @@ def build_vae(
     else:
         with torch.device(device) if device is not None else nullcontext():
             autoencoder = AutoencoderKLLTXVideo(**preset.vae)
-    return VideoVAE(autoencoder if dtype is None else autoencoder.to(dtype))
+    # Random weights are float32 already; diffusers 0.43 warns at every ``to(dtype)``, a no-op included.
+    return VideoVAE(autoencoder if dtype in (None, torch.float32) else autoencoder.to(dtype))
 
 
 def _diffusers_loading() -> dict[str, bool]:

@@ -59,3 +59,18 @@ def test_random_vae_weights_in_float32_are_not_cast_again():
         vae = build_vae(video_preset("tiny"), dtype=torch.float32)
     assert next(vae.parameters()).dtype == torch.float32
     assert not records, [record.getMessage() for record in records]
+
+
+def test_the_run_folder_exists_before_the_logger_that_writes_there_is_built(tmp_path):
+    """W&B warns "git root ... does not exist" when its folder is not there yet at ``wandb.init``."""
+    from drivelaw.commands.lightning import DriveLawCLI
+
+    root = tmp_path / "not" / "there"
+    cli = DriveLawCLI(
+        args=["--model", "lightning.pytorch.demos.boring_classes.BoringModel",
+              "--data", "lightning.pytorch.demos.boring_classes.BoringDataModule",
+              f"--trainer.default_root_dir={root}", "--trainer.logger=lightning.pytorch.loggers.CSVLogger",
+              "--trainer.logger.init_args.save_dir=."],
+        run=False,
+    )  # fmt: skip
+    assert root.is_dir() and cli.trainer.logger.save_dir == str(root)

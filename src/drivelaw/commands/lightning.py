@@ -182,6 +182,7 @@ class DriveLawCLI(LightningCLI):
             init_args = getattr(logger, "init_args", None)
             if init_args is not None and "save_dir" in init_args and init_args["save_dir"] in (None, "."):
                 init_args["save_dir"] = str(root)
+                root.mkdir(parents=True, exist_ok=True)  # W&B warns of a folder that is not there yet
 
     def check_data_paths(self) -> None:
         """Before any model is built: the shard patterns this command reads match files, and the

@@ -37,7 +37,9 @@ def prompt_tokenizer():
     tokenizer.pre_tokenizer = pre_tokenizers.Sequence(
         [pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation(), pre_tokenizers.Digits(individual_digits=True)]
     )
-    tokenizer.train_from_iterator(prompt_vocabulary(), trainers.WordLevelTrainer(special_tokens=list(SPECIAL_TOKENS)))
+    # A bar of its own on a tty would read "Pre-processing sequences ... 0 / 0" in every tiny run's output.
+    trainer = trainers.WordLevelTrainer(special_tokens=list(SPECIAL_TOKENS), show_progress=False)
+    tokenizer.train_from_iterator(prompt_vocabulary(), trainer)
     eos = tokenizer.token_to_id("</s>")
     tokenizer.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", eos)])
     return PreTrainedTokenizerFast(tokenizer_object=tokenizer, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")

@@ -74,8 +74,8 @@ def test_predict_writes_side_by_side_mp4s_and_a_json(run, capsys):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert main(["predict", *base, f"--ckpt_path={checkpoint}", "--trainer.logger=false"]) == 0
-    # The fit's checkpoint folder is not predict's: ModelCheckpoint's warning about it says nothing here.
-    assert not [w for w in caught if "dirpath has changed" in str(w.message)]
+    # Neither the fit's other checkpoint folder nor the stream's missing sampler indices matter to predict.
+    assert not [w for w in caught if "dirpath has changed" in str(w.message) or "batch indices" in str(w.message)]
     folder = root / "stage2" / "predictions"
     assert f"predictions: {folder}" in capsys.readouterr().out
     record = json.loads((folder / "predictions.json").read_text())

@@ -332,7 +332,12 @@ class DriveLawCLI(LightningCLI):
         # ModelCheckpoint's warning that the folder differs from the checkpoint's tells nothing.
         warnings.filterwarnings("ignore", message="The dirpath has changed from", category=UserWarning)
 
-    before_test = before_predict = before_validate
+    before_test = before_validate
+
+    def before_predict(self) -> None:
+        self.before_validate()
+        # Shards stream (an IterableDataset: no sampler indices); the writers name each example by its key.
+        warnings.filterwarnings("ignore", message="Couldn't infer the batch indices", category=UserWarning)
 
     # -- after the run ---------------------------------------------------------------------------
 

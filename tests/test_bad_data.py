@@ -139,3 +139,29 @@ def test_with_two_workers_the_error_names_the_truly_worst_shard(tmp_path):
     stream, loader = workers_stream(tmp_path / "again", {0: 3, 3: 6}, max_skip_fraction=0.5)
     for _ in range(2):  # each pass counts afresh
         assert len(list(loader)) == 31 and stream.skips.skipped == 9
+
+
+def test_on_several_ranks_a_rank_warns_and_skip_report_stops_them_all_at_the_same_batch(tmp_path, caplog):
+    """A rank that raised alone would leave the others waiting in their next collective: with
+    ``SkipReport`` on several ranks the streams only warn, and the callback decides on the sum."""
+    from types import SimpleNamespace
+
+    from drivelaw.callbacks import SkipReport
+
+    stream, loader = workers_stream(tmp_path, {0: 5}, max_skip_fraction=0.1)
+    trainer = SimpleNamespace(world_size=2, datamodule=SimpleNamespace(datasets={"train": stream}), log_dir=str(tmp_path),
+                              default_root_dir=str(tmp_path), is_global_zero=True, logger=None, current_epoch=0,
+                              global_step=3, strategy=SimpleNamespace(root_device="cpu", reduce=lambda t, reduce_op: 2 * t))  # fmt: skip
+    report = SkipReport(check_every_n_batches=2)
+    report.setup(trainer, None, "fit")
+    assert stream.skips.collective
+    with caplog.at_level("WARNING", logger="drivelaw.data"):
+        keys = [item["key"] for item in loader]  # 5 bad of 40 on this rank: over the limit, no error
+    assert len(keys) == 35 and "on this rank were bad" in caplog.text
+    report.on_train_batch_end(trainer, None, None, None, 0)  # not a judging batch
+    with pytest.raises(TooManyBadSamples, match=r"10 of 80 samples on all ranks"):  # the reduce doubles the counts
+        report.on_train_batch_end(trainer, None, None, None, 1)
+    assert report.state_dict()["records"][0]["skipped"] == 10  # kept in the checkpoint for a resumed run
+    resumed = SkipReport()
+    resumed.load_state_dict(report.state_dict())
+    assert resumed.records == report.records

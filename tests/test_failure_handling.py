@@ -131,3 +131,10 @@ def test_a_sharded_checkpoint_replaced_midway_is_put_back_whole(tmp_path, monkey
     assert not target.exists()
     assert newest_checkpoint(tmp_path) == target  # --ckpt_path last puts the old one back and finds it
     assert (target / ".metadata").read_text() == "new" and recover_replaced_folders(tmp_path) == []
+
+
+def test_the_count_of_skipped_steps_survives_a_checkpoint(tmp_path):
+    model = BaselinePlanner(hidden_dim=16)
+    trainer = fit(model, planning_batches(bad={2}))
+    trainer.save_checkpoint(tmp_path / "last.ckpt")
+    assert BaselinePlanner.load_from_checkpoint(tmp_path / "last.ckpt")._nonfinite_total == 1

@@ -1,5 +1,7 @@
 """Shards split across ranks and workers give disjoint samples; shuffling is a function of (seed, epoch)."""
 
+from pathlib import Path
+
 import pytest
 from torch.utils.data import DataLoader
 
@@ -195,3 +197,50 @@ def test_a_pass_resumed_after_its_readers_reread_their_shards_still_gives_every_
         resumed = loader(4)
         resumed.load_state_dict(interrupted.state_dict())
         assert [list(batch["key"]) for batch in resumed] == reference[4:] and len(reference) == 5
+
+
+def folder_and_key(sample, epoch):
+    return {"key": f"{Path(sample['__url__']).parent.name}/{sample['__key__']}"}
+
+
+def test_a_pass_resumed_after_one_reader_ran_out_keeps_the_order_of_the_turns(tmp_path):
+    """The loader passes over a worker that is done; the resumed pass must continue with the reader
+    after the last one trained on, not the one a count of batches modulo the workers names."""
+    shards = []
+    for index, count in enumerate((6, 2, 6)):  # reader 1 runs out after its second batch
+        shards += write_clip_shards(tmp_path / f"s{index}", shards=1, per_shard=count, num_frames=9)
+
+    def loader(trained):
+        return EpochLoader(ClipStream(shards, folder_and_key), batch_size=1, num_workers=3, collate_fn=collate_clips,
+                           persistent_workers=True, progress_source=lambda: trained)  # fmt: skip
+
+    whole = loader(0)
+    reference = [batch["key"][0] for batch in whole]
+    whole.shutdown_workers()
+    trained = 8  # past reader 1's end: the batches then alternate between readers 0 and 2
+    interrupted = loader(trained)
+    batches = iter(interrupted)
+    for _ in range(trained + 1):
+        next(batches)
+    state = interrupted.state_dict()
+    interrupted.shutdown_workers()
+    resumed = loader(trained)
+    resumed.load_state_dict(state)
+    assert [batch["key"][0] for batch in resumed] == reference[trained:]
+    resumed.shutdown_workers()
+
+
+def test_a_pass_resumed_with_other_workers_warns_and_keeps_the_count_of_batches(shards, caplog):
+    interrupted = stateful_loader(shards, key_only, 2, 5)
+    batches = iter(interrupted)
+    for _ in range(6):
+        next(batches)
+    state = interrupted.state_dict()
+    interrupted.shutdown_workers()
+    assert state["readers"] == [1, 2]
+    resumed = stateful_loader(shards, key_only, 0, 5)  # the same run restarted without DataLoader workers
+    resumed.load_state_dict(state)
+    with caplog.at_level("WARNING", logger="drivelaw.data"):
+        rest = [list(batch["key"]) for batch in resumed]
+    assert "saved on 1 x 2" in caplog.text and "reads and drops its first 5 batches" in caplog.text
+    assert len(rest) == 12 - 5

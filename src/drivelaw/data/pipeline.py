@@ -24,10 +24,11 @@ dropped). N ranks then train on exactly the batches of one process at batch ``N 
 the reading.
 
 Positions for exact resume (``track_positions``, the train split): every example carries
-``stream_position`` ``(reader, raw, sub, ordinal)``: its reader (DataLoader worker), the raw sample
-of the reader's pass it came from, its index among that sample's examples, and its index among
-the reader's examples. A resumed pass (``resume_positions``: each reader's last example trained
-on) reads the raw samples before that point without decoding them and continues after it.
+``stream_position`` ``(reader, raw, sub, ordinal, skipped)``: its reader (DataLoader worker), the raw
+sample of the reader's pass it came from, its index among that sample's examples, its index among
+the reader's examples, and how many samples the reader's transform rejected so far. A resumed pass
+(``resume_positions``: each reader's last example trained on) reads the raw samples before that
+point without decoding them, counts them as the interrupted pass did, and continues after it.
 
 A sample whose reading or transform raises a data error (see :data:`~drivelaw.data.skips.DATA_ERRORS`)
 is skipped and counted by a :class:`~drivelaw.data.skips.SkipCounter`.
@@ -50,7 +51,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.tariterators import tarfile_samples
 
 from drivelaw.data.shard_index import read_index, split_samples
-from drivelaw.data.skips import DATA_ERRORS, SkipCounter, SkipLedger
+from drivelaw.data.skips import DATA_ERRORS, RESUMED_REASON, SkipCounter, SkipLedger
 
 log = logging.getLogger("drivelaw.data")
 
@@ -181,11 +182,11 @@ class ClipStream(IterableDataset):
         self.rank_split: RankSplit = "shard"
         self.track_positions = False
         """Tag each example with its ``stream_position`` (set by the stateful :class:`EpochLoader`)."""
-        self.resume_positions: dict[int, tuple[int, int, int]] | None = None
-        """Per reader, ``(raw, sub, ordinal)`` of the last example a resumed pass must not yield again;
-        each reader takes its entry on its next pass (set by :class:`EpochLoader`)."""
-        self._position: list[int] = [0, 0]  # this reader's (raw samples, examples) so far in the pass
-        self._resume_at: tuple[int, int, int] | None = None
+        self.resume_positions: dict[int, tuple[int, ...]] | None = None
+        """Per reader, ``(raw, sub, ordinal, skipped)`` of the last example a resumed pass must not
+        yield again; each reader takes its entry on its next pass (set by :class:`EpochLoader`)."""
+        self._position: list[int] = [0, 0, 0]  # this reader's (raw samples, examples, transform skips) so far in the pass
+        self._resume_at: tuple[int, ...] | None = None
         self.skips = SkipCounter(max_skip_fraction, min_samples_before_check, SkipLedger(self.urls))
 
     # -- configuration from the outside (DataModule.setup, the epoch-aware loader) -------------
@@ -284,14 +285,16 @@ class ClipStream(IterableDataset):
         position = 0
         for url in urls:
             for sample, failure in read_shard(url):
-                if failure is not None and failure.lost:
-                    self.skips.skip(url, None, failure.reason, count=failure.lost)
-                elif failure is not None:
-                    log.warning("shard %s: %s; every indexed sample was read", url, failure.reason)
-                else:
+                if failure is None:
                     position += 1
                     if share is None or (position - 1) % share[1] == share[0]:
                         yield url, sample
+                elif failure.lost:
+                    lost = failure.lost if share is None else _share_of(position, failure.lost, share)
+                    if lost:
+                        self.skips.skip(url, None, failure.reason, count=lost)
+                else:
+                    log.warning("shard %s: %s; every indexed sample was read", url, failure.reason)
 
     def _transformed(self, raw: Iterator[tuple[str, dict]], worker: int = 0) -> Iterator[dict]:
         """The examples of ``raw``; a resumed pass does not decode the raw samples before its
@@ -301,10 +304,12 @@ class ClipStream(IterableDataset):
             position = self._position[0]
             self._position[0] += 1
             if resume is not None and (position < resume[0] or (position == resume[0] and not self.expand_examples)):
-                continue  # trained on before the interruption: read, not decoded (one example per sample)
+                self.skips.ok()  # trained on before the interruption: read and counted, not decoded
+                continue  # (its transform's rejections there were counted once, when the pass resumed)
             try:
                 item = self.transform(sample, self.epoch)
             except DATA_ERRORS as exn:
+                self._position[2] += 1
                 self.skips.skip(url, sample.get("__key__"), _error_text(exn))
                 continue
             self.skips.ok()
@@ -313,7 +318,7 @@ class ClipStream(IterableDataset):
                 if resume is not None and position == resume[0] and sub <= resume[1]:
                     continue
                 if self.track_positions:
-                    example["stream_position"] = torch.tensor([worker, position, sub, self._position[1]])
+                    example["stream_position"] = torch.tensor([worker, position, sub, self._position[1], self._position[2]])
                 self._position[1] += 1
                 yield example
 
@@ -368,7 +373,12 @@ class ClipStream(IterableDataset):
         # copy) and may play another reader in the next pass.
         self._resume_at = (self.resume_positions or {}).get(worker)
         self.resume_positions = None
-        self._position = [0, 0] if self._resume_at is None else [0, self._resume_at[2] + 1]
+        self._position = [0, 0, 0]
+        if self._resume_at is not None:
+            rejected = self._resume_at[3] if len(self._resume_at) > 3 else 0  # checkpoints before the count: 0
+            self._position = [0, self._resume_at[2] + 1, rejected]
+            if rejected:  # the samples the interrupted pass's transform rejected: only their count is known
+                self.skips.ledger.add(0, rejected, reason=RESUMED_REASON)
         if self.rank_split == "batch" and self.world_size > 1:
             yield from self._batch_slices(worker, num_workers)
         elif self.batches_per_rank is None:
@@ -377,6 +387,14 @@ class ClipStream(IterableDataset):
             yield from self._equal_pass(worker, num_workers)
         if not self.skips.ledger.shared:  # a shared ledger is judged by its loader once every worker is done
             self.skips.check()
+
+
+def _share_of(start: int, count: int, share: tuple[int, int]) -> int:
+    """How many of the raw samples ``start .. start + count - 1`` reader ``share[0]`` of
+    ``share[1]`` keeps: under a sample share every reader meets a damaged shard, and each counts
+    only the lost samples that would have been its own, so the ranks' sum is the real loss."""
+    reader, readers = share
+    return len(range(start + (reader - start) % readers, start + count, readers))
 
 
 def gathered(value) -> list:
@@ -459,7 +477,7 @@ class EpochLoader(DataLoader):
         self._resume: dict | None = None
         self._passes = 0
         self._positions: list[torch.Tensor] = []  # per batch of this pass: its last example's stream_position
-        self._resumed_from: tuple[int, dict] = (0, {})  # batches trained before _positions[0], the readers' positions then
+        self._resumed_from: tuple[int, dict, int] = (0, {}, 0)  # before _positions[0]: batches trained, the readers' positions, the next reader
 
     def __iter__(self):
         epoch = self._epoch_source() if self._epoch_source is not None else self._passes
@@ -470,13 +488,25 @@ class EpochLoader(DataLoader):
         resume, self._resume = self._resume, None
         if resume is not None and resume["epoch"] != epoch:
             resume = None  # the checkpoint ended its pass: this one starts from the beginning
-        self._positions, self._resumed_from = [], (0, {})
+        if resume is not None and "positions" in resume and resume.get("readers", self._readers()) != self._readers():
+            log.warning(
+                "resuming on %d rank(s) x %d DataLoader worker(s), saved on %d x %d: the readers' positions do not apply, so "
+                "this pass reads and drops its first %d batches instead (the same count, not the same samples)",
+                *self._readers(), *resume["readers"], resume["batches"],
+            )  # fmt: skip
+            resume = {key: value for key, value in resume.items() if key != "positions"}
+        self._positions, self._resumed_from = [], (0, {}, 0)
         self.dataset.set_rotation(0)
         if resume is not None and "positions" in resume:
-            self.dataset.set_rotation(resume["batches"] % max(self.num_workers, 1))  # whose turn it was
             rank = default_rank()[0] if len(resume["positions"]) > 1 else 0
+            # Whose turn it was: the loader takes batches from its workers in turn, passing over those
+            # that are done, so the next batch is the next reader's after the last one trained on.
+            # (Checkpoints before "next_readers" assumed that no reader was done yet.)
+            workers = max(self.num_workers, 1)
+            next_reader = resume["next_readers"][rank] if "next_readers" in resume else resume["batches"] % workers
+            self.dataset.set_rotation(next_reader)
             self.dataset.resume_positions = dict(resume["positions"][rank])  # the readers start after these
-            self._resumed_from = (resume["batches"], dict(resume["positions"][rank]))
+            self._resumed_from = (resume["batches"], dict(resume["positions"][rank]), next_reader)
         batches = super().__iter__()
         if self.num_workers > 0:  # the workers hold their copies now; workers started later must not resume
             self.dataset.resume_positions = None
@@ -491,7 +521,7 @@ class EpochLoader(DataLoader):
         for index, batch in enumerate(batches):
             if isinstance(batch, dict) and "stream_position" in batch:
                 self._positions.append(batch["stream_position"][-1].clone())
-                reader, _, _, ordinal = self._positions[-1].tolist()
+                reader, _, _, ordinal = self._positions[-1].tolist()[:4]
                 if ordinal <= resumed_at.pop(reader, (0, 0, -1))[2]:
                     raise RuntimeError(
                         f"resuming: reader {reader} yielded its example {ordinal} again, so its position did not "
@@ -506,16 +536,21 @@ class EpochLoader(DataLoader):
 
     # -- exact resume (Lightning's stateful-loader protocol) ---------------------------------
 
+    def _readers(self) -> list[int]:
+        """``[world size, DataLoader workers]``: the layout the readers' positions belong to."""
+        return [default_rank()[1], max(self.num_workers, 1)]
+
     def state_dict(self) -> dict:
         if self._progress_source is None:
             return {}
         trained = int(self._progress_source())
-        before, positions = self._resumed_from[0], dict(self._resumed_from[1])
+        before, positions, next_reader = self._resumed_from[0], dict(self._resumed_from[1]), self._resumed_from[2]
         # Only the batches trained on: Lightning has fetched one more than it trained.
-        for worker, raw, sub, ordinal in (p.tolist() for p in self._positions[: trained - before]):
-            positions[worker] = (raw, sub, ordinal)  # a reader's batches come in order: the last one counts
+        for reader, *position in (p.tolist() for p in self._positions[: trained - before]):
+            positions[reader] = tuple(position)  # a reader's batches come in order: the last one counts
+            next_reader = (reader + 1) % max(self.num_workers, 1)
         return {"epoch": self.dataset.epoch, "batches": trained, "positions": gathered(positions),
-                "random_states": random_states()}  # fmt: skip
+                "next_readers": gathered(next_reader), "readers": self._readers(), "random_states": random_states()}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         self._resume = dict(state) if state else None

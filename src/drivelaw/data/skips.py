@@ -43,7 +43,12 @@ class TooManyBadSamples(RuntimeError):
     """The skipped fraction exceeded ``max_skip_fraction``."""
 
 
-REASON_KINDS = ("unreadable tar", "shard ends early", "SchemaError", "VideoDecodeError", "KeyError", "ValueError", "OSError", "other")
+RESUMED_REASON = "before resume"
+"""The kind of the samples a resumed pass knows only by their count: those the interrupted pass's
+transform rejected before its checkpoint (the resumed pass does not decode them again)."""
+
+REASON_KINDS = ("unreadable tar", "shard ends early", "SchemaError", "VideoDecodeError", "KeyError", "ValueError", "OSError",
+                RESUMED_REASON, "other")  # fmt: skip
 """The kinds skips are summed by (a reason's text before its first colon; anything else is ``other``)."""
 
 
@@ -132,6 +137,11 @@ class SkipCounter:
     min_samples: int = 50
     """Judge the fraction mid-epoch only after this many samples (always at the end)."""
     ledger: SkipLedger = field(default_factory=lambda: SkipLedger([]))
+    collective: bool = False
+    """Another judge stops the run on the counts of all ranks (``SkipReport`` on several ranks):
+    this rank's :meth:`check` only warns, for a rank that raised alone would leave the others
+    waiting in their next collective."""
+    _warned: bool = field(default=False, repr=False)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.max_skip_fraction <= 1.0:
@@ -171,10 +181,16 @@ class SkipCounter:
         return self.skipped / self.seen if self.seen else 0.0
 
     def check(self) -> None:
-        """Raise :class:`TooManyBadSamples` when the skipped fraction is over the limit."""
-        error = too_many_bad_samples(self.ledger.unpack(), self.max_skip_fraction)
-        if error is not None:
+        """Raise :class:`TooManyBadSamples` when the skipped fraction is over the limit (warn once
+        instead when :attr:`collective`)."""
+        error = too_many_bad_samples(self.ledger.unpack(), self.max_skip_fraction, where=" on this rank" if self.collective else "")
+        if error is None:
+            return
+        if not self.collective:
             raise error
+        if not self._warned:
+            self._warned = True
+            log.warning("%s The run stops when the fraction over all ranks passes the limit too.", error)
 
     def summary(self) -> dict:
         return self.ledger.unpack()

@@ -6,8 +6,9 @@ into every weight in one optimizer step, and a multi-day run would go on trainin
 :meth:`~NonFiniteLossGuard.finite_loss`, which returns ``None`` for a non-finite one (Lightning
 then runs no backward and no optimizer step). On several ranks the decision is all-reduced, so
 every rank skips the same step and none waits in a collective the others never enter. The skips
-are logged as ``train/nonfinite_skipped`` (the run's total); ``max_nonfinite_steps`` in a row stop
-the run with an error that names the step and the batch keys.
+are logged as ``train/nonfinite_skipped`` (the run's total, kept in the checkpoint, so a resumed
+run goes on counting); ``max_nonfinite_steps`` in a row stop the run with an error that names the
+step and the batch keys.
 """
 
 from __future__ import annotations
@@ -57,3 +58,12 @@ class NonFiniteLossGuard:
             )
         rank_zero_warn(f"non-finite loss at {where}: step skipped ({self._nonfinite_in_a_row} in a row, {self._nonfinite_total} in this run)")
         return None
+
+    # A module that defines these hooks too calls ``super()`` in them.
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["nonfinite_steps"] = {"total": self._nonfinite_total, "in_a_row": self._nonfinite_in_a_row}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        counts = checkpoint.get("nonfinite_steps", {})
+        self._nonfinite_total = int(counts.get("total", 0))
+        self._nonfinite_in_a_row = int(counts.get("in_a_row", 0))

@@ -446,6 +446,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         """Record the frozen VAE and T5 the planner saw (they are rebuilt, not saved): their fingerprints,
         and the folder ``vae: synthetic`` resolved to, so that ``load_planning_policy`` rebuilds and
         checks the same ones (random preset weights differ between library versions)."""
+        super().on_save_checkpoint(checkpoint)  # the non-finite step counts
         if self.hparams.representation == "video":
             from drivelaw.models.fingerprint import encoder_fingerprint, model_fingerprint
 

@@ -328,6 +328,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # The VAE and T5 are out of the state dict (keep_out_of_state_dict); the VAE is named here.
+        super().on_save_checkpoint(checkpoint)  # the non-finite step counts
         checkpoint["drivelaw"] = {"vae_fingerprint": model_fingerprint(self.vae)}
 
 

@@ -6,6 +6,7 @@ and what the official code computed with it; no official code runs here.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -150,6 +151,31 @@ def test_import_official_turns_the_release_into_a_planner_checkpoint(released_fo
     planner = ChainedPlanner.load_from_checkpoint(out, map_location="cpu", weights_only=True).eval()  # drivelaw test / predict
     batch = {"key": ["k"], "history": torch.zeros(1, 3, 4, 64, 128), "prompt": ["a road"], "ego_status": torch.tensor([[5.0, 0, 0, 0, 0, 1, 0, 0]])}
     torch.testing.assert_close(planner.plan(batch), policy.plan(batch))
+
+
+def test_import_official_stores_the_constant_prompt_and_official_sampling_warns_without_it(released_folders, tmp_path, capsys):
+    import drivelaw.integrations.navsim as adapter
+    from drivelaw.commands.main import main
+    from drivelaw.models.planning_policy import load_planning_policy
+
+    video, act, _, _ = released_folders
+    args = ["import-official", "--video", str(video), "--act", str(act), "--preset", "tiny"]
+    (tmp_path / "prompt.txt").write_text("a stand-in prompt, trailing space \n")
+    assert main([*args, "--out", str(tmp_path / "file.ckpt"), "--constant-prompt-file", str(tmp_path / "prompt.txt")]) == 0
+    assert main([*args, "--out", str(tmp_path / "text.ckpt"), "--constant-prompt", "a stand-in prompt, trailing space "]) == 0
+    for name in ("file.ckpt", "text.ckpt"):
+        assert torch.load(tmp_path / name, weights_only=True)["hyper_parameters"]["constant_prompt"] == "a stand-in prompt, trailing space "
+        assert load_planning_policy(tmp_path / name).features.constant_prompt == "a stand-in prompt, trailing space "
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "none.ckpt")]) == 0
+    assert "no --constant-prompt" in capsys.readouterr().out
+    agent = adapter.DriveLawAgent(str(tmp_path / "none.ckpt"), device="cpu", width=128, height=64, official_sampling=True, seed=42)
+    with pytest.warns(UserWarning, match=r"no constant_prompt.*--constant-prompt.*videodrive_agent\.py, VideoDriveAgent\.forward_test"):
+        agent.initialize()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        adapter.DriveLawAgent(str(tmp_path / "text.ckpt"), device="cpu", width=128, height=64, official_sampling=True).initialize()
+    assert not [w for w in caught if "constant_prompt" in str(w.message)]
 
 
 def test_import_official_names_what_does_not_fit(released_folders, tmp_path, capsys):

@@ -11,6 +11,11 @@ the folders' configs describe (built on the meta device, nothing allocated), so 
 with nothing missing and nothing unexpected. The VAE and T5 are not copied: the checkpoint names the
 DriveLaW-Video folder as ``pretrained``, and every consumer (``drivelaw test|predict --ckpt_path``,
 ``drivelaw navsim plan``, the NAVSIM agent) rebuilds them from it.
+
+The official NAVSIM agent conditions T5 on one constant prompt, written in its source
+(:data:`OFFICIAL_PROMPT_SOURCE`), not on a per-sample motion prompt. drivelaw does not ship that text:
+``--constant-prompt`` (or ``--constant-prompt-file``) stores it as the planner's ``constant_prompt``;
+without it the planner reads the batch's motion prompts, and official sampling warns.
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ LAYOUT = """expected layout:
 ACTION_PREFIX = "action_"
 NAVSIM_FRAMES = {"width": 1344, "height": 768, "history_frames": 4, "history_rate_hz": 2.0, "future_poses": 8, "future_rate_hz": 2.0}
 """The official NAVSIM input: 4 front-camera frames at 2 Hz, 1344 x 768; 8 poses at 0.5 s."""
+OFFICIAL_PROMPT_SOURCE = "DriveLaW-Act/navsim/agents/videodrive/videodrive_agent.py, VideoDriveAgent.forward_test (its `prompt = (...)`)"
+"""Where the official repository (xiaomi-research/drivelaw) writes the constant prompt of its NAVSIM agent."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -48,14 +55,30 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", choices=("paper", "tiny"), default="paper",
                         help="sizes the folders do not state: the action expert's heads, the prompt length (paper: the release, "
                         "whose --video must be the LTX-Video 0.9.5 layout; tiny: small test models of any layout)")
+    prompt = parser.add_mutually_exclusive_group()
+    prompt.add_argument("--constant-prompt", metavar="TEXT",
+                        help="the one prompt the planner conditions T5 on, stored as its constant_prompt: the official agent's, "
+                        f"copied from {OFFICIAL_PROMPT_SOURCE} (without it: the batch's motion prompts)")
+    prompt.add_argument("--constant-prompt-file", metavar="PATH", type=Path,
+                        help="as --constant-prompt, read from a text file (taken as it is, less one final line break)")
     return parser
+
+
+def _constant_prompt(args: argparse.Namespace) -> str | None:
+    if args.constant_prompt_file is None:
+        prompt = args.constant_prompt
+    else:
+        prompt = args.constant_prompt_file.read_text(encoding="utf-8").removesuffix("\n").removesuffix("\r")
+    if prompt is not None and not prompt.strip():
+        raise ValueError("the constant prompt is empty")
+    return prompt
 
 
 def import_official_main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     try:
-        report = import_official(args.video, args.act, args.out, args.preset)
-    except (FileNotFoundError, ValueError) as error:
+        report = import_official(args.video, args.act, args.out, args.preset, _constant_prompt(args))
+    except (OSError, ValueError) as error:
         print(f"drivelaw import-official: {error}", file=sys.stderr)
         return 2
     print(
@@ -63,6 +86,9 @@ def import_official_main(argv: list[str]) -> int:
         f"({report['action_parameters'] / 1e6:.1f}M parameters; LTX-Video {report['ltx_version']} VAE layout) into {args.out}; "
         "nothing missing, nothing unexpected"
     )
+    if report["constant_prompt"] is None:
+        print(f"import-official: no --constant-prompt: the planner reads the batch's motion prompts, not the official agent's "
+              f"constant one ({OFFICIAL_PROMPT_SOURCE})")
     return 0
 
 
@@ -93,8 +119,11 @@ def _compare(what: str, expected: dict[str, torch.Size], found: dict[str, torch.
         raise ValueError(f"{what}: {detail}. {fix}")
 
 
-def import_official(video: Path, act: Path, out: Path, preset: str = "paper") -> dict:
-    """Write the planner checkpoint ``out`` from the released folders; returns the key counts."""
+def import_official(video: Path, act: Path, out: Path, preset: str = "paper", constant_prompt: str | None = None) -> dict:
+    """Write the planner checkpoint ``out`` from the released folders; returns the key counts.
+
+    ``constant_prompt``: the planner's one prompt for every sample (the official agent's; null: the
+    batch's motion prompts)."""
     from dataclasses import replace
 
     from diffusers import LTXVideoTransformer3DModel
@@ -146,6 +175,7 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper") ->
         # the stock rope's f * (8 / fps) / 20 at fps = 8 x history_rate_hz = 8 (tests/test_official_action.py checks it).
         "future_latent_frames": 2, "history_rate_hz": 1.0, "feature_norm": False, "action_arch": "official",
         "action_preset": preset, "action_steps": 10, "action_noise_scale": 1.0, "reliance_checks": True,
+        "constant_prompt": constant_prompt,
     }
     state_dict = {f"features.dit.transformer.{k}": v.float() for k, v in stock.items()}
     state_dict |= {f"action_dit.{k}": v.float() for k, v in action.items()}
@@ -161,7 +191,7 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper") ->
     torch.save(checkpoint, partial)
     partial.replace(out)
     return {"video_keys": len(stock), "action_keys": len(action), "action_parameters": sum(v.numel() for v in action.values()),
-            "ltx_version": version}
+            "ltx_version": version, "constant_prompt": constant_prompt}
 
 
 def _defaults(module_class) -> dict:

@@ -366,6 +366,8 @@ class DriveLawAgent(AbstractAgent):
         official = planner.representation == "video" and isinstance(planner.action_dit, OfficialActionExpert)
         if self.official_sampling and not official:
             raise ValueError(f"official_sampling needs an action_arch: official video planner; {self.checkpoint_path} is not one")
+        if self.official_sampling and planner.features.constant_prompt is None:
+            warn_no_constant_prompt(self.checkpoint_path)
         self.planner = planner
 
     def _resolve_image_size(self) -> dict:
@@ -409,6 +411,21 @@ class DriveLawAgent(AbstractAgent):
 
 
 DriveLaWAgent = DriveLawAgent  # the paper's spelling
+
+
+def warn_no_constant_prompt(checkpoint_path: str) -> None:
+    """Official sampling of a planner without ``constant_prompt``: T5 reads drivelaw's motion prompts,
+    where the official agent conditions on one constant prompt (its text is not part of drivelaw)."""
+    import warnings
+
+    from drivelaw.commands.import_official import OFFICIAL_PROMPT_SOURCE
+
+    warnings.warn(
+        f"official_sampling: {checkpoint_path} has no constant_prompt, so T5 reads drivelaw's per-sample motion prompts, "
+        "not the constant prompt the official NAVSIM agent uses; plans will differ from the official ones. Fix: rerun "
+        f"`drivelaw import-official ... --constant-prompt TEXT` (or --constant-prompt-file) with the prompt of {OFFICIAL_PROMPT_SOURCE}",
+        stacklevel=3,
+    )
 
 
 def _datamodule_hparams(checkpoint_path: str) -> dict:

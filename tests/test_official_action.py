@@ -148,6 +148,15 @@ def test_import_official_turns_the_release_into_a_planner_checkpoint(released_fo
     # A transformer folder itself (the official trainer's step_<N>_ema/, its EMA copy) imports the same.
     assert main(["import-official", "--video", str(video), "--act", str(act / "transformer"), "--out", str(tmp_path / "ema.ckpt"),
                  "--preset", "tiny"]) == 0
+    # Its config.json is not needed (the DiT layout is --video's), and the weights file itself will do.
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "diffusion_pytorch_model.safetensors").symlink_to(act / "transformer" / "diffusion_pytorch_model.safetensors")
+    for source in (bare, bare / "diffusion_pytorch_model.safetensors"):
+        assert main(["import-official", "--video", str(video), "--act", str(source), "--out", str(tmp_path / "bare.ckpt"),
+                     "--preset", "tiny"]) == 0
+        torch.testing.assert_close(load_planning_policy(tmp_path / "bare.ckpt").action_dit.state_dict()["action_proj_out.weight"],
+                                   action["action_proj_out.weight"])
     planner = ChainedPlanner.load_from_checkpoint(out, map_location="cpu", weights_only=True).eval()  # drivelaw test / predict
     batch = {"key": ["k"], "history": torch.zeros(1, 3, 4, 64, 128), "prompt": ["a road"], "ego_status": torch.tensor([[5.0, 0, 0, 0, 0, 1, 0, 0]])}
     torch.testing.assert_close(planner.plan(batch), policy.plan(batch))

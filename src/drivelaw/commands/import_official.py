@@ -34,10 +34,13 @@ LAYOUT = """expected layout:
       transformer/config.json
       transformer/diffusion_pytorch_model.safetensors   (or .safetensors.index.json and its shards):
           the stock LTX transformer keys plus the action expert's action_* keys (721 at the released sizes)
-  or DRIVELAW_ACT_DIR = a transformer folder itself (config.json + weights), e.g. the official trainer's
-      step_<N>_ema/: its EMA copy"""
+  or DRIVELAW_ACT_DIR = a transformer folder itself (the weights, config.json or not), e.g. the official
+      trainer's step_<N>_ema/: its EMA copy
+  or DRIVELAW_ACT_DIR = that .safetensors file itself
+  (the Act folder's config.json is not read: the Video DiT's layout comes from --video's transformer/config.json)"""
 
 ACTION_PREFIX = "action_"
+WEIGHT_FILES = ("diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.safetensors.index.json")
 NAVSIM_FRAMES = {"width": 1344, "height": 768, "history_frames": 4, "history_rate_hz": 2.0, "future_poses": 8, "future_rate_hz": 2.0}
 """The official NAVSIM input: 4 front-camera frames at 2 Hz, 1344 x 768; 8 poses at 0.5 s."""
 OFFICIAL_PROMPT_SOURCE = "DriveLaW-Act/navsim/agents/videodrive/videodrive_agent.py, VideoDriveAgent.forward_test (its `prompt = (...)`)"
@@ -50,7 +53,8 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--video", required=True, type=Path, help="the DriveLaW-Video folder (diffusers LTX-Video pipeline)")
-    parser.add_argument("--act", required=True, type=Path, help="the DriveLaW-Act folder (transformer/ with the action_* keys)")
+    parser.add_argument("--act", required=True, type=Path,
+                        help="the DriveLaW-Act folder (transformer/ with the action_* keys), a transformer folder, or its .safetensors file")
     parser.add_argument("--out", required=True, type=Path, help="the drivelaw planner checkpoint to write (.ckpt)")
     parser.add_argument("--preset", choices=("paper", "tiny"), default="paper",
                         help="sizes the folders do not state: the action expert's heads, the prompt length (paper: the release, "
@@ -92,10 +96,26 @@ def import_official_main(argv: list[str]) -> int:
     return 0
 
 
+def act_weights(act: Path) -> Path:
+    """The transformer weights that ``--act`` names: a ``.safetensors`` file as it is; else the folder
+    holding ``diffusion_pytorch_model.safetensors`` (or its index), ``act`` itself or ``act/transformer``."""
+    if act.is_file():
+        if act.suffix != ".safetensors":
+            raise ValueError(f"{act} is not a .safetensors file\n{LAYOUT}")
+        return act
+    for folder in (act, act / "transformer"):
+        if any((folder / name).is_file() for name in WEIGHT_FILES):
+            return folder
+    raise FileNotFoundError(f"neither {act} nor {act / 'transformer'} holds {' or '.join(WEIGHT_FILES)}: --act is not a DriveLaW-Act folder\n{LAYOUT}")
+
+
 def read_transformer_file(folder: Path) -> dict[str, torch.Tensor]:
-    """Every tensor of ``folder``'s ``diffusion_pytorch_model.safetensors`` (or its sharded index)."""
+    """Every tensor of ``folder``'s ``diffusion_pytorch_model.safetensors`` (or its sharded index);
+    ``folder`` may also be one ``.safetensors`` file."""
     from safetensors.torch import load_file
 
+    if folder.is_file():
+        return load_file(folder)
     single, index = folder / "diffusion_pytorch_model.safetensors", folder / "diffusion_pytorch_model.safetensors.index.json"
     if single.is_file():
         return load_file(single)
@@ -141,28 +161,26 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper", co
             "(five encoder widths, typed downsamplings): pass the DriveLaW-Video folder as --video"
         )
     # A DriveLaW-Act pipeline folder holds transformer/; a transformer folder itself (the official trainer's
-    # step_<N>/ and step_<N>_ema/ checkpoints, the EMA copy) is taken as it is.
-    transformer_folder = act if (act / "config.json").is_file() else act / "transformer"
-    if not (transformer_folder / "config.json").is_file():
-        raise FileNotFoundError(f"{transformer_folder / 'config.json'} does not exist: --act is not a DriveLaW-Act folder\n{LAYOUT}")
-    state = read_transformer_file(transformer_folder)
+    # step_<N>/ and step_<N>_ema/ checkpoints, the EMA copy) or its weights file is taken as it is.
+    weights = act_weights(act)
+    state = read_transformer_file(weights)
     action = {k: v for k, v in state.items() if k.startswith(ACTION_PREFIX)}
     stock = {k: v for k, v in state.items() if not k.startswith(ACTION_PREFIX)}
     if not action:
-        raise ValueError(f"{transformer_folder} has no action_* keys: that is a plain LTX-Video transformer, not DriveLaW-Act\n{LAYOUT}")
+        raise ValueError(f"{weights} has no action_* keys: that is a plain LTX-Video transformer, not DriveLaW-Act\n{LAYOUT}")
 
     # The Video DiT the planner builds from --video, and the one the Act file's stock keys describe, must agree.
     config = LTXVideoTransformer3DModel.load_config(video / "transformer")
     with torch.device("meta"):
         dit = LTXVideoTransformer3DModel.from_config(config)
     expected = {k: v.shape for k, v in dit.state_dict().items()}
-    _compare(f"the stock keys of {transformer_folder}", expected, stock,
+    _compare(f"the stock keys of {weights}", expected, stock,
              "The DriveLaW-Act transformer and the DriveLaW-Video transformer config differ (another LTX-Video version or size)")
     width = config["num_attention_heads"] * config["attention_head_dim"]
     expert_config = replace(OFFICIAL_ACTION_PRESETS[preset], depth=config["num_layers"], video_width=width)
     with torch.device("meta"):
         expert = OfficialActionExpert(expert_config)
-    _compare(f"the action_* keys of {transformer_folder}", {k: v.shape for k, v in expert.state_dict().items()}, action,
+    _compare(f"the action_* keys of {weights}", {k: v.shape for k, v in expert.state_dict().items()}, action,
              f"They do not fit the official action expert of preset {preset!r} ({expert_config.heads} heads x {expert_config.head_dim})")
 
     from drivelaw.lit.planner import ChainedPlanner

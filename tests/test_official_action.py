@@ -187,6 +187,26 @@ def test_import_official_stores_the_constant_prompt_and_official_sampling_warns_
     assert not [w for w in caught if "constant_prompt" in str(w.message)]
 
 
+def test_a_checkpoint_whose_pretrained_folder_moved_loads_with_the_override(released_folders, tmp_path):
+    import drivelaw.integrations.navsim as adapter
+    from drivelaw.commands.main import main
+    from drivelaw.models.planning_policy import load_planning_policy
+
+    video, act, _, action = released_folders
+    out = tmp_path / "official.ckpt"
+    assert main(["import-official", "--video", str(video), "--act", str(act), "--out", str(out), "--preset", "tiny"]) == 0
+    state = torch.load(out, weights_only=True)
+    state["hyper_parameters"]["pretrained"] = str(tmp_path / "other-machine" / "DriveLaW-Video")  # written elsewhere
+    torch.save(state, out)
+    with pytest.raises(FileNotFoundError, match="not a folder on this machine.*--pretrained"):
+        load_planning_policy(out)
+    policy = load_planning_policy(out, pretrained=video)
+    torch.testing.assert_close(policy.action_dit.state_dict()["action_proj_out.weight"], action["action_proj_out.weight"])
+    agent = adapter.DriveLawAgent(str(out), device="cpu", width=128, height=64, pretrained=str(video))
+    agent.initialize()
+    assert agent.planner is not None
+
+
 def test_import_official_names_what_does_not_fit(released_folders, tmp_path, capsys):
     from safetensors.torch import load_file, save_file
 

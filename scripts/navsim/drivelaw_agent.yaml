@@ -20,4 +20,5 @@ history_frames: 4             # NAVSIM's num_history_frames
 device: null                  # null: cuda when available
 seed: 0                       # seed of the planner's initial noise (the same for every token)
 vae: null                     # the training run's VAE folder, if the checkpoint's is not on this machine
+pretrained: null              # the pretrained LTX-Video folder (DriveLaW-Video), if the checkpoint's is not on this machine
 official_sampling: false      # true (with seed: 42) for imported official weights: the official code's draws

@@ -41,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--device", help="cuda, cpu, ... (default: cuda when available)")
     plan.add_argument("--camera", default="cam_f0", help="the camera the planner sees (default cam_f0)")
     plan.add_argument("--vae", help="VAE folder of the training run, when the one the checkpoint names is not on this machine")
+    plan.add_argument("--pretrained", help="pretrained LTX-Video folder (for imported official weights: DriveLaW-Video), when the one "
+                      "the checkpoint names is not on this machine")
     plan.add_argument("--official-sampling", action="store_true",
                       help="the official code's random draws and prompt encoding (imported official weights; one token at a time, "
                            "its seed 42 for every token, as its agent plans)")
@@ -99,7 +101,7 @@ def plan_tokens(args: argparse.Namespace, tokens: list[str] | None, log_names: s
 
     plans = load_plans_json(args.out) if args.out.is_file() else {}
     official = {"official_sampling": True, "seed": 42} if args.official_sampling else {}
-    agent = DriveLawAgent(args.ckpt, camera=args.camera, device=args.device, vae=args.vae, **official)
+    agent = DriveLawAgent(args.ckpt, camera=args.camera, device=args.device, vae=args.vae, pretrained=args.pretrained, **official)
     batch_size = 1 if args.official_sampling else args.batch_size  # the official draws are per call: one token each
     agent.initialize()  # loads the planner and checks its frames and poses against NAVSIM's
     total = None if tokens is None else len(set(tokens) - plans.keys())

@@ -296,6 +296,7 @@ class DriveLawAgent(AbstractAgent):
         seed: int = 0,
         vae: str | None = None,
         official_sampling: bool = False,
+        pretrained: str | None = None,
     ) -> None:
         """
         Args:
@@ -314,6 +315,9 @@ class DriveLawAgent(AbstractAgent):
                 e.g. from ``drivelaw import-official``): its frame preprocessing (stretched, not
                 cropped), its prompt encoding and random draws (``official_sample_policy``: the VAE
                 posterior sampled, ``seed`` seeding both of its generators; the official agent uses 42).
+            pretrained: The pretrained LTX-Video folder (VAE, T5, scheduler; for imported official weights
+                DriveLaW-Video) when the one the checkpoint names is not on this machine; null: the
+                checkpoint's.
         """
         sampling = trajectory_sampling if trajectory_sampling is not None else default_trajectory_sampling()
         if _base_takes_trajectory_sampling():
@@ -331,6 +335,7 @@ class DriveLawAgent(AbstractAgent):
         self.device_name = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.seed = seed
         self.vae = vae
+        self.pretrained = pretrained
         self.official_sampling = official_sampling
         self.planner = None
 
@@ -354,7 +359,7 @@ class DriveLawAgent(AbstractAgent):
         for key, navsim_value in (("history_frames", self.history_frames), ("history_rate_hz", self.history_rate_hz)):
             if key in data and not math.isclose(float(data[key]), navsim_value):
                 raise ValueError(f"the planner was trained with {key}={data[key]}, the agent feeds it {navsim_value}")
-        planner = load_planning_policy(self.checkpoint_path, self.device_name, vae=self.vae)
+        planner = load_planning_policy(self.checkpoint_path, self.device_name, vae=self.vae, pretrained=self.pretrained)
         future_rate_hz = float(data.get("future_rate_hz", 1 / NAVSIM_INTERVAL_S))
         num_poses = int(self._trajectory_sampling.num_poses)
         interval_s = float(self._trajectory_sampling.interval_length)

@@ -8,7 +8,10 @@ end at the token's frame, oldest first; each frame's ego pose is taken relative 
 ``np.array(PIL.Image.open(sensor_blobs / data_path))``. This module builds the same fields from the
 same logs with the NAVSIM converter's reader (:mod:`drivelaw.data.convert.navsim`), so that
 :func:`drivelaw.integrations.navsim.agent_input_features` turns them into the planner's batch
-exactly as inside NAVSIM. Only history frames are read: navtest's sensor download has no future.
+exactly as inside NAVSIM. Only history frames are read, as an agent sees no more. (navtest has no
+download of its own: it is a scene filter on OpenScene's ``test`` split, and NAVSIM's
+``download/download_test.sh`` fetches that split's camera and lidar blobs for every frame of its
+logs, future ones included.)
 """
 
 from __future__ import annotations

@@ -235,18 +235,29 @@ class PlanningPolicy(nn.Module):
         )
 
 
-def load_planning_policy(path: str | os.PathLike, device: str | torch.device = "cpu", vae: str | None = None) -> PlanningPolicy:
+def load_planning_policy(
+    path: str | os.PathLike, device: str | torch.device = "cpu", vae: str | None = None, pretrained: str | os.PathLike | None = None
+) -> PlanningPolicy:
     """A ``ChainedPlanner`` checkpoint (file or FSDP2 folder) as a :class:`PlanningPolicy` in eval mode.
 
     Read with ``weights_only=True`` (a checkpoint cannot run code). The frozen VAE and T5 are rebuilt
     as training built them: from ``pretrained`` / the preset's seed, and the VAE from ``vae`` when
     given, else from the folder the checkpoint names (``vae:`` a folder, or the ``vae: synthetic``
     cache folder it recorded); the VAE's fingerprint must match the one recorded at training.
+    ``pretrained``: the pretrained LTX-Video folder in place of the one the checkpoint names (its
+    path on the machine that wrote it, e.g. ``drivelaw import-official``'s DriveLaW-Video).
     """
     from drivelaw.checkpoint_files import read_checkpoint
 
     checkpoint = read_checkpoint(path)
     hp = dict(checkpoint.get("hyper_parameters") or {})
+    if pretrained is not None:
+        hp["pretrained"] = os.fspath(pretrained)
+    elif hp.get("pretrained") and not os.path.isdir(os.path.expanduser(hp["pretrained"])):
+        raise FileNotFoundError(
+            f"{os.fspath(path)!r} names pretrained={hp['pretrained']!r}, which is not a folder on this machine: pass that "
+            "folder's copy here as pretrained (DriveLawAgent(pretrained=...), drivelaw navsim plan --pretrained)"
+        )
     state = checkpoint.get("state_dict", {})
     if not {"action_dit.final_layer.proj.weight", "action_dit.action_proj_out.weight"} & state.keys() or "representation" not in hp:
         raise ValueError(f"{os.fspath(path)!r} is not a drivelaw planner checkpoint (no Action DiT weights or planner hyperparameters)")

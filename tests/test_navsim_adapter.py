@@ -290,7 +290,7 @@ def write_navtest(path, tokens) -> None:
 
 
 @pytest.mark.parametrize("navsim", ["v1.1"], indirect=True)  # the submission format is v1.1's (navtest)
-def test_navsim_plan_writes_the_plans_of_a_scene_filter_and_resumes(navsim, checkpoint, tmp_path):
+def test_navsim_plan_writes_the_plans_of_a_scene_filter_and_resumes(navsim, checkpoint, tmp_path, capsys):
     from drivelaw.commands.main import main
     from drivelaw.integrations.navsim_logs import scene_agent_inputs
 
@@ -318,13 +318,32 @@ def test_navsim_plan_writes_the_plans_of_a_scene_filter_and_resumes(navsim, chec
     single = navsim.adapter.load_plans_json(tmp_path / "single.json")
     for token in tokens:
         np.testing.assert_allclose(single[token], plans[token], atol=1e-5)
+    run = navsim.adapter.load_plans_run(tmp_path / "single.json")
+    assert run["checkpoint"] == str(checkpoint.resolve()) and run["official_sampling"] is False and run["seed"] == 0
     del single[tokens[2]]
     single[tokens[0]] = np.zeros((8, 3), np.float32)  # a kept plan is not recomputed
-    navsim.adapter.export_plans_json(single, tmp_path / "single.json")
+    navsim.adapter.export_plans_json(single, tmp_path / "single.json", run)
     assert main([*common, "--trust-pickle", "--out", str(tmp_path / "single.json")]) == 1
     resumed = navsim.adapter.load_plans_json(tmp_path / "single.json")
     np.testing.assert_allclose(resumed[tokens[2]], plans[tokens[2]], atol=1e-5)
     assert (resumed[tokens[0]] == 0).all()
+
+    # Plans of another checkpoint, or of unknown origin, are not kept silently: refused, or replaced under --overwrite.
+    other = torch.load(checkpoint, weights_only=False)
+    other["state_dict"]["normalizer.mean"] += 1.0
+    torch.save(other, tmp_path / "other.ckpt")
+    rerun = [*common, "--trust-pickle", "--out", str(tmp_path / "single.json")]
+    rerun[rerun.index("--ckpt") + 1] = str(tmp_path / "other.ckpt")
+    capsys.readouterr()
+    assert main(rerun) == 2
+    assert "checkpoint_fingerprint" in (error := capsys.readouterr().err) and "--overwrite" in error
+    assert main([*rerun, "--overwrite"]) == 1
+    replaced = navsim.adapter.load_plans_json(tmp_path / "single.json")
+    assert sorted(replaced) == sorted(tokens) and not (replaced[tokens[0]] == 0).all()
+    assert navsim.adapter.load_plans_run(tmp_path / "single.json")["checkpoint"] == str((tmp_path / "other.ckpt").resolve())
+    navsim.adapter.export_plans_json(plans, tmp_path / "unknown.json")  # no run record
+    assert main([*common, "--trust-pickle", "--out", str(tmp_path / "unknown.json")]) == 2
+    assert "no record of the checkpoint" in capsys.readouterr().err
 
     # The plans become NAVSIM's submission pickle.
     spec = importlib.util.spec_from_file_location("navsim_submission", SCRIPT)

@@ -6,7 +6,9 @@ OpenScene logs and front-camera images, plans each token with the planner checkp
 (:func:`~drivelaw.integrations.navsim.export_plans_json`), which ``scripts/navsim_submission.py``
 turns into the submission pickle in NAVSIM's environment. Batched, with a progress bar, and
 resumable: the plans already in ``--out`` are kept and their tokens not read again; the file is
-rewritten atomically after every batch. Action noise is drawn per token (keyed), so a plan does not
+rewritten atomically after every batch. The file records what made its plans (the checkpoint's path
+and fingerprint, ``--official-sampling``, the seed, the camera): a rerun with another checkpoint or
+other settings is refused, and ``--overwrite`` starts the file afresh. Action noise is drawn per token (keyed), so a plan does not
 depend on the batch size or on what was planned before; ``--official-sampling`` instead plans one
 token at a time with the official code's draws (imported official weights).
 """
@@ -14,6 +16,7 @@ token at a time with the official code's draws (imported official weights).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
 from pathlib import Path
 
@@ -35,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--logs", required=True, type=Path, help="folder of OpenScene log pickles, e.g. $OPENSCENE_DATA_ROOT/navsim_logs/test")
     plan.add_argument("--sensors", required=True, type=Path, help="matching sensor folder, e.g. $OPENSCENE_DATA_ROOT/sensor_blobs/test")
     plan.add_argument("--scene-filter", type=Path, help="NAVSIM scene filter YAML (navtest.yaml); without: every frame with 4 history frames")
-    plan.add_argument("--out", required=True, type=Path, help="plans.json to write (its plans are kept: resumable)")
+    plan.add_argument("--out", required=True, type=Path,
+                      help="plans.json to write (its plans are kept, resumable, if the same checkpoint and settings made them)")
+    plan.add_argument("--overwrite", action="store_true", help="drop the plans already in --out (made by another checkpoint or settings)")
     plan.add_argument("--trust-pickle", action="store_true", help=TRUST_HELP)
     plan.add_argument("--batch-size", type=int, default=16, help="tokens planned at once (default 16)")
     plan.add_argument("--device", help="cuda, cpu, ... (default: cuda when available)")
@@ -96,12 +101,17 @@ def plan_tokens(args: argparse.Namespace, tokens: list[str] | None, log_names: s
         export_plans_json,
         features_to_batch,
         load_plans_json,
+        load_plans_run,
     )
     from drivelaw.integrations.navsim_logs import scene_agent_inputs
 
-    plans = load_plans_json(args.out) if args.out.is_file() else {}
     official = {"official_sampling": True, "seed": 42} if args.official_sampling else {}
     agent = DriveLawAgent(args.ckpt, camera=args.camera, device=args.device, vae=args.vae, pretrained=args.pretrained, **official)
+    run = {"checkpoint": str(Path(agent.checkpoint_path).resolve()), "checkpoint_fingerprint": file_fingerprint(agent.checkpoint_path),
+           "official_sampling": agent.official_sampling, "seed": agent.seed, "camera": agent.camera}  # fmt: skip
+    plans = {} if args.overwrite or not args.out.is_file() else load_plans_json(args.out)
+    if plans:
+        check_same_run(load_plans_run(args.out), run, args.out)
     batch_size = 1 if args.official_sampling else args.batch_size  # the official draws are per call: one token each
     agent.initialize()  # loads the planner and checks its frames and poses against NAVSIM's
     total = None if tokens is None else len(set(tokens) - plans.keys())
@@ -117,7 +127,7 @@ def plan_tokens(args: argparse.Namespace, tokens: list[str] | None, log_names: s
             batch["key"] = [token for token, _ in pending]  # noise per token: independent of the batch
             poses = agent.planner.plan(batch).float().cpu().numpy()  # (B, 8, 3)
         plans.update({token: pose for (token, _), pose in zip(pending, poses)})
-        export_plans_json(plans, args.out)
+        export_plans_json(plans, args.out, run)
         pending.clear()
 
     scenes = scene_agent_inputs(args.logs, args.sensors, tokens, log_names, agent.history_frames, agent.camera, skip_tokens=set(plans))
@@ -132,9 +142,33 @@ def plan_tokens(args: argparse.Namespace, tokens: list[str] | None, log_names: s
                 flush()
         if pending:
             flush()
-    if not plans and not args.out.is_file():
-        export_plans_json(plans, args.out)
+    if not plans and (args.overwrite or not args.out.is_file()):
+        export_plans_json(plans, args.out, run)
     return plans, skipped
+
+
+RUN_SETTINGS = ("checkpoint_fingerprint", "official_sampling", "seed", "camera")
+"""Fields of a plans file's ``run`` record that must match for its plans to be kept (not the path:
+the same file may have moved)."""
+
+
+def file_fingerprint(path: str | Path, head_bytes: int = 1 << 20) -> str:
+    """``<size in bytes>:<sha256 of the first MiB, 16 hex digits>``: cheap, and it survives a copy."""
+    path = Path(path)
+    with path.open("rb") as file:
+        digest = hashlib.sha256(file.read(head_bytes)).hexdigest()[:16]
+    return f"{path.stat().st_size}:{digest}"
+
+
+def check_same_run(found: dict | None, run: dict, out: Path) -> None:
+    """Refuse to add plans to ``out`` when another checkpoint or other settings made the ones in it."""
+    if found is None:
+        raise ValueError(f"{out} holds plans with no record of the checkpoint or settings that made them (an older drivelaw); "
+                         "pass --overwrite to plan every token again, or choose another --out")
+    differ = [f"{name} {found.get(name)!r} (now {run[name]!r})" for name in RUN_SETTINGS if found.get(name) != run[name]]
+    if differ:
+        raise ValueError(f"{out} holds plans made with another checkpoint or settings: {'; '.join(differ)}; made from "
+                         f"{found.get('checkpoint')}. Pass --overwrite to plan every token again, or choose another --out")
 
 
 def _fail(message: str) -> int:

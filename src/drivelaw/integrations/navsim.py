@@ -456,15 +456,18 @@ def _poses_array(poses: Any, token: str) -> np.ndarray:
     return array
 
 
-def export_plans_json(plans: Mapping[str, Any], path: str | Path) -> Path:
+def export_plans_json(plans: Mapping[str, Any], path: str | Path, run: Mapping[str, Any] | None = None) -> Path:
     """Write ``{token: (8, 3) poses}`` (arrays, tensors or Trajectories) as plain JSON.
 
     The file: ``{"format", "frame": "current ego frame", "dt_s": 0.5, "num_poses": 8,
     "pose": ["x", "y", "heading"], "units": ..., "plans": {token: [[x, y, heading] x 8]}}``; x
     forward and y left in metres, heading in radians. ``scripts/navsim_submission.py`` reads it.
+    ``run``: what made the plans (``drivelaw navsim plan``: the checkpoint and sampling settings),
+    stored as ``"run"`` and read back by :func:`load_plans_run`.
     """
     path = Path(path)
     document = {
+        **({"run": dict(run)} if run is not None else {}),
         "format": PLANS_FORMAT,
         "frame": PLAN_FRAME,
         "dt_s": NAVSIM_INTERVAL_S,
@@ -488,6 +491,12 @@ def load_plans_json(path: str | Path) -> dict[str, np.ndarray]:
     if wrong:
         raise ValueError(f"{path} is not a drivelaw NAVSIM plans file: {wrong} (expected {expected})")
     return {token: _poses_array(poses, token).astype(np.float32) for token, poses in document["plans"].items()}
+
+
+def load_plans_run(path: str | Path) -> dict | None:
+    """The ``run`` record of :func:`export_plans_json`'s file (None: written without one)."""
+    run = json.loads(Path(path).read_text()).get("run")
+    return dict(run) if isinstance(run, dict) else None
 
 
 def _to_trajectories(predictions: Mapping[str, Any], sampling: Any) -> dict:

@@ -143,7 +143,7 @@ def test_cached_features_equal_online_features(workdir, planner):
         np.testing.assert_array_equal(np.asarray(lanes[0], np.float32), example["map"]["lane_centerlines"][0])
 
 
-def test_feature_batches_train_the_planner_without_the_dit(workdir, no_video_models):
+def test_feature_batches_train_the_planner_without_the_dit(workdir, no_video_models, tmp_path):
     folder = [str(workdir["a32"])]
     dm = FeatureDataModule(train_shards=folder, val_shards=folder, batch_size=2, num_workers=0)
     dm.setup("fit")
@@ -160,6 +160,15 @@ def test_feature_batches_train_the_planner_without_the_dit(workdir, no_video_mod
     trainer = fit_steps(tiny_planner(), FeatureDataModule(train_shards=folder, val_shards=folder, batch_size=2, num_workers=0))
     assert trainer.global_step == 2 and torch.isfinite(trainer.callback_metrics["train/action_loss"])
     assert "val/l2_avg" in trainer.callback_metrics
+
+    # The checkpoint records the planning view the features came from (the data module's hyperparameters
+    # hold none of it), and the NAVSIM agent reads its frame size and rates there.
+    from drivelaw.integrations.navsim import planning_view
+
+    trainer.save_checkpoint(tmp_path / "planner.ckpt")
+    assert "width" not in torch.load(tmp_path / "planner.ckpt", weights_only=True)["datamodule_hyper_parameters"]
+    assert planning_view(str(tmp_path / "planner.ckpt")) == {"width": WIDTH, "height": HEIGHT, "history_frames": 4, "history_rate_hz": 2.0,
+                                                            "future_poses": 8, "future_rate_hz": 2.0}  # fmt: skip
 
 
 def test_an_ego_prior_fits_its_moments_from_the_feature_batches(workdir, no_video_models):

@@ -239,6 +239,29 @@ def test_a_checkpoint_trained_on_other_history_is_refused(navsim, checkpoint, tm
         navsim.adapter.DriveLawAgent(str(tmp_path / "six.ckpt"), device="cpu").initialize()
 
 
+def test_a_checkpoint_without_a_planning_view_is_refused_unless_given_the_frame_size(navsim, checkpoint, tmp_path):
+    state = torch.load(checkpoint, weights_only=False)
+    state["datamodule_hyper_parameters"] = {"train_shards": ["features/"]}  # FeatureDataModule's: no frame size
+    state.pop("drivelaw", None)
+    torch.save(state, tmp_path / "unknown.ckpt")
+    with pytest.raises(ValueError, match="records no planning frame size.*width"):
+        navsim.adapter.DriveLawAgent(str(tmp_path / "unknown.ckpt"), device="cpu").initialize()
+    with pytest.raises(ValueError, match="records no planning frame size"):
+        navsim.adapter.DriveLawAgent(str(tmp_path / "unknown.ckpt")).get_feature_builders()
+    agent = navsim.adapter.DriveLawAgent(str(tmp_path / "unknown.ckpt"), device="cpu", width=64, height=32)
+    with pytest.warns(UserWarning, match="does not record the rate of its history frames"):
+        agent.initialize()
+    assert agent.compute_trajectory(agent_input(navsim)).poses.shape == (8, 3)
+
+    # The view ChainedPlanner records (feature shards' 128 x 64 here) wins over the data module's hyperparameters.
+    state["drivelaw"] = {"planning_view": {"width": 128, "height": 64, "history_frames": 4, "history_rate_hz": 1.0}}
+    torch.save(state, tmp_path / "recorded.ckpt")
+    [features] = navsim.adapter.DriveLawAgent(str(tmp_path / "recorded.ckpt")).get_feature_builders()
+    assert (features.width, features.height) == (128, 64)
+    with pytest.raises(ValueError, match="history_rate_hz=1.0"):
+        navsim.adapter.DriveLawAgent(str(tmp_path / "recorded.ckpt"), device="cpu").initialize()
+
+
 def test_plans_json_round_trips_and_becomes_the_submission_pickle(navsim, tmp_path, monkeypatch):
     rng = np.random.default_rng(1)
     plans = {"token_a": rng.normal(size=(8, 3)).astype(np.float32), "token_b": torch.randn(8, 3)}

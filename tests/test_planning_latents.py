@@ -113,6 +113,9 @@ def test_features_from_latents_match_features_from_frames(workdir):
     planner = ChainedPlanner(preset="tiny", video_mode="frozen", seed=0).eval()
     dm = _datamodule(workdir)
     dm.setup("fit")
+    # What a planner trained on these shards records in its checkpoint for the NAVSIM agent.
+    assert dm.planning_view == {"width": WIDTH, "height": HEIGHT, "history_frames": 4, "history_rate_hz": 2.0,
+                                "future_poses": 8, "future_rate_hz": 2.0}  # fmt: skip
     batch = next(iter(dm.val_dataloader()))
     assert batch["ego_shape"].shape == (len(batch["key"]), 3)  # the box reaches the planning batch
     from_latents = planner.compute_features(batch, torch.Generator().manual_seed(0))

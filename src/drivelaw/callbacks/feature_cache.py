@@ -177,6 +177,8 @@ class DenoiseStepLatentCache(Callback):
             **feature_source_provenance(pl_module),
             "dtype": self.dtype,
             **{name: getattr(view, name) for name in ("history_frames", "width", "height", "future_poses", "future_rate_hz") if hasattr(view, name)},
+            # The frames' rate; the source's history_rate_hz above is the planner's RoPE rate (imported official weights: 1.0).
+            **({"view_history_rate_hz": float(view.history_rate_hz)} if hasattr(view, "history_rate_hz") else {}),
             "precision": str(trainer.precision),
         }
 

@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--batch-size", type=int, default=16, help="tokens planned at once (default 16)")
     plan.add_argument("--device", help="cuda, cpu, ... (default: cuda when available)")
     plan.add_argument("--camera", default="cam_f0", help="the camera the planner sees (default cam_f0)")
+    plan.add_argument("--width", type=int, help="history frame width (px); default: the planning view the checkpoint records")
+    plan.add_argument("--height", type=int, help="history frame height (px); default: the planning view the checkpoint records")
     plan.add_argument("--vae", help="VAE folder of the training run, when the one the checkpoint names is not on this machine")
     plan.add_argument("--pretrained", help="pretrained LTX-Video folder (for imported official weights: DriveLaW-Video), when the one "
                       "the checkpoint names is not on this machine")
@@ -106,7 +108,8 @@ def plan_tokens(args: argparse.Namespace, tokens: list[str] | None, log_names: s
     from drivelaw.integrations.navsim_logs import scene_agent_inputs
 
     official = {"official_sampling": True, "seed": 42} if args.official_sampling else {}
-    agent = DriveLawAgent(args.ckpt, camera=args.camera, device=args.device, vae=args.vae, pretrained=args.pretrained, **official)
+    agent = DriveLawAgent(args.ckpt, camera=args.camera, width=args.width, height=args.height, device=args.device, vae=args.vae,
+                          pretrained=args.pretrained, **official)  # fmt: skip
     run = {"checkpoint": str(Path(agent.checkpoint_path).resolve()), "checkpoint_fingerprint": file_fingerprint(agent.checkpoint_path),
            "official_sampling": agent.official_sampling, "seed": agent.seed, "camera": agent.camera}  # fmt: skip
     plans = {} if args.overwrite or not args.out.is_file() else load_plans_json(args.out)

@@ -308,6 +308,11 @@ class PlanningDataModule(ClipDataModule):
         )
         super().__init__(**kwargs)
 
+    @property
+    def planning_view(self) -> dict:
+        """The planning view (:data:`~drivelaw.data.planning_view.PLANNING_VIEW_FIELDS`) these batches come from."""
+        return self.view.record
+
     def fit_trajectories(self, count: int) -> dict[str, torch.Tensor]:
         """``trajectory`` ``(N <= count, future_poses, 3)`` and ``ego_status`` ``(N, 8)`` of this rank's
         first training examples (the training view's anchors, epoch 0), read from ``ego.npy`` and

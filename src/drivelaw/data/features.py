@@ -32,8 +32,9 @@ and ``text_encoder`` (:func:`drivelaw.models.fingerprint.model_fingerprint`; for
 ``vlm`` representations ``dit`` is the backbone's and the others are null), ``representation``,
 ``denoise_step``, ``sampling_steps``, ``blocks``, ``pool``, ``future_latent_frames``,
 ``history_rate_hz``, the storage ``dtype``, the shape ``levels`` / ``tokens`` / ``dim``, the
-planning view (``history_frames``, ``width``, ``height``, ``future_poses``, ``future_rate_hz``)
-and the trainer ``precision``. :class:`FeatureDataModule` takes the first sample's record as
+planning view (``history_frames``, ``width``, ``height``, ``future_poses``, ``future_rate_hz``, and
+``view_history_rate_hz``, the history frames' rate, which ``history_rate_hz``, the planner's RoPE
+rate, need not be) and the trainer ``precision``. :class:`FeatureDataModule` takes the first sample's record as
 :attr:`~FeatureDataModule.provenance` and skips (and counts) samples whose record differs, naming the
 field; ``ChainedPlanner.setup`` refuses to train when the fields of :data:`PLANNER_FIELDS` are not
 its own (:func:`drivelaw.lit.shard_provenance.check_feature_provenance`).
@@ -68,7 +69,7 @@ import numpy as np
 import torch
 
 from drivelaw.data.datamodules import DerivedShardDataModule
-from drivelaw.data.planning_view import PlanningView
+from drivelaw.data.planning_view import PLANNING_VIEW_FIELDS, PlanningView
 from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, ego_shape_of, encode_json, encode_npy
 
@@ -340,6 +341,17 @@ class FeatureDataModule(DerivedShardDataModule):
 
     view_class = FeatureView
     made_by = "drivelaw cache-features"
+
+    @property
+    def planning_view(self) -> dict:
+        """The planning view the cached features came from, as far as the shards record it (empty before
+        :meth:`setup`). The record's ``history_rate_hz`` is the planner's RoPE rate; the frames' rate is
+        ``view_history_rate_hz`` (caches written before it existed: unknown)."""
+        record = self.provenance or {}
+        view = {name: record[name] for name in PLANNING_VIEW_FIELDS if name in record and name != "history_rate_hz"}
+        if "view_history_rate_hz" in record:
+            view["history_rate_hz"] = record["view_history_rate_hz"]
+        return view
 
     def setup(self, stage: str | None = None) -> None:
         if self.provenance is None:

@@ -52,7 +52,7 @@ from drivelaw.data.features import (
     feature_key,
 )
 from drivelaw.data.latents import typed_array
-from drivelaw.data.planning_view import PlanningView
+from drivelaw.data.planning_view import PLANNING_VIEW_FIELDS, PlanningView
 from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, encode_json, encode_npy
 
@@ -209,6 +209,12 @@ class PlanningLatentDataModule(DerivedShardDataModule):
 
     view_class = PlanningLatentView
     made_by = "drivelaw preprocess (with a stage-3 config)"
+
+    @property
+    def planning_view(self) -> dict:
+        """The planning view the latents were encoded from, as the shards record it (empty before :meth:`setup`)."""
+        record = self.provenance or {}
+        return {name: record[name] for name in PLANNING_VIEW_FIELDS if name in record}
 
     def setup(self, stage: str | None = None) -> None:
         if self.provenance is None:

@@ -31,6 +31,11 @@ from drivelaw.data.prompts import PromptBins, motion_prompt
 from drivelaw.data.schema import AGENT, COMMANDS, EGO, SchemaError
 from drivelaw.data.video_view import frames_out, resize_cover
 
+PLANNING_VIEW_FIELDS = ("width", "height", "history_frames", "history_rate_hz", "future_poses", "future_rate_hz")
+"""What a planner saw of a clip: frame size (px), history frames and their rate (Hz), future poses
+and their rate (Hz). ``ChainedPlanner`` saves them in its checkpoint (``drivelaw.planning_view``),
+from which the NAVSIM agent builds its input."""
+
 
 @dataclass
 class PlanningView:
@@ -57,6 +62,11 @@ class PlanningView:
         for name, size in (("width", self.width), ("height", self.height)):
             if size < 32 or size % 32:
                 raise ValueError(f"planning {name}={size} must be a multiple of 32; use {max(32, size // 32 * 32)}")
+
+    @property
+    def record(self) -> dict:
+        """The :data:`PLANNING_VIEW_FIELDS` of this view."""
+        return {name: getattr(self, name) for name in PLANNING_VIEW_FIELDS}
 
     @property
     def history_s(self) -> float:

@@ -303,8 +303,9 @@ class DriveLawAgent(AbstractAgent):
             checkpoint_path: drivelaw ``ChainedPlanner`` Lightning checkpoint (``.ckpt``).
             trajectory_sampling: NAVSIM ``TrajectorySampling``; null: 8 poses at 0.5 s.
             camera: The camera the planner sees (the paper: front, ``cam_f0``).
-            width: History frame width (px); null: the checkpoint's planning data module, else 512.
-            height: History frame height (px); null: as ``width``, else 256.
+            width: History frame width (px); null: the planning view the checkpoint records (refused
+                when it records none: pass the size the planner was trained on).
+            height: History frame height (px); null: as ``width``.
             history_frames: AgentInput frames the planner takes (NAVSIM: 4 at 0.5 s). Needed
                 before :meth:`initialize`, as NAVSIM asks for the sensor config first.
             device: Where the planner runs; null: ``cuda`` when available, else ``cpu``.
@@ -359,6 +360,14 @@ class DriveLawAgent(AbstractAgent):
         for key, navsim_value in (("history_frames", self.history_frames), ("history_rate_hz", self.history_rate_hz)):
             if key in data and not math.isclose(float(data[key]), navsim_value):
                 raise ValueError(f"the planner was trained with {key}={data[key]}, the agent feeds it {navsim_value}")
+        if "history_rate_hz" not in data:
+            import warnings
+
+            warnings.warn(
+                f"{self.checkpoint_path} does not record the rate of its history frames (feature shards cached before "
+                f"drivelaw recorded it); it is assumed to be NAVSIM's {self.history_rate_hz:g} Hz, unchecked",
+                stacklevel=2,
+            )
         planner = load_planning_policy(self.checkpoint_path, self.device_name, vae=self.vae, pretrained=self.pretrained)
         future_rate_hz = float(data.get("future_rate_hz", 1 / NAVSIM_INTERVAL_S))
         num_poses = int(self._trajectory_sampling.num_poses)
@@ -376,11 +385,19 @@ class DriveLawAgent(AbstractAgent):
         self.planner = planner
 
     def _resolve_image_size(self) -> dict:
-        """Fill ``width``/``height`` left null from the checkpoint's data module (else 512 x 256,
-        ``PlanningDataModule``'s defaults); returns those data hyperparameters."""
-        data = _datamodule_hparams(self.checkpoint_path)
-        self.width = self.width or int(data.get("width", 512))
-        self.height = self.height or int(data.get("height", 256))
+        """Fill ``width``/``height`` left null from the planning view the checkpoint records
+        (:func:`planning_view`); returns that view. Refused when the size is neither given nor recorded."""
+        data = planning_view(self.checkpoint_path)
+        self.width = self.width or data.get("width")
+        self.height = self.height or data.get("height")
+        if self.width is None or self.height is None:
+            raise ValueError(
+                f"{self.checkpoint_path} records no planning frame size (a planner trained from feature or planning-latent "
+                "shards before drivelaw recorded its planning view): pass the width and height it was trained on "
+                "(DriveLawAgent width=... height=..., drivelaw navsim plan --width --height), or resave the checkpoint "
+                "with a current drivelaw"
+            )
+        self.width, self.height = int(self.width), int(self.height)
         return data
 
     def get_feature_builders(self) -> list:
@@ -433,14 +450,22 @@ def warn_no_constant_prompt(checkpoint_path: str) -> None:
     )
 
 
-def _datamodule_hparams(checkpoint_path: str) -> dict:
-    """The planning data module's hyperparameters saved in a Lightning checkpoint (empty when the
-    planner was trained without one, e.g. on feature shards). Memory-mapped: weights are not read;
-    ``weights_only=True``: a checkpoint cannot run code."""
+PLANNING_VIEW_KEYS = ("width", "height", "history_frames", "history_rate_hz", "future_poses", "future_rate_hz")
+"""``drivelaw.data.planning_view.PLANNING_VIEW_FIELDS`` (not imported: that module needs OpenCV)."""
+
+
+def planning_view(checkpoint_path: str) -> dict:
+    """The planning view a planner checkpoint was trained on (``PLANNING_VIEW_KEYS``, those known):
+    the one ``ChainedPlanner`` records (``drivelaw.planning_view``; for feature and planning-latent
+    shards, their record), else its ``PlanningDataModule``'s hyperparameters (older checkpoints,
+    ``drivelaw import-official``). Memory-mapped: weights are not read; ``weights_only=True``: a
+    checkpoint cannot run code."""
     # mmap needs torch >= 2.1; NAVSIM v1.1 pins 2.0.1, which reads the whole file.
     mmap = {"mmap": True} if "mmap" in inspect.signature(torch.load).parameters else {}
     checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True, **mmap)
-    return dict(checkpoint.get("datamodule_hyper_parameters") or {})
+    recorded = (checkpoint.get("drivelaw") or {}).get("planning_view")
+    data = recorded if recorded else checkpoint.get("datamodule_hyper_parameters") or {}
+    return {key: data[key] for key in PLANNING_VIEW_KEYS if key in data}
 
 
 # -- plans and submissions ------------------------------------------------------------------------

@@ -445,16 +445,24 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Record the frozen VAE and T5 the planner saw (they are rebuilt, not saved): their fingerprints,
         and the folder ``vae: synthetic`` resolved to, so that ``load_planning_policy`` rebuilds and
-        checks the same ones (random preset weights differ between library versions)."""
+        checks the same ones (random preset weights differ between library versions). Also the
+        planning view of the data module (frame size, history and future rates; the shards' record for
+        feature and planning-latent shards), from which the NAVSIM agent builds its input."""
+        record = {}
         if self.hparams.representation == "video":
             from drivelaw.models.fingerprint import encoder_fingerprint, model_fingerprint
 
-            checkpoint["drivelaw"] = {
+            record = {
                 "vae_fingerprint": model_fingerprint(self.features.vae),
                 "vae_encoder_fingerprint": encoder_fingerprint(self.features.vae),
                 "text_fingerprint": model_fingerprint(self.features.text),
                 "vae_folder": self.vae_folder,
             }
+        view = getattr(getattr(self._trainer, "datamodule", None), "planning_view", None)
+        if view:
+            record["planning_view"] = dict(view)
+        if record:
+            checkpoint["drivelaw"] = record
 
     def setup(self, stage: str) -> None:
         # Feature shards (FeatureDataModule) must come from this planner's feature source and settings,

@@ -390,8 +390,12 @@ def frame_agents(window: list[dict], ego_yaw: np.ndarray) -> np.ndarray | None:
     """World agents of a run of frames, one column per ``track_token``: float32 ``[T, A, 8]``.
 
     ``anns.gt_boxes`` rows are x, y, z, length, width, height, heading in the ego frame
-    (OpenScene subtracts the ego pose and yaw); ``gt_velocity_3d`` is in the lidar frame. ``None``
-    when no frame has ``anns`` (e.g. private test logs).
+    (OpenScene subtracts the ego pose and yaw); ``gt_velocity_3d`` is in the lidar frame: OpenScene's
+    writer (``DriveEngine/process_data/create_openscene_metadata.py``) takes nuPlan's global box
+    velocity through the inverse ego2global rotation, then the inverse lidar2ego one, and
+    ``ego2global @ lidar2ego`` undoes both. (NAVSIM's scenario builder, ``annotations_to_detection_tracks``,
+    rotates it by the ego heading alone, as if it were ego-frame: the two differ by lidar2ego's rotation.)
+    ``None`` when no frame has ``anns`` (e.g. private test logs).
     """
     if not any("anns" in frame for frame in window):
         return None

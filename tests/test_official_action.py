@@ -348,6 +348,7 @@ def test_the_official_navsim_inference_end_to_end(tmp_path):
     actions = official_sample_policy(policy, batch, official["seed"], official["noise_seed"], clip=None)
     torch.testing.assert_close(actions, official["actions"], atol=1e-5, rtol=0)
 
+@pytest.mark.filterwarnings("ignore:official_sampling.*no constant_prompt")  # the tiny release has no prompt to give
 def test_the_agent_plans_imported_weights_with_the_official_draws(released_folders, tmp_path):
     from types import SimpleNamespace as NS
 
@@ -378,6 +379,7 @@ def test_the_agent_plans_imported_weights_with_the_official_draws(released_folde
         adapter.DriveLawAgent(str(save_tiny_planner_checkpoint(tmp_path / "paper.ckpt")), device="cpu", official_sampling=True).initialize()
 
 
+@pytest.mark.filterwarnings("ignore:official_sampling.*no constant_prompt")  # the tiny release has no prompt to give
 def test_navsim_plan_with_the_official_draws(released_folders, tmp_path):
     from drivelaw.commands.main import main
     from drivelaw.integrations.navsim import load_plans_json

@@ -6,6 +6,7 @@ and what the official code computed with it; no official code runs here.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -147,9 +148,63 @@ def test_import_official_turns_the_release_into_a_planner_checkpoint(released_fo
     # A transformer folder itself (the official trainer's step_<N>_ema/, its EMA copy) imports the same.
     assert main(["import-official", "--video", str(video), "--act", str(act / "transformer"), "--out", str(tmp_path / "ema.ckpt"),
                  "--preset", "tiny"]) == 0
+    # Its config.json is not needed (the DiT layout is --video's), and the weights file itself will do.
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "diffusion_pytorch_model.safetensors").symlink_to(act / "transformer" / "diffusion_pytorch_model.safetensors")
+    for source in (bare, bare / "diffusion_pytorch_model.safetensors"):
+        assert main(["import-official", "--video", str(video), "--act", str(source), "--out", str(tmp_path / "bare.ckpt"),
+                     "--preset", "tiny"]) == 0
+        torch.testing.assert_close(load_planning_policy(tmp_path / "bare.ckpt").action_dit.state_dict()["action_proj_out.weight"],
+                                   action["action_proj_out.weight"])
     planner = ChainedPlanner.load_from_checkpoint(out, map_location="cpu", weights_only=True).eval()  # drivelaw test / predict
     batch = {"key": ["k"], "history": torch.zeros(1, 3, 4, 64, 128), "prompt": ["a road"], "ego_status": torch.tensor([[5.0, 0, 0, 0, 0, 1, 0, 0]])}
     torch.testing.assert_close(planner.plan(batch), policy.plan(batch))
+
+
+def test_import_official_stores_the_constant_prompt_and_official_sampling_warns_without_it(released_folders, tmp_path, capsys):
+    import drivelaw.integrations.navsim as adapter
+    from drivelaw.commands.main import main
+    from drivelaw.models.planning_policy import load_planning_policy
+
+    video, act, _, _ = released_folders
+    args = ["import-official", "--video", str(video), "--act", str(act), "--preset", "tiny"]
+    (tmp_path / "prompt.txt").write_text("a stand-in prompt, trailing space \n")
+    assert main([*args, "--out", str(tmp_path / "file.ckpt"), "--constant-prompt-file", str(tmp_path / "prompt.txt")]) == 0
+    assert main([*args, "--out", str(tmp_path / "text.ckpt"), "--constant-prompt", "a stand-in prompt, trailing space "]) == 0
+    for name in ("file.ckpt", "text.ckpt"):
+        assert torch.load(tmp_path / name, weights_only=True)["hyper_parameters"]["constant_prompt"] == "a stand-in prompt, trailing space "
+        assert load_planning_policy(tmp_path / name).features.constant_prompt == "a stand-in prompt, trailing space "
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "none.ckpt")]) == 0
+    assert "no --constant-prompt" in capsys.readouterr().out
+    agent = adapter.DriveLawAgent(str(tmp_path / "none.ckpt"), device="cpu", width=128, height=64, official_sampling=True, seed=42)
+    with pytest.warns(UserWarning, match=r"no constant_prompt.*--constant-prompt.*videodrive_agent\.py, VideoDriveAgent\.forward_test"):
+        agent.initialize()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        adapter.DriveLawAgent(str(tmp_path / "text.ckpt"), device="cpu", width=128, height=64, official_sampling=True).initialize()
+    assert not [w for w in caught if "constant_prompt" in str(w.message)]
+
+
+def test_a_checkpoint_whose_pretrained_folder_moved_loads_with_the_override(released_folders, tmp_path):
+    import drivelaw.integrations.navsim as adapter
+    from drivelaw.commands.main import main
+    from drivelaw.models.planning_policy import load_planning_policy
+
+    video, act, _, action = released_folders
+    out = tmp_path / "official.ckpt"
+    assert main(["import-official", "--video", str(video), "--act", str(act), "--out", str(out), "--preset", "tiny"]) == 0
+    state = torch.load(out, weights_only=True)
+    state["hyper_parameters"]["pretrained"] = str(tmp_path / "other-machine" / "DriveLaW-Video")  # written elsewhere
+    torch.save(state, out)
+    with pytest.raises(FileNotFoundError, match="not a folder on this machine.*--pretrained"):
+        load_planning_policy(out)
+    policy = load_planning_policy(out, pretrained=video)
+    torch.testing.assert_close(policy.action_dit.state_dict()["action_proj_out.weight"], action["action_proj_out.weight"])
+    agent = adapter.DriveLawAgent(str(out), device="cpu", width=128, height=64, pretrained=str(video))
+    agent.initialize()
+    assert agent.planner is not None
 
 
 def test_import_official_names_what_does_not_fit(released_folders, tmp_path, capsys):
@@ -293,6 +348,7 @@ def test_the_official_navsim_inference_end_to_end(tmp_path):
     actions = official_sample_policy(policy, batch, official["seed"], official["noise_seed"], clip=None)
     torch.testing.assert_close(actions, official["actions"], atol=1e-5, rtol=0)
 
+@pytest.mark.filterwarnings("ignore:official_sampling.*no constant_prompt")  # the tiny release has no prompt to give
 def test_the_agent_plans_imported_weights_with_the_official_draws(released_folders, tmp_path):
     from types import SimpleNamespace as NS
 
@@ -323,6 +379,7 @@ def test_the_agent_plans_imported_weights_with_the_official_draws(released_folde
         adapter.DriveLawAgent(str(save_tiny_planner_checkpoint(tmp_path / "paper.ckpt")), device="cpu", official_sampling=True).initialize()
 
 
+@pytest.mark.filterwarnings("ignore:official_sampling.*no constant_prompt")  # the tiny release has no prompt to give
 def test_navsim_plan_with_the_official_draws(released_folders, tmp_path):
     from drivelaw.commands.main import main
     from drivelaw.integrations.navsim import load_plans_json

@@ -11,6 +11,11 @@ the folders' configs describe (built on the meta device, nothing allocated), so 
 with nothing missing and nothing unexpected. The VAE and T5 are not copied: the checkpoint names the
 DriveLaW-Video folder as ``pretrained``, and every consumer (``drivelaw test|predict --ckpt_path``,
 ``drivelaw navsim plan``, the NAVSIM agent) rebuilds them from it.
+
+The official NAVSIM agent conditions T5 on one constant prompt, written in its source
+(:data:`OFFICIAL_PROMPT_SOURCE`), not on a per-sample motion prompt. drivelaw does not ship that text:
+``--constant-prompt`` (or ``--constant-prompt-file``) stores it as the planner's ``constant_prompt``;
+without it the planner reads the batch's motion prompts, and official sampling warns.
 """
 
 from __future__ import annotations
@@ -29,12 +34,17 @@ LAYOUT = """expected layout:
       transformer/config.json
       transformer/diffusion_pytorch_model.safetensors   (or .safetensors.index.json and its shards):
           the stock LTX transformer keys plus the action expert's action_* keys (721 at the released sizes)
-  or DRIVELAW_ACT_DIR = a transformer folder itself (config.json + weights), e.g. the official trainer's
-      step_<N>_ema/: its EMA copy"""
+  or DRIVELAW_ACT_DIR = a transformer folder itself (the weights, config.json or not), e.g. the official
+      trainer's step_<N>_ema/: its EMA copy
+  or DRIVELAW_ACT_DIR = that .safetensors file itself
+  (the Act folder's config.json is not read: the Video DiT's layout comes from --video's transformer/config.json)"""
 
 ACTION_PREFIX = "action_"
+WEIGHT_FILES = ("diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.safetensors.index.json")
 NAVSIM_FRAMES = {"width": 1344, "height": 768, "history_frames": 4, "history_rate_hz": 2.0, "future_poses": 8, "future_rate_hz": 2.0}
 """The official NAVSIM input: 4 front-camera frames at 2 Hz, 1344 x 768; 8 poses at 0.5 s."""
+OFFICIAL_PROMPT_SOURCE = "DriveLaW-Act/navsim/agents/videodrive/videodrive_agent.py, VideoDriveAgent.forward_test (its `prompt = (...)`)"
+"""Where the official repository (xiaomi-research/drivelaw) writes the constant prompt of its NAVSIM agent."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -43,19 +53,36 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--video", required=True, type=Path, help="the DriveLaW-Video folder (diffusers LTX-Video pipeline)")
-    parser.add_argument("--act", required=True, type=Path, help="the DriveLaW-Act folder (transformer/ with the action_* keys)")
+    parser.add_argument("--act", required=True, type=Path,
+                        help="the DriveLaW-Act folder (transformer/ with the action_* keys), a transformer folder, or its .safetensors file")
     parser.add_argument("--out", required=True, type=Path, help="the drivelaw planner checkpoint to write (.ckpt)")
     parser.add_argument("--preset", choices=("paper", "tiny"), default="paper",
                         help="sizes the folders do not state: the action expert's heads, the prompt length (paper: the release, "
                         "whose --video must be the LTX-Video 0.9.5 layout; tiny: small test models of any layout)")
+    prompt = parser.add_mutually_exclusive_group()
+    prompt.add_argument("--constant-prompt", metavar="TEXT",
+                        help="the one prompt the planner conditions T5 on, stored as its constant_prompt: the official agent's, "
+                        f"copied from {OFFICIAL_PROMPT_SOURCE} (without it: the batch's motion prompts)")
+    prompt.add_argument("--constant-prompt-file", metavar="PATH", type=Path,
+                        help="as --constant-prompt, read from a text file (taken as it is, less one final line break)")
     return parser
+
+
+def _constant_prompt(args: argparse.Namespace) -> str | None:
+    if args.constant_prompt_file is None:
+        prompt = args.constant_prompt
+    else:
+        prompt = args.constant_prompt_file.read_text(encoding="utf-8").removesuffix("\n").removesuffix("\r")
+    if prompt is not None and not prompt.strip():
+        raise ValueError("the constant prompt is empty")
+    return prompt
 
 
 def import_official_main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     try:
-        report = import_official(args.video, args.act, args.out, args.preset)
-    except (FileNotFoundError, ValueError) as error:
+        report = import_official(args.video, args.act, args.out, args.preset, _constant_prompt(args))
+    except (OSError, ValueError) as error:
         print(f"drivelaw import-official: {error}", file=sys.stderr)
         return 2
     print(
@@ -63,13 +90,32 @@ def import_official_main(argv: list[str]) -> int:
         f"({report['action_parameters'] / 1e6:.1f}M parameters; LTX-Video {report['ltx_version']} VAE layout) into {args.out}; "
         "nothing missing, nothing unexpected"
     )
+    if report["constant_prompt"] is None:
+        print(f"import-official: no --constant-prompt: the planner reads the batch's motion prompts, not the official agent's "
+              f"constant one ({OFFICIAL_PROMPT_SOURCE})")
     return 0
 
 
+def act_weights(act: Path) -> Path:
+    """The transformer weights that ``--act`` names: a ``.safetensors`` file as it is; else the folder
+    holding ``diffusion_pytorch_model.safetensors`` (or its index), ``act`` itself or ``act/transformer``."""
+    if act.is_file():
+        if act.suffix != ".safetensors":
+            raise ValueError(f"{act} is not a .safetensors file\n{LAYOUT}")
+        return act
+    for folder in (act, act / "transformer"):
+        if any((folder / name).is_file() for name in WEIGHT_FILES):
+            return folder
+    raise FileNotFoundError(f"neither {act} nor {act / 'transformer'} holds {' or '.join(WEIGHT_FILES)}: --act is not a DriveLaW-Act folder\n{LAYOUT}")
+
+
 def read_transformer_file(folder: Path) -> dict[str, torch.Tensor]:
-    """Every tensor of ``folder``'s ``diffusion_pytorch_model.safetensors`` (or its sharded index)."""
+    """Every tensor of ``folder``'s ``diffusion_pytorch_model.safetensors`` (or its sharded index);
+    ``folder`` may also be one ``.safetensors`` file."""
     from safetensors.torch import load_file
 
+    if folder.is_file():
+        return load_file(folder)
     single, index = folder / "diffusion_pytorch_model.safetensors", folder / "diffusion_pytorch_model.safetensors.index.json"
     if single.is_file():
         return load_file(single)
@@ -93,8 +139,11 @@ def _compare(what: str, expected: dict[str, torch.Size], found: dict[str, torch.
         raise ValueError(f"{what}: {detail}. {fix}")
 
 
-def import_official(video: Path, act: Path, out: Path, preset: str = "paper") -> dict:
-    """Write the planner checkpoint ``out`` from the released folders; returns the key counts."""
+def import_official(video: Path, act: Path, out: Path, preset: str = "paper", constant_prompt: str | None = None) -> dict:
+    """Write the planner checkpoint ``out`` from the released folders; returns the key counts.
+
+    ``constant_prompt``: the planner's one prompt for every sample (the official agent's; null: the
+    batch's motion prompts)."""
     from dataclasses import replace
 
     from diffusers import LTXVideoTransformer3DModel
@@ -112,28 +161,26 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper") ->
             "(five encoder widths, typed downsamplings): pass the DriveLaW-Video folder as --video"
         )
     # A DriveLaW-Act pipeline folder holds transformer/; a transformer folder itself (the official trainer's
-    # step_<N>/ and step_<N>_ema/ checkpoints, the EMA copy) is taken as it is.
-    transformer_folder = act if (act / "config.json").is_file() else act / "transformer"
-    if not (transformer_folder / "config.json").is_file():
-        raise FileNotFoundError(f"{transformer_folder / 'config.json'} does not exist: --act is not a DriveLaW-Act folder\n{LAYOUT}")
-    state = read_transformer_file(transformer_folder)
+    # step_<N>/ and step_<N>_ema/ checkpoints, the EMA copy) or its weights file is taken as it is.
+    weights = act_weights(act)
+    state = read_transformer_file(weights)
     action = {k: v for k, v in state.items() if k.startswith(ACTION_PREFIX)}
     stock = {k: v for k, v in state.items() if not k.startswith(ACTION_PREFIX)}
     if not action:
-        raise ValueError(f"{transformer_folder} has no action_* keys: that is a plain LTX-Video transformer, not DriveLaW-Act\n{LAYOUT}")
+        raise ValueError(f"{weights} has no action_* keys: that is a plain LTX-Video transformer, not DriveLaW-Act\n{LAYOUT}")
 
     # The Video DiT the planner builds from --video, and the one the Act file's stock keys describe, must agree.
     config = LTXVideoTransformer3DModel.load_config(video / "transformer")
     with torch.device("meta"):
         dit = LTXVideoTransformer3DModel.from_config(config)
     expected = {k: v.shape for k, v in dit.state_dict().items()}
-    _compare(f"the stock keys of {transformer_folder}", expected, stock,
+    _compare(f"the stock keys of {weights}", expected, stock,
              "The DriveLaW-Act transformer and the DriveLaW-Video transformer config differ (another LTX-Video version or size)")
     width = config["num_attention_heads"] * config["attention_head_dim"]
     expert_config = replace(OFFICIAL_ACTION_PRESETS[preset], depth=config["num_layers"], video_width=width)
     with torch.device("meta"):
         expert = OfficialActionExpert(expert_config)
-    _compare(f"the action_* keys of {transformer_folder}", {k: v.shape for k, v in expert.state_dict().items()}, action,
+    _compare(f"the action_* keys of {weights}", {k: v.shape for k, v in expert.state_dict().items()}, action,
              f"They do not fit the official action expert of preset {preset!r} ({expert_config.heads} heads x {expert_config.head_dim})")
 
     from drivelaw.lit.planner import ChainedPlanner
@@ -146,6 +193,7 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper") ->
         # the stock rope's f * (8 / fps) / 20 at fps = 8 x history_rate_hz = 8 (tests/test_official_action.py checks it).
         "future_latent_frames": 2, "history_rate_hz": 1.0, "feature_norm": False, "action_arch": "official",
         "action_preset": preset, "action_steps": 10, "action_noise_scale": 1.0, "reliance_checks": True,
+        "constant_prompt": constant_prompt,
     }
     state_dict = {f"features.dit.transformer.{k}": v.float() for k, v in stock.items()}
     state_dict |= {f"action_dit.{k}": v.float() for k, v in action.items()}
@@ -161,7 +209,7 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper") ->
     torch.save(checkpoint, partial)
     partial.replace(out)
     return {"video_keys": len(stock), "action_keys": len(action), "action_parameters": sum(v.numel() for v in action.values()),
-            "ltx_version": version}
+            "ltx_version": version, "constant_prompt": constant_prompt}
 
 
 def _defaults(module_class) -> dict:

@@ -296,14 +296,16 @@ class DriveLawAgent(AbstractAgent):
         seed: int = 0,
         vae: str | None = None,
         official_sampling: bool = False,
+        pretrained: str | None = None,
     ) -> None:
         """
         Args:
             checkpoint_path: drivelaw ``ChainedPlanner`` Lightning checkpoint (``.ckpt``).
             trajectory_sampling: NAVSIM ``TrajectorySampling``; null: 8 poses at 0.5 s.
             camera: The camera the planner sees (the paper: front, ``cam_f0``).
-            width: History frame width (px); null: the checkpoint's planning data module, else 512.
-            height: History frame height (px); null: as ``width``, else 256.
+            width: History frame width (px); null: the planning view the checkpoint records (refused
+                when it records none: pass the size the planner was trained on).
+            height: History frame height (px); null: as ``width``.
             history_frames: AgentInput frames the planner takes (NAVSIM: 4 at 0.5 s). Needed
                 before :meth:`initialize`, as NAVSIM asks for the sensor config first.
             device: Where the planner runs; null: ``cuda`` when available, else ``cpu``.
@@ -314,6 +316,9 @@ class DriveLawAgent(AbstractAgent):
                 e.g. from ``drivelaw import-official``): its frame preprocessing (stretched, not
                 cropped), its prompt encoding and random draws (``official_sample_policy``: the VAE
                 posterior sampled, ``seed`` seeding both of its generators; the official agent uses 42).
+            pretrained: The pretrained LTX-Video folder (VAE, T5, scheduler; for imported official weights
+                DriveLaW-Video) when the one the checkpoint names is not on this machine; null: the
+                checkpoint's.
         """
         sampling = trajectory_sampling if trajectory_sampling is not None else default_trajectory_sampling()
         if _base_takes_trajectory_sampling():
@@ -331,6 +336,7 @@ class DriveLawAgent(AbstractAgent):
         self.device_name = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.seed = seed
         self.vae = vae
+        self.pretrained = pretrained
         self.official_sampling = official_sampling
         self.planner = None
 
@@ -354,7 +360,15 @@ class DriveLawAgent(AbstractAgent):
         for key, navsim_value in (("history_frames", self.history_frames), ("history_rate_hz", self.history_rate_hz)):
             if key in data and not math.isclose(float(data[key]), navsim_value):
                 raise ValueError(f"the planner was trained with {key}={data[key]}, the agent feeds it {navsim_value}")
-        planner = load_planning_policy(self.checkpoint_path, self.device_name, vae=self.vae)
+        if "history_rate_hz" not in data:
+            import warnings
+
+            warnings.warn(
+                f"{self.checkpoint_path} does not record the rate of its history frames (feature shards cached before "
+                f"drivelaw recorded it); it is assumed to be NAVSIM's {self.history_rate_hz:g} Hz, unchecked",
+                stacklevel=2,
+            )
+        planner = load_planning_policy(self.checkpoint_path, self.device_name, vae=self.vae, pretrained=self.pretrained)
         future_rate_hz = float(data.get("future_rate_hz", 1 / NAVSIM_INTERVAL_S))
         num_poses = int(self._trajectory_sampling.num_poses)
         interval_s = float(self._trajectory_sampling.interval_length)
@@ -366,14 +380,24 @@ class DriveLawAgent(AbstractAgent):
         official = planner.representation == "video" and isinstance(planner.action_dit, OfficialActionExpert)
         if self.official_sampling and not official:
             raise ValueError(f"official_sampling needs an action_arch: official video planner; {self.checkpoint_path} is not one")
+        if self.official_sampling and planner.features.constant_prompt is None:
+            warn_no_constant_prompt(self.checkpoint_path)
         self.planner = planner
 
     def _resolve_image_size(self) -> dict:
-        """Fill ``width``/``height`` left null from the checkpoint's data module (else 512 x 256,
-        ``PlanningDataModule``'s defaults); returns those data hyperparameters."""
-        data = _datamodule_hparams(self.checkpoint_path)
-        self.width = self.width or int(data.get("width", 512))
-        self.height = self.height or int(data.get("height", 256))
+        """Fill ``width``/``height`` left null from the planning view the checkpoint records
+        (:func:`planning_view`); returns that view. Refused when the size is neither given nor recorded."""
+        data = planning_view(self.checkpoint_path)
+        self.width = self.width or data.get("width")
+        self.height = self.height or data.get("height")
+        if self.width is None or self.height is None:
+            raise ValueError(
+                f"{self.checkpoint_path} records no planning frame size (a planner trained from feature or planning-latent "
+                "shards before drivelaw recorded its planning view): pass the width and height it was trained on "
+                "(DriveLawAgent width=... height=..., drivelaw navsim plan --width --height), or resave the checkpoint "
+                "with a current drivelaw"
+            )
+        self.width, self.height = int(self.width), int(self.height)
         return data
 
     def get_feature_builders(self) -> list:
@@ -411,14 +435,37 @@ class DriveLawAgent(AbstractAgent):
 DriveLaWAgent = DriveLawAgent  # the paper's spelling
 
 
-def _datamodule_hparams(checkpoint_path: str) -> dict:
-    """The planning data module's hyperparameters saved in a Lightning checkpoint (empty when the
-    planner was trained without one, e.g. on feature shards). Memory-mapped: weights are not read;
-    ``weights_only=True``: a checkpoint cannot run code."""
+def warn_no_constant_prompt(checkpoint_path: str) -> None:
+    """Official sampling of a planner without ``constant_prompt``: T5 reads drivelaw's motion prompts,
+    where the official agent conditions on one constant prompt (its text is not part of drivelaw)."""
+    import warnings
+
+    from drivelaw.commands.import_official import OFFICIAL_PROMPT_SOURCE
+
+    warnings.warn(
+        f"official_sampling: {checkpoint_path} has no constant_prompt, so T5 reads drivelaw's per-sample motion prompts, "
+        "not the constant prompt the official NAVSIM agent uses; plans will differ from the official ones. Fix: rerun "
+        f"`drivelaw import-official ... --constant-prompt TEXT` (or --constant-prompt-file) with the prompt of {OFFICIAL_PROMPT_SOURCE}",
+        stacklevel=3,
+    )
+
+
+PLANNING_VIEW_KEYS = ("width", "height", "history_frames", "history_rate_hz", "future_poses", "future_rate_hz")
+"""``drivelaw.data.planning_view.PLANNING_VIEW_FIELDS`` (not imported: that module needs OpenCV)."""
+
+
+def planning_view(checkpoint_path: str) -> dict:
+    """The planning view a planner checkpoint was trained on (``PLANNING_VIEW_KEYS``, those known):
+    the one ``ChainedPlanner`` records (``drivelaw.planning_view``; for feature and planning-latent
+    shards, their record), else its ``PlanningDataModule``'s hyperparameters (older checkpoints,
+    ``drivelaw import-official``). Memory-mapped: weights are not read; ``weights_only=True``: a
+    checkpoint cannot run code."""
     # mmap needs torch >= 2.1; NAVSIM v1.1 pins 2.0.1, which reads the whole file.
     mmap = {"mmap": True} if "mmap" in inspect.signature(torch.load).parameters else {}
     checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True, **mmap)
-    return dict(checkpoint.get("datamodule_hyper_parameters") or {})
+    recorded = (checkpoint.get("drivelaw") or {}).get("planning_view")
+    data = recorded if recorded else checkpoint.get("datamodule_hyper_parameters") or {}
+    return {key: data[key] for key in PLANNING_VIEW_KEYS if key in data}
 
 
 # -- plans and submissions ------------------------------------------------------------------------
@@ -434,15 +481,18 @@ def _poses_array(poses: Any, token: str) -> np.ndarray:
     return array
 
 
-def export_plans_json(plans: Mapping[str, Any], path: str | Path) -> Path:
+def export_plans_json(plans: Mapping[str, Any], path: str | Path, run: Mapping[str, Any] | None = None) -> Path:
     """Write ``{token: (8, 3) poses}`` (arrays, tensors or Trajectories) as plain JSON.
 
     The file: ``{"format", "frame": "current ego frame", "dt_s": 0.5, "num_poses": 8,
     "pose": ["x", "y", "heading"], "units": ..., "plans": {token: [[x, y, heading] x 8]}}``; x
     forward and y left in metres, heading in radians. ``scripts/navsim_submission.py`` reads it.
+    ``run``: what made the plans (``drivelaw navsim plan``: the checkpoint and sampling settings),
+    stored as ``"run"`` and read back by :func:`load_plans_run`.
     """
     path = Path(path)
     document = {
+        **({"run": dict(run)} if run is not None else {}),
         "format": PLANS_FORMAT,
         "frame": PLAN_FRAME,
         "dt_s": NAVSIM_INTERVAL_S,
@@ -466,6 +516,12 @@ def load_plans_json(path: str | Path) -> dict[str, np.ndarray]:
     if wrong:
         raise ValueError(f"{path} is not a drivelaw NAVSIM plans file: {wrong} (expected {expected})")
     return {token: _poses_array(poses, token).astype(np.float32) for token, poses in document["plans"].items()}
+
+
+def load_plans_run(path: str | Path) -> dict | None:
+    """The ``run`` record of :func:`export_plans_json`'s file (None: written without one)."""
+    run = json.loads(Path(path).read_text()).get("run")
+    return dict(run) if isinstance(run, dict) else None
 
 
 def _to_trajectories(predictions: Mapping[str, Any], sampling: Any) -> dict:

@@ -71,6 +71,29 @@ def test_grid_is_the_cartesian_product_in_spec_order(tmp_path):
         "/usr/bin/env", "drivelaw", "fit", "--config", "t.yaml", "--k=1", "--a=1", "--b=x", "--c=0"]  # fmt: skip
 
 
+def test_the_weights_folder_given_after_the_double_dash_reaches_the_vlm_row(monkeypatch):
+    """sweeps/representation.yaml tells the user to give the VLM folder after `--`; the overlay the
+    row names (stacked after it) must not set it back to null."""
+    monkeypatch.chdir(ROOT)
+    spec = load_spec(ROOT / "sweeps" / "representation.yaml")
+    runs = expand(spec, extra_configs=["configs/tiny.yaml"], extra_args=["--model.init_args.vlm_pretrained=/models/X"])
+    (vlm_run,) = [run for run in runs if run.params["config"].endswith("representation_vlm.yaml")]
+    config = ParseOnly(args=[*vlm_run.command[3:], "--run_dir=/tmp/x"], run=False).config
+    assert config["model"]["init_args"]["vlm_pretrained"] == "/models/X"
+
+
+def test_planner_arguments_after_the_double_dash_parse_on_the_baseline_rows(monkeypatch):
+    """scripts/gpu_chain_check.sh gives the ego_prior sweep planner options after `--`; a baseline
+    row's overlay comes after them, replaces the model's class and keeps its one training step."""
+    monkeypatch.chdir(ROOT)
+    spec = load_spec(ROOT / "sweeps" / "ego_prior.yaml")
+    user = ["--model.init_args.video_checkpoint=none", "--trainer.max_steps=7"]
+    (run,) = [run for run in expand(spec, extra_configs=["configs/tiny.yaml"], extra_args=user)
+              if run.params["config"].endswith("baseline_constant_velocity.yaml")]  # fmt: skip
+    config = ParseOnly(args=[*run.command[3:], "--run_dir=/tmp/x"], run=False).config
+    assert config["model"]["class_path"] == "drivelaw.lit.baselines.BaselinePlanner" and config["trainer"]["max_steps"] == 1
+
+
 def test_random_draws_are_seeded_and_follow_their_distributions(tmp_path):
     spec = load_spec(write_spec(tmp_path, method="random", run_cap=200, parameters={
         "lr": {"distribution": "log_uniform_values", "min": 1e-5, "max": 1e-3},

@@ -5,7 +5,8 @@ model:
   init_args:
     representation: image
     video_mode: frozen
-    image_pretrained: null  # a local transformers ResNet folder (paper: BEVFormer's ResNet-101); random weights are refused off the tiny preset
+    # image_pretrained (a local transformers ResNet folder; paper: BEVFormer's ResNet-101) stays unset (null, the default): give it as
+    # --model.init_args.image_pretrained=DIR; random weights are refused off the tiny preset
 data:
   init_args:
     with_future_frames: false  # the frozen feature source never uses future frames: do not decode them

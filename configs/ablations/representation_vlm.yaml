@@ -6,7 +6,8 @@ model:
     representation: vlm
     video_mode: frozen
     vlm: tiny-qwen2.5-vl  # the random CPU stand-in (used only without vlm_pretrained under the tiny preset)
-    vlm_pretrained: null  # a local transformers Qwen2.5-VL (or LLaVA) folder; random weights are refused off the tiny preset
+    # vlm_pretrained (a local transformers Qwen2.5-VL or LLaVA folder) stays unset (null, the default): give it as
+    # --model.init_args.vlm_pretrained=DIR; random weights are refused off the tiny preset
 data:
   init_args:
     with_future_frames: false  # the frozen feature source never uses future frames: do not decode them

@@ -227,7 +227,11 @@ def render_command(
 ) -> list[str]:
     """``spec.command`` with its macros filled in for ``params``. ``extra_configs`` (as ``--config
     FILE``) and then ``extra_args`` go in just before the parameters, so the spec's configs come
-    first and the sweep's values still win (``--extra-config configs/tiny.yaml`` runs any sweep on CPU)."""
+    first and the sweep's values still win (``--extra-config configs/tiny.yaml`` runs any sweep on CPU).
+    The values must come last: a row's overlay may replace the model's class (the baselines), which
+    keeps only the options that class has, and ``-- --model.init_args.video_checkpoint=...`` after it
+    would be refused. So an overlay never sets what the user is meant to give after ``--`` (the
+    weights folders of the representation rows are left unset there, not set to null)."""
     args = [f"--{name}={format_value(value)}" for name, value in params.items()]
     command: list[str] = []
     for part in spec.command:

@@ -1,7 +1,9 @@
 # Noise-reinjection ablation (paper Table 9): stage 2 with and without the NoiseReinjection
 # callback, ranked on the FVD of `drivelaw test` (set the callbacks' i3d_weights / inception_weights
-# to local files, or FID and FVD are skipped and said so). Reinjection acts at inference only, so
-# the runs train the same model; the rows differ in how the test clips are generated.
+# to local files, in the stage config or an --extra-config overlay of its callback list, or FID and
+# FVD are skipped and said so; the rows' overlays only append a NoiseReinjection and keep them).
+# Reinjection acts at inference only, so the runs train the same model; the rows differ in how the
+# test clips are generated.
 name: noise_reinjection
 method: grid
 metric:

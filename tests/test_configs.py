@@ -102,25 +102,44 @@ def test_sweep_style_overrides_parse():
     assert config["model"]["init_args"]["preset"] == "tiny"
 
 
+WEIGHTS_OVERLAY = """
+trainer:
+  callbacks:
+    - class_path: drivelaw.callbacks.VideoMetricsReport
+      init_args: {i3d_weights: /weights/i3d.pt, inception_weights: /weights/inception.pth}
+    - class_path: drivelaw.callbacks.NoiseReinjection
+"""
+
+
+def reinjection_in_effect(config):
+    """The hook the model samples with once every NoiseReinjection of ``config`` is installed in list order."""
+    from types import SimpleNamespace
+
+    from drivelaw.callbacks import NoiseReinjection
+
+    model = SimpleNamespace(sampling_hooks=[], vae=None)
+    for callback in config["trainer"]["callbacks"]:
+        if callback.class_path.endswith("NoiseReinjection"):
+            NoiseReinjection(**dict(callback.get("init_args") or {})).install(model)
+    (hook,) = model.sampling_hooks
+    return hook.steps, hook.x0_estimate
+
+
 @pytest.mark.parametrize("stage", ["stage1", "stage2"])
-def test_reinjection_off_keeps_every_other_callback_of_the_stage(stage):
-    def callbacks(*files):
-        return [(c.class_path, dict(c.get("init_args") or {})) for c in parse(*files)["trainer"]["callbacks"]]
-
-    full = callbacks(CONFIGS / f"{stage}.yaml")
-    off = callbacks(CONFIGS / f"{stage}.yaml", CONFIGS / "ablations" / "reinjection_off.yaml")
-    assert off == [c for c in full if not c[0].endswith("NoiseReinjection")]
-
-
-@pytest.mark.parametrize("stage", ["stage1", "stage2"])
-def test_reinjection_official_x0_changes_only_the_x0_estimate(stage):
-    def callbacks(*files):
-        return [(c.class_path, dict(c.get("init_args") or {})) for c in parse(*files)["trainer"]["callbacks"]]
-
-    full = callbacks(CONFIGS / f"{stage}.yaml")
-    official = callbacks(CONFIGS / f"{stage}.yaml", CONFIGS / "ablations" / "reinjection_official_x0.yaml")
-    expected = [(path, {**args, "x0_estimate": "official"} if path.endswith("NoiseReinjection") else args) for path, args in full]
-    assert sorted(official, key=str) == sorted(expected, key=str)
+@pytest.mark.parametrize("overlay, effect", [("reinjection_on", (3, "paper")), ("reinjection_off", (0, "paper")),
+                                             ("reinjection_official_x0", (3, "official"))])  # fmt: skip
+def test_reinjection_rows_change_only_the_reinjection(stage, overlay, effect, tmp_path):
+    """The noise_reinjection sweep ranks on test/fvd: a row's overlay must keep the metric weights
+    the user gave (here in an overlay stacked before it) and change nothing but the reinjection."""
+    weights = tmp_path / "weights.yaml"
+    weights.write_text(WEIGHTS_OVERLAY)
+    config = parse(CONFIGS / f"{stage}.yaml", weights, CONFIGS / "ablations" / f"{overlay}.yaml")
+    (report,) = [c for c in config["trainer"]["callbacks"] if c.class_path.endswith("VideoMetricsReport")]
+    assert (report.init_args.i3d_weights, report.init_args.inception_weights) == ("/weights/i3d.pt", "/weights/inception.pth")
+    assert reinjection_in_effect(config) == effect
+    stage_only = parse(CONFIGS / f"{stage}.yaml")["trainer"]["callbacks"]
+    overlaid = parse(CONFIGS / f"{stage}.yaml", CONFIGS / "ablations" / f"{overlay}.yaml")["trainer"]["callbacks"]
+    assert overlaid[: len(stage_only)] == stage_only and all(c.class_path.endswith("NoiseReinjection") for c in overlaid[len(stage_only) :])
 
 
 def test_without_stage1_writes_beside_stage2_not_into_it():

@@ -1,7 +1,10 @@
 """``NoiseReinjection``: installs the paper's noise-reinjection step hook (sec. 3.3) on a video model.
 
 Inference only: the hook is in the model's ``sampling_hooks`` while predicting, validating and
-testing, and removed again afterwards, so training never pays for it. The hook decodes the
+testing, and removed again afterwards, so training never pays for it. A model samples with one
+reinjection at most: a ``NoiseReinjection`` later in the callback list replaces the hook of an
+earlier one, so an ablation overlay appends its own (``trainer.callbacks+:``, e.g. ``steps: 0`` for
+off) instead of rewriting the stage's whole list, and the stage's other callbacks stay as given. The hook decodes the
 x0 estimate with the model's VAE (clean decode, t = 0) before each of the first ``steps`` steps.
 Cost per reinjected step: one VAE decode, plus one DiT pass with ``x0_from: extra_pass`` (the
 paper, and the published implementation) or none with ``previous_step`` (reuses the previous
@@ -31,7 +34,7 @@ class NoiseReinjection(Callback):
         Args:
             beta: Threshold factor: a pixel is high-frequency when its |Laplacian| > beta * std of its frame.
             strength: Noise strength sigma' added on the masked latent tokens.
-            steps: Reinject before the first ``steps`` sampler steps.
+            steps: Reinject before the first ``steps`` sampler steps (0: never; ``configs/ablations/reinjection_off.yaml``).
             x0_from: ``extra_pass`` (one more DiT pass per reinjected step) or ``previous_step`` (reuse).
             x0_estimate: ``paper`` (``x_s - s v``, the clean estimate) or ``official`` (the released
                 code's ``x_s + s v``; ``configs/ablations/reinjection_official_x0.yaml``).
@@ -48,6 +51,8 @@ class NoiseReinjection(Callback):
         self.hook = ReinjectionHook(
             lambda latents: pl_module.vae.decode(latents), self.beta, self.strength, self.steps, self.x0_from, self.x0_estimate
         )
+        # an earlier NoiseReinjection's hook (the stage's, when an overlay appended this one) makes way
+        pl_module.sampling_hooks[:] = [hook for hook in pl_module.sampling_hooks if not isinstance(hook, ReinjectionHook)]
         pl_module.sampling_hooks.append(self.hook)
         return self.hook
 

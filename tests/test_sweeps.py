@@ -130,6 +130,21 @@ def test_a_failed_run_is_recorded_and_the_sweep_goes_on(tmp_path, capsys):
     assert "001-code=0: finished before, kept" in capsys.readouterr().out
 
 
+
+def test_a_shorter_rerun_keeps_the_runs_it_does_not_list(tmp_path, capsys):
+    spec = write_spec(tmp_path, parameters={"row": {"values": ["a", "b"]}},
+                      command=["${interpreter}", "-c", "pass", "${args}"])  # fmt: skip
+    sweep = ["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]
+    assert main(sweep) == 0
+    assert main([*sweep, "--max-runs", "1"]) == 0
+    ledger = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [(r["name"], r["status"]) for r in ledger["runs"]] == [("000-row=a", "ok"), ("001-row=b", "ok")]
+    capsys.readouterr()
+    assert main(sweep) == 0  # the full sweep again retrains nothing
+    out = capsys.readouterr().out
+    assert "000-row=a: finished before, kept" in out and "001-row=b: finished before, kept" in out
+
+
 @pytest.mark.slow
 def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)

@@ -77,7 +77,8 @@ def run_main(argv: list[str]) -> int:
         return 0
     sweep_dir = Path(args.out or Path("outputs") / "sweeps" / spec.name)
     ledger = run_sweep(spec, runs, sweep_dir, echo=not args.quiet)
-    failed = [entry["name"] for entry in ledger["runs"] if entry["status"] != "ok"]
+    listed = {run.name for run in runs}  # the ledger also holds earlier invocations' runs
+    failed = [entry["name"] for entry in ledger["runs"] if entry["name"] in listed and entry["status"] != "ok"]
     print(f"sweep {spec.name}: {len(runs) - len(failed)} of {len(runs)} run(s) finished in {sweep_dir}"
           + (f"; failed: {', '.join(failed)}" if failed else ""))  # fmt: skip
     print(f"table: drivelaw sweep report {sweep_dir}")

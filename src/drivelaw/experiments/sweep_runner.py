@@ -6,7 +6,8 @@ runs are the ones :func:`~drivelaw.experiments.sweep_spec.expand` lists, W&B log
 checkpoints, W&B files and ``test_metrics.json`` stay apart. The ledger ``<sweep>/sweep.json``
 is rewritten after every run: parameters, command, folder, status (``ok`` / ``failed``), exit
 code and seconds. A failed run is recorded and the sweep goes on; running the same sweep into
-the same folder again keeps the runs that finished and repeats the rest.
+the same folder again keeps the runs that finished and repeats the rest, and the ledger keeps the
+runs of earlier invocations that this one does not list (``--max-runs 1`` after a full sweep).
 """
 
 from __future__ import annotations
@@ -76,12 +77,20 @@ def run_one(command: list[str], log_path: Path, echo: bool) -> int:
 
 
 def run_sweep(spec: SweepSpec, runs: list[SweepRun], sweep_dir: Path, echo: bool = True) -> dict:
-    """Run ``runs`` in order into ``sweep_dir``; the ledger, also written to ``sweep_dir/sweep.json``."""
+    """Run ``runs`` in order into ``sweep_dir``; the ledger, also written to ``sweep_dir/sweep.json``:
+    these runs and the earlier ones it held that ``runs`` does not list, in run-index order."""
     sweep_dir.mkdir(parents=True, exist_ok=True)
     previous = read_ledger(sweep_dir) if (sweep_dir / LEDGER).is_file() else {}
     done = {entry["name"]: entry for entry in previous.get("runs", []) if entry.get("status") == "ok"}
+    listed = {run.name for run in runs}
+    # runs of earlier invocations that this one does not list stay in the ledger (and are kept, not retrained, later)
+    earlier = [entry for entry in previous.get("runs", []) if entry["name"] not in listed]
     ledger = {"spec": str(spec.path), "name": spec.name, "method": spec.method, "metric": spec.metric,
               "parameters": list(spec.parameters), "runs": []}  # fmt: skip
+
+    def with_earlier() -> dict:
+        return {**ledger, "runs": sorted([*ledger["runs"], *earlier], key=lambda entry: (entry["index"], entry["name"]))}
+
     for number, run in enumerate(runs, start=1):
         folder = sweep_dir / "runs" / run.name
         command = with_run_dir(run.command, folder.resolve())
@@ -97,8 +106,9 @@ def run_sweep(spec: SweepSpec, runs: list[SweepRun], sweep_dir: Path, echo: bool
         code = run_one(command, folder / "run.log", echo)
         entry.update(status="ok" if code == 0 else "failed", returncode=code, seconds=round(time.monotonic() - started, 1))
         ledger["runs"].append(entry)
-        write_ledger(sweep_dir, ledger)
+        write_ledger(sweep_dir, with_earlier())
         verdict = "ok" if code == 0 else f"FAILED (exit {code}; its output: {folder / 'run.log'}); going on"
         print(f"[{number}/{len(runs)}] {run.name}: {verdict} after {entry['seconds']:.0f} s", flush=True)
+    ledger = with_earlier()
     write_ledger(sweep_dir, ledger)
     return ledger

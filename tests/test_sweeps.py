@@ -145,6 +145,22 @@ def test_a_shorter_rerun_keeps_the_runs_it_does_not_list(tmp_path, capsys):
     assert "000-row=a: finished before, kept" in out and "001-row=b: finished before, kept" in out
 
 
+
+def test_a_failed_retry_shows_no_metrics_of_its_last_try(tmp_path, capsys):
+    spec = write_spec(tmp_path, metric={"name": "test/l2_stp3_3s"}, parameters={"code": {"values": [1]}},
+                      command=["${interpreter}", "-c", "import sys; sys.exit(int(sys.argv[1].split('=')[1]))", "${args}"])  # fmt: skip
+    folder = tmp_path / "sweep" / "runs" / "000-code=1"
+    folder.mkdir(parents=True)
+    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_stp3_3s": 1.5}}}))  # an earlier try's
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1
+    assert not (folder / "test_metrics.json").exists() and (folder / "test_metrics.previous.json").is_file()
+    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_stp3_3s": 1.5}}}))  # left by the failed run
+    capsys.readouterr()
+    assert main(["sweep", "report", str(tmp_path / "sweep")]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0 ")]
+    assert "1.5" not in row and "n/a" in row and "failed" in row
+
+
 @pytest.mark.slow
 def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)

@@ -61,9 +61,11 @@ def _cell(value) -> str:
 
 
 def build_table(sweep_dir: Path, ledger: dict, metrics: list[str] | None = None) -> tuple[list[str], list[list]]:
-    """Header and rows of the runs ``ledger`` lists: run, parameters, metrics, status, folder."""
+    """Header and rows of the runs ``ledger`` lists: run, parameters, metrics (n/a unless the run's
+    status is ok), status, folder."""
     runs = ledger["runs"]
-    found = [logged_metrics(sweep_dir / run["folder"]) for run in runs]
+    # a run that did not finish shows no metrics, whatever its folder holds
+    found = [logged_metrics(sweep_dir / run["folder"]) if run.get("status") == "ok" else {} for run in runs]
     columns = metric_columns(ledger["metric"]["name"], found, metrics)
     parameters = ledger["parameters"]
     header = ["run", *parameters, *columns, "status", "folder"]

@@ -7,7 +7,9 @@ checkpoints, W&B files and ``test_metrics.json`` stay apart. The ledger ``<sweep
 is rewritten after every run: parameters, command, folder, status (``ok`` / ``failed``), exit
 code and seconds. A failed run is recorded and the sweep goes on; running the same sweep into
 the same folder again keeps the runs that finished and repeats the rest, and the ledger keeps the
-runs of earlier invocations that this one does not list (``--max-runs 1`` after a full sweep).
+runs of earlier invocations that this one does not list (``--max-runs 1`` after a full sweep). A
+run that starts again first moves the ``test_metrics.json`` of its last try to
+``test_metrics.previous.json``, so a failed retry never shows the old try's metrics.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from drivelaw.errors import ConfigError
 from drivelaw.experiments.sweep_spec import SweepRun, SweepSpec
 
 LEDGER = "sweep.json"
+METRICS = "test_metrics.json"
+PREVIOUS_METRICS = "test_metrics.previous.json"
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 
@@ -101,6 +105,8 @@ def run_sweep(spec: SweepSpec, runs: list[SweepRun], sweep_dir: Path, echo: bool
             ledger["runs"].append(done[run.name])
             continue
         folder.mkdir(parents=True, exist_ok=True)
+        if (folder / METRICS).is_file():  # the last try's: a failed retry must not show them
+            (folder / METRICS).replace(folder / PREVIOUS_METRICS)
         print(f"[{number}/{len(runs)}] {run.name}: {entry['command']}", flush=True)
         started = time.monotonic()
         code = run_one(command, folder / "run.log", echo)

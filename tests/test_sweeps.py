@@ -161,6 +161,36 @@ def test_a_failed_retry_shows_no_metrics_of_its_last_try(tmp_path, capsys):
     assert "1.5" not in row and "n/a" in row and "failed" in row
 
 
+
+def write_sweep_folder(tmp_path, runs, metric="test/fvd") -> Path:
+    """A sweep folder as `drivelaw sweep` leaves it: the ledger and, per run, ``(params, status, test_metrics, config)``."""
+    import yaml
+
+    sweep = tmp_path / "sweep"
+    entries = []
+    for index, (params, status, metrics, config) in enumerate(runs):
+        folder = sweep / "runs" / f"{index:03d}"
+        folder.mkdir(parents=True)
+        if metrics is not None:
+            (folder / "test_metrics.json").write_text(json.dumps(metrics))
+        if config is not None:
+            (folder / "config.yaml").write_text(yaml.safe_dump(config))
+        entries.append({"index": index, "name": f"{index:03d}", "params": params, "folder": f"runs/{index:03d}", "status": status})
+    ledger = {"spec": "s.yaml", "name": "s", "method": "grid", "metric": {"name": metric}, "parameters": list(runs[0][0]), "runs": entries}
+    (sweep / "sweep.json").write_text(json.dumps(ledger))
+    return sweep
+
+
+def test_the_report_reads_the_test_loss_and_warns_of_a_column_no_run_logged(tmp_path, capsys, caplog):
+    video = {"video": {"fid": None, "fvd": 12.5, "n_clips": 12, "test_loss": 1.25}}
+    sweep = write_sweep_folder(tmp_path, [({"config": "configs/ablations/reinjection_on.yaml"}, "ok", video, None)])
+    assert main(["sweep", "report", str(sweep), "--metrics", "test/loss", "test/no_such_metric"]) == 0
+    header, row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert header.startswith("| run | config | test/fvd | test/loss | test/no_such_metric |")
+    assert row.startswith("| 0 | configs/ablations/reinjection_on.yaml | 12.5 | 1.25 | n/a |")
+    assert "no run logged test/no_such_metric" in caplog.text and "test/loss" not in caplog.text
+
+
 @pytest.mark.slow
 def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)

@@ -1,8 +1,8 @@
 """``drivelaw sweep report``: a finished sweep's runs as the paper's ablation table.
 
 The values come from each run's own ``test_metrics.json`` (what ``drivelaw test``, or
-``fit --test_after_fit``, logged under ``test/``: planning metrics under ``planning.metrics``,
-FID / FVD under ``video``), read from the run folders the sweep ledger names, so no W&B server
+``fit --test_after_fit``, logged under ``test/``: planning metrics under ``planning.metrics``;
+FID, FVD, the test loss and the clip count under ``video``), read from the run folders the sweep ledger names, so no W&B server
 is needed. One row per configuration, one column per parameter and per metric; written as
 Markdown (printed), CSV and a PNG bar chart beside the ledger.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -25,6 +26,10 @@ PLANNING_COLUMNS = (
     "test/reliance/deranged_features/l2_uniad_3s", "test/pdms_local/score",
 )  # fmt: skip
 VIDEO_COLUMNS = ("test/fid", "test/fvd", "test/video_clips")
+VIDEO_METRICS = {"fid": "test/fid", "fvd": "test/fvd", "test_loss": "test/loss", "n_clips": "test/video_clips"}
+"""``test_metrics.json``'s ``video`` entries and the names they were logged under."""
+
+log = logging.getLogger("drivelaw")
 
 
 def logged_metrics(run_folder: Path) -> dict[str, float]:
@@ -35,11 +40,9 @@ def logged_metrics(run_folder: Path) -> dict[str, float]:
     report = json.loads(path.read_text())
     values = {f"test/{k}": v for k, v in report.get("planning", {}).get("metrics", {}).items()}
     video = report.get("video", {})
-    for name in ("fid", "fvd"):
+    for name, column in VIDEO_METRICS.items():
         if video.get(name) is not None:
-            values[f"test/{name}"] = video[name]
-    if "n_clips" in video:
-        values["test/video_clips"] = float(video["n_clips"])
+            values[column] = video[name]
     return {k: float(v) for k, v in values.items() if isinstance(v, (int, float))}
 
 
@@ -48,6 +51,10 @@ def metric_columns(metric: str, runs_metrics: list[dict[str, float]], requested:
     with the sweep's own metric first unless it is one of them."""
     if requested:
         columns = list(requested)
+        seen = set().union(*runs_metrics) if runs_metrics else set()
+        for column in columns:
+            if column not in seen:
+                log.warning("sweep report: no run logged %s, so its column is n/a throughout (names are as logged, e.g. test/l2_stp3_3s)", column)
     else:
         seen = set().union(*runs_metrics) if runs_metrics else set()
         columns = [c for c in PLANNING_COLUMNS if c in seen] or [c for c in VIDEO_COLUMNS if c in seen]

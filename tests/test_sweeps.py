@@ -191,6 +191,27 @@ def test_the_report_reads_the_test_loss_and_warns_of_a_column_no_run_logged(tmp_
     assert "no run logged test/no_such_metric" in caplog.text and "test/loss" not in caplog.text
 
 
+
+def test_the_report_says_when_a_row_is_not_what_its_label_says(tmp_path, capsys):
+    planning = {"planning": {"metrics": {"l2_stp3_3s": 2.0}}}
+    random_bev = {"planning": {"metrics": {"l2_stp3_3s": 3.0}, "feature_source": {"representation": "image", "random_weights": True}}}
+    video_model = {"model": {"init_args": {"representation": "video", "video_checkpoint": "none"}}}
+    trained_model = {"model": {"init_args": {"representation": "video", "video_checkpoint": "/runs/stage2/last.ckpt"}}}
+    bev_model = {"model": {"init_args": {"representation": "image", "video_checkpoint": "none"}}}
+    sweep = write_sweep_folder(tmp_path, [
+        ({"model.init_args.video_checkpoint": "none"}, "ok", planning, video_model),  # asked for none: as labelled
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, video_model),  # auto found nothing
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, trained_model),
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", random_bev, bev_model),  # no Video DiT in this row
+    ], metric="test/l2_stp3_3s")  # fmt: skip
+    assert main(["sweep", "report", str(sweep)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    notes = [line.split(" | ")[-3] for line in lines]
+    assert notes == ["notes", "", "video_checkpoint none (asked auto): untrained Video DiT", "", "random image weights"]
+    with open(sweep / "report.csv") as handle:
+        assert [r["notes"] for r in csv.DictReader(handle)] == notes[1:]
+
+
 @pytest.mark.slow
 def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)

@@ -3,8 +3,11 @@
 The values come from each run's own ``test_metrics.json`` (what ``drivelaw test``, or
 ``fit --test_after_fit``, logged under ``test/``: planning metrics under ``planning.metrics``;
 FID, FVD, the test loss and the clip count under ``video``), read from the run folders the sweep ledger names, so no W&B server
-is needed. One row per configuration, one column per parameter and per metric; written as
-Markdown (printed), CSV and a PNG bar chart beside the ledger.
+is needed. One row per configuration, one column per parameter and per metric, and a ``notes``
+column (only when a row has one) for what a row's label does not say: a stage-3 run whose
+``video_checkpoint`` resolved to ``none`` (an untrained Video DiT, e.g. ``auto`` found no stage-2
+checkpoint; read from the run's saved ``config.yaml``) and a feature source on random weights.
+Written as Markdown (printed), CSV and a PNG bar chart beside the ledger.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
 from drivelaw.experiments.sweep_runner import read_ledger
 from drivelaw.experiments.sweep_spec import short_value
@@ -46,6 +50,26 @@ def logged_metrics(run_folder: Path) -> dict[str, float]:
     return {k: float(v) for k, v in values.items() if isinstance(v, (int, float))}
 
 
+def run_notes(run: dict, run_folder: Path) -> str:
+    """What a finished run is that its label does not say ("" when nothing): its Video DiT resolved
+    to ``none`` though the row did not ask for none, or its feature source ran on random weights."""
+    notes = []
+    config_path = run_folder / "config.yaml"  # the run's own config, with `auto` already resolved
+    model = (yaml.safe_load(config_path.read_text()) or {}).get("model", {}) if config_path.is_file() else {}
+    model_args = model.get("init_args") or {}
+    asked = str(run["params"].get("model.init_args.video_checkpoint", "auto"))
+    if "video_checkpoint" in model_args and model_args.get("representation", "video") == "video":
+        resolved = str(model_args["video_checkpoint"] or "none")
+        if resolved == "none" and asked != "none":
+            notes.append(f"video_checkpoint none (asked {asked}): untrained Video DiT")
+    metrics_path = run_folder / "test_metrics.json"
+    report = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    source = report.get("planning", {}).get("feature_source", {})
+    if source.get("random_weights"):
+        notes.append(f"random {source.get('representation', 'feature')} weights")
+    return "; ".join(notes)
+
+
 def metric_columns(metric: str, runs_metrics: list[dict[str, float]], requested: list[str] | None) -> list[str]:
     """The requested columns or the usual table's (planning or video, whichever the runs logged),
     with the sweep's own metric first unless it is one of them."""
@@ -69,15 +93,18 @@ def _cell(value) -> str:
 
 def build_table(sweep_dir: Path, ledger: dict, metrics: list[str] | None = None) -> tuple[list[str], list[list]]:
     """Header and rows of the runs ``ledger`` lists: run, parameters, metrics (n/a unless the run's
-    status is ok), status, folder."""
+    status is ok), notes (only when a run has some; see :func:`run_notes`), status, folder."""
     runs = ledger["runs"]
     # a run that did not finish shows no metrics, whatever its folder holds
     found = [logged_metrics(sweep_dir / run["folder"]) if run.get("status") == "ok" else {} for run in runs]
     columns = metric_columns(ledger["metric"]["name"], found, metrics)
     parameters = ledger["parameters"]
-    header = ["run", *parameters, *columns, "status", "folder"]
+    notes = [run_notes(run, sweep_dir / run["folder"]) if run.get("status") == "ok" else "" for run in runs]
+    with_notes = any(notes)
+    header = ["run", *parameters, *columns, *(["notes"] if with_notes else []), "status", "folder"]
     rows = [[run["index"], *[run["params"].get(p) for p in parameters], *[values.get(c) for c in columns],
-             run.get("status", "?"), run["folder"]] for run, values in zip(runs, found)]  # fmt: skip
+             *([note] if with_notes else []), run.get("status", "?"), run["folder"]]
+            for run, values, note in zip(runs, found, notes)]  # fmt: skip
     return header, rows
 
 
@@ -125,7 +152,7 @@ def write_sweep_report(sweep_dir: str | Path, metrics: list[str] | None = None) 
         writer.writerows([["" if v is None else v for v in row] for row in rows])
     parameters = ledger["parameters"]
     labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters)) for row in rows]
-    metric_count = len(header) - len(parameters) - 3
+    metric_count = len(header) - len(parameters) - 3 - ("notes" in header)
     panels = [bar_chart(header[1 + len(parameters) + m], labels, [row[1 + len(parameters) + m] for row in rows])
               for m in range(min(metric_count, 3))]  # fmt: skip
     cv2.imwrite(str(paths["png"]), cv2.cvtColor(np.concatenate(panels, axis=0), cv2.COLOR_RGB2BGR))

@@ -102,6 +102,15 @@ def test_token_grid_and_pca_rgb():
     assert abs(np.corrcoef(rgb[..., 0].ravel(), features[..., 0].numpy().ravel())[0, 1]) > 0.9
 
 
+def test_a_trainable_baselines_plan_is_plain_numbers():
+    from drivelaw.lit.baselines import BaselinePlanner
+
+    planner = api.DriveLaW(BaselinePlanner(kind="ego_status_mlp", hidden_dim=8))
+    plan = planner.plan({"ego_status": torch.zeros(2, 8)})
+    assert plan.shape == (2, 8, 3) and not plan.requires_grad
+    assert plan[0].numpy().shape == (8, 3)  # as the api docstring and notebook 04 use it
+
+
 def test_bad_checkpoints_are_named(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         api.DriveLaW.from_checkpoint(tmp_path / "missing.ckpt")

@@ -234,6 +234,7 @@ class DriveLaW:
         levels = self.features(batch, denoise_step)
         return [torch.stack([token_grid(sample, frames, aspect) for sample in level]) for level in levels]
 
+    @torch.no_grad()  # a trainable baseline's plan would carry grad, and .numpy() refuses that
     def plan(self, batch: dict) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame), the plans
         ``drivelaw test`` scores."""

@@ -102,6 +102,13 @@ def test_token_grid_and_pca_rgb():
     assert abs(np.corrcoef(rgb[..., 0].ravel(), features[..., 0].numpy().ravel())[0, 1]) > 0.9
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU"))])
+def test_pca_rgb_takes_features_on_any_device_and_with_grad(device):
+    features = torch.randn(2, 3, 4, 6, device=device, requires_grad=True)
+    rgb = api.pca_rgb(features)
+    assert isinstance(rgb, np.ndarray) and rgb.shape == (2, 3, 4, 3)
+
+
 def test_a_trainable_baselines_plan_is_plain_numbers():
     from drivelaw.lit.baselines import BaselinePlanner
 

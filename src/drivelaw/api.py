@@ -276,4 +276,4 @@ def pca_rgb(features: torch.Tensor) -> np.ndarray:
     projected = centered @ components[:3].T  # (N, 3)
     low, high = projected.min(0).values, projected.max(0).values
     rgb = (projected - low) / (high - low).clamp_min(1e-12)
-    return rgb.reshape(*features.shape[:-1], 3).float().numpy()
+    return rgb.reshape(*features.shape[:-1], 3).float().detach().cpu().numpy()  # features may be on the GPU, or carry grad

@@ -22,6 +22,17 @@ def test_notebook_is_stored_without_outputs(path):
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_a_notebook_that_trains_a_planner_names_its_video_checkpoint(path):
+    """A fit under another --trainer.default_root_dir than outputs/tiny would resolve
+    ``video_checkpoint: auto`` there, find no stage-2 checkpoint and plan on an untrained Video DiT,
+    whatever stage-2 checkpoint the notebook found and printed."""
+    notebook = nbformat.read(path, as_version=4)
+    for cell in notebook.cells:
+        if cell.cell_type == "code" and '"fit"' in cell.source and "configs/stage3.yaml" in cell.source:
+            assert "--model.init_args.video_checkpoint=" in cell.source, f"{path.name}: pass the stage-2 checkpoint it found"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # outputs/ of the repository are not used: the notebooks start from nothing
     notebook = nbformat.read(path, as_version=4)

@@ -12,6 +12,7 @@ import pytest
 from drivelaw.commands.lightning import DriveLawCLI
 from drivelaw.commands.main import main
 from drivelaw.errors import ConfigError
+from drivelaw.experiments.sweep_runner import run_command
 from drivelaw.experiments.sweep_spec import configurations, expand, load_spec
 
 ROOT = Path(__file__).parents[1]
@@ -48,7 +49,8 @@ def test_every_spec_dry_runs_into_commands_that_lightningcli_parses(spec_path, m
     assert main(["sweep", str(spec_path), "--dry-run", "--extra-config", "configs/tiny.yaml"]) == 0
     printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("/usr/bin/env drivelaw")]
     runs = expand(spec, extra_configs=["configs/tiny.yaml"])
-    assert printed == [shlex.join(run.command) for run in runs] and len(runs) >= 2
+    sweep_dir = ROOT / "outputs" / "sweeps" / spec.name
+    assert printed == [shlex.join(run_command(run, sweep_dir)) for run in runs] and len(runs) >= 2
     for extra in ([], ["configs/tiny.yaml"]):
         for run in expand(spec, extra_configs=extra):
             assert run.command[:3] == ["/usr/bin/env", "drivelaw", "fit"] and "--test_after_fit=true" in run.command
@@ -210,6 +212,17 @@ def test_the_report_says_when_a_row_is_not_what_its_label_says(tmp_path, capsys)
     assert notes == ["notes", "", "video_checkpoint none (asked auto): untrained Video DiT", "", "random image weights"]
     with open(sweep / "report.csv") as handle:
         assert [r["notes"] for r in csv.DictReader(handle)] == notes[1:]
+
+
+
+def test_a_dry_run_prints_the_commands_the_runs_start_with(tmp_path, capsys):
+    spec = write_spec(tmp_path, parameters={"model.init_args.no_such_argument": {"values": [1]}})  # drivelaw fit refuses it at once
+    out = ["--out", str(tmp_path / "sweep"), "--quiet"]
+    assert main(["sweep", str(spec), "--dry-run", *out]) == 0
+    (printed,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("/usr/bin/env drivelaw")]
+    assert main(["sweep", str(spec), *out]) == 1
+    (entry,) = json.loads((tmp_path / "sweep" / "sweep.json").read_text())["runs"]
+    assert printed == entry["command"] and "--run_dir=" in printed
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """``drivelaw sweep SPEC`` and ``drivelaw sweep report SWEEP_DIR``: W&B sweeps without a server.
 
-``drivelaw sweep sweeps/denoise_step.yaml --dry-run`` prints the command of every run;
+``drivelaw sweep sweeps/denoise_step.yaml --dry-run`` prints the command of every run as it
+would start (``--run_dir`` included);
 without ``--dry-run`` the runs go one after another into ``--out`` (default
 ``outputs/sweeps/<spec name>``), W&B offline, a folder per run (:mod:`drivelaw.experiments.sweep_runner`).
 ``--extra-config FILE`` stacks configs after the spec's own (``configs/tiny.yaml`` runs any sweep
@@ -56,7 +57,7 @@ def sweep_main(argv: list[str]) -> int:
 
 
 def run_main(argv: list[str]) -> int:
-    from drivelaw.experiments.sweep_runner import run_sweep
+    from drivelaw.experiments.sweep_runner import run_command, run_sweep
     from drivelaw.experiments.sweep_spec import expand, load_spec
 
     passthrough: list[str] = []
@@ -71,11 +72,11 @@ def run_main(argv: list[str]) -> int:
     spec = load_spec(args.spec)
     runs = expand(spec, args.max_runs, args.extra_config, passthrough, args.seed)
     print(f"sweep {spec.name}: {spec.method}, {len(runs)} run(s), metric {spec.metric['name']} ({spec.metric.get('goal', 'minimize')})")
+    sweep_dir = Path(args.out or Path("outputs") / "sweeps" / spec.name)
     if args.dry_run:
         for run in runs:
-            print(shlex.join(run.command))
+            print(shlex.join(run_command(run, sweep_dir)))  # as the run would start, --run_dir included
         return 0
-    sweep_dir = Path(args.out or Path("outputs") / "sweeps" / spec.name)
     ledger = run_sweep(spec, runs, sweep_dir, echo=not args.quiet)
     listed = {run.name for run in runs}  # the ledger also holds earlier invocations' runs
     failed = [entry["name"] for entry in ledger["runs"] if entry["name"] in listed and entry["status"] != "ok"]

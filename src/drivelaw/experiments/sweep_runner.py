@@ -39,6 +39,12 @@ def with_run_dir(command: list[str], folder: Path) -> list[str]:
     return list(command)
 
 
+def run_command(run: SweepRun, sweep_dir: Path) -> list[str]:
+    """The command ``run`` runs with in ``sweep_dir`` (what ``--dry-run`` prints): ``run.command``,
+    and ``--run_dir <sweep_dir>/runs/<run name>`` for a ``drivelaw`` Lightning command."""
+    return with_run_dir(run.command, (Path(sweep_dir) / "runs" / run.name).resolve())
+
+
 def read_ledger(sweep_dir: Path) -> dict:
     path = Path(sweep_dir) / LEDGER
     if not path.is_file():
@@ -97,7 +103,7 @@ def run_sweep(spec: SweepSpec, runs: list[SweepRun], sweep_dir: Path, echo: bool
 
     for number, run in enumerate(runs, start=1):
         folder = sweep_dir / "runs" / run.name
-        command = with_run_dir(run.command, folder.resolve())
+        command = run_command(run, sweep_dir)
         entry = {"index": run.index, "name": run.name, "params": run.params, "folder": str(folder.relative_to(sweep_dir)),
                  "command": shlex.join(command)}  # fmt: skip
         if run.name in done and done[run.name]["command"] == entry["command"]:

@@ -12,6 +12,7 @@ import pytest
 from drivelaw.commands.lightning import DriveLawCLI
 from drivelaw.commands.main import main
 from drivelaw.errors import ConfigError
+from drivelaw.experiments.sweep_runner import run_command
 from drivelaw.experiments.sweep_spec import configurations, expand, load_spec
 
 ROOT = Path(__file__).parents[1]
@@ -48,7 +49,8 @@ def test_every_spec_dry_runs_into_commands_that_lightningcli_parses(spec_path, m
     assert main(["sweep", str(spec_path), "--dry-run", "--extra-config", "configs/tiny.yaml"]) == 0
     printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("/usr/bin/env drivelaw")]
     runs = expand(spec, extra_configs=["configs/tiny.yaml"])
-    assert printed == [shlex.join(run.command) for run in runs] and len(runs) >= 2
+    sweep_dir = ROOT / "outputs" / "sweeps" / spec.name
+    assert printed == [shlex.join(run_command(run, sweep_dir)) for run in runs] and len(runs) >= 2
     for extra in ([], ["configs/tiny.yaml"]):
         for run in expand(spec, extra_configs=extra):
             assert run.command[:3] == ["/usr/bin/env", "drivelaw", "fit"] and "--test_after_fit=true" in run.command
@@ -69,6 +71,29 @@ def test_grid_is_the_cartesian_product_in_spec_order(tmp_path):
     assert [run.command[-2:] for run in expand(spec, max_runs=1, extra_configs=["t.yaml"])] == [["--b=x", "--c=0"]]
     assert expand(spec, max_runs=1, extra_configs=["t.yaml"], extra_args=["--k=1"])[0].command == [
         "/usr/bin/env", "drivelaw", "fit", "--config", "t.yaml", "--k=1", "--a=1", "--b=x", "--c=0"]  # fmt: skip
+
+
+def test_the_weights_folder_given_after_the_double_dash_reaches_the_vlm_row(monkeypatch):
+    """sweeps/representation.yaml tells the user to give the VLM folder after `--`; the overlay the
+    row names (stacked after it) must not set it back to null."""
+    monkeypatch.chdir(ROOT)
+    spec = load_spec(ROOT / "sweeps" / "representation.yaml")
+    runs = expand(spec, extra_configs=["configs/tiny.yaml"], extra_args=["--model.init_args.vlm_pretrained=/models/X"])
+    (vlm_run,) = [run for run in runs if run.params["config"].endswith("representation_vlm.yaml")]
+    config = ParseOnly(args=[*vlm_run.command[3:], "--run_dir=/tmp/x"], run=False).config
+    assert config["model"]["init_args"]["vlm_pretrained"] == "/models/X"
+
+
+def test_planner_arguments_after_the_double_dash_parse_on_the_baseline_rows(monkeypatch):
+    """scripts/gpu_chain_check.sh gives the ego_prior sweep planner options after `--`; a baseline
+    row's overlay comes after them, replaces the model's class and keeps its one training step."""
+    monkeypatch.chdir(ROOT)
+    spec = load_spec(ROOT / "sweeps" / "ego_prior.yaml")
+    user = ["--model.init_args.video_checkpoint=none", "--trainer.max_steps=7"]
+    (run,) = [run for run in expand(spec, extra_configs=["configs/tiny.yaml"], extra_args=user)
+              if run.params["config"].endswith("baseline_constant_velocity.yaml")]  # fmt: skip
+    config = ParseOnly(args=[*run.command[3:], "--run_dir=/tmp/x"], run=False).config
+    assert config["model"]["class_path"] == "drivelaw.lit.baselines.BaselinePlanner" and config["trainer"]["max_steps"] == 1
 
 
 def test_random_draws_are_seeded_and_follow_their_distributions(tmp_path):
@@ -105,6 +130,99 @@ def test_a_failed_run_is_recorded_and_the_sweep_goes_on(tmp_path, capsys):
     assert "failed: 000-code=3" in capsys.readouterr().out
     assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1  # again: the ok run is kept
     assert "001-code=0: finished before, kept" in capsys.readouterr().out
+
+
+
+def test_a_shorter_rerun_keeps_the_runs_it_does_not_list(tmp_path, capsys):
+    spec = write_spec(tmp_path, parameters={"row": {"values": ["a", "b"]}},
+                      command=["${interpreter}", "-c", "pass", "${args}"])  # fmt: skip
+    sweep = ["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]
+    assert main(sweep) == 0
+    assert main([*sweep, "--max-runs", "1"]) == 0
+    ledger = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert [(r["name"], r["status"]) for r in ledger["runs"]] == [("000-row=a", "ok"), ("001-row=b", "ok")]
+    capsys.readouterr()
+    assert main(sweep) == 0  # the full sweep again retrains nothing
+    out = capsys.readouterr().out
+    assert "000-row=a: finished before, kept" in out and "001-row=b: finished before, kept" in out
+
+
+
+def test_a_failed_retry_shows_no_metrics_of_its_last_try(tmp_path, capsys):
+    spec = write_spec(tmp_path, metric={"name": "test/l2_stp3_3s"}, parameters={"code": {"values": [1]}},
+                      command=["${interpreter}", "-c", "import sys; sys.exit(int(sys.argv[1].split('=')[1]))", "${args}"])  # fmt: skip
+    folder = tmp_path / "sweep" / "runs" / "000-code=1"
+    folder.mkdir(parents=True)
+    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_stp3_3s": 1.5}}}))  # an earlier try's
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1
+    assert not (folder / "test_metrics.json").exists() and (folder / "test_metrics.previous.json").is_file()
+    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_stp3_3s": 1.5}}}))  # left by the failed run
+    capsys.readouterr()
+    assert main(["sweep", "report", str(tmp_path / "sweep")]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0 ")]
+    assert "1.5" not in row and "n/a" in row and "failed" in row
+
+
+
+def write_sweep_folder(tmp_path, runs, metric="test/fvd") -> Path:
+    """A sweep folder as `drivelaw sweep` leaves it: the ledger and, per run, ``(params, status, test_metrics, config)``."""
+    import yaml
+
+    sweep = tmp_path / "sweep"
+    entries = []
+    for index, (params, status, metrics, config) in enumerate(runs):
+        folder = sweep / "runs" / f"{index:03d}"
+        folder.mkdir(parents=True)
+        if metrics is not None:
+            (folder / "test_metrics.json").write_text(json.dumps(metrics))
+        if config is not None:
+            (folder / "config.yaml").write_text(yaml.safe_dump(config))
+        entries.append({"index": index, "name": f"{index:03d}", "params": params, "folder": f"runs/{index:03d}", "status": status})
+    ledger = {"spec": "s.yaml", "name": "s", "method": "grid", "metric": {"name": metric}, "parameters": list(runs[0][0]), "runs": entries}
+    (sweep / "sweep.json").write_text(json.dumps(ledger))
+    return sweep
+
+
+def test_the_report_reads_the_test_loss_and_warns_of_a_column_no_run_logged(tmp_path, capsys, caplog):
+    video = {"video": {"fid": None, "fvd": 12.5, "n_clips": 12, "test_loss": 1.25}}
+    sweep = write_sweep_folder(tmp_path, [({"config": "configs/ablations/reinjection_on.yaml"}, "ok", video, None)])
+    assert main(["sweep", "report", str(sweep), "--metrics", "test/loss", "test/no_such_metric"]) == 0
+    header, row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert header.startswith("| run | config | test/fvd | test/loss | test/no_such_metric |")
+    assert row.startswith("| 0 | configs/ablations/reinjection_on.yaml | 12.5 | 1.25 | n/a |")
+    assert "no run logged test/no_such_metric" in caplog.text and "test/loss" not in caplog.text
+
+
+
+def test_the_report_says_when_a_row_is_not_what_its_label_says(tmp_path, capsys):
+    planning = {"planning": {"metrics": {"l2_stp3_3s": 2.0}}}
+    random_bev = {"planning": {"metrics": {"l2_stp3_3s": 3.0}, "feature_source": {"representation": "image", "random_weights": True}}}
+    video_model = {"model": {"init_args": {"representation": "video", "video_checkpoint": "none"}}}
+    trained_model = {"model": {"init_args": {"representation": "video", "video_checkpoint": "/runs/stage2/last.ckpt"}}}
+    bev_model = {"model": {"init_args": {"representation": "image", "video_checkpoint": "none"}}}
+    sweep = write_sweep_folder(tmp_path, [
+        ({"model.init_args.video_checkpoint": "none"}, "ok", planning, video_model),  # asked for none: as labelled
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, video_model),  # auto found nothing
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, trained_model),
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", random_bev, bev_model),  # no Video DiT in this row
+    ], metric="test/l2_stp3_3s")  # fmt: skip
+    assert main(["sweep", "report", str(sweep)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    notes = [line.split(" | ")[-3] for line in lines]
+    assert notes == ["notes", "", "video_checkpoint none (asked auto): untrained Video DiT", "", "random image weights"]
+    with open(sweep / "report.csv") as handle:
+        assert [r["notes"] for r in csv.DictReader(handle)] == notes[1:]
+
+
+
+def test_a_dry_run_prints_the_commands_the_runs_start_with(tmp_path, capsys):
+    spec = write_spec(tmp_path, parameters={"model.init_args.no_such_argument": {"values": [1]}})  # drivelaw fit refuses it at once
+    out = ["--out", str(tmp_path / "sweep"), "--quiet"]
+    assert main(["sweep", str(spec), "--dry-run", *out]) == 0
+    (printed,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("/usr/bin/env drivelaw")]
+    assert main(["sweep", str(spec), *out]) == 1
+    (entry,) = json.loads((tmp_path / "sweep" / "sweep.json").read_text())["runs"]
+    assert printed == entry["command"] and "--run_dir=" in printed
 
 
 @pytest.mark.slow

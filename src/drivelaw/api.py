@@ -234,6 +234,7 @@ class DriveLaW:
         levels = self.features(batch, denoise_step)
         return [torch.stack([token_grid(sample, frames, aspect) for sample in level]) for level in levels]
 
+    @torch.no_grad()  # a trainable baseline's plan would carry grad, and .numpy() refuses that
     def plan(self, batch: dict) -> torch.Tensor:
         """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame), the plans
         ``drivelaw test`` scores."""
@@ -275,4 +276,4 @@ def pca_rgb(features: torch.Tensor) -> np.ndarray:
     projected = centered @ components[:3].T  # (N, 3)
     low, high = projected.min(0).values, projected.max(0).values
     rgb = (projected - low) / (high - low).clamp_min(1e-12)
-    return rgb.reshape(*features.shape[:-1], 3).float().numpy()
+    return rgb.reshape(*features.shape[:-1], 3).float().detach().cpu().numpy()  # features may be on the GPU, or carry grad

@@ -28,11 +28,12 @@ def parse(*files):
 
 
 def video_report_configs() -> list[tuple[Path, ...]]:
-    """The stage configs with a VideoMetricsReport, alone and under each ablation that lists it."""
+    """The stage configs with a VideoMetricsReport, alone and under each ablation that changes
+    their callbacks (the report must come through it)."""
     stages = [p for p in sorted(CONFIGS.glob("stage*.yaml")) if "VideoMetricsReport" in p.read_text()]
     runs = [(stage,) for stage in stages]
     for ablation in sorted((CONFIGS / "ablations").glob("*.yaml")):
-        if "VideoMetricsReport" in ablation.read_text():
+        if "callbacks" in ablation.read_text():
             overlays = ablation.read_text().splitlines()[0].split(":", 1)[1].split()
             runs += [(CONFIGS / f"{stage}.yaml", ablation) for stage in overlays]
     return runs

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import torch
 
+from drivelaw.integrations.navsim import OFFICIAL_PROMPT_SOURCE
+
 LAYOUT = """expected layout:
   DRIVELAW_VIDEO_DIR/                 the DriveLaW-Video diffusers LTX-Video pipeline folder
       vae/  text_encoder/  tokenizer/  transformer/  scheduler/
@@ -43,9 +45,6 @@ ACTION_PREFIX = "action_"
 WEIGHT_FILES = ("diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.safetensors.index.json")
 NAVSIM_FRAMES = {"width": 1344, "height": 768, "history_frames": 4, "history_rate_hz": 2.0, "future_poses": 8, "future_rate_hz": 2.0}
 """The official NAVSIM input: 4 front-camera frames at 2 Hz, 1344 x 768; 8 poses at 0.5 s."""
-OFFICIAL_PROMPT_SOURCE = "DriveLaW-Act/navsim/agents/videodrive/videodrive_agent.py, VideoDriveAgent.forward_test (its `prompt = (...)`)"
-"""Where the official repository (xiaomi-research/drivelaw) writes the constant prompt of its NAVSIM agent."""
-
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(

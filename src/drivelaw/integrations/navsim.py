@@ -51,6 +51,7 @@ import json
 import math
 import pickle
 import sys
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,8 @@ PLAN_FRAME = "current ego frame"
 NAVSIM_HISTORY_FRAMES = 4
 NAVSIM_INTERVAL_S = 0.5
 NAVSIM_NUM_POSES = 8
+OFFICIAL_PROMPT_SOURCE = "DriveLaW-Act/navsim/agents/videodrive/videodrive_agent.py, VideoDriveAgent.forward_test (its `prompt = (...)`)"
+"""Where the official repository (xiaomi-research/drivelaw) writes the constant prompt of its NAVSIM agent."""
 
 
 def _navsim_installed() -> bool:
@@ -361,8 +364,6 @@ class DriveLawAgent(AbstractAgent):
             if key in data and not math.isclose(float(data[key]), navsim_value):
                 raise ValueError(f"the planner was trained with {key}={data[key]}, the agent feeds it {navsim_value}")
         if "history_rate_hz" not in data:
-            import warnings
-
             warnings.warn(
                 f"{self.checkpoint_path} does not record the rate of its history frames (feature shards cached before "
                 f"drivelaw recorded it); it is assumed to be NAVSIM's {self.history_rate_hz:g} Hz, unchecked",
@@ -438,10 +439,6 @@ DriveLaWAgent = DriveLawAgent  # the paper's spelling
 def warn_no_constant_prompt(checkpoint_path: str) -> None:
     """Official sampling of a planner without ``constant_prompt``: T5 reads drivelaw's motion prompts,
     where the official agent conditions on one constant prompt (its text is not part of drivelaw)."""
-    import warnings
-
-    from drivelaw.commands.import_official import OFFICIAL_PROMPT_SOURCE
-
     warnings.warn(
         f"official_sampling: {checkpoint_path} has no constant_prompt, so T5 reads drivelaw's per-sample motion prompts, "
         "not the constant prompt the official NAVSIM agent uses; plans will differ from the official ones. Fix: rerun "

@@ -57,6 +57,7 @@ model:
       init_args:
         lr: 3.0e-05
         weight_decay: 1.0e-05
+        betas: [0.9, 0.95]  # the paper is silent; the released code's (its stage-3 yaml: beta1 0.9, beta2 0.95)
 data:
   class_path: drivelaw.data.PlanningDataModule
   init_args:
@@ -64,13 +65,13 @@ data:
     history_rate_hz: 2.0
     future_poses: 8
     future_rate_hz: 2.0
-    width: 1024
-    height: 512
+    width: 1024  # the resolution of the paper's planning runtime (appendix, Table "Runtime performance on an NVIDIA H20 GPU");
+    height: 512  # the released NAVSIM agent feeds 1344 x 768 (import-official sets that for its weights)
     with_future_frames: true
     train_shards:
       - data/shards/train-navsim-*.tar
     val_shards:
       - data/shards/test-navsim-*.tar
-    batch_size: 192  # per rank: the paper's 192 in total is e.g. 24 on each of 8 GPUs
+    batch_size: 24  # per rank: 24 on each of 8 GPUs is the paper's 192 in total (one GPU: raise it, or accumulate 8 batches)
     num_workers: 8
     uint8_frames: true  # frames cross to the training process as uint8, decoded into reused buffers; floats on the GPU

@@ -29,6 +29,7 @@ model:
       class_path: torch.optim.AdamW
       init_args:
         lr: 1.0e-03
+        betas: [0.9, 0.999]  # torch's default, which docs/tiny_chain.md measured (stage 3 takes the released code's 0.95)
 data:
   init_args:
     source: synthetic

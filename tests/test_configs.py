@@ -59,7 +59,8 @@ def test_stage_config_parses_with_the_papers_values(stage):
         assert model["optimizer"]["init_args"]["lr"] == 3e-5
         assert model["optimizer"]["init_args"]["weight_decay"] == 1e-5
         assert (model["action_steps"], model["denoise_step"]) == (5, 1)
-        assert config["data"]["init_args"]["batch_size"] == 192
+        assert config["data"]["init_args"]["batch_size"] * 8 == 192  # per rank, on 8 GPUs
+        assert tuple(model["optimizer"]["init_args"]["betas"]) == (0.9, 0.95)  # the released code's
         assert config["trainer"]["max_steps"] == 44000
         data = config["data"]["init_args"]
         assert (data["history_frames"], data["future_poses"], data["future_rate_hz"]) == (4, 8, 2.0)

@@ -19,6 +19,7 @@ from drivelaw.data.convert.common import (
     Unit,
     ego_from_poses,
     encode_raw_clip,
+    native_fps,
     resample_times,
     run_conversion,
     yaw_from_quaternion,
@@ -153,3 +154,20 @@ def test_a_rerun_with_other_parameters_or_listing_is_refused_until_overwrite(tmp
 def test_missing_root_is_named(tmp_path):
     with pytest.raises(DatasetError, match="does not exist"):
         ListConverter(tmp_path / "nope", tmp_path, [])
+
+
+def _lidar_grid_times(count: int, drop: int | None = None) -> np.ndarray:
+    """nuScenes CAM_FRONT-like times (us): 100, 100, 50 ms gaps on the 50 ms lidar grid (~12 Hz),
+    optionally without frame ``drop`` (a frame dropped under load)."""
+    gaps = np.resize([100_000, 100_000, 50_000], count - 1)
+    times = 162_000 + np.concatenate([[0], np.cumsum(gaps)]).astype(np.int64)
+    return times if drop is None else np.delete(times, drop)
+
+
+def test_native_rate_is_the_mean_rate_so_12hz_is_allowed_on_the_lidar_grid(tmp_path):
+    t_us = _lidar_grid_times(37)  # 3 s at 12 Hz; the median gap is 100 ms (10 Hz)
+    assert math.isclose(native_fps(t_us), 12.0)
+    poses = np.stack([5.0 * t_us / 1e6, np.zeros(37), np.zeros(37)], axis=-1)
+    raw = RawClip("grid", "grid", "train", t_us, _image_files(tmp_path, 37), {"name": "CAM", "intrinsics": None}, poses)
+    clip = parse_clip(encode_raw_clip(raw, EncodeOptions("test", 12.0, 64, 32)))
+    assert clip.num_frames == 37

@@ -150,7 +150,13 @@ def resample_times(timestamps_us: np.ndarray, fps: float) -> np.ndarray:
 
 
 def native_fps(timestamps_us: np.ndarray) -> float:
-    return 1e6 / float(np.median(np.diff(np.asarray(timestamps_us, dtype=np.float64))))
+    """The sensor's mean frame rate (Hz): ``(T - 1) / span``.
+
+    Not the median gap: nuScenes' CAM_FRONT sweeps sit on the 50 ms lidar grid, 100, 100, 50 ms
+    apart, so the median (100 ms, 10 Hz) understates the ~12 Hz camera and refused ``--fps 12``.
+    """
+    timestamps = np.asarray(timestamps_us, dtype=np.float64)
+    return (len(timestamps) - 1) * 1e6 / float(timestamps[-1] - timestamps[0])
 
 
 def read_image(path: Path) -> np.ndarray:

@@ -22,6 +22,7 @@ from drivelaw.data.convert.common import (
     native_fps,
     resample_times,
     run_conversion,
+    split_at_gaps,
     yaw_from_quaternion,
 )
 from drivelaw.data.inspect_shards import inspect_shards
@@ -171,3 +172,64 @@ def test_native_rate_is_the_mean_rate_so_12hz_is_allowed_on_the_lidar_grid(tmp_p
     raw = RawClip("grid", "grid", "train", t_us, _image_files(tmp_path, 37), {"name": "CAM", "intrinsics": None}, poses)
     clip = parse_clip(encode_raw_clip(raw, EncodeOptions("test", 12.0, 64, 32)))
     assert clip.num_frames == 37
+
+
+def _timed_clip(tmp_path, key, t_us):
+    poses = np.stack([5.0 * t_us / 1e6, np.zeros(len(t_us)), np.zeros(len(t_us))], axis=-1)
+    files = _image_files(tmp_path, len(t_us))
+    return RawClip(key, key, "train", t_us, files, {"name": "CAM", "intrinsics": None}, poses)
+
+
+def test_one_dropped_frame_on_the_lidar_grid_is_bridged_not_fatal(tmp_path):
+    # 100, 100, 50 ms gaps (nuScenes CAM_FRONT, devkit issue #1025) and frame 10 dropped: a 200 ms
+    # gap whose middle is 100 ms from both neighbours; half an 8 Hz period (62.5 ms) refused it.
+    t_us = _lidar_grid_times(61, drop=10)
+    assert np.diff(t_us).max() == 200_000
+    raw = _timed_clip(tmp_path, "dropped", t_us)
+    parts, short = split_at_gaps(raw, EncodeOptions("test", 8.0))
+    assert short == [] and [part.key for part, _ in parts] == ["dropped"]
+    clip = parse_clip(encode_raw_clip(raw, EncodeOptions("test", 8.0, 64, 32)))
+    assert clip.num_frames == 41  # 5 s at 8 Hz, nothing lost
+    np.testing.assert_allclose(clip.ego[:, EGO["x"]], 5.0 * clip.timestamps_us / 1e6, atol=1e-4)  # poses at the query times
+
+
+def test_a_real_gap_splits_the_clip_and_short_parts_are_counted(tmp_path):
+    # 10 Hz (nuPlan): 4 s, a 1 s hole, 5 s, a 0.5 s hole, 1 s. Two dropped frames in a row (300 ms) split too.
+    t_us = np.concatenate([np.arange(0, 4_000_001, 100_000), np.arange(5_000_000, 10_000_001, 100_000),
+                           np.arange(10_500_000, 11_500_001, 100_000)])  # fmt: skip
+    raw = _timed_clip(tmp_path, "log-000000", t_us)
+    parts, short = split_at_gaps(raw, EncodeOptions("test", 8.0))
+    assert [(part.key, part.extra) for part, _ in parts] == [
+        ("log-000000-part0", {"split_from": "log-000000", "part": 0}),
+        ("log-000000-part1", {"split_from": "log-000000", "part": 1}),
+    ]
+    assert [skip.key for skip in short] == ["log-000000-part2"] and "shorter than 3 s" in short[0].reason
+    first, second = (parse_clip(encode_raw_clip(part, EncodeOptions("test", 8.0), gap)) for part, gap in parts)
+    assert (first.num_frames, second.num_frames) == (33, 41) and second.timestamps_us[0] == 5_000_000
+    with pytest.raises(ValueError, match="1.000 s gap"):
+        encode_raw_clip(raw, EncodeOptions("test", 8.0))
+    two_dropped = np.delete(np.arange(0, 8_000_001, 100_000), [40, 41])
+    assert len(split_at_gaps(_timed_clip(tmp_path, "two", two_dropped), EncodeOptions("test", 8.0))[0]) == 2
+
+
+class GapConverter(Converter):
+    source = "gapset"
+
+    def __init__(self, root, clip):
+        super().__init__(root)
+        self.clip = clip
+
+    def units(self, split):
+        return [Unit("only", "train")]
+
+    def clips(self, unit):
+        yield self.clip
+
+
+def test_the_job_writes_the_parts_and_reports_the_short_ones(tmp_path):
+    t_us = np.concatenate([np.arange(0, 4_000_001, 100_000), np.arange(5_000_000, 6_000_001, 100_000)])
+    report = run_conversion(GapConverter(tmp_path, _timed_clip(tmp_path, "clip", t_us)), tmp_path / "out",
+                            options=EncodeOptions("gapset", 8.0), progress=False)  # fmt: skip
+    assert report.clips == {"train": 1} and [key for key, _ in report.skipped] == ["clip-part1"]
+    ((sample, _),) = read_shard(str(report.written[0]))
+    assert sample["__key__"] == "clip-part0" and parse_clip(sample).meta["split_from"] == "clip"

@@ -6,10 +6,14 @@ A converter (one module per dataset) only knows its dataset's on-disk format. It
 turns one unit into :class:`RawClip` objects: image files or a frame loader at the sensor's own
 rate, timestamps, world poses, agents. This module does the rest the same way for all of them:
 
+- gaps: a clip is split where two camera frames are more than ``max(2.5 native periods,
+  1 / min(fps, native fps))`` apart (:func:`split_at_gaps`); shorter gaps (a dropped frame,
+  also where it merges two of nuScenes' 100 ms intervals into 200 ms) are bridged. Parts of a
+  split clip shorter than ``EncodeOptions.min_part_seconds`` are skipped and counted;
 - resampling to the target rate: query times every ``1 / fps`` from the first frame; each query
-  takes the nearest camera frame (images cannot be interpolated) and must find one within
-  ``0.5 / min(fps, native fps)``, poses are interpolated linearly in time (yaw unwrapped), agents
-  are taken from the nearest frame;
+  takes the nearest camera frame (images cannot be interpolated; within a bridged gap it is at
+  most half the gap, ~1.25 native periods, off), poses are interpolated linearly in time (yaw
+  unwrapped), agents are taken from the nearest frame;
 - ego velocities, accelerations and yaw rate from the resampled poses by finite differences
   (:func:`ego_from_poses`), unless the converter supplies measured ones;
 - driving commands from the future path (:func:`drivelaw.data.ego.driving_commands`);
@@ -22,12 +26,14 @@ rate, timestamps, world poses, agents. This module does the rest the same way fo
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -39,6 +45,8 @@ from drivelaw.data.ego import driving_commands, interpolate_poses, nearest_frame
 from drivelaw.data.schema import SCHEMA, SPLITS, EgoShape, SchemaError, shard_name
 from drivelaw.data.video_codec import encode_mp4
 from drivelaw.data.writer import ShardSink, encode_clip_sample
+
+log = logging.getLogger("drivelaw.data")
 
 
 class DatasetError(ValueError):
@@ -149,6 +157,22 @@ def resample_times(timestamps_us: np.ndarray, fps: float) -> np.ndarray:
     return timestamps[0] + np.round(np.arange(count) * 1e6 / fps).astype(np.int64)
 
 
+MAX_GAP_PERIODS = 2.5
+"""A gap between two camera frames up to this many mean native periods is bridged by taking the
+nearest frame; a longer one splits the clip. 2.5 lets one dropped frame through on every
+dataset: nuPlan's 10 Hz gives 200 ms (2 periods), nuScenes' 100/100/50 ms grid at ~12 Hz up to
+200 ms (2.4 periods of 83 ms); two dropped frames (300 ms at 10 Hz) split."""
+
+
+def max_bridged_gap_us(native_hz: float, fps: float) -> float:
+    """Longest gap (us) between two native frames that resampling to ``fps`` bridges.
+
+    Never less than one output period, so a low target rate keeps the old tolerance of half an
+    output period per query.
+    """
+    return 1e6 * max(MAX_GAP_PERIODS / native_hz, 1.0 / min(fps, native_hz))
+
+
 def native_fps(timestamps_us: np.ndarray) -> float:
     """The sensor's mean frame rate (Hz): ``(T - 1) / span``.
 
@@ -183,21 +207,82 @@ class EncodeOptions:
     height: int | None = None
     """Stored size; ``None`` keeps the camera's native resolution."""
     min_frames: int = 2
+    min_part_seconds: float = 3.0
+    """A clip split at a gap in its frames keeps the parts at least this long (s); the others are
+    skipped and counted. 3 s is the video view's default 25 frames at 8 Hz: a shorter part is of
+    no use to it. A clip without a gap is kept down to ``min_frames``, as the converter cut it."""
 
 
-def encode_raw_clip(raw: RawClip, options: EncodeOptions) -> dict:
-    """Resample, load, encode: the WebDataset sample dict of one :class:`RawClip`."""
+def _check_timestamps(raw: RawClip) -> np.ndarray:
     timestamps = np.asarray(raw.timestamps_us, dtype=np.int64)
     if len(timestamps) < 2 or (np.diff(timestamps) <= 0).any():
         raise ValueError(f"timestamps of {raw.key} must be at least 2 and strictly increasing")
+    return timestamps
+
+
+def split_at_gaps(raw: RawClip, options: EncodeOptions) -> tuple[list[tuple[RawClip, float]], list[Skip]]:
+    """``raw`` cut at the gaps longer than :func:`max_bridged_gap_us` of its mean native rate.
+
+    Returns ``(part, max bridged gap in us)`` pairs for :func:`encode_raw_clip` and the
+    :class:`Skip` of each part shorter than ``options.min_part_seconds``. Without such a gap it is
+    ``[(raw, limit)], []``; a split clip's parts are keyed ``<key>-part<n>`` (n counts every part,
+    kept or not, so keys are stable) and their ``json`` names the clip (``split_from``) and part.
+    """
+    timestamps = _check_timestamps(raw)
+    limit = max_bridged_gap_us(native_fps(timestamps), options.fps)
+    gaps = np.diff(timestamps)
+    breaks = np.flatnonzero(gaps > limit) + 1
+    if len(breaks) == 0:
+        return [(raw, limit)], []
+    bounds = [0, *breaks.tolist(), len(timestamps)]
+    parts, skips = [], []
+    for number, (start, end) in enumerate(zip(bounds, bounds[1:])):
+        key = f"{raw.key}-part{number}"
+        span_s = (timestamps[end - 1] - timestamps[start]) / 1e6
+        after = f", then a {gaps[end - 1] / 1e6:.3f} s gap" if end < len(timestamps) else ""
+        if end - start < 2 or span_s < options.min_part_seconds:
+            skips.append(Skip(key, f"{span_s:.2f} s of frames between gaps longer than {limit / 1e6:.3f} s in {raw.key}"
+                                   f"{after}: shorter than {options.min_part_seconds:g} s"))
+        else:
+            parts.append((_slice_clip(raw, start, end, key, number), limit))
+    return parts, skips
+
+
+def _slice_clip(raw: RawClip, start: int, end: int, key: str, number: int) -> RawClip:
+    def cut(values):
+        return None if values is None else np.asarray(values)[start:end]
+
+    frames = raw.frames[start:end] if not callable(raw.frames) else partial(_offset_frames, raw.frames, start)
+    return replace(
+        raw, key=key, timestamps_us=np.asarray(raw.timestamps_us)[start:end], frames=frames, poses=cut(raw.poses),
+        velocity=cut(raw.velocity), acceleration=cut(raw.acceleration), agents=cut(raw.agents),
+        commands=cut(raw.commands), extra={**raw.extra, "split_from": raw.key, "part": number},
+    )  # fmt: skip
+
+
+def _offset_frames(frames: Callable[[np.ndarray], Iterable[np.ndarray]], start: int, indices: np.ndarray):
+    return frames(np.asarray(indices) + start)
+
+
+def encode_raw_clip(raw: RawClip, options: EncodeOptions, max_gap_us: float | None = None) -> dict:
+    """Resample, load, encode: the WebDataset sample dict of one :class:`RawClip`.
+
+    ``max_gap_us``: the longest gap between frames to bridge (:func:`split_at_gaps` gives it for
+    its parts; default :func:`max_bridged_gap_us` of this clip); a longer one raises ValueError.
+    """
+    timestamps = _check_timestamps(raw)
     query = resample_times(timestamps, options.fps)
     if len(query) < options.min_frames:
         raise ValueError(f"{raw.key}: {len(query)} frames at {options.fps} Hz, need at least {options.min_frames}")
     native = native_fps(timestamps)
     if options.fps > 1.1 * native:
         raise ValueError(f"{raw.key}: --fps {options.fps:g} is above the camera's {native:.1f} Hz, frames would repeat; use --fps {native:.0f} or less")
-    tolerance_us = 0.5e6 / min(options.fps, native)
-    index = nearest_frames(timestamps, query, tolerance_us=tolerance_us)
+    max_gap_us = max_bridged_gap_us(native, options.fps) if max_gap_us is None else max_gap_us
+    worst = int(np.diff(timestamps).max())
+    if worst > max_gap_us:
+        raise ValueError(f"{raw.key}: a {worst / 1e6:.3f} s gap between frames, longer than {max_gap_us / 1e6:.3f} s (split_at_gaps first)")
+    # Every query lies in a gap of at most max_gap_us, so its nearest frame is at most half that off.
+    index = nearest_frames(timestamps, query, tolerance_us=0.5 * max_gap_us + 1)
     # Each frame is resized as it arrives: a clip of full-size camera frames would not fit in memory.
     loaded = raw.frames(index) if callable(raw.frames) else (read_image(raw.frames[i]) for i in index)
     frames = np.stack([fit_size(frame, options.width, options.height) for frame in loaded])
@@ -316,10 +401,19 @@ def _write_shard(job: ShardJob) -> tuple[Path | None, int, list[tuple[str, str]]
                         skipped.append((raw.key, raw.reason))
                         continue
                     try:
-                        sink.write(encode_raw_clip(raw, job.options))
-                        clips += 1
-                    except (ValueError, OSError, SchemaError) as error:
+                        parts, short = split_at_gaps(raw, job.options)
+                        skipped.extend((skip.key, skip.reason) for skip in short)
+                    except ValueError as error:
                         skipped.append((raw.key, f"{type(error).__name__}: {error}"))
+                        continue
+                    if len(parts) + len(short) > 1:
+                        log.info("%s split at gaps in its frames: %d part(s) kept, %d too short", raw.key, len(parts), len(short))
+                    for part, max_gap_us in parts:
+                        try:
+                            sink.write(encode_raw_clip(part, job.options, max_gap_us))
+                            clips += 1
+                        except (ValueError, OSError, SchemaError) as error:
+                            skipped.append((part.key, f"{type(error).__name__}: {error}"))
             except (ValueError, OSError, KeyError, SchemaError) as error:
                 skipped.append((f"{unit.name}", f"{type(error).__name__}: {error}"))
         written = sink.close()

@@ -202,17 +202,19 @@ def test_clips_poses_velocities_agents(dataset):
     np.testing.assert_allclose(first.poses, np.stack([x, y, yaw], axis=-1), atol=1e-9)
     np.testing.assert_allclose(first.velocity, [[MEASURED["vx"], MEASURED["vy"]]] * 10)
     np.testing.assert_allclose(first.acceleration, [[MEASURED["ax"], MEASURED["ay"]]] * 10)
-    assert first.agents.shape == (10, 2, 8) and second.agents.shape == (10, 1, 8)
-    assert first.extra["agent_categories"] == ["vehicle", "pedestrian"] and second.extra["agent_categories"] == ["vehicle"]
-    assert first.extra["agent_tracks"] == [token(7, 0).hex(), token(7, 1).hex()]
+    # Boxes are placed at the times the clip is stored at; here at the images' own times.
+    (agents, names), (second_agents, second_names) = (c.agents_at(c.timestamps_us) for c in (first, second))
+    assert agents.shape == (10, 2, 8) and second_agents.shape == (10, 1, 8)
+    assert names["agent_categories"] == ["vehicle", "pedestrian"] and second_names["agent_categories"] == ["vehicle"]
+    assert names["agent_tracks"] == [token(7, 0).hex(), token(7, 1).hex()]
     assert first.extra["location"] == "us-nv-las-vegas-strip" and first.extra["log_name"] == LOG_A
     # Image i is matched with lidar_pc 2i (10 ms later); the pedestrian is there for images 0..7.
     lidar_t = (np.arange(10) * 100_000 + 10_000) / 1e6
-    car = first.agents[:, 0]
+    car = agents[:, 0]
     np.testing.assert_allclose(car[:, AGENT["valid"]], 1.0)
     np.testing.assert_allclose(car[:, AGENT["x"]], 110.0 + 3.0 * lidar_t, atol=1e-4)
     np.testing.assert_allclose(car[:, [AGENT["yaw"], AGENT["length"], AGENT["width"], AGENT["vx"]]], [[1.0, 4.5, 2.0, 3.0]] * 10)
-    walker = first.agents[:, 1]
+    walker = agents[:, 1]
     np.testing.assert_array_equal(walker[:, AGENT["valid"]], [1] * 8 + [0] * 2)
     np.testing.assert_allclose(walker[:8, AGENT["y"]], 210.0 + lidar_t[:8], atol=1e-4)
 
@@ -241,6 +243,12 @@ def test_run_conversion_writes_valid_shards(dataset, tmp_path):
         np.testing.assert_allclose(clip.ego[:, EGO[name]], MEASURED[name], atol=1e-5)
     np.testing.assert_allclose(clip.ego[:, EGO["yaw_rate"]], YAW_RATE, atol=1e-4)
     assert clip.agents.shape == (8, 2, 8) and clip.frames().shape == (8, 32, 64, 3)
+    assert clip.meta["agent_categories"] == ["vehicle", "pedestrian"]
+    # Boxes come from the lidar_pc (20 Hz, 10 ms past each 50 ms) nearest each output time, not
+    # the one of the nearest image: at 250 ms the image is 50 ms off, the lidar_pc 10 ms.
+    lidar_t = np.round((query - T0 - 10_000) / 50_000) * 0.05 + 0.01
+    np.testing.assert_allclose(clip.agents[:, 0, AGENT["x"]], 110.0 + 3.0 * lidar_t, atol=1e-4)
+    assert clip.meta["frame_timestamps_us"][2] == image_times(24)[2]  # each image's own time is kept
 
 
 def test_db_dir_and_sensor_root_overrides(tmp_path):

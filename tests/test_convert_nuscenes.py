@@ -350,10 +350,13 @@ def test_agents_are_interpolated_keyframe_boxes(converted):
     agents = clip.agents
     assert agents.shape == (17, 2, 8)
     _, x0, y0, _ = SCENES["scene-0061"]
+    # Boxes are placed at the output times (where the ego pose is interpolated), not at the
+    # nearest native frame's (up to 25 ms off at 12 Hz -> 8 Hz).
+    tau = (clip.timestamps_us - _scene_t0("scene-0061")) / 1e6
     native = np.asarray(_frame_times("scene-0061"))
-    # Agents are taken from the native frame nearest each output time.
-    frame_t = native[np.abs(clip.timestamps_us[:, None] - native[None, :]).argmin(axis=1)]
-    tau = (frame_t - _scene_t0("scene-0061")) / 1e6
+    nearest = native[np.abs(clip.timestamps_us[:, None] - native[None, :]).argmin(axis=1)]
+    assert np.abs(nearest - clip.timestamps_us).max() > 20_000
+    np.testing.assert_array_equal(clip.meta["frame_timestamps_us"], nearest)
 
     car = agents[:, 0]
     first_sample = (_sample_time("scene-0061", 0) - _scene_t0("scene-0061")) / 1e6

@@ -13,7 +13,9 @@ rate, timestamps, world poses, agents. This module does the rest the same way fo
 - resampling to the target rate: query times every ``1 / fps`` from the first frame; each query
   takes the nearest camera frame (images cannot be interpolated; within a bridged gap it is at
   most half the gap, ~1.25 native periods, off), poses are interpolated linearly in time (yaw
-  unwrapped), agents are taken from the nearest frame;
+  unwrapped), agents at the query times where the converter can place them there
+  (``RawClip.agents_at``: nuScenes, nuPlan), else from the nearest frame; ``json``
+  ``frame_timestamps_us`` gives each stored image's own time;
 - ego velocities, accelerations and yaw rate from the resampled poses by finite differences
   (:func:`ego_from_poses`), unless the converter supplies measured ones;
 - driving commands from the future path (:func:`drivelaw.data.ego.driving_commands`);
@@ -96,7 +98,13 @@ class RawClip:
     acceleration: np.ndarray | None = None
     """Optional measured ego-frame ``[T, 2]`` ax, ay (m/s^2); else finite differences."""
     agents: np.ndarray | None = None
-    """float32 ``[T, A, 8]`` valid, x, y, yaw, length, width, vx, vy (world)."""
+    """float32 ``[T, A, 8]`` valid, x, y, yaw, length, width, vx, vy (world), at ``timestamps_us``;
+    the stored clip takes each output frame's from the nearest native frame."""
+    agents_at: Callable[[np.ndarray], tuple[np.ndarray, dict]] | None = None
+    """Where the dataset can place boxes at any time: query times (int64 us ``[Q]``) -> float32
+    ``[Q, A, 8]`` as ``agents`` and the json fields that name its columns. Used instead of
+    ``agents``, so boxes sit at the output times the ego poses are interpolated at, not up to
+    half a native period off (0.75 m at 15 m/s and 10 Hz, straight into collision metrics)."""
     map_data: dict | None = None
     commands: np.ndarray | None = None
     """Optional int ``[T]`` commands the dataset ships (NAVSIM); else derived from the path."""
@@ -297,7 +305,12 @@ def encode_raw_clip(raw: RawClip, options: EncodeOptions, max_gap_us: float | No
         commands = driving_commands(ego, query) if raw.commands is None else np.asarray(raw.commands)[index]
     else:
         commands = np.full(len(query), 3, dtype=np.int64)
-    agents = None if raw.agents is None else np.asarray(raw.agents, dtype=np.float32)[index]
+    agent_fields: dict = {}
+    if raw.agents_at is not None:
+        agents, agent_fields = raw.agents_at(query)
+        agents = np.asarray(agents, dtype=np.float32)
+    else:
+        agents = None if raw.agents is None else np.asarray(raw.agents, dtype=np.float32)[index]
     meta = {
         "schema": SCHEMA,
         "source": options.source,
@@ -308,11 +321,15 @@ def encode_raw_clip(raw: RawClip, options: EncodeOptions, max_gap_us: float | No
         "height": int(height),
         "num_frames": len(query),
         "timestamps_us": [int(t) for t in query],
+        # The image of each frame is the nearest native one (images cannot be interpolated):
+        # its own time, so a reader can tell how far it is from the pose and boxes.
+        "frame_timestamps_us": [int(t) for t in timestamps[index]],
         "command": [int(c) for c in commands],
         "camera": raw.camera,
         "has_ego": ego is not None,
         **({"ego_shape": raw.ego_shape.to_json()} if ego is not None and raw.ego_shape is not None else {}),
         **raw.extra,
+        **agent_fields,
     }
     mp4 = encode_mp4(np.ascontiguousarray(frames), options.fps)
     return encode_clip_sample(raw.key, meta, mp4, ego, agents, raw.map_data)

@@ -13,6 +13,7 @@ import argparse
 import sqlite3
 from collections.abc import Iterator
 from contextlib import closing
+from functools import partial
 from pathlib import Path
 from urllib.parse import quote
 
@@ -27,7 +28,8 @@ REQUIRED_TABLES = ("log", "camera", "image", "ego_pose", "lidar_pc", "lidar_box"
 SPLIT_FOLDERS = {"val": "val", "test": "test", "trainval": "train", "train": "train", "mini": "train"}
 """Split folder name -> split; ``train_<city>`` folders (the unpacked archives) are train too."""
 LIDAR_MATCH_US = 50_000
-"""Boxes come from the lidar_pc (20 Hz) nearest an image; none within this -> no boxes that frame."""
+"""Boxes come from the lidar_pc (20 Hz) nearest an output frame's time; none within this -> no
+boxes that frame."""
 SQL_CHUNK = 500
 """Tokens per ``IN (...)`` query, under SQLite's bound-parameter limit (999 in old builds)."""
 
@@ -88,7 +90,8 @@ class NuPlanConverter(Converter):
     image from image.ego_pose_token: x, y and yaw from the quaternion (nuPlan's ego pose is the
     rear axle); vx, vy, acceleration_x, acceleration_y are measured in the ego frame (docs:
     "local coordinates") and stored as they are, not differenced. Agents: the lidar_box rows of
-    the lidar_pc (20 Hz) nearest each image, one agent per track token in the clip, world x, y,
+    the lidar_pc (20 Hz) nearest each output frame's time (where the ego pose is interpolated;
+    at most 25 ms off, not the image's up to 50 ms), one agent per track token in the clip, world x, y,
     yaw, length, width and vx, vy (world, next to the global box pose in the devkit); static
     objects are included, their categories are in the json (agent_categories), a missing
     velocity is 0. Left out: camera intrinsics (camera.intrinsic is a Python pickle, which this
@@ -255,7 +258,6 @@ class NuPlanConverter(Converter):
             if not np.isfinite(poses[span]).all():
                 yield Skip(key, f"ego_pose rows with NULL x, y or quaternion in {path}")
                 continue
-            agents, tracks, categories = self._agents(db, timestamps[span], lidar_tokens, lidar_times)
             yield RawClip(
                 key=key,
                 scene=log,
@@ -266,7 +268,8 @@ class NuPlanConverter(Converter):
                 poses=poses[span],
                 velocity=motion[span, 0:2],
                 acceleration=motion[span, 2:4],
-                agents=agents,
+                # Boxes of the lidar_pc nearest each output time (not each image's).
+                agents_at=partial(log_agents, path, lidar_tokens, lidar_times),
                 ego_shape=NAVSIM_EGO,  # nuPlan's Pacifica at its rear-axle pose
                 extra={
                     "log_name": log,
@@ -275,19 +278,18 @@ class NuPlanConverter(Converter):
                     "map_version": log_row[2],
                     "vehicle_name": log_row[3],
                     "first_image_index": int(start),
-                    "agent_tracks": tracks,
-                    "agent_categories": categories,
                 },
             )
 
     @staticmethod
     def _agents(
         db: sqlite3.Connection, times: np.ndarray, lidar_tokens: list[bytes], lidar_times: np.ndarray
-    ) -> tuple[np.ndarray, list[str], list[str]]:
-        """Boxes of the lidar_pc nearest each image: float32 ``[T, A, 8]``, track tokens, categories."""
+    ) -> tuple[np.ndarray, dict]:
+        """Boxes of the lidar_pc nearest each of ``times``: float32 ``[T, A, 8]`` and the json
+        ``agent_tracks`` (track tokens) and ``agent_categories`` of its columns."""
         agents = np.zeros((len(times), 0, 8), np.float32)
         if len(lidar_times) < 2:
-            return agents, [], []
+            return agents, {"agent_tracks": [], "agent_categories": []}
         index = nearest_frames(lidar_times, times, tolerance_us=np.inf)
         matched = np.abs(lidar_times[index] - times) <= LIDAR_MATCH_US
         frames_of: dict[bytes, list[int]] = {}
@@ -321,7 +323,19 @@ class NuPlanConverter(Converter):
             state = np.nan_to_num(np.array([1.0, *row[2:9]], dtype=np.float64))
             for frame in frames_of[row[0]]:
                 agents[frame, column[row[1]]] = state
-        return agents, [_hex(track) for track in order], [first_seen[track][1] for track in order]
+        return agents, {"agent_tracks": [_hex(track) for track in order], "agent_categories": [first_seen[track][1] for track in order]}
+
+
+def log_agents(
+    path: Path, lidar_tokens: list[bytes], lidar_times: np.ndarray, times: np.ndarray
+) -> tuple[np.ndarray, dict]:
+    """``RawClip.agents_at`` of a log: :meth:`NuPlanConverter._agents` on its own connection, so
+    it works after :meth:`NuPlanConverter.clips` has closed its one."""
+    try:
+        with closing(connect(path)) as db:
+            return NuPlanConverter._agents(db, times, lidar_tokens, lidar_times)
+    except sqlite3.Error as error:
+        raise DatasetError(f"{path}: {error} (is the download complete?)") from error
 
 
 def clip_ranges(timestamps_us: np.ndarray, clip_us: int) -> list[tuple[int, int]]:

@@ -15,6 +15,7 @@ import math
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from importlib import resources
 from pathlib import Path
 
@@ -121,7 +122,8 @@ class NuScenesConverter(Converter):
       the 1600x900 images (plus image_size and the sensor-to-ego extrinsics).
     - Agents [T, A, 8]: A = the instances annotated in the scene (column order: first
       annotation time, then token; json agent_categories / agent_instance_tokens name them).
-      Boxes exist at the 2 Hz keyframes only; a frame between two consecutive annotations of an
+      Boxes exist at the 2 Hz keyframes only and are placed at each stored frame's time (the
+      output times, where the ego pose is interpolated; the image is the nearest frame's): a time between two consecutive annotations of an
       instance (at most 1.5 s apart) gets their linear interpolation (yaw on the short arc), a
       frame within 0.25 s of the first / last annotation that annotation moved by its velocity,
       any other frame valid 0. length = size[1], width = size[0] (nuScenes size is w, l, h).
@@ -401,9 +403,9 @@ class NuScenesConverter(Converter):
                 f"{len(missing)} of {len(paths)} {CAMERA} images missing (first {missing[0]}): is the blob download complete?",
             )
             return
-        agents = extra = None
+        boxes = extra = None
         if index.tracks is not None:
-            agents = agents_at(index.timestamps_us, index.tracks)
+            boxes = partial(_agents_and_names, index.tracks)  # boxes at the output times
             extra = {
                 "agent_categories": [t.category for t in index.tracks],
                 "agent_instance_tokens": [t.instance for t in index.tracks],
@@ -416,7 +418,7 @@ class NuScenesConverter(Converter):
             frames=paths,
             camera=index.camera,
             poses=index.poses,
-            agents=agents,
+            agents_at=boxes,
             map_data=index.map_data,
             ego_shape=NUSCENES_EGO,  # the ST-P3 / UniAD box, centred at the pose
             extra={
@@ -464,6 +466,11 @@ def _box_velocities(timestamps_us: np.ndarray, xy: np.ndarray) -> np.ndarray:
         if 0 < span <= limit:
             velocity[k] = (xy[last] - xy[first]) / span
     return velocity
+
+
+def _agents_and_names(tracks: list[Track], timestamps_us: np.ndarray) -> tuple[np.ndarray, dict]:
+    """:func:`agents_at` as ``RawClip.agents_at`` wants it (the names are in the clip's extra)."""
+    return agents_at(timestamps_us, tracks), {}
 
 
 def agents_at(timestamps_us: np.ndarray, tracks: list[Track]) -> np.ndarray:

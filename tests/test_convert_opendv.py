@@ -273,3 +273,18 @@ def test_cli_converts_resized_and_inspects(tmp_path, capsys):
     assert (meta["width"], meta["height"], meta["num_frames"]) == (32, 16, 24)
     assert "1 clip(s)" in capsys.readouterr().out
     assert main(["data", "convert", "opendv", "--root", str(tmp_path / "nope"), "--out", str(out)]) == 2
+
+
+def test_a_rerun_with_another_clip_length_is_refused_not_resumed(tmp_path):
+    # It printed "written 0 resumed 2" and kept the 2 s clips: the options were never recorded.
+    root = tmp_path / "OpenDV-YouTube"
+    make_dataset(root)
+    out = tmp_path / "out"
+    options = EncodeOptions("opendv", 8.0)
+    run_conversion(OpenDVConverter(root, clip_seconds=CLIP_S), out, split="val", options=options, progress=False)
+    manifest = json.loads((out / "convert-opendv.manifest.json").read_text())
+    assert manifest["parameters"]["options"] == {"meta": None, "clip_seconds": CLIP_S}
+    with pytest.raises(DatasetError, match=r"options.clip_seconds 2.0 -> 1.0.*--overwrite"):
+        run_conversion(OpenDVConverter(root, clip_seconds=1.0), out, split="val", options=options, progress=False)
+    again = run_conversion(OpenDVConverter(root, clip_seconds=1.0), out, split="val", options=options, progress=False, overwrite=True)
+    assert again.resumed == [] and again.clips == {"val": 4}

@@ -345,6 +345,11 @@ def _interp_columns(timestamps: np.ndarray, values: np.ndarray, query: np.ndarra
 # ---------------------------------------------------------------------------------------------
 
 
+def path_option(path: str | Path | None) -> str | None:
+    """A path option as the manifest records it: absolute, so a rerun from another folder matches."""
+    return None if path is None else str(Path(path).resolve())
+
+
 class Converter(ABC):
     """Base of the dataset converters; subclasses set the class fields and implement two methods."""
 
@@ -354,6 +359,10 @@ class Converter(ABC):
     units_per_shard: int = 8
 
     def __init__(self, root: str | Path, **options) -> None:
+        """``options``: every converter-specific option that changes what is written (clip
+        length, camera, radius, meta file, ...), as plain values (paths via :func:`path_option`).
+        They are recorded in the output folder's manifest, so a rerun with another one is refused
+        instead of resuming the old shards; a subclass passes all of its own here."""
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"dataset root {self.root} does not exist or is not a folder (--root)")

@@ -5,13 +5,14 @@ with another ``--fps`` or size silently kept the old shards, scenes added to the
 the shard indices under the kept shards, and the skips of earlier runs were forgotten. The
 manifest records:
 
-- ``parameters``: the converter, its root and options, the encoding options and units per shard;
+- ``parameters``: the converter, its root and its own options (``Converter.options``: clip
+  length, camera, map radius, meta file, ...), the encoding options and units per shard;
 - ``listings``: per split, the number of units and a digest of their sorted names (the shard
   plan follows from it);
 - ``shards``: per written shard, its clip count and the ``(key, reason)`` of what it skipped.
 
-A rerun with other parameters, or a split whose listing changed, is refused naming the
-difference; ``--overwrite`` deletes this source's shards of the planned splits and starts again.
+A rerun with other parameters (``--fps`` or ``--clip-seconds`` alike), or a split whose listing
+changed, is refused naming the difference; ``--overwrite`` deletes this source's shards of the planned splits and starts again.
 A rerun with the same ones resumes, and its report includes the skips of the shards it kept.
 """
 
@@ -26,7 +27,10 @@ from pathlib import Path
 from drivelaw.data.shard_index import index_path, write_atomically
 
 log = logging.getLogger(__name__)
-SCHEMA = "drivelaw.convert-manifest/1"
+SCHEMA = "drivelaw.convert-manifest/2"
+OLD_SCHEMA = "drivelaw.convert-manifest/1"
+"""Written before the converters recorded their own options (clip length, camera, ...): its
+``parameters.options`` is always empty, so only the other parameters can be checked."""
 
 
 def listing(groups: list[tuple[int, tuple]]) -> dict:
@@ -79,7 +83,15 @@ class ConversionManifest:
                                 "parameters: convert those splits with --overwrite too", ", ".join(plan), len(kept), out_dir)
                 old = {**old, "shards": kept}
         elif old is not None:
-            changed = _differences(old["parameters"], parameters)
+            before, now = old["parameters"], parameters
+            if old.get("schema") == OLD_SCHEMA:
+                log.warning("%s was written by an older drivelaw that did not record the %s options; the kept shards "
+                            "are assumed to match this run's (%s): if not, convert again with --overwrite",
+                            path, type(converter).__name__, json.dumps(parameters["options"]))
+                before = {k: v for k, v in before.items() if k != "options"}
+                now = {k: v for k, v in now.items() if k != "options"}
+                now["encoding"] = {k: v for k, v in now["encoding"].items() if k in before.get("encoding", {})}
+            changed = _differences(before, now)
             for split, now in listings.items():
                 then = old["listings"].get(split)
                 if then is not None and then != now:

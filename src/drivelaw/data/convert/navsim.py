@@ -19,7 +19,15 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from drivelaw.data.convert.common import Converter, DatasetError, RawClip, Skip, Unit, yaw_from_quaternion
+from drivelaw.data.convert.common import (
+    Converter,
+    DatasetError,
+    RawClip,
+    Skip,
+    Unit,
+    path_option,
+    yaw_from_quaternion,
+)
 from drivelaw.data.ego import wrap_angle
 from drivelaw.data.schema import COMMAND_UNKNOWN, NAVSIM_EGO, SPLITS
 
@@ -98,7 +106,8 @@ class NavsimConverter(Converter):
         stride: int = 1,
         **options,
     ) -> None:
-        super().__init__(root, **options)
+        # trust_pickle is a permission, not an option of the output: not recorded.
+        super().__init__(root, scene_filter=path_option(scene_filter), filter_split=filter_split, stride=int(stride), **options)
         self.trust_pickle = bool(trust_pickle)
         self.stride = int(stride)
         if self.stride < 1:

@@ -19,7 +19,15 @@ from urllib.parse import quote
 
 import numpy as np
 
-from drivelaw.data.convert.common import Converter, DatasetError, RawClip, Skip, Unit, yaw_from_quaternion
+from drivelaw.data.convert.common import (
+    Converter,
+    DatasetError,
+    RawClip,
+    Skip,
+    Unit,
+    path_option,
+    yaw_from_quaternion,
+)
 from drivelaw.data.ego import nearest_frames
 from drivelaw.data.schema import NAVSIM_EGO
 
@@ -115,9 +123,12 @@ class NuPlanConverter(Converter):
         val_logs: str | Path | None = None,
         **options,
     ) -> None:
-        super().__init__(root, **options)
         if not clip_seconds > 0:
             raise ValueError(f"clip_seconds must be positive, got {clip_seconds}")
+        super().__init__(
+            root, db_dir=path_option(db_dir), sensor_root=path_option(sensor_root), camera=camera,
+            clip_seconds=float(clip_seconds), val_logs=path_option(val_logs), **options,
+        )  # fmt: skip
         self.db_dir = None if db_dir is None else Path(db_dir)
         self.sensor_root = Path(sensor_root) if sensor_root is not None else self.root / VERSION / "sensor_blobs"
         self.camera = camera

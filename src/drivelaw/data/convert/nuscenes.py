@@ -150,7 +150,7 @@ class NuScenesConverter(Converter):
         map_radius: float = 100.0,
         **options,
     ) -> None:
-        super().__init__(root)
+        super().__init__(root, version=version, keyframes_only=bool(keyframes_only), map_radius=float(map_radius), **options)
         if version not in VERSIONS:
             raise DatasetError(
                 f"unknown nuScenes version {version!r}; expected one of {', '.join(VERSIONS)} (--version)"
@@ -158,7 +158,6 @@ class NuScenesConverter(Converter):
         self.version = version
         self.keyframes_only = bool(keyframes_only)
         self.map_radius = float(map_radius)
-        self.options = options
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivelaw.data.convert.common import Converter, DatasetError, RawClip, Skip, Unit
+from drivelaw.data.convert.common import Converter, DatasetError, RawClip, Skip, Unit, path_option
 
 log = logging.getLogger("drivelaw.data")
 
@@ -79,9 +79,9 @@ class OpenDVConverter(Converter):
     units_per_shard = 4
 
     def __init__(self, root: str | Path, meta: str | None = None, clip_seconds: float = 10.0, **options):
-        super().__init__(root, **options)
         if not clip_seconds > 0:
             raise DatasetError(f"--clip-seconds must be positive, got {clip_seconds}")
+        super().__init__(root, meta=path_option(meta), clip_seconds=float(clip_seconds), **options)
         self.meta = None if meta is None else Path(meta)
         self.clip_seconds = float(clip_seconds)
 

@@ -175,6 +175,20 @@ def test_units_splits_and_dedup(dataset):
     assert {unit.split for unit in NuPlanConverter(dataset).units(None) if unit.name != LOG_C} == {"train"}
 
 
+def test_test_logs_name_test_logs_as_the_devkit_splitter_does(dataset, tmp_path):
+    # nuplan.yaml of the devkit's splitter lists "- <log>" lines under test: as under val:.
+    test_list = tmp_path / "test_logs.txt"
+    test_list.write_text(f"test:\n  - {LOG_A}.db\n")
+    units = converter(dataset, test_logs=test_list).units(None)
+    assert {unit.name: unit.split for unit in units} == {LOG_A: "test", LOG_B: "val", LOG_C: "test", LOG_D: "train"}
+    both = tmp_path / "both.txt"
+    both.write_text(f"- {LOG_B}\n")
+    with pytest.raises(DatasetError, match="in both --val-logs and --test-logs"):
+        converter(dataset, test_logs=both)
+    with pytest.raises(DatasetError, match=r"--test-logs takes a text file"):
+        converter(dataset, test_logs=tmp_path / "nope.txt")
+
+
 def test_folder_split():
     assert [folder_split(name) for name in ("mini", "trainval", "train_vegas_3", "val", "test", "maps")] == [
         "train", "train", "train", "val", "test", None

@@ -59,14 +59,14 @@ def folder_split(name: str) -> str | None:
     return SPLIT_FOLDERS.get(name) or ("train" if name.startswith("train_") else None)
 
 
-def read_log_list(path: str | Path) -> frozenset[str]:
+def read_log_list(path: str | Path, option: str = "--val-logs") -> frozenset[str]:
     """Log names of a text file, one a line; ``#`` comments, blank lines, a ``- `` or ``.db`` ignored.
 
     The ``- `` lets a list cut from the devkit's splitter YAML be used as it is.
     """
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"log list {path} does not exist (--val-logs takes a text file, one log name a line)")
+        raise DatasetError(f"log list {path} does not exist ({option} takes a text file, one log name a line)")
     names = set()
     for line in path.read_text().splitlines():
         name = line.split("#", 1)[0].strip().removeprefix("- ").strip()
@@ -85,10 +85,10 @@ class NuPlanConverter(Converter):
     folder of split folders, or of .db files) and --sensor-root replaces nuplan-v1.1/sensor_blobs.
 
     Splits: split folders mini, trainval, train and train_<city> (the unpacked archives) are
-    train, except the logs named in --val-logs (a text file, one log name a line; the devkit
-    assigns val by log name in nuplan/planning/script/config/common/splitter/nuplan.yaml, whose
-    "- <log>" lines under val: can be pasted in as they are) which are val; a val folder is val, a
-    test folder test.
+    train, except the logs named in --val-logs / --test-logs (text files, one log name a line; the
+    devkit assigns val and test by log name in nuplan/planning/script/config/common/splitter/nuplan.yaml,
+    whose "- <log>" lines under val: / test: can be pasted in as they are) which are val / test; a
+    val folder is val, a test folder test.
     Other folders are ignored. A log in several folders (mini repeats trainval logs) is converted
     once, from val, test, trainval, train, train_<city>, mini in that order.
 
@@ -121,19 +121,25 @@ class NuPlanConverter(Converter):
         camera: str = "CAM_F0",
         clip_seconds: float = 20.0,
         val_logs: str | Path | None = None,
+        test_logs: str | Path | None = None,
         **options,
     ) -> None:
         if not clip_seconds > 0:
             raise ValueError(f"clip_seconds must be positive, got {clip_seconds}")
         super().__init__(
             root, db_dir=path_option(db_dir), sensor_root=path_option(sensor_root), camera=camera,
-            clip_seconds=float(clip_seconds), val_logs=path_option(val_logs), **options,
+            clip_seconds=float(clip_seconds), val_logs=path_option(val_logs), test_logs=path_option(test_logs),
+            **options,
         )  # fmt: skip
         self.db_dir = None if db_dir is None else Path(db_dir)
         self.sensor_root = Path(sensor_root) if sensor_root is not None else self.root / VERSION / "sensor_blobs"
         self.camera = camera
         self.clip_us = int(round(clip_seconds * 1e6))
-        self.val_logs = frozenset() if val_logs is None else read_log_list(val_logs)
+        self.val_logs = frozenset() if val_logs is None else read_log_list(val_logs, "--val-logs")
+        self.test_logs = frozenset() if test_logs is None else read_log_list(test_logs, "--test-logs")
+        both = sorted(self.val_logs & self.test_logs)
+        if both:
+            raise DatasetError(f"{len(both)} log(s) are in both --val-logs and --test-logs, e.g. {both[0]}")
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -144,6 +150,7 @@ class NuPlanConverter(Converter):
             "--clip-seconds", type=_positive_float, default=20.0, help="clip length in seconds (default 20)"
         )
         parser.add_argument("--val-logs", metavar="FILE", help="text file of log names that are val (one a line)")
+        parser.add_argument("--test-logs", metavar="FILE", help="text file of log names that are test (one a line)")
 
     # -----------------------------------------------------------------------------------------
     # Layout
@@ -197,7 +204,9 @@ class NuPlanConverter(Converter):
                 if log in seen:
                     continue
                 seen.add(log)
-                log_split = "val" if folder_default == "train" and log in self.val_logs else folder_default
+                log_split = folder_default
+                if folder_default == "train":
+                    log_split = "val" if log in self.val_logs else "test" if log in self.test_logs else "train"
                 if split is None or log_split == split:
                     check_tables(path)
                     units.append(Unit(log, log_split, path))

@@ -485,6 +485,10 @@ def test_missing_sweeps_needs_them_or_keyframes_only(tmp_path):
     with pytest.raises(DatasetError, match=r"sweeps/CAM_FRONT missing.*--keyframes-only"):
         NuScenesConverter(root, version="v1.0-mini").units(None)
     converter = NuScenesConverter(root, version="v1.0-mini", keyframes_only=True)
+    # The default 8 Hz is refused once, up front, naming the fix (it was a skip per scene).
+    with pytest.raises(DatasetError, match=r"--keyframes-only keeps the 2 Hz keyframes.*pass --fps 2"):
+        run_conversion(converter, tmp_path / "out", options=EncodeOptions("nuscenes", 8.0), progress=False)
+    assert not (tmp_path / "out" / "convert-nuscenes.manifest.json").exists()
     report = run_conversion(
         converter, tmp_path / "out", options=EncodeOptions("nuscenes", 2.0), progress=False
     )

@@ -375,6 +375,12 @@ class Converter(ABC):
         """Converter-specific command-line options (``drivelaw data convert <name> --help``); none by default."""
         return None
 
+    def check_encoding(self, options: EncodeOptions) -> None:
+        """Raise :class:`DatasetError` if ``options`` cannot work with this converter's options;
+        :func:`run_conversion` calls it once, before listing, so a bad pair fails up front and not
+        once per unit. The converter never sees ``--fps`` otherwise: it is an encoding option."""
+        return None
+
     @abstractmethod
     def units(self, split: str | None) -> list[Unit]:
         """Every unit of ``split`` (``None``: all splits), after checking the layout on disk."""
@@ -483,6 +489,7 @@ def run_conversion(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     options = options or EncodeOptions(converter.source, converter.default_fps)
+    converter.check_encoding(options)
     units = converter.units(split)
     if not units:
         raise DatasetError(f"no {converter.source} units found under {converter.root} for split {split or 'any'}")

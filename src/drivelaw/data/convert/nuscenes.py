@@ -21,7 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from drivelaw.data.convert.common import Converter, DatasetError, RawClip, Skip, Unit, yaw_from_quaternion
+from drivelaw.data.convert.common import (
+    Converter,
+    DatasetError,
+    EncodeOptions,
+    RawClip,
+    Skip,
+    Unit,
+    yaw_from_quaternion,
+)
 from drivelaw.data.ego import wrap_angle
 from drivelaw.data.schema import NUSCENES_EGO
 
@@ -45,6 +53,8 @@ MAX_GAP_S = 1.5
 ``box_velocity`` limit for a one-sided difference; doubled for a centred one)."""
 HOLD_S = 0.25
 """How far past its first / last annotation a box is kept (half the 2 Hz keyframe period)."""
+KEYFRAME_HZ = 2.0
+"""Rate of the annotated keyframes (samples/): what --keyframes-only keeps."""
 LANE_STEP_M = 1.0
 """Spacing of the points of the discretised lane centerlines."""
 
@@ -113,7 +123,7 @@ class NuScenesConverter(Converter):
       sample_data of the scene in time order, found by the token links only: the CAM_FRONT
       keyframe of scene.first_sample_token, then sample_data.prev / .next while they stay in the
       scene's samples (CAM_FRONT = calibrated_sensor -> sensor.channel). --keyframes-only keeps
-      the 2 Hz keyframes and needs no sweeps/ folder (pass --fps 2 with it: a higher rate is refused, frames would repeat).
+      the 2 Hz keyframes and needs no sweeps/ folder (pass --fps 2 with it: a higher rate is refused before anything is converted).
     - Split: the scene-name lists of nuscenes-devkit's utils/splits.py (shipped as
       nuscenes_splits.json). v1.0-trainval: val if in the val list, else train; v1.0-mini:
       mini_val -> val, else train (mini_train); v1.0-test: test. A scene in no list is train.
@@ -158,6 +168,14 @@ class NuScenesConverter(Converter):
         self.version = version
         self.keyframes_only = bool(keyframes_only)
         self.map_radius = float(map_radius)
+
+    def check_encoding(self, options: EncodeOptions) -> None:
+        # The same 10 % margin as the job's "above the camera's rate" check, here once up front.
+        if self.keyframes_only and options.fps > 1.1 * KEYFRAME_HZ:
+            raise DatasetError(
+                f"--keyframes-only keeps the {KEYFRAME_HZ:g} Hz keyframes, --fps {options.fps:g} would repeat frames "
+                f"(every scene would be skipped): pass --fps {KEYFRAME_HZ:g}, or leave out --keyframes-only for ~12 Hz clips"
+            )
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:

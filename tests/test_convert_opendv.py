@@ -202,7 +202,6 @@ ENTRY = {"videoid": "valVideo001", "youtuber": "Night Rider", "split": "Val", "s
         ({"videoid": "x"}, True, "must be a JSON list"),
         ([{"videoid": "x", "split": "Train"}], True, "entry 0 has no youtuber"),
         ([{**ENTRY, "split": "Test"}], True, "split 'Test', expected 'Train' or 'Val'"),
-        ([{**ENTRY, "start_discard": "N/A"}], True, "start_discard='N/A', expected seconds >= 0"),
         ([{**ENTRY, "videoid": "../etc"}], True, "YouTube ids are letters"),
         ([ENTRY], True, r"none of the 1 train/val videos .* expected e.g. .*videos/Night_Rider/valVideo001\.\{mp4,webm,mkv\}"),
     ],
@@ -288,3 +287,20 @@ def test_a_rerun_with_another_clip_length_is_refused_not_resumed(tmp_path):
         run_conversion(OpenDVConverter(root, clip_seconds=1.0), out, split="val", options=options, progress=False)
     again = run_conversion(OpenDVConverter(root, clip_seconds=1.0), out, split="val", options=options, progress=False, overwrite=True)
     assert again.resumed == [] and again.clips == {"val": 4}
+
+
+def test_a_bad_discard_skips_its_video_and_missing_ones_default_as_driveagi(tmp_path):
+    # meta_preprocess.py leaves an empty sheet cell as NaN (json NaN) or "N/A".
+    meta = [ENTRY, {**ENTRY, "videoid": "nanDiscard1", "end_discard": float("nan")},
+            {**ENTRY, "videoid": "naDiscard01", "start_discard": "N/A"},
+            {"videoid": "noDiscards1", "youtuber": "Night Rider", "split": "Train"}]  # fmt: skip
+    root = _dataset(tmp_path, meta)
+    for videoid in ("valVideo001", "noDiscards1"):
+        write_video(root / "videos" / "Night_Rider" / f"{videoid}.mp4", 1.0)
+    converter = OpenDVConverter(root, clip_seconds=CLIP_S)
+    units = {unit.name: unit for unit in converter.units(None)}
+    assert sorted(units) == ["noDiscards1", "valVideo001"]
+    assert [key for key, _ in converter.listing_skips] == ["opendv-nanDiscard1", "opendv-naDiscard01"]
+    assert "end_discard=nan, expected seconds >= 0" in converter.listing_skips[0][1]
+    # DriveAGI's utils/frame_extraction.py: video_info.get("start_discard", 90), .get("end_discard", 60)
+    assert (units["noDiscards1"].ref.start_discard, units["noDiscards1"].ref.end_discard) == (90.0, 60.0)

@@ -27,6 +27,10 @@ SPLIT_NAMES = {"train": "train", "val": "val"}
 VIDEO_ID = re.compile(r"[A-Za-z0-9_-]+")
 SEEK_AHEAD_S = 4.0
 """A wanted frame at most this far ahead is reached by grabbing forward; farther, by seeking."""
+DEFAULT_DISCARD_S = {"start_discard": 90.0, "end_discard": 60.0}
+"""Seconds cut where an entry has no discard field: DriveAGI's own defaults
+(``opendv/utils/frame_extraction.py``: ``video_info.get("start_discard", 90)``, ``.get("end_discard",
+60)``), so a hand-made subset is cut as the released frames were, channel intros and outros off."""
 CAMERA = {"name": "front", "intrinsics": None}
 """Consumer dash cams of many channels: the intrinsics are unknown."""
 
@@ -54,7 +58,8 @@ class OpenDVConverter(Converter):
     meta's "youtuber" with spaces replaced by underscores, plus the meta file made by
     opendv/scripts/meta_preprocess.py from the OpenDV-YouTube Google sheet: a JSON list of
     entries with "videoid", "youtuber", "split" ("Train" / "Val"), "start_discard" and
-    "end_discard" (seconds), "length" and more. The meta is required (--meta; default
+    "end_discard" (seconds; missing: 90 and 60, DriveAGI's defaults in utils/frame_extraction.py;
+    NaN, "N/A" or negative: that video is skipped and counted), "length" and more. The meta is required (--meta; default
     <root>/OpenDV-YouTube.json, else <root>/meta/OpenDV-YouTube.json): it alone says which
     videos are validation and how much intro/outro to cut, so guessing both would leak
     validation videos into training and train on channel intros. Rules: one unit = one meta
@@ -127,10 +132,14 @@ class OpenDVConverter(Converter):
                 "<root>/videos/<youtuber>/<videoid>.mp4 (DriveAGI's youtube_download.py, root <root>/videos)"
             )
         meta_file = self.meta_path()
+        self.listing_skips = []  # this listing's (a second call must not count them twice)
         units: dict[str, Unit] = {}
         for number, entry in enumerate(self.load_meta(meta_file)):
-            ref, entry_split = self._parse_entry(entry, number, meta_file, videos)
+            ref, entry_split, problem = self._parse_entry(entry, number, meta_file, videos)
             if split not in (None, entry_split):
+                continue
+            if problem is not None:  # one bad row of the sheet costs its video, not the listing
+                self.listing_skips.append((f"{self.source}-{ref.videoid}", problem))
                 continue
             if ref.videoid in units:
                 log.warning("%s lists video %s twice; the first entry is used", meta_file, ref.videoid)
@@ -146,7 +155,10 @@ class OpenDVConverter(Converter):
             )
         return list(units.values())
 
-    def _parse_entry(self, entry: dict, number: int, meta_file: Path, videos: Path) -> tuple[VideoRef, str]:
+    def _parse_entry(self, entry: dict, number: int, meta_file: Path, videos: Path) -> tuple[VideoRef, str, str | None]:
+        """The entry's video, split, and why it cannot be cut (a NaN, "N/A" or negative discard;
+        ``meta_preprocess.py`` writes the sheet's empty cells so) or ``None``. A malformed entry
+        (no id, youtuber or split) still raises: that is not the meta file the converter reads."""
         where = f"{meta_file} entry {number}"
         missing = [name for name in ("videoid", "youtuber", "split") if name not in entry]
         if missing:
@@ -157,19 +169,20 @@ class OpenDVConverter(Converter):
         split = SPLIT_NAMES.get(str(entry["split"]).strip().lower())
         if split is None:
             raise DatasetError(f"{where} ({videoid}) has split {entry['split']!r}, expected 'Train' or 'Val'")
-        discards = []
-        for name in ("start_discard", "end_discard"):
+        discards, problem = [], None
+        for name, default in DEFAULT_DISCARD_S.items():
             try:
-                value = float(entry.get(name, 0.0))  # a hand-made subset may leave them out
+                value = float(entry.get(name, default))  # a hand-made subset may leave them out
             except (TypeError, ValueError):
                 value = math.nan
             if not value >= 0:
-                raise DatasetError(f"{where} ({videoid}) has {name}={entry.get(name)!r}, expected seconds >= 0")
+                problem = problem or f"{where} has {name}={entry.get(name)!r}, expected seconds >= 0"
+                value = 0.0
             discards.append(value)
         folder = youtuber.replace(" ", "_")  # DriveAGI's youtuber_formatize
         stem = videos / folder / videoid
         path = next((f"{stem}.{ext}" for ext in VIDEO_EXTENSIONS if Path(f"{stem}.{ext}").is_file()), None)
-        return VideoRef(videoid, youtuber, path, f"videos/{folder}/{videoid}", *discards), split
+        return VideoRef(videoid, youtuber, path, f"videos/{folder}/{videoid}", *discards), split, problem
 
     # -- clips ----------------------------------------------------------------------------------
 

@@ -6,7 +6,7 @@
 name: ego_prior
 method: grid
 metric:
-  name: test/l2_stp3_3s
+  name: test/l2_uniad_3s  # L2 at 3 s (UniAD: the error at t), the convention of the paper's nuScenes table
   goal: minimize
 parameters:
   config:

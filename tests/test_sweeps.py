@@ -42,6 +42,23 @@ def test_the_papers_ablations_have_sweep_specs():
 
 
 @pytest.mark.parametrize("spec_path", SPECS, ids=lambda p: p.stem)
+def test_the_planning_specs_rank_on_the_per_time_l2_the_report_logs(spec_path):
+    """The paper's nuScenes table is UniAD-style (the L2 at t, not ST-P3's mean up to t): the
+    planning sweeps rank on that, under the name the test report logs it (``test/`` + PlanningL2's)."""
+    import torch
+
+    from drivelaw.metrics.planning import PlanningL2
+
+    spec = load_spec(spec_path)
+    if spec.metric["name"] == "test/fvd":  # the video sweep (noise reinjection)
+        return
+    l2 = PlanningL2()
+    l2.update(torch.zeros(1, 8, 3), torch.ones(1, 8, 3))
+    assert spec.metric["name"] in {f"test/{name}" for name in l2.compute()}
+    assert spec.metric["name"] == "test/l2_uniad_3s" and spec.metric["goal"] == "minimize"
+
+
+@pytest.mark.parametrize("spec_path", SPECS, ids=lambda p: p.stem)
 def test_every_spec_dry_runs_into_commands_that_lightningcli_parses(spec_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)  # the specs name configs/ relative to the repository, as wandb agent runs them
     spec = load_spec(spec_path)
@@ -149,14 +166,14 @@ def test_a_shorter_rerun_keeps_the_runs_it_does_not_list(tmp_path, capsys):
 
 
 def test_a_failed_retry_shows_no_metrics_of_its_last_try(tmp_path, capsys):
-    spec = write_spec(tmp_path, metric={"name": "test/l2_stp3_3s"}, parameters={"code": {"values": [1]}},
+    spec = write_spec(tmp_path, metric={"name": "test/l2_uniad_3s"}, parameters={"code": {"values": [1]}},
                       command=["${interpreter}", "-c", "import sys; sys.exit(int(sys.argv[1].split('=')[1]))", "${args}"])  # fmt: skip
     folder = tmp_path / "sweep" / "runs" / "000-code=1"
     folder.mkdir(parents=True)
-    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_stp3_3s": 1.5}}}))  # an earlier try's
+    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_uniad_3s": 1.5}}}))  # an earlier try's
     assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1
     assert not (folder / "test_metrics.json").exists() and (folder / "test_metrics.previous.json").is_file()
-    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_stp3_3s": 1.5}}}))  # left by the failed run
+    (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_uniad_3s": 1.5}}}))  # left by the failed run
     capsys.readouterr()
     assert main(["sweep", "report", str(tmp_path / "sweep")]) == 0
     (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0 ")]
@@ -195,8 +212,8 @@ def test_the_report_reads_the_test_loss_and_warns_of_a_column_no_run_logged(tmp_
 
 
 def test_the_report_says_when_a_row_is_not_what_its_label_says(tmp_path, capsys):
-    planning = {"planning": {"metrics": {"l2_stp3_3s": 2.0}}}
-    random_bev = {"planning": {"metrics": {"l2_stp3_3s": 3.0}, "feature_source": {"representation": "image", "random_weights": True}}}
+    planning = {"planning": {"metrics": {"l2_uniad_3s": 2.0}}}
+    random_bev = {"planning": {"metrics": {"l2_uniad_3s": 3.0}, "feature_source": {"representation": "image", "random_weights": True}}}
     video_model = {"model": {"init_args": {"representation": "video", "video_checkpoint": "none"}}}
     trained_model = {"model": {"init_args": {"representation": "video", "video_checkpoint": "/runs/stage2/last.ckpt"}}}
     bev_model = {"model": {"init_args": {"representation": "image", "video_checkpoint": "none"}}}
@@ -205,7 +222,7 @@ def test_the_report_says_when_a_row_is_not_what_its_label_says(tmp_path, capsys)
         ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, video_model),  # auto found nothing
         ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, trained_model),
         ({"model.init_args.video_checkpoint": "auto"}, "ok", random_bev, bev_model),  # no Video DiT in this row
-    ], metric="test/l2_stp3_3s")  # fmt: skip
+    ], metric="test/l2_uniad_3s")  # fmt: skip
     assert main(["sweep", "report", str(sweep)]) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     notes = [line.split(" | ")[-3] for line in lines]
@@ -244,8 +261,8 @@ def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_m
     for record in records:
         folder = sweep / record["folder"]
         # Lightning's own printout of what the run logged under test/ (its test-metrics table)
-        logged = re.search(r"test/l2_stp3_3s\s*│\s*([0-9.eE+-]+)", (folder / "run.log").read_text())
-        assert logged and float(record["test/l2_stp3_3s"]) == pytest.approx(float(logged.group(1)), rel=1e-6)
-        saved = json.loads((folder / "test_metrics.json").read_text())["planning"]["metrics"]["l2_stp3_3s"]
-        assert float(record["test/l2_stp3_3s"]) == pytest.approx(saved, rel=1e-9)
+        logged = re.search(r"test/l2_uniad_3s\s*│\s*([0-9.eE+-]+)", (folder / "run.log").read_text())
+        assert logged and float(record["test/l2_uniad_3s"]) == pytest.approx(float(logged.group(1)), rel=1e-6)
+        saved = json.loads((folder / "test_metrics.json").read_text())["planning"]["metrics"]["l2_uniad_3s"]
+        assert float(record["test/l2_uniad_3s"]) == pytest.approx(saved, rel=1e-9)
     assert (sweep / "report.png").stat().st_size > 0 and (sweep / "report.md").read_text().startswith("| run")

@@ -26,9 +26,11 @@ from drivelaw.experiments.sweep_runner import read_ledger
 from drivelaw.experiments.sweep_spec import short_value
 
 PLANNING_COLUMNS = (
-    "test/l2_stp3_1s", "test/l2_stp3_2s", "test/l2_stp3_3s", "test/collision_stp3_3s",
+    "test/l2_uniad_1s", "test/l2_uniad_2s", "test/l2_uniad_3s", "test/collision_uniad_3s", "test/l2_stp3_3s",
     "test/reliance/deranged_features/l2_uniad_3s", "test/pdms_local/score",
 )  # fmt: skip
+"""The planning table: L2 and collision at t (UniAD), the convention of the paper's nuScenes table and
+the planning sweeps' ranking metric, with the ST-P3 running-average L2 at 3 s beside it."""
 VIDEO_COLUMNS = ("test/fid", "test/fvd", "test/video_clips")
 VIDEO_METRICS = {"fid": "test/fid", "fvd": "test/fvd", "test_loss": "test/loss", "n_clips": "test/video_clips"}
 """``test_metrics.json``'s ``video`` entries and the names they were logged under."""
@@ -78,7 +80,7 @@ def metric_columns(metric: str, runs_metrics: list[dict[str, float]], requested:
         seen = set().union(*runs_metrics) if runs_metrics else set()
         for column in columns:
             if column not in seen:
-                log.warning("sweep report: no run logged %s, so its column is n/a throughout (names are as logged, e.g. test/l2_stp3_3s)", column)
+                log.warning("sweep report: no run logged %s, so its column is n/a throughout (names are as logged, e.g. test/l2_uniad_3s)", column)
     else:
         seen = set().union(*runs_metrics) if runs_metrics else set()
         columns = [c for c in PLANNING_COLUMNS if c in seen] or [c for c in VIDEO_COLUMNS if c in seen]

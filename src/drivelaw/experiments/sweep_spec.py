@@ -3,7 +3,7 @@
 A spec is W&B's own sweep format, so ``wandb sweep SPEC`` + ``wandb agent`` run it unchanged::
 
     method: grid                      # grid | random (bayes needs W&B's server)
-    metric: {name: test/l2_stp3_3s, goal: minimize}
+    metric: {name: test/l2_uniad_3s, goal: minimize}
     parameters:
       model.init_args.denoise_step: {values: [1, 5, 10]}
     command: [${env}, drivelaw, fit, --config, configs/stage3.yaml, --test_after_fit=true, ${args}]
@@ -102,7 +102,7 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise ConfigError(f"{where}: method {method!r} is not one of {', '.join(METHODS)}")
     metric = raw.get("metric")
     if not isinstance(metric, dict) or not isinstance(metric.get("name"), str):
-        raise ConfigError(f"{where}: metric must be a mapping with a name (e.g. {{name: test/l2_stp3_3s, goal: minimize}})")
+        raise ConfigError(f"{where}: metric must be a mapping with a name (e.g. {{name: test/l2_uniad_3s, goal: minimize}})")
     if metric.get("goal", "minimize") not in ("minimize", "maximize"):
         raise ConfigError(f"{where}: metric.goal {metric.get('goal')!r} must be minimize or maximize")
     parameters = raw.get("parameters")

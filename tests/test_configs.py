@@ -66,6 +66,15 @@ def test_stage_config_parses_with_the_papers_values(stage):
         assert (data["history_frames"], data["future_poses"], data["future_rate_hz"]) == (4, 8, 2.0)
 
 
+def test_the_nuscenes_overlay_scores_every_keyframe_anchor_at_3_s():
+    from drivelaw.metrics.planning.protocols import HORIZONS_S, horizon_indices
+
+    data = parse(CONFIGS / "stage3.yaml", CONFIGS / "nuscenes_eval.yaml")["data"]["init_args"]
+    assert (data["future_poses"], data["future_rate_hz"]) == (6, 2.0)  # 3 s at 2 Hz
+    assert (data["eval_anchors"], data["anchor_rate_hz"], data["prompt_future_s"]) == ("all", 2.0, 4.0)
+    assert horizon_indices(HORIZONS_S, 1 / data["future_rate_hz"], data["future_poses"]) == [1, 3, 5]
+
+
 def test_stage_sizes_match_the_paper():
     stage1 = parse(CONFIGS / "stage1.yaml")["data"]["init_args"]
     stage2 = parse(CONFIGS / "stage2.yaml")["data"]["init_args"]

@@ -126,3 +126,34 @@ def test_trajectory_statistics_read_no_frames(shards, monkeypatch):
     assert trajectories.shape == (4, 8, 3) and fitted["ego_status"].shape == (4, 8)
     assert any(torch.equal(trajectories[0], value) for value in expected.values())  # the training view's anchors
     assert any(torch.equal(fitted["ego_status"][0], value) for value in expected_ego)
+
+
+def test_evaluation_at_every_keyframe_anchor_yields_one_example_per_anchor(shards):
+    """nuScenes-style open loop (configs/nuscenes_eval.yaml): every anchor on the 2 Hz grid with 1.5 s
+    of history and 3 s of future is its own example, keyed by its anchor; training still draws one."""
+    settings = {"width": 64, "height": 32, "future_poses": 6, "batch_size": 4, "num_workers": 0, "eval_anchors": "all",
+                "anchor_rate_hz": 2.0, "prompt_future_s": 4.0}  # fmt: skip
+    dm = PlanningDataModule(train_shards=shards, test_shards=shards[:1], **settings)
+    dm.setup("test")
+    batches = list(dm.test_dataloader())
+    keys = [key for batch in batches for key in batch["key"]]
+    # 49 frames at 8 Hz (6 s): anchors at 1.5, 2.0, 2.5, 3.0 s, frames 12, 16, 20, 24, of each of the 3 clips
+    assert keys == [f"clip-00-{clip:03d}-a{anchor}" for clip in range(3) for anchor in (12, 16, 20, 24)]
+    assert all(batch["trajectory"].shape[1:] == (6, 3) for batch in batches)
+    first = batches[0]["trajectory"]  # straight at 8 m/s: 4 m per pose whatever the anchor
+    torch.testing.assert_close(first[:, :, 0], torch.arange(1, 7.0).expand(4, 6) * 4.0, atol=1e-3, rtol=0)
+    assert all("next 4.0 seconds" in prompt for prompt in batches[0]["prompt"])  # the training horizon's prompt
+    dm.setup("fit")
+    assert sum(len(batch["key"]) for batch in dm.train_dataloader()) == 6  # one random anchor per clip
+    one = PlanningDataModule(test_shards=shards[:1], **{**settings, "eval_anchors": "first"})
+    one.setup("test")
+    assert [key for batch in one.test_dataloader() for key in batch["key"]] == [f"clip-00-{clip:03d}" for clip in range(3)]
+
+
+def test_evaluation_at_every_anchor_on_several_ranks_says_what_to_set(shards):
+    from types import SimpleNamespace
+
+    dm = PlanningDataModule(width=64, height=32, future_poses=6, eval_anchors="all", test_shards=shards, batch_size=1, num_workers=0)
+    dm.trainer = SimpleNamespace(global_rank=0, world_size=2)
+    with pytest.raises(ValueError, match="rank_split: batch"):
+        dm.setup("test")

@@ -85,6 +85,25 @@ def test_planning_report_prints_both_tables_and_writes_json(shards, tmp_path, ca
     assert results[0]["test/l2_uniad_3s"] < 1e-3 and "test/pdms_local/score" in results[0]
 
 
+def test_a_planner_of_8_poses_is_scored_on_the_first_6_at_every_keyframe_anchor(shards, tmp_path):
+    """configs/nuscenes_eval.yaml's setting: 6 ground-truth poses (3 s) at every 2 Hz anchor. The 8-pose
+    constant-velocity plan is scored by its first 6 (any other 6 would be metres off on these straight
+    clips) at 1 / 2 / 3 s = poses 1, 3, 5; a planner shorter than the ground truth is refused."""
+    data = {"future_poses": 6, "eval_anchors": "all", "anchor_rate_hz": 2.0}
+    output = tmp_path / "planning.json"
+    results = trainer(tmp_path, [PlanningMetricsReport(output=str(output))]).test(
+        BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards, **data), verbose=False
+    )
+    report = json.loads(output.read_text())["planning"]
+    assert report["open_loop"]["scenes"] == 4 * 4  # 4 clips x 4 anchors (1.5, 2, 2.5, 3 s)
+    assert all(value < 1e-3 for value in report["open_loop"]["uniad"]["l2_m"].values())
+    assert results[0]["test/l2_uniad_3s"] < 1e-3 and results[0]["test/l2_3s"] < 1e-3
+    with pytest.raises(ValueError, match="plans 4 poses but the data has 6 ground-truth poses"):
+        trainer(tmp_path, [PlanningMetricsReport(output=str(output))]).test(
+            BaselinePlanner(kind="constant_velocity", horizon=4), datamodule=planning_data(shards, **data), verbose=False
+        )
+
+
 def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
     trainer(tmp_path, [PlanningMetricsReport(pdms_local=False)]).test(
         BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False

@@ -215,3 +215,17 @@ def test_feature_dropout_blanks_whole_samples_in_training_only():
     assert all(torch.equal(a, b) for a, b in zip(model.eval().drop_features(features), features))
     with pytest.raises(ValueError, match="feature_dropout"):
         planner(feature_dropout=1.0)
+
+
+def test_a_planner_of_8_poses_is_evaluated_on_6_by_its_first_6(batch):
+    """nuScenes' 3 s (configs/nuscenes_eval.yaml): the plan's first 6 poses are scored, the flow loss
+    (which needs the whole horizon) is left out, and the reliance variants are cut alike."""
+    model = planner(action_steps=1).eval()
+    short = {**batch, "trajectory": batch["trajectory"][:, :6], "agents": batch["agents"][:, :7]}
+    with torch.no_grad():
+        out = model.test_step(short, 0)
+        full = model.test_step(batch, 0)
+    assert out["plan"].shape == (2, 6, 3) and "action_loss" not in out and "action_loss" in full
+    torch.testing.assert_close(out["plan"], full["plan"][:, :6])  # the same plan (noise per key), cut
+    assert all(plan.shape == (2, 6, 3) for plan in out["variants"].values())
+    torch.testing.assert_close(out["l2_3s"], full["l2_3s"])  # pose 5 in both

@@ -181,6 +181,13 @@ class ClipDataModule(L.LightningDataModule):
                     raise ValueError("training needs train_shards (or source: synthetic)")
                 continue
             view = replace(self.make_view(split), train=False) if predicting else self.make_view(split)
+            many = bool(getattr(view, "many_examples", False))  # a planning view at every anchor
+            if many and world_size > 1 and self.rank_split == "shard":
+                raise ValueError(
+                    f"eval_anchors: all on {world_size} ranks: the equal batches per rank count clips, not their "
+                    "anchors, so most anchors would go unscored; run `drivelaw test` on one device, or set "
+                    "data.init_args.rank_split: batch"
+                )
             stream = ClipStream(
                 shards,
                 view,
@@ -188,7 +195,7 @@ class ClipDataModule(L.LightningDataModule):
                 shuffle_buffer=self.shuffle_buffer,
                 seed=self.seed,
                 max_skip_fraction=self.max_skip_fraction,
-                expand_examples=self.expand_examples,
+                expand_examples=self.expand_examples or many,
             )
             stream.set_distributed(rank, world_size, self.batch_size, self.rank_split)
             self.datasets["predict" if predicting else split] = stream
@@ -286,6 +293,9 @@ class PlanningDataModule(ClipDataModule):
         height: int = 256,
         with_future_frames: bool = False,
         uint8_frames: bool = False,
+        eval_anchors: Literal["first", "all"] = "first",
+        anchor_rate_hz: float | None = None,
+        prompt_future_s: float | None = None,
         **kwargs,
     ) -> None:
         """
@@ -300,11 +310,21 @@ class PlanningDataModule(ClipDataModule):
                 ``video_mode: isolated`` needs them).
             uint8_frames: Move frames through the DataLoader as uint8 and convert them to [-1, 1]
                 after the batch reached the device.
+            eval_anchors: Validation / test / predict examples per clip: ``first`` (the first anchor
+                with enough history and future; NAVSIM's clips hold one) or ``all`` (every valid
+                anchor on the ``anchor_rate_hz`` grid, keyed ``<clip key>-a<anchor index>``: the
+                keyframes of a nuScenes scene, ``configs/nuscenes_eval.yaml``). Training always
+                draws one anchor at random.
+            anchor_rate_hz: Rate of the ``eval_anchors: all`` grid from each clip's first frame (Hz;
+                nuScenes keyframes: 2); null: every frame.
+            prompt_future_s: Future (s) the motion prompt names; null: ``future_poses / future_rate_hz``.
+                Scoring a planner trained at 4 s on a 3 s horizon, keep 4: its prompts as in training.
             **kwargs: The shared fields of :class:`ClipDataModule`.
         """
         self.view = PlanningView(
             history_frames, history_rate_hz, future_poses, future_rate_hz, width, height, with_future_frames,
-            uint8_frames=uint8_frames,
+            uint8_frames=uint8_frames, eval_anchors=eval_anchors, anchor_rate_hz=anchor_rate_hz,
+            prompt_future_s=prompt_future_s,
         )
         super().__init__(**kwargs)
 

@@ -69,7 +69,7 @@ import numpy as np
 import torch
 
 from drivelaw.data.datamodules import DerivedShardDataModule
-from drivelaw.data.planning_view import PLANNING_VIEW_FIELDS, PlanningView
+from drivelaw.data.planning_view import PLANNING_VIEW_FIELDS, PlanningView, anchor_key
 from drivelaw.data.provenance import provenance_record, read_first_provenance
 from drivelaw.data.schema import SchemaError, decode_json, decode_npy, ego_shape_of, encode_json, encode_npy
 
@@ -113,10 +113,10 @@ fingerprint or, for ``schedule``, the scheduler config of the pretrained folder)
 
 
 def feature_key(clip_key: str, anchor_index: int | None) -> str:
-    """``<clip key>-a<anchor index>``, or the clip key when the anchor is unknown."""
-    if "." in clip_key:
-        raise ValueError(f"sample key {clip_key!r} must not contain '.' (WebDataset splits key and suffix there)")
-    return clip_key if anchor_index is None else f"{clip_key}-a{int(anchor_index)}"
+    """``<clip key>-a<anchor index>``, or the clip key when the anchor is unknown (the planning
+    view's :func:`~drivelaw.data.planning_view.anchor_key`, so that a cached sample and the example
+    it was cached from, evaluated at every anchor, share their key)."""
+    return anchor_key(clip_key, anchor_index)
 
 
 def feature_provenance(meta: dict) -> dict:

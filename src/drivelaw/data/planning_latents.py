@@ -109,13 +109,9 @@ class MultiAnchorPlanningView(AnchoredPlanningView):
             self.anchor_index(timestamps, clip.key, epoch)  # raises the view's "clip too short" error
         picks = np.unique(np.linspace(0, len(valid) - 1, min(self.anchors_per_clip, len(valid))).round().astype(int))
         anchors = [int(a) for a in valid[picks]]
-        # One decode, up to the frames the last anchor needs, serves every anchor.
-        decoded = clip.frames(stop_after=self.frames_needed(timestamps, anchors[-1])) if len(anchors) > 1 else None
-        examples = []
-        for anchor in anchors:
-            example = self.example(clip, anchor, decoded)
+        examples = self.examples(clip, anchors)  # one decode, up to the frames the last anchor needs
+        for anchor, example in zip(anchors, examples):
             example["clip_meta"] = self.clip_meta(clip, anchor)
-            examples.append(example)
         return {"key": clip.key, "examples": examples}
 
 

@@ -14,13 +14,18 @@ Around an anchor frame (the "current" frame):
 
 Future poses are interpolated in time (poses are continuous); camera frames and agents are taken
 from the nearest frame. Training draws the anchor at random from ``(seed, epoch, key)`` among the
-frames with enough history and future; evaluation takes the first such frame.
+frames with enough history and future; evaluation takes the first such frame (``eval_anchors:
+first``, one example per clip: NAVSIM's scenes are clips of one anchor) or every one on an
+``anchor_rate_hz`` grid (``eval_anchors: all``: a nuScenes scene is one clip of ~40 keyframe
+anchors at 2 Hz, the samples of ST-P3 / UniAD's open-loop tables), each keyed
+``<clip key>-a<anchor index>`` and decoded from one pass over the clip.
 """
 
 from __future__ import annotations
 
 import random
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -35,6 +40,13 @@ PLANNING_VIEW_FIELDS = ("width", "height", "history_frames", "history_rate_hz", 
 """What a planner saw of a clip: frame size (px), history frames and their rate (Hz), future poses
 and their rate (Hz). ``ChainedPlanner`` saves them in its checkpoint (``drivelaw.planning_view``),
 from which the NAVSIM agent builds its input."""
+
+
+def anchor_key(clip_key: str, anchor_index: int | None) -> str:
+    """``<clip key>-a<anchor index>``, or the clip key when the anchor is unknown."""
+    if "." in clip_key:
+        raise ValueError(f"sample key {clip_key!r} must not contain '.' (WebDataset splits key and suffix there)")
+    return clip_key if anchor_index is None else f"{clip_key}-a{int(anchor_index)}"
 
 
 @dataclass
@@ -52,6 +64,15 @@ class PlanningView:
     """Also return the camera frames at the future pose times (for the video loss of stage 3)."""
     uint8_frames: bool = False
     """Yield ``history`` / ``future`` as uint8; the DataModule converts them after transfer."""
+    eval_anchors: Literal["first", "all"] = "first"
+    """Evaluation anchors (``train: false``): the first valid one of a clip, or all of them on the
+    ``anchor_rate_hz`` grid (one example each; see the module docstring)."""
+    anchor_rate_hz: float | None = None
+    """With ``eval_anchors: all``: anchors every ``1 / anchor_rate_hz`` s from the clip's first frame
+    (nuScenes keyframes: 2 Hz; its clips start at a keyframe); null: every frame."""
+    prompt_future_s: float | None = None
+    """Seconds of future the motion prompt names; null: the view's horizon. Scoring a planner on a
+    shorter horizon than it was trained on, keep its training prompt (``configs/nuscenes_eval.yaml``: 4)."""
     train: bool = True
     seed: int = 0
     prompt_bins: PromptBins = field(default_factory=PromptBins)
@@ -59,6 +80,10 @@ class PlanningView:
     def __post_init__(self) -> None:
         if self.history_frames < 1 or self.future_poses < 1:
             raise ValueError(f"history_frames={self.history_frames} and future_poses={self.future_poses} must be >= 1")
+        if self.eval_anchors not in ("first", "all"):
+            raise ValueError(f"eval_anchors must be 'first' or 'all', got {self.eval_anchors!r}")
+        if self.anchor_rate_hz is not None and self.anchor_rate_hz <= 0:
+            raise ValueError(f"anchor_rate_hz={self.anchor_rate_hz} must be > 0 (or null: every frame)")
         for name, size in (("width", self.width), ("height", self.height)):
             if size < 32 or size % 32:
                 raise ValueError(f"planning {name}={size} must be a multiple of 32; use {max(32, size // 32 * 32)}")
@@ -95,9 +120,43 @@ class PlanningView:
             (timestamps_us - self.history_s * 1e6 >= first - 1.0) & (timestamps_us + self.horizon_s * 1e6 <= last + 1.0)
         )
 
+    def anchor_grid(self, timestamps_us: np.ndarray) -> np.ndarray:
+        """The valid anchors every ``1 / anchor_rate_hz`` s from the first frame (each grid time's
+        nearest frame within a quarter period), or every valid anchor without a rate."""
+        valid = self.valid_anchors(timestamps_us)
+        if self.anchor_rate_hz is None or len(valid) == 0:
+            return valid
+        period_us = 1e6 / self.anchor_rate_hz
+        first = float(timestamps_us[0])
+        grid = first + np.arange(np.ceil((timestamps_us[valid[0]] - first) / period_us - 1e-6),
+                                 np.floor((timestamps_us[valid[-1]] - first) / period_us + 1e-6) + 1) * period_us  # fmt: skip
+        nearest = np.clip(np.searchsorted(timestamps_us, grid), 1, len(timestamps_us) - 1)
+        nearest = np.where(np.abs(grid - timestamps_us[nearest - 1]) <= np.abs(timestamps_us[nearest] - grid), nearest - 1, nearest)
+        close = np.abs(timestamps_us[nearest] - grid) <= 0.25 * period_us
+        return np.intersect1d(nearest[close], valid)
+
+    @property
+    def many_examples(self) -> bool:
+        """Whether a sample becomes ``{"key", "examples": [...]}`` (evaluation at every anchor)."""
+        return not self.train and self.eval_anchors == "all"
+
     def __call__(self, sample: dict, epoch: int = 0) -> dict:
         clip = self.parse(sample)
-        return self.example(clip, self.anchor_index(clip.timestamps_us, clip.key, epoch))
+        if not self.many_examples:
+            return self.example(clip, self.anchor_index(clip.timestamps_us, clip.key, epoch))
+        anchors = [int(a) for a in self.anchor_grid(clip.timestamps_us)]
+        if not anchors:
+            self.anchor_index(clip.timestamps_us, clip.key, epoch)  # raises the "clip too short" error
+            raise ValueError(f"clip {clip.key}: no valid anchor on the {self.anchor_rate_hz:g} Hz anchor grid")
+        examples = self.examples(clip, anchors)
+        for anchor, example in zip(anchors, examples):
+            example["key"] = anchor_key(clip.key, anchor)
+        return {"key": clip.key, "examples": examples}
+
+    def examples(self, clip: Clip, anchors: list[int]) -> list[dict]:
+        """The examples of ``clip`` at ``anchors`` (ascending), the clip decoded once for all of them."""
+        decoded = clip.frames(stop_after=self.frames_needed(clip.timestamps_us, anchors[-1])) if len(anchors) > 1 else None
+        return [self.example(clip, anchor, decoded) for anchor in anchors]
 
     def trajectory_only(self, sample: dict, epoch: int = 0) -> dict:
         """``key``, ``trajectory`` ``(future_poses, 3)`` and ``ego_status`` ``(8,)`` of the example at the
@@ -176,7 +235,7 @@ class PlanningView:
             "events": ",".join(future_events),
             "prompt": motion_prompt(
                 history_ego, self.history_rate_hz, self.history_frames, "past", self.prompt_bins,
-                future_s=self.future_poses / self.future_rate_hz,
+                future_s=self.horizon_s if self.prompt_future_s is None else self.prompt_future_s,
             ),
         }
         if self.with_future_frames:

@@ -23,7 +23,7 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
-from drivelaw.lit.planner import first_training_examples, l2_at_horizons
+from drivelaw.lit.planner import first_training_examples, l2_at_horizons, scored_plan
 from drivelaw.models.baselines import ConstantVelocity, ConstantVelocityNavsim, EgoStatusMLP
 from drivelaw.models.ego_prior import EgoPrior
 
@@ -94,7 +94,7 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
         return loss
 
     def _evaluate(self, batch: dict, prefix: str) -> dict:
-        metrics = l2_at_horizons(self.plan(batch), batch["trajectory"])
+        metrics = l2_at_horizons(scored_plan(self.plan(batch), batch["trajectory"]), batch["trajectory"])
         self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
         return metrics
 
@@ -103,10 +103,11 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
 
     def test_step(self, batch: dict, batch_idx: int) -> dict:
         """L2 metrics, the plan, and (ego MLP) the plan from zeroed ego status, for the reliance table."""
-        plan = self.plan(batch)
+        plan = scored_plan(self.plan(batch), batch["trajectory"])  # (B, F, 3): the data's horizon
         out = {**self._evaluate(batch, "test"), "plan": plan}
         if self.hparams.kind in TRAINABLE:
-            out["variants"] = {"zero_ego_status": self.plan({**batch, "ego_status": torch.zeros_like(batch["ego_status"])})}
+            zeroed = self.plan({**batch, "ego_status": torch.zeros_like(batch["ego_status"])})
+            out["variants"] = {"zero_ego_status": scored_plan(zeroed, batch["trajectory"])}
         return out
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:

@@ -71,6 +71,18 @@ def l2_at_horizons(prediction: torch.Tensor, target: torch.Tensor, steps: tuple[
     return out
 
 
+def scored_plan(plan: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The plan's first poses, as many as the ground truth ``target`` ``(B, F, 3)`` has: a planner
+    trained on 8 poses (4 s) is scored on nuScenes' 6 (3 s) by its first 6, the same poses it plans
+    anyway. A ground truth longer than the plan cannot be scored and is refused."""
+    if plan.shape[1] < target.shape[1]:
+        raise ValueError(
+            f"the planner plans {plan.shape[1]} poses but the data has {target.shape[1]} ground-truth poses: it "
+            f"cannot be scored past its own horizon; set data.init_args.future_poses to at most {plan.shape[1]}"
+        )
+    return plan[:, : target.shape[1]]  # (B, F, 3)
+
+
 def first_training_examples(module: L.LightningModule, batches: int) -> dict[str, torch.Tensor]:
     """``trajectory`` ``(N, H, 3)`` and ``ego_status`` ``(N, 8)`` of the first ``batches`` training
     batches of every rank, gathered (on CPU), so that statistics fitted on them agree across ranks.
@@ -368,10 +380,11 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     def _evaluate(self, batch: dict, batch_idx: int, prefix: str) -> dict:
         # Noise per sample key: a sample's plan does not depend on its batch (see keyed_noise.py).
         features = self.compute_features(batch, keyed=True)
-        plan = self.plan(batch, features=features)
+        plan = scored_plan(self.plan(batch, features=features), batch["trajectory"])  # (B, F, 3)
         generator = torch.Generator(self.device).manual_seed(40_000 + batch_idx)
         metrics = l2_at_horizons(plan, batch["trajectory"])
-        metrics["action_loss"] = self.action_loss(batch, features, generator)
+        if plan.shape[1] == self.action_dit.config.horizon:  # the flow loss needs the whole horizon's ground truth
+            metrics["action_loss"] = self.action_loss(batch, features, generator)
         self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
         return {"plan": plan, "features": features, **metrics}
 
@@ -386,7 +399,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         out = self._evaluate(batch, batch_idx, "test")
         features = out.pop("features")
         if self.hparams.reliance_checks and len(batch["key"]) >= 2:
-            out["variants"] = self.reliance_plans(batch, features)
+            variants = self.reliance_plans(batch, features)
+            out["variants"] = {name: scored_plan(plan, batch["trajectory"]) for name, plan in variants.items()}
         return out
 
     def reliance_plans(self, batch: dict, features: list[torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -2,7 +2,8 @@
 a few steps sharded by :func:`drivelaw.distributed.parallelize` (each rank half of a fixed global batch)
 and, on every rank, unsharded on the whole batch; writes ``OUT/<case>-rank<r>.json`` with both loss lists.
 Then the sharded build: ranks but 0 build the Video DiT on the meta device and get rank 0's weights
-(``OUT/meta-rank<r>.json``)."""
+(``OUT/meta-rank<r>.json``). Last, what the timestep embeddings of DiTs sharded with bf16
+parameters receive (``OUT/timestep-rank<r>.json``)."""
 
 import copy
 import json
@@ -122,6 +123,27 @@ def meta_case(rank: int, world: int) -> dict:
     return {"rank": rank, "device": str(device), "built_on_meta": built_on_meta, "equal_to_rank0": equal}
 
 
+def timestep_case(world: int) -> dict:
+    """What the tiny Video DiT's and Action DiT's timestep embeddings receive when sharded with bf16
+    parameters: noise levels that bf16 would round (0.9983 -> 1.0), one forward and backward each."""
+    torch.manual_seed(0)
+    mesh = init_device_mesh("cpu", (world,))
+    seen = {}
+    sigma = torch.tensor([1.0, 0.9983, 0.9967, 0.995])  # one per latent frame
+    video = build_dit(video_preset("tiny"))
+    video.transformer.time_embed.emb.time_proj.register_forward_pre_hook(lambda m, args: seen.update(video=args[0]))
+    parallelize(video, video.blocks, mesh, ParallelConfig(param_dtype="bfloat16"))
+    out = video(torch.randn(1, 64, 4, 1, 2), sigma[None, :, None, None].expand(1, 4, 1, 2), torch.randn(1, 6, 32), torch.ones(1, 6), 8.0)
+    out.float().square().mean().backward()
+    action = build_action_dit("tiny")
+    action.time_embedder.register_forward_pre_hook(lambda m, args: seen.update(action=args[0]))
+    parallelize(action, action.blocks, mesh, ParallelConfig(param_dtype="bfloat16"))
+    planned = action(torch.randn(4, 8, 3), sigma, torch.randn(4, 8), [torch.randn(4, 5, 64) for _ in range(4)])
+    planned.float().square().mean().backward()
+    return {"sigma": sigma.tolist(), "output_dtypes": [str(out.dtype), str(planned.dtype)],
+            **{name: {"dtype": str(t.dtype), "values": t.detach().flatten().tolist()} for name, t in seen.items()}}  # fmt: skip
+
+
 def main() -> None:
     out = Path(sys.argv[1])
     dist.init_process_group("gloo")
@@ -129,6 +151,7 @@ def main() -> None:
     for case in CASES:
         (out / f"{case}-rank{rank}.json").write_text(json.dumps(run_case(case, rank, world)))
     (out / f"meta-rank{rank}.json").write_text(json.dumps(meta_case(rank, world)))
+    (out / f"timestep-rank{rank}.json").write_text(json.dumps(timestep_case(world)))
     # Both ranks done before either tears gloo down: a rank that exits while its peer still has work
     # in flight aborted once ("terminate called without an active exception", exit -6) under load.
     dist.barrier()

@@ -49,6 +49,20 @@ def test_sharded_build_puts_the_dit_on_rank_0_only(sharded_runs):
     assert all(r["equal_to_rank0"] for r in ranks)
 
 
+def test_sharded_dits_embed_float32_timesteps_under_bf16_parameters(sharded_runs):
+    """FSDP2 casts a root's floating inputs to ``param_dtype``; the DiTs cast their own, so the noise
+    levels reach the timestep embeddings unrounded (bf16 made sigma 0.9983 timestep 1000, as 1.0)."""
+    for rank in range(2):
+        record = json.loads((sharded_runs / f"timestep-rank{rank}.json").read_text())
+        assert record["output_dtypes"] == ["torch.bfloat16"] * 2  # the blocks did run in bf16
+        video = torch.tensor(record["video"]["values"]).view(4, 2)  # (frame, token)
+        assert record["video"]["dtype"] == "torch.float32"
+        assert torch.allclose(video, torch.tensor(record["sigma"])[:, None].expand(4, 2) * 1000, rtol=0, atol=1e-3)
+        assert len(set(video[:, 0].tolist())) == 4
+        assert record["action"]["dtype"] == "torch.float32"
+        assert record["action"]["values"] == record["sigma"]
+
+
 def test_sharded_init_device_is_none_outside_a_sharded_build():
     from drivelaw.distributed import sharded_build, sharded_init_device
 

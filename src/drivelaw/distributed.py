@@ -12,7 +12,9 @@ single-device runs are unchanged.
 1. activation checkpointing per block (the model's own ``set_gradient_checkpointing``);
 2. ``torch.compile`` per block (optional);
 3. ``fully_shard`` per block, then the root, with a ``MixedPrecisionPolicy`` whose parameters are
-   ``param_dtype`` (bf16 by default) and whose gradients are reduced in float32.
+   ``param_dtype`` (bf16 by default) and whose gradients are reduced in float32. A root module with
+   ``casts_own_inputs = True`` (the Video DiT, the Action DiT) receives its inputs uncast and casts
+   them itself, keeping its noise levels float32.
 
 Building: the whole model exists on rank 0's host only. While the ``drivelaw`` CLI builds the
 model of an FSDP2 run it holds :func:`sharded_build`; under it, :func:`sharded_init_device` tells the
@@ -196,6 +198,11 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
     if is_sharded(module):
         return module
     policy = MixedPrecisionPolicy(param_dtype=DTYPES[config.param_dtype], reduce_dtype=DTYPES[config.reduce_dtype])
+    # FSDP2's cast of the root's floating inputs to ``param_dtype`` would round a DiT's noise levels
+    # before it scales them to timesteps (bf16: sigma 0.9983 -> 1.0, timestep 1000 not 998.3). A
+    # module that casts its own inputs (``casts_own_inputs``) gets them as they come, as on one GPU.
+    root_policy = MixedPrecisionPolicy(param_dtype=policy.param_dtype, reduce_dtype=policy.reduce_dtype,
+                                       cast_forward_inputs=not getattr(module, "casts_own_inputs", False))  # fmt: skip
     blocks = list(blocks)
     # FSDP2 cannot shard 0-d parameters (the LTX VAE decoder's timestep_scale_multiplier): each rank
     # keeps them whole; average_replicated_grads averages their gradients after each backward.
@@ -210,7 +217,7 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
         fully_shard(block, mesh=mesh, mp_policy=policy, reshard_after_forward=config.reshard_after_forward,
                     ignored_params=scalars or None)  # fmt: skip
     # The root's parameters are gathered for its whole forward and kept for the backward.
-    fully_shard(module, mesh=mesh, mp_policy=policy, reshard_after_forward=False, ignored_params=scalars or None)
+    fully_shard(module, mesh=mesh, mp_policy=root_policy, reshard_after_forward=False, ignored_params=scalars or None)
     # On the root too, so that a plan's first call initializes FSDP from the root.
     for unit in (*blocks, module):
         for name in FORWARD_METHODS:

@@ -266,6 +266,10 @@ class ActionDiT(nn.Module):
     negate this model's output.
     """
 
+    casts_own_inputs = True
+    """Poses and ego status are cast to the parameters' dtype here and ``t`` is not: FSDP2 leaves this
+    root's inputs alone (:func:`drivelaw.distributed.parallelize`), so ``t * time_scale`` is float32."""
+
     def __init__(self, config: ActionDiTConfig):
         super().__init__()
         self.config = config
@@ -361,7 +365,7 @@ class ActionDiT(nn.Module):
             self.check_features(features, feature_masks)
         elif len(projected) != len(self.blocks):
             raise ValueError(f"got {len(projected)} projected feature sets for {len(self.blocks)} blocks")
-        x = self.action_embedder(a_t)  # (B, H, D)
+        x = self.action_embedder(a_t.to(self.action_embedder.proj.weight.dtype))  # (B, H, D)
         c = self.time_embedder(t) + self.context_embedder(ego_status.to(x.dtype))  # (B, D)
         for index, (block, level) in enumerate(zip(self.blocks, self.block_levels)):
             mask = None if feature_masks is None else feature_masks[level]

@@ -30,6 +30,11 @@ def tokens_to_latents(tokens: torch.Tensor, frames: int, height: int, width: int
 class VideoDiT(nn.Module):
     """Velocity model v = eps - x0 over normalized latents, conditioned on prompt embeddings."""
 
+    casts_own_inputs = True
+    """Latents and prompt embeddings are cast to the parameters' dtype here and sigma is not: FSDP2
+    leaves this root's inputs alone (:func:`drivelaw.distributed.parallelize`), so the timesteps
+    reach the embedding in float32 as under single-device autocast."""
+
     def __init__(self, transformer: LTXVideoTransformer3DModel, spatial_compression: int = 32, temporal_compression: int = 8):
         super().__init__()
         if transformer.config.patch_size != 1 or transformer.config.patch_size_t != 1:
@@ -74,8 +79,10 @@ class VideoDiT(nn.Module):
             velocity ``(B, C, F, h, w)``.
         """
         batch, _, frames, height, width = latents.shape
-        tokens = latents_to_tokens(latents)  # (B, N, C)
-        timestep = (sigma.reshape(batch, -1) * TIMESTEP_SCALE).to(tokens.dtype)  # (B, N)
+        dtype = self.transformer.proj_in.weight.dtype  # bf16 when FSDP2 gathers the parameters so
+        tokens = latents_to_tokens(latents).to(dtype)  # (B, N, C)
+        # float32: bf16 would round 998.3 to 1000 (diffusers' sinusoidal embedding computes in float32).
+        timestep = sigma.reshape(batch, -1).float() * TIMESTEP_SCALE  # (B, N)
         rope_scale = (self.temporal_compression / fps, self.spatial_compression, self.spatial_compression)
         out = self.transformer(
             hidden_states=tokens,

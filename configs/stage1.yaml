@@ -1,8 +1,9 @@
 # DriveLaW stage 1: Video DiT on long, low-resolution clips (paper sec. 3.5 / 4.1).
 # The paper's 740x352x121 becomes 736x352x121: the VAE compresses 32x in space, so both sizes
 # must be multiples of 32 (clips are scaled to cover 736x352 and center-cropped).
-# 30k iterations, batch 4, AdamW lr 1e-5, weight decay 5e-2, bf16. Stage 2 starts from this run's
-# checkpoint (its model.init_args.init_checkpoint: auto). Outputs: <default_root_dir>/stage1.
+# 30k iterations, batch 4, AdamW lr 1e-5 decaying linearly to 1e-6 (the released code's), weight
+# decay 5e-2, bf16. Stage 2 starts from this run's checkpoint (its model.init_args.init_checkpoint:
+# auto). Outputs: <default_root_dir>/stage1.
 # Val/test/predict decode hybridly as LTX-Video 0.9.1 does (hybrid_t1 0.05, noise 0.025).
 # CPU try-out: add --config configs/tiny.yaml.
 seed_everything: 0
@@ -67,6 +68,18 @@ model:
       init_args:
         lr: 1.0e-05
         weight_decay: 0.05
+    # The paper gives lr 1e-5 and calls only stage 3's rate fixed; the released trainer decays it
+    # linearly to a tenth over the run (DriveLaW-Video/Train/configs/drivelaw_video.yaml
+    # scheduler_type: linear, steps: 30000; ltxv_trainer/trainer.py _create_scheduler: LinearLR,
+    # end_factor 0.1, total_iters = steps). There accelerate steps it once per process per
+    # optimizer step, so on N GPUs it reaches 0.1 after 30000 / N steps; this decays over the
+    # 30k steps its config names. Past total_iters LinearLR holds 0.1 x lr.
+    lr_scheduler:
+      class_path: torch.optim.lr_scheduler.LinearLR
+      init_args:
+        start_factor: 1.0
+        end_factor: 0.1
+        total_iters: 30000
     gradient_checkpointing: true
     sampling_steps: 30
     hybrid_t1: 0.05           # LTX-Video 0.9.1 decode_timestep: the decoder takes the last step

@@ -1,5 +1,6 @@
 # DriveLaW stage 2: Video DiT on high-resolution, short clips (paper sec. 3.5 / 4.1).
-# 1280x704x25 at 8 Hz, 30k iterations, batch 4, AdamW lr 1e-5, weight decay 5e-2, bf16.
+# 1280x704x25 at 8 Hz, 30k iterations, batch 4, AdamW lr 1e-5 decaying linearly to 1e-6 (the
+# released code's), weight decay 5e-2, bf16.
 # Set model.init_args.pretrained to your local LTX-Video folder. init_checkpoint: auto takes the
 # newest stage-1 checkpoint under the same output root (<default_root_dir>/stage1) and stops if
 # there is none; give a path instead, or none for the "w/o stage 1" ablation. Outputs go to
@@ -68,6 +69,18 @@ model:
       init_args:
         lr: 1.0e-05
         weight_decay: 0.05
+    # The paper gives lr 1e-5 and calls only stage 3's rate fixed; the released trainer decays it
+    # linearly to a tenth over the run (DriveLaW-Video/Train/configs/drivelaw_video.yaml
+    # scheduler_type: linear, steps: 30000; ltxv_trainer/trainer.py _create_scheduler: LinearLR,
+    # end_factor 0.1, total_iters = steps). There accelerate steps it once per process per
+    # optimizer step, so on N GPUs it reaches 0.1 after 30000 / N steps; this decays over the
+    # 30k steps its config names. Past total_iters LinearLR holds 0.1 x lr.
+    lr_scheduler:
+      class_path: torch.optim.lr_scheduler.LinearLR
+      init_args:
+        start_factor: 1.0
+        end_factor: 0.1
+        total_iters: 30000
     gradient_checkpointing: true
     sampling_steps: 30
     hybrid_t1: 0.05           # LTX-Video 0.9.1 decode_timestep: the decoder takes the last step

@@ -30,6 +30,7 @@ model:
       init_args:
         lr: 1.0e-03
         betas: [0.9, 0.999]  # torch's default, which docs/tiny_chain.md measured (stage 3 takes the released code's 0.95)
+    lr_scheduler: null  # constant, as docs/tiny_chain.md measured (stages 1-2 decay over 30k steps)
 data:
   init_args:
     source: synthetic

@@ -66,6 +66,18 @@ def test_stage_config_parses_with_the_papers_values(stage):
         assert (data["history_frames"], data["future_poses"], data["future_rate_hz"]) == (4, 8, 2.0)
 
 
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_video_stages_decay_the_rate_linearly_to_a_tenth_but_not_on_the_tiny_overlay(stage):
+    """The released trainer's LinearLR (1.0 -> 0.1 over the run); the tiny overlay's 200-step runs,
+    whose figures the tests assert, keep their constant rate."""
+    config = parse(CONFIGS / f"{stage}.yaml")
+    scheduler = config["model"]["init_args"]["lr_scheduler"]
+    assert scheduler["class_path"] == "torch.optim.lr_scheduler.LinearLR"
+    assert (scheduler["init_args"]["start_factor"], scheduler["init_args"]["end_factor"]) == (1.0, 0.1)
+    assert scheduler["init_args"]["total_iters"] == config["trainer"]["max_steps"] == 30000
+    assert parse(CONFIGS / f"{stage}.yaml", CONFIGS / "tiny.yaml")["model"]["init_args"]["lr_scheduler"] is None
+
+
 def test_stage_sizes_match_the_paper():
     stage1 = parse(CONFIGS / "stage1.yaml")["data"]["init_args"]
     stage2 = parse(CONFIGS / "stage2.yaml")["data"]["init_args"]

@@ -12,7 +12,8 @@ from drivelaw.errors import ConfigError
 def scheduler_config(optimizer: torch.optim.Optimizer, lr_scheduler: LRSchedulerCallable, max_steps: int) -> dict:
     """Lightning's scheduler entry for ``lr_scheduler`` built on ``optimizer``, stepped every step.
     A cosine schedule shorter than ``max_steps`` (its ``T_max``) would raise the learning rate again
-    after ``T_max`` steps, so it is refused."""
+    after ``T_max`` steps, so it is refused. A ``LinearLR`` shorter than the run needs no such
+    guard: past ``total_iters`` it holds ``end_factor`` (a warm-up is meant to be shorter)."""
     scheduler = lr_scheduler(optimizer)
     period = getattr(scheduler, "T_max", None)
     if period is not None and 0 < period < max_steps:

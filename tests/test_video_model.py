@@ -232,6 +232,13 @@ def test_bad_model_values_are_refused():
         VideoWorldModel(preset="huge")
 
 
+@pytest.mark.parametrize("history_frames", [4, 3, 8, 10])
+def test_history_frames_between_whole_latent_frames_are_refused(history_frames):
+    """4 frames would keep latent frame 0 (frame 0) clean and noise frames 1-3 in latent frame 1."""
+    with pytest.raises(ValueError, match=rf"history_frames={history_frames} .*choose one of 1, 9, 17, 25, \.\.\. \(1 \+ 8k\)"):
+        VideoWorldModel(preset="tiny", history_frames=history_frames)
+
+
 def test_history_that_fills_the_clip_is_refused(model):
     wide = VideoWorldModel(preset="tiny", history_frames=17)
     with pytest.raises(ValueError, match="history_frames=17 fill all 3 latent frames"):

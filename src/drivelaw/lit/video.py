@@ -90,7 +90,8 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             init_checkpoint: A drivelaw checkpoint whose Video DiT initializes this one (stage 1 -> 2);
                 ``none`` (or null) starts from ``preset`` / ``pretrained``; ``auto`` (the stage-2 config)
                 is resolved by the CLI to the newest stage-1 checkpoint of the same output root.
-            history_frames: Conditioning (past) pixel frames; 1 + 8k aligns them with whole latent frames.
+            history_frames: Conditioning (past) pixel frames, 1 + 8k (1, 9, 17, ...: whole latent frames of
+                the 8x-in-time VAE; another count is refused).
             optimizer: Optimizer of the Video DiT (paper: AdamW, lr 1e-5, weight decay 5e-2).
             lr_scheduler: Optional learning-rate scheduler, stepped every optimizer step.
             ema_decay: Keep an EMA of the DiT with this decay and sample with it (null: no EMA).
@@ -136,6 +137,16 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         )
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
         keep_out_of_state_dict(self, FROZEN_PREFIXES)
+        # The causal VAE puts frame 0 in latent frame 0 and each next group of ``temporal_compression``
+        # frames in one latent frame: any other count would be cut to whole latent frames, leaving
+        # history frames noised and in the loss.
+        stride = self.vae.temporal_compression
+        if (history_frames - 1) % stride:
+            valid = ", ".join(str(1 + stride * k) for k in range(4))
+            raise ValueError(
+                f"history_frames={history_frames} does not fill whole latent frames of this VAE ({stride}x in time): "
+                f"choose one of {valid}, ... (1 + {stride}k)"
+            )
         if hybrid_t1 is not None and not self.vae.timestep_conditioning:
             raise ValueError(
                 f"hybrid_t1={hybrid_t1} needs a timestep-conditioned VAE decoder, and this VAE has "

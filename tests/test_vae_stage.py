@@ -203,6 +203,32 @@ def test_vae_stage_trains_the_vae_and_its_latent_statistics():
     assert 0.3 < normalized.std().item() < 3.0
 
 
+def test_latent_statistics_of_a_loaded_vae_start_from_its_own_and_from_scratch_from_the_first_batch(tmp_path):
+    """A fine-tuned VAE keeps the statistics its pretrained DiT expects: its first update is one EMA
+    step from them, not a copy of one batch's."""
+    from drivelaw.models.build import build_vae
+
+    loaded = build_vae(video_preset("tiny")).vae
+    channels = loaded.latents_mean.numel()
+    loaded.latents_mean.copy_(torch.linspace(-1.0, 1.0, channels))
+    loaded.latents_std.copy_(torch.linspace(0.5, 2.0, channels))
+    loaded.save_pretrained(tmp_path / "vae")
+    means = torch.randn(2, channels, 2, 2, 4, generator=torch.Generator().manual_seed(0)) * 3 + 5
+    per_channel = means.transpose(0, 1).flatten(1)
+    batch_mean, batch_std = per_channel.mean(dim=1), per_channel.std(dim=1)
+
+    tuned = VideoAutoencoder(preset="tiny", vae=str(tmp_path / "vae"), latent_stats_momentum=0.9)
+    torch.testing.assert_close(tuned.vae.latents_mean, torch.linspace(-1.0, 1.0, channels))  # as loaded
+    tuned.update_latent_stats(means)
+    torch.testing.assert_close(tuned.vae.latents_mean, 0.9 * torch.linspace(-1.0, 1.0, channels) + 0.1 * batch_mean)
+    torch.testing.assert_close(tuned.vae.latents_std, 0.9 * torch.linspace(0.5, 2.0, channels) + 0.1 * batch_std)
+
+    scratch = VideoAutoencoder(preset="tiny", latent_stats_momentum=0.9)
+    scratch.update_latent_stats(means)
+    torch.testing.assert_close(scratch.vae.latents_mean, batch_mean)
+    torch.testing.assert_close(scratch.vae.latents_std, batch_std)
+
+
 def test_gan_turns_on_at_its_step_and_trains_the_discriminator():
     model = VideoAutoencoder(preset="tiny", gan_weight=0.5, gan_start_step=4, discriminator_channels=8)
     before = [p.clone() for p in model.discriminator.parameters()]

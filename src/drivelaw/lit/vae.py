@@ -27,7 +27,8 @@ t = 0.05 then costs 0.1 dB. Train it late (``decode_noise_start_step``).
 
 The VAE's ``latents_mean`` / ``latents_std`` buffers (what the diffusion models normalize latents
 with) follow an exponential moving average of the per-channel statistics of the posterior means
-seen in training, so an exported VAE hands its DiT unit-scale latents.
+seen in training, so an exported VAE hands its DiT unit-scale latents. Fine-tuning a loaded VAE
+(``pretrained`` / ``vae``), the average starts from its own buffers; from scratch, from the first batch.
 
 Validation and test report ``psnr`` (dB, clean decode of the posterior mean, over all pixels of
 the clip) and ``detail_psnr`` (the same over the high-contrast pixels only: objects and edges);
@@ -174,15 +175,23 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
         noised &= self.global_step >= hp.decode_noise_start_step
         return torch.where(noised, t, torch.zeros_like(t))
 
+    @property
+    def fine_tunes_a_loaded_vae(self) -> bool:
+        """A ``pretrained`` or ``vae`` folder's VAE (its latent statistics are the ones its DiT knows)."""
+        return bool(self.hparams.pretrained or self.hparams.vae)
+
     @torch.no_grad()
     def update_latent_stats(self, means: torch.Tensor) -> None:
-        """EMA of the per-channel mean / std of posterior means ``(B, C, F, h, w)`` into the VAE's buffers
-        (the first update copies; later ones average with ``latent_stats_momentum``)."""
+        """EMA of the per-channel mean / std of posterior means ``(B, C, F, h, w)`` into the VAE's buffers,
+        with ``latent_stats_momentum``. A loaded VAE's EMA starts from its own statistics (a pretrained
+        DiT was trained on latents normalized with them); a VAE trained from scratch has none worth
+        keeping, so its first update copies the batch's."""
         if self._trainer is not None and self.trainer.world_size > 1:  # the same statistics on every rank: those of the global batch
             means = self.all_gather(means).flatten(0, 1)
         per_channel = means.float().transpose(0, 1).flatten(1)  # (C, N)
         mean, std = per_channel.mean(dim=1), per_channel.std(dim=1).clamp_min(1e-6)
-        weight = 1.0 if int(self.latent_stats_updates) == 0 else 1.0 - self.hparams.latent_stats_momentum
+        first = int(self.latent_stats_updates) == 0 and not self.fine_tunes_a_loaded_vae
+        weight = 1.0 if first else 1.0 - self.hparams.latent_stats_momentum
         self.vae.latents_mean.lerp_(mean.to(self.vae.latents_mean), weight)
         self.vae.latents_std.lerp_(std.to(self.vae.latents_std), weight)
         self.latent_stats_updates += 1

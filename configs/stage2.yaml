@@ -4,8 +4,8 @@
 # Set model.init_args.pretrained to your local LTX-Video folder. init_checkpoint: auto takes the
 # newest stage-1 checkpoint under the same output root (<default_root_dir>/stage1) and stops if
 # there is none; give a path instead, or none for the "w/o stage 1" ablation. Outputs go to
-# <default_root_dir>/stage2. Val/test/predict decode hybridly as LTX-Video 0.9.1 does
-# (hybrid_t1 0.05, noise 0.025). CPU try-out: add --config configs/tiny.yaml.
+# <default_root_dir>/stage2. Val/test/predict decode hybridly as the paper writes it (t1 0.05,
+# noise scale t1). CPU try-out: add --config configs/tiny.yaml.
 seed_everything: 0
 stage: stage2
 trainer:
@@ -83,8 +83,13 @@ model:
         total_iters: 30000
     gradient_checkpointing: true
     sampling_steps: 30
-    hybrid_t1: 0.05           # LTX-Video 0.9.1 decode_timestep: the decoder takes the last step
-    hybrid_noise_scale: 0.025  # LTX-Video 0.9.1 decode_noise_scale
+    # Hybrid decoding as the paper writes it (sec. 3.2): z_t1 = (1 - t1) z0 + t1 eps, decoded at
+    # D(z_t1, t1); hybrid_noise_scale stays null (= t1). t1 0.05 is LTX-Video 0.9.1's decode_timestep.
+    # Not LTX's decode_noise_scale 0.025: the released code does not use it for this. Its video
+    # inference (DriveLaW-Video/Infer/infer.py) calls LTXConditionPipeline without decode
+    # arguments, so decode_timestep 0.0 and noise = timestep = 0; only DriveLaW-Act's video
+    # previews (runner/ge_inferencer.py, ge_trainer.py) pass decode_timestep 0.03 with noise 0.025.
+    hybrid_t1: 0.05
 data:
   class_path: drivelaw.data.VideoClipDataModule
   init_args:

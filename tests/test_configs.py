@@ -78,6 +78,13 @@ def test_video_stages_decay_the_rate_linearly_to_a_tenth_but_not_on_the_tiny_ove
     assert parse(CONFIGS / f"{stage}.yaml", CONFIGS / "tiny.yaml")["model"]["init_args"]["lr_scheduler"] is None
 
 
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_video_stages_decode_hybridly_with_the_papers_noise_scale_t1(stage):
+    """z_t1 = (1 - t1) z0 + t1 eps (paper eq. 2): no separate noise scale (LTX's 0.025) is set."""
+    model = parse(CONFIGS / f"{stage}.yaml")["model"]["init_args"]
+    assert (model["hybrid_t1"], model["hybrid_noise_scale"]) == (0.05, None)
+
+
 def test_stage_sizes_match_the_paper():
     stage1 = parse(CONFIGS / "stage1.yaml")["data"]["init_args"]
     stage2 = parse(CONFIGS / "stage2.yaml")["data"]["init_args"]

@@ -71,8 +71,9 @@ def test_prompt_embeddings_are_cached_per_prompt(model):
     assert model.text.encoder_calls == calls + 1
 
 
-def test_hybrid_decoding_noises_raw_latents_and_conditions_diffusers_decoder_on_t1():
-    model = tiny_model(hybrid_t1=0.05, hybrid_noise_scale=0.025).eval()
+@pytest.mark.parametrize("noise_scale, expected", [(None, 0.05), (0.025, 0.025)])  # the paper's (the stages'), LTX's
+def test_hybrid_decoding_noises_raw_latents_and_conditions_diffusers_decoder_on_t1(noise_scale, expected):
+    model = tiny_model(hybrid_t1=0.05, hybrid_noise_scale=noise_scale).eval()
     seen = []
     # Record what reaches diffusers' decoder itself (no drivelaw wrapper replaced).
     handle = model.vae.vae.decoder.register_forward_pre_hook(lambda _m, args: seen.append((args[0].clone(), args[1])))
@@ -82,11 +83,12 @@ def test_hybrid_decoding_noises_raw_latents_and_conditions_diffusers_decoder_on_
     assert out["video"].shape == (1, 3, 17, 64, 128)
     (raw_noised, temb), = seen
     assert temb is not None and torch.allclose(temb, torch.full((1,), 0.05))
-    # All latent frames, the clean conditioning ones too, are mixed with 2.5 % noise in raw space.
+    # All latent frames, the clean conditioning ones too, are mixed with the noise in raw space:
+    # (1 - s) z0 + s eps, s = t1 unless hybrid_noise_scale says otherwise.
     raw_clean = model.vae.denormalize(out["latents"])
-    difference = (raw_noised - 0.975 * raw_clean)
+    difference = (raw_noised - (1 - expected) * raw_clean)
     assert difference.abs().mean() > 1e-3 and torch.all(difference[:, :, :2].abs().flatten(1).mean(1) > 1e-3)
-    torch.testing.assert_close(difference.std(), torch.tensor(0.025), rtol=0.2, atol=0.0)
+    torch.testing.assert_close(difference.std(), torch.tensor(expected), rtol=0.2, atol=0.0)
 
 
 def test_plain_decoding_is_clean_at_timestep_zero(model):

@@ -75,6 +75,25 @@ def test_the_nuscenes_overlay_scores_every_keyframe_anchor_at_3_s():
     assert horizon_indices(HORIZONS_S, 1 / data["future_rate_hz"], data["future_poses"]) == [1, 3, 5]
 
 
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_video_stages_decay_the_rate_linearly_to_a_tenth_but_not_on_the_tiny_overlay(stage):
+    """The released trainer's LinearLR (1.0 -> 0.1 over the run); the tiny overlay's 200-step runs,
+    whose figures the tests assert, keep their constant rate."""
+    config = parse(CONFIGS / f"{stage}.yaml")
+    scheduler = config["model"]["init_args"]["lr_scheduler"]
+    assert scheduler["class_path"] == "torch.optim.lr_scheduler.LinearLR"
+    assert (scheduler["init_args"]["start_factor"], scheduler["init_args"]["end_factor"]) == (1.0, 0.1)
+    assert scheduler["init_args"]["total_iters"] == config["trainer"]["max_steps"] == 30000
+    assert parse(CONFIGS / f"{stage}.yaml", CONFIGS / "tiny.yaml")["model"]["init_args"]["lr_scheduler"] is None
+
+
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_video_stages_decode_hybridly_with_the_papers_noise_scale_t1(stage):
+    """z_t1 = (1 - t1) z0 + t1 eps (paper eq. 2): no separate noise scale (LTX's 0.025) is set."""
+    model = parse(CONFIGS / f"{stage}.yaml")["model"]["init_args"]
+    assert (model["hybrid_t1"], model["hybrid_noise_scale"]) == (0.05, None)
+
+
 def test_stage_sizes_match_the_paper():
     stage1 = parse(CONFIGS / "stage1.yaml")["data"]["init_args"]
     stage2 = parse(CONFIGS / "stage2.yaml")["data"]["init_args"]

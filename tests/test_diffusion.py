@@ -13,6 +13,7 @@ from drivelaw.diffusion import (
     PLAIN,
     FlowEulerSampler,
     FlowSchedule,
+    LinearQuadraticSchedule,
     ReinjectionHook,
     StepState,
     add_noise,
@@ -156,6 +157,38 @@ def test_schedule_is_read_from_the_model_folder(tmp_path):
     (tmp_path / "scheduler" / "scheduler_config.json").write_text(json.dumps({"use_karras_sigmas": True}))
     with pytest.raises(ValueError, match="use_karras_sigmas"):
         FlowSchedule.from_folder(tmp_path)
+
+
+@pytest.mark.parametrize("num_steps", [30, 10, 7])
+def test_linear_quadratic_levels_are_ltx_condition_pipelines_on_the_095_scheduler(num_steps):
+    from diffusers import FlowMatchEulerDiscreteScheduler
+    from diffusers.pipelines.ltx.pipeline_ltx_condition import linear_quadratic_schedule
+
+    from drivelaw.diffusion.schedules import LTX_VIDEO_095
+
+    # What LTXConditionPipeline (and the official DriveLaW pipelines) do: its linear-quadratic sigmas
+    # as timesteps on LTX-Video 0.9.5's scheduler, which leaves them unshifted.
+    scheduler = FlowMatchEulerDiscreteScheduler(**LTX_VIDEO_095.to_config())
+    scheduler.set_timesteps(timesteps=(linear_quadratic_schedule(num_steps) * 1000).tolist())
+    levels = LinearQuadraticSchedule().sigmas(num_steps, num_tokens=6144)
+    torch.testing.assert_close(levels, scheduler.sigmas, atol=1e-6, rtol=0)
+    assert levels[0] == 1.0 and levels[-1] == 0.0 and torch.all(levels[1:] < levels[:-1])
+    assert (levels > 0.9751).sum() == num_steps // 2  # half the steps above 1 - threshold_noise, the next at it
+    # The same levels for any token count, unlike LTX-Video 0.9.1's shifted and stretched schedule.
+    torch.testing.assert_close(LinearQuadraticSchedule().sigmas(num_steps, 64), levels)
+    if num_steps == 30:
+        torch.testing.assert_close(levels[:3], torch.tensor([1.0, 0.99833, 0.99667]), atol=1e-5, rtol=0)
+
+
+def test_linear_quadratic_levels_refuse_a_shift():
+    from drivelaw.diffusion.schedules import build_sampling_schedule
+
+    assert build_sampling_schedule("scheduler", LTX_VIDEO_091) is LTX_VIDEO_091
+    assert build_sampling_schedule("linear_quadratic", LTX_VIDEO_091) == LinearQuadraticSchedule()
+    with pytest.raises(ValueError, match="sampling_shift=3.0 .*never shifted"):
+        build_sampling_schedule("linear_quadratic", LTX_VIDEO_091, shift=3.0)
+    with pytest.raises(ValueError, match="sampling_schedule must be"):
+        build_sampling_schedule("karras", LTX_VIDEO_091)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -142,6 +142,10 @@ def test_import_official_turns_the_release_into_a_planner_checkpoint(released_fo
     assert f"{len(fine_tuned)} Video DiT keys and {len(action)} action-expert keys" in capsys.readouterr().out
 
     policy = load_planning_policy(out)  # what drivelaw navsim plan and the NAVSIM agent load
+    from drivelaw.diffusion.schedules import LinearQuadraticSchedule
+
+    # The official agent's video schedule: 10 linear-quadratic levels on 0.9.5's unshifted scheduler.
+    assert policy.features.sampler.schedule == LinearQuadraticSchedule() and policy.features.sampling_steps == 10
     torch.testing.assert_close(policy.action_dit.state_dict()["action_proj_out.weight"], action["action_proj_out.weight"])
     name = "transformer_blocks.0.attn1.to_q.weight"
     torch.testing.assert_close(policy.features.dit.transformer.state_dict()[name], fine_tuned[name])  # Act's DiT, not Video's

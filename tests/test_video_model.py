@@ -225,6 +225,26 @@ def test_missing_pretrained_folder_names_the_path_and_the_layout(tmp_path):
         build_video_models("tiny", pretrained=str(tmp_path / "half"))
 
 
+def test_the_linear_quadratic_schedule_is_what_the_video_model_samples_on():
+    from drivelaw.diffusion.schedules import LinearQuadraticSchedule
+
+    default = tiny_model()
+    official = tiny_model(sampling_schedule="linear_quadratic")
+    tokens = 3 * 2 * 4  # 3 latent frames on a 2x4 grid
+    for model in (default, official):
+        model.sampler.set_timesteps(30, num_tokens=tokens, shift=model.hparams.sampling_shift)
+    assert official.sampler.sigma_values == LinearQuadraticSchedule().sigmas(30, tokens, dtype=torch.float64).tolist()
+    assert official.sampler.sigma_values[:3] == pytest.approx([1.0, 0.99833, 0.99667], abs=1e-5)
+    from drivelaw.diffusion.schedules import LTX_VIDEO_091
+
+    # the default is unchanged: LTX-Video 0.9.1's shifted, stretched levels (no folder: the preset's)
+    assert default.sampler.sigma_values == LTX_VIDEO_091.sigmas(30, tokens, dtype=torch.float64).tolist()
+    assert official.sampler.sigma_values != default.sampler.sigma_values
+    assert official.schedule == default.schedule  # the scheduler config an export writes stays the folder's
+    with pytest.raises(ValueError, match="never shifted"):
+        tiny_model(sampling_schedule="linear_quadratic", sampling_shift=2.0)
+
+
 def test_bad_model_values_are_refused():
     with pytest.raises(ValueError, match="hybrid_t1"):
         tiny_model(hybrid_t1=1.5)

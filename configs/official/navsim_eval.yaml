@@ -23,6 +23,8 @@ model:
     future_latent_frames: 2     # 4 history + 2 pure-noise latent frames, one Video DiT pass
     history_rate_hz: 1.0        # RoPE: latent frame f at f / 20, as the official video_coords (tested)
     denoise_step: 1
+    sampling_schedule: linear_quadratic  # the official pipeline's levels: 10 steps on 0.9.5's unshifted scheduler
+    sampling_steps: 10
 data:
   init_args:
     width: 1344

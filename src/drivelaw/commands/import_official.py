@@ -192,6 +192,9 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper", co
         # the stock rope's f * (8 / fps) / 20 at fps = 8 x history_rate_hz = 8 (tests/test_official_action.py checks it).
         "future_latent_frames": 2, "history_rate_hz": 1.0, "feature_norm": False, "action_arch": "official",
         "action_preset": preset, "action_steps": 10, "action_noise_scale": 1.0, "reliance_checks": True,
+        # The official agent's video schedule (pipe.infer(num_inference_steps=10), linear-quadratic levels on
+        # 0.9.5's unshifted scheduler); the features are read at its first level, 1, either way.
+        "sampling_schedule": "linear_quadratic", "sampling_steps": 10, "sampling_shift": None,
         "constant_prompt": constant_prompt,
     }
     state_dict = {f"features.dit.transformer.{k}": v.float() for k, v in stock.items()}

@@ -18,13 +18,21 @@ from drivelaw.diffusion.flow import (
 )
 from drivelaw.diffusion.reinjection import ReinjectionHook, high_frequency_mask, to_latent_mask
 from drivelaw.diffusion.sampler import FlowEulerSampler, SampleResult, StepState, guided
-from drivelaw.diffusion.schedules import LTX_VIDEO_091, PLAIN, FlowSchedule, time_shift
+from drivelaw.diffusion.schedules import (
+    LTX_VIDEO_091,
+    PLAIN,
+    FlowSchedule,
+    LinearQuadraticSchedule,
+    linear_quadratic_sigmas,
+    time_shift,
+)
 
 __all__ = [
     "LTX_VIDEO_091",
     "PLAIN",
     "FlowEulerSampler",
     "FlowSchedule",
+    "LinearQuadraticSchedule",
     "ReinjectionHook",
     "SampleResult",
     "StepState",
@@ -35,6 +43,7 @@ __all__ = [
     "flow_matching_loss",
     "guided",
     "high_frequency_mask",
+    "linear_quadratic_sigmas",
     "noise_from_velocity",
     "sample_token_sigmas",
     "time_shift",

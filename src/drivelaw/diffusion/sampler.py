@@ -12,7 +12,8 @@ denoiser with sigma 0, and reset to ``clean_latents`` before every step, after t
 the end, so sampling returns them bit-exact.
 
 The schedule is a :class:`~drivelaw.diffusion.schedules.FlowSchedule` (LTX-Video's, read from the
-model folder): ``set_timesteps(num_steps, num_tokens)`` fills the levels from 1 down to 0.
+model folder) or a :class:`~drivelaw.diffusion.schedules.LinearQuadraticSchedule` (the official
+DriveLaW pipelines'): ``set_timesteps(num_steps, num_tokens)`` fills the levels from 1 down to 0.
 Hybrid decoding (the decoder takes the last step in pixel space) lives in
 :meth:`drivelaw.models.vae.VideoVAE.decode`.
 """
@@ -26,7 +27,7 @@ import torch
 from torch import Tensor
 
 from drivelaw.diffusion.flow import SigmaLike, expand_sigma
-from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule
+from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule, LinearQuadraticSchedule
 
 Denoiser = Callable[[Tensor, Tensor], Tensor]
 """``denoise(latents (B, C, F, h, w), sigma (B, F, h, w)) -> velocity (B, C, F, h, w)``."""
@@ -123,14 +124,15 @@ def guided(denoise_cond: Denoiser, denoise_uncond: Denoiser, scale: float) -> De
 
 
 class FlowEulerSampler:
-    """Euler integration of ``dx/ds = v`` from s = 1 to 0 on a :class:`FlowSchedule`.
+    """Euler integration of ``dx/ds = v`` from s = 1 to 0 on a :class:`FlowSchedule` (or a
+    :class:`LinearQuadraticSchedule`).
 
     Usage mirrors a diffusers scheduler: ``set_timesteps(num_steps, num_tokens)`` fills
     ``self.sigmas`` (``[num_steps + 1]``, from 1 to 0), then either call :meth:`step` yourself or
     run the whole loop with :meth:`sample`.
     """
 
-    def __init__(self, num_steps: int = 30, schedule: FlowSchedule = LTX_VIDEO_091, num_tokens: int | None = None, shift: float | None = None):
+    def __init__(self, num_steps: int = 30, schedule: FlowSchedule | LinearQuadraticSchedule = LTX_VIDEO_091, num_tokens: int | None = None, shift: float | None = None):
         self.schedule = schedule
         self.set_timesteps(num_steps, num_tokens, shift)
 

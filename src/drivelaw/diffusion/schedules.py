@@ -15,6 +15,11 @@ The schedule is LTX-Video's, read from the model folder's ``scheduler/scheduler_
 4. a final 0.
 
 :data:`LTX_VIDEO_091` holds LTX-Video 0.9.1's values, used when a run has no model folder.
+
+:class:`LinearQuadraticSchedule` is the other family a run can pick (``sampling_schedule:
+linear_quadratic``): LTX-Video's linear-quadratic levels, which diffusers' ``LTXConditionPipeline``
+and the official DriveLaW pipelines hand to 0.9.5's unshifted scheduler as custom timesteps, so they
+are used as they are (no token-count shift, no terminal stretch).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -128,3 +134,74 @@ as diffusers' conversion script writes it (the same levels as :data:`PLAIN`)."""
 
 PLAIN = FlowSchedule(use_dynamic_shifting=False, shift=1.0, shift_terminal=None)
 """Uniform levels ``1, 1 - 1/N, ..., 0`` (no shift, no stretch)."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Linear-quadratic levels (LTX-Video's ``rf.py``; diffusers' ``LTXConditionPipeline`` default)
+# --------------------------------------------------------------------------------------------------
+
+
+def linear_quadratic_sigmas(
+    steps: int, threshold_noise: float = 0.025, linear_steps: int | None = None, dtype: torch.dtype = torch.float32
+) -> Tensor:
+    """LTX-Video's linear-quadratic sigma schedule, ``steps`` values from 1 down (no final 0).
+
+    The first ``linear_steps`` (default half) fall linearly to ``1 - threshold_noise``, the rest
+    quadratically towards 0; at 10 steps: 1, .995, .99, .985, .98, .975, .932, .813, .618, .347.
+    Computed with Python floats (float64), as the reference does, then cast to ``dtype``."""
+    if steps < 2:
+        return torch.tensor([1.0], dtype=dtype)
+    linear_steps = steps // 2 if linear_steps is None else linear_steps
+    linear = [i * threshold_noise / linear_steps for i in range(linear_steps)]
+    step_diff = linear_steps - threshold_noise * steps
+    quadratic_steps = steps - linear_steps
+    quadratic_coef = step_diff / (linear_steps * quadratic_steps**2)
+    linear_coef = threshold_noise / linear_steps - 2 * step_diff / quadratic_steps**2
+    const = quadratic_coef * linear_steps**2
+    quadratic = [quadratic_coef * i**2 + linear_coef * i + const for i in range(linear_steps, steps)]
+    return torch.tensor([1.0 - x for x in linear + quadratic], dtype=dtype)
+
+
+@dataclass(frozen=True)
+class LinearQuadraticSchedule:
+    """Levels of :func:`linear_quadratic_sigmas`, then 0: the same for any token count.
+
+    The official pipelines pass them to LTX-Video 0.9.5's scheduler (no dynamic shift, shift 1, no
+    terminal), which leaves them unchanged; a ``sampling_shift`` has no meaning here and is refused."""
+
+    family: Literal["linear_quadratic"] = "linear_quadratic"
+    """Names the family where a schedule is recorded (feature-shard provenance)."""
+    threshold_noise: float = 0.025
+    """``1 - threshold_noise`` is the level where the linear part ends."""
+    linear_steps: int | None = None
+    """Steps of the linear part (null: half of them)."""
+    base_image_seq_len: int = 1024
+    """Only the sampler's default token count (unused by the levels)."""
+
+    def sigmas(self, num_steps: int, num_tokens: int, shift: float | None = None, dtype: torch.dtype = torch.float32) -> Tensor:
+        """Levels ``[num_steps + 1]`` from 1 down to 0, strictly decreasing; ``num_tokens`` is ignored."""
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        if shift is not None:
+            raise ValueError(f"sampling_shift={shift} does not apply to the linear-quadratic schedule (it is never shifted); set it to null")
+        levels = linear_quadratic_sigmas(num_steps, self.threshold_noise, self.linear_steps, dtype=torch.float64)  # (N,)
+        return torch.cat([levels, levels.new_zeros(1)]).to(dtype)
+
+
+SamplingSchedule = Literal["scheduler", "linear_quadratic"]
+"""``scheduler``: the model folder's :class:`FlowSchedule` (uniform in time, then its shift and
+terminal); ``linear_quadratic``: :class:`LinearQuadraticSchedule` (the official DriveLaW pipelines')."""
+
+
+def build_sampling_schedule(
+    name: SamplingSchedule, scheduler: FlowSchedule, shift: float | None = None
+) -> FlowSchedule | LinearQuadraticSchedule:
+    """The schedule a run's ``sampling_schedule`` names (``scheduler``: the folder's own ``scheduler``);
+    ``shift`` is the run's ``sampling_shift``, refused with the linear-quadratic levels."""
+    if name == "scheduler":
+        return scheduler
+    if name == "linear_quadratic":
+        if shift is not None:
+            raise ValueError(f"sampling_shift={shift} with sampling_schedule: linear_quadratic, which is never shifted; set it to null")
+        return LinearQuadraticSchedule()
+    raise ValueError(f"sampling_schedule must be 'scheduler' or 'linear_quadratic', got {name!r}")

@@ -39,6 +39,7 @@ from drivelaw.diffusion.keyed_noise import (
     draw_randn,
     training_draws,
 )
+from drivelaw.diffusion.schedules import SamplingSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
 from drivelaw.lit.frozen_parts import keep_out_of_state_dict
@@ -98,6 +99,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         denoise_step: int = 1,
         sampling_steps: int = 30,
         sampling_shift: float | None = None,
+        sampling_schedule: SamplingSchedule = "scheduler",
         feature_blocks: list[int] | None = None,
         feature_pool: int = 1,
         feature_tokens: Literal["all", "history", "future"] = "all",
@@ -144,6 +146,10 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             sampling_steps: Length of the video schedule the denoise step belongs to.
             sampling_shift: That schedule's time shift; null: the scheduler config's rule, as video
                 generation uses (LTX: from the token count), so step k sits where generation has it.
+            sampling_schedule: ``scheduler`` (the folder's scheduler config, as above) or
+                ``linear_quadratic``: LTX's linear-quadratic levels, unshifted, on which the official
+                pipeline computes the planner's features (10 steps: step 1 at sigma 1, 5 at 0.98, 10
+                at 0.347; ``sampling_shift`` must be null).
             feature_blocks: Video DiT blocks to read (null: all).
             feature_pool: Average-pool video tokens spatially by this factor.
             feature_tokens: Which latent frames' tokens the planner reads: ``all`` (history and the

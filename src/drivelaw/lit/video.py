@@ -40,7 +40,7 @@ from drivelaw.diffusion.keyed_noise import (
     training_draws,
 )
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
-from drivelaw.diffusion.schedules import FlowSchedule
+from drivelaw.diffusion.schedules import FlowSchedule, SamplingSchedule, build_sampling_schedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
 from drivelaw.lit.frozen_parts import keep_out_of_state_dict
@@ -72,6 +72,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         prompt_dropout: float = 0.0,
         sampling_steps: int = 30,
         sampling_shift: float | None = None,
+        sampling_schedule: SamplingSchedule = "scheduler",
         guidance_scale: float = 1.0,
         hybrid_t1: float | None = None,
         hybrid_noise_scale: float | None = None,
@@ -99,6 +100,12 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             sampling_steps: Euler steps at generation (paper: 30).
             sampling_shift: Time shift of the schedule; null uses the scheduler config's rule (LTX:
                 resolution-dependent).
+            sampling_schedule: ``scheduler`` (the folder's scheduler config: uniform in time, then
+                its shift and terminal) or ``linear_quadratic`` (LTX's linear-quadratic levels, which
+                diffusers' ``LTXConditionPipeline`` and the official DriveLaW-Video inference sample on
+                0.9.5's unshifted scheduler: 1, .998, .997, ..., half the steps above .975; never
+                shifted, so ``sampling_shift`` must be null). The exported pipeline's scheduler config
+                is the folder's either way.
             guidance_scale: Classifier-free guidance scale (1: off).
             hybrid_t1: Hybrid decoding's timestep: decode D(z_t1, t1) with the timestep-conditioned
                 decoder (LTX-Video 0.9.1's ``decode_timestep``: 0.05; null: plain decoding).
@@ -154,7 +161,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             self.ema.requires_grad_(False)
         self.optimizer = optimizer
         self.lr_scheduler = lr_scheduler
-        self.sampler = FlowEulerSampler(sampling_steps, self.schedule)
+        self.sampler = FlowEulerSampler(sampling_steps, build_sampling_schedule(sampling_schedule, self.schedule, sampling_shift))
         self.sampling_hooks: list[Callable] = []
 
     def setup(self, stage: str) -> None:

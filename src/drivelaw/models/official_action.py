@@ -40,6 +40,8 @@ from diffusers.models.normalization import AdaLayerNormSingle, RMSNorm
 from diffusers.models.transformers import transformer_ltx
 from torch import Tensor, nn
 
+from drivelaw.diffusion.schedules import linear_quadratic_sigmas
+
 
 def ltx_attention(width: int, heads: int, head_dim: int, cross_attention_dim: int | None) -> Attention:
     """diffusers' ``Attention`` with q/k RMSNorm across heads and its LTX processor (RoPE on q and k),
@@ -116,24 +118,6 @@ def official_denormalize(normalized: Tensor) -> Tensor:
 def _official_range(like: Tensor) -> tuple[Tensor, Tensor]:
     """:data:`OFFICIAL_TRAJECTORY_RANGE` as ``(minimum (3,), span (3,))`` tensors on ``like``'s device and dtype."""
     return like.new_tensor([low for low, _ in OFFICIAL_TRAJECTORY_RANGE]), like.new_tensor([span for _, span in OFFICIAL_TRAJECTORY_RANGE])
-
-
-def linear_quadratic_sigmas(steps: int, threshold_noise: float = 0.025, linear_steps: int | None = None) -> Tensor:
-    """LTX-Video's linear-quadratic sigma schedule (its ``rf.py``), ``steps`` values from 1 down.
-
-    The first half falls linearly to ``1 - threshold_noise``, the rest quadratically towards 0;
-    the official planner samples on ``steps = 10`` of them (then 0)."""
-    if steps < 2:
-        return torch.tensor([1.0])
-    linear_steps = steps // 2 if linear_steps is None else linear_steps
-    linear = [i * threshold_noise / linear_steps for i in range(linear_steps)]
-    step_diff = linear_steps - threshold_noise * steps
-    quadratic_steps = steps - linear_steps
-    quadratic_coef = step_diff / (linear_steps * quadratic_steps**2)
-    linear_coef = threshold_noise / linear_steps - 2 * step_diff / quadratic_steps**2
-    const = quadratic_coef * linear_steps**2
-    quadratic = [quadratic_coef * i**2 + linear_coef * i + const for i in range(linear_steps, steps)]
-    return torch.tensor([1.0 - x for x in linear + quadratic])
 
 
 class ActionRope(nn.Module):

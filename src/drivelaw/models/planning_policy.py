@@ -50,7 +50,7 @@ def build_feature_source(hp: Mapping[str, Any], vae: str | None = None, dit_devi
     """
     representation = hp["representation"]
     if representation == "video":
-        from drivelaw.diffusion.schedules import FlowSchedule
+        from drivelaw.diffusion.schedules import FlowSchedule, build_sampling_schedule
         from drivelaw.models.build import build_video_models, frozen_torch_dtype
         from drivelaw.models.video_features import VideoDiTFeatures
 
@@ -61,7 +61,10 @@ def build_feature_source(hp: Mapping[str, Any], vae: str | None = None, dit_devi
         source = VideoDiTFeatures(
             models.vae, models.dit, models.text, hp["feature_blocks"], hp["denoise_step"], hp["sampling_steps"],
             future_frames=hp["future_latent_frames"], history_rate_hz=hp["history_rate_hz"], pool=hp["feature_pool"],
-            schedule=FlowSchedule.from_folder(hp["pretrained"], hp["preset"]), sampling_shift=hp["sampling_shift"], tokens=hp["feature_tokens"],
+            schedule=build_sampling_schedule(  # checkpoints saved before sampling_schedule existed: the folder's
+                hp.get("sampling_schedule", "scheduler"), FlowSchedule.from_folder(hp["pretrained"], hp["preset"]), hp["sampling_shift"]
+            ),
+            sampling_shift=hp["sampling_shift"], tokens=hp["feature_tokens"],
             constant_prompt=hp.get("constant_prompt"),
         )
         return source, False

@@ -9,7 +9,9 @@ since the DiT is told a frame rate of ``temporal_compression x history_rate_hz``
 At denoise step ``k`` (1 = the first step, the paper's default) the sampler first runs ``k - 1``
 Euler steps of the ``sampling_steps``-step schedule that video generation uses (the same
 :class:`~drivelaw.diffusion.schedules.FlowSchedule`, the same token-count shift, or the same
-``sampling_shift`` override), then one DiT pass whose per-block hidden
+``sampling_shift`` override; or, with ``sampling_schedule: linear_quadratic``, the official
+pipelines' :class:`~drivelaw.diffusion.schedules.LinearQuadraticSchedule`, on which the official
+planner's features are taken: 10 steps, step 10 at sigma 0.347), then one DiT pass whose per-block hidden
 states ``(B, N, D)`` are captured by forward hooks on ``transformer_blocks[i]``. Tokens are
 ordered (frame, row, column); ``pool`` averages ``pool x pool`` spatial neighbourhoods per frame;
 ``tokens`` keeps all of them, or only those of the history or of the future latent frames.
@@ -27,7 +29,7 @@ from torch import nn
 from drivelaw.diffusion.flow import conditioning_frame_mask
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.diffusion.sampler import FlowEulerSampler
-from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule
+from drivelaw.diffusion.schedules import LTX_VIDEO_091, FlowSchedule, LinearQuadraticSchedule
 from drivelaw.models.text import PromptEncoder
 from drivelaw.models.vae import VideoVAE
 from drivelaw.models.video_dit import VideoDiT
@@ -73,7 +75,7 @@ class VideoDiTFeatures(nn.Module):
         future_frames: int = 8,
         history_rate_hz: float = 2.0,
         pool: int = 1,
-        schedule: FlowSchedule = LTX_VIDEO_091,
+        schedule: FlowSchedule | LinearQuadraticSchedule = LTX_VIDEO_091,
         tokens: str = "all",
         constant_prompt: str | None = None,
     ) -> None:

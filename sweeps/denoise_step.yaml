@@ -1,5 +1,6 @@
 # Denoise-step ablation (paper Table 6): the planner on Video DiT features taken at denoise step
-# 1, 5 or 10 of the video sampler's schedule. Stage 3 on the stage-2 checkpoint that
+# 1, 5 or 10 of the schedule the official code reads its features from (10 linear-quadratic
+# steps, unshifted: sigma 1.0 / 0.98 / 0.347; configs/ablations/denoise_step_*.yaml hold the same). Stage 3 on the stage-2 checkpoint that
 # `video_checkpoint: auto` finds under outputs/stage2 (train stages 1 and 2 first).
 #   wandb sweep sweeps/denoise_step.yaml && wandb agent ENTITY/PROJECT/SWEEP_ID   (from the repo root)
 #   drivelaw sweep sweeps/denoise_step.yaml                                      (offline, no server)
@@ -12,6 +13,10 @@ metric:
 parameters:
   model.init_args.denoise_step:
     values: [1, 5, 10]
+  model.init_args.sampling_steps:
+    value: 10
+  model.init_args.sampling_schedule:
+    value: linear_quadratic
 command:
   - ${env}
   - drivelaw

@@ -166,3 +166,21 @@ def test_a_constant_velocity_baseline_fit_ends_at_its_one_step(overlay):
     batches = [{"key": ["clip"]}] * 4
     trainer.fit(BaselinePlanner(kind=config["model"]["init_args"]["kind"]), train_dataloaders=batches)
     assert trainer.global_step == 1 and trainer.fit_loop.epoch_loop.batch_progress.total.completed == 1
+
+
+def test_the_denoise_step_rows_read_distinct_noise_levels():
+    """Table 6's rows on the official feature schedule (10 linear-quadratic steps) at stage 3's token
+    count, not three near-equal levels of the 30-step shifted schedule (about 1.0 / 0.987 / 0.964)."""
+    from drivelaw.diffusion.schedules import FlowSchedule, build_sampling_schedule
+
+    sigmas = []
+    for step in (1, 5, 10):
+        config = parse(CONFIGS / "stage3.yaml", CONFIGS / "ablations" / f"denoise_step_{step}.yaml")
+        model, data = config["model"]["init_args"], config["data"]["init_args"]
+        assert model["denoise_step"] == step
+        schedule = build_sampling_schedule(model["sampling_schedule"], FlowSchedule.from_folder(None, model["preset"]),
+                                           model["sampling_shift"])  # fmt: skip
+        tokens = (data["history_frames"] + model["future_latent_frames"]) * (data["height"] // 32) * (data["width"] // 32)
+        sigmas.append(float(schedule.sigmas(model["sampling_steps"], tokens)[step - 1]))
+    assert sigmas == pytest.approx([1.0, 0.98, 0.347], abs=1e-6)
+

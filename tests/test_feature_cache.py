@@ -138,6 +138,7 @@ def test_cached_features_equal_online_features(workdir, planner):
         record = meta["features"]
         assert record["schema"] == "drivelaw.features/1" and record["dtype"] == "float32"
         assert (record["blocks"], record["pool"], record["denoise_step"], record["sampling_steps"]) == ([0, 1, 2, 3], 1, 1, 30)
+        assert record["feature_sigma"] == 1.0  # the first level of any schedule
         assert (record["levels"], record["tokens"], record["dim"], record["future_latent_frames"]) == (LEVELS, TOKENS, DIM, 8)
         lanes = decode_json(cached["map.json"])["lane_centerlines"]
         np.testing.assert_array_equal(np.asarray(lanes[0], np.float32), example["map"]["lane_centerlines"][0])

@@ -38,21 +38,37 @@ def test_features_come_from_the_chosen_blocks_at_the_chosen_step(batch):
     assert model.action_dit.feature_dims == (64, 64)
 
 
-def test_features_are_taken_at_the_generation_schedules_level_for_the_step(batch):
-    from drivelaw.diffusion.schedules import LTX_VIDEO_091
+@pytest.mark.parametrize("sampling_schedule, denoise_step", [("scheduler", 3), ("linear_quadratic", 3), ("linear_quadratic", 10)])
+def test_features_are_taken_at_the_generation_schedules_level_for_the_step(batch, sampling_schedule, denoise_step):
+    from drivelaw.diffusion.schedules import LTX_VIDEO_091, linear_quadratic_sigmas
 
-    model = planner(denoise_step=3).eval()
+    model = planner(denoise_step=denoise_step, sampling_schedule=sampling_schedule).eval()
     seen = []
     handle = model.features.dit.register_forward_pre_hook(lambda _m, args: seen.append(args[1].clone()))
     model.compute_features(batch, torch.Generator().manual_seed(0))
     handle.remove()
     tokens = (4 + 8) * 2 * 4  # history + future latent frames on a 2x4 latent grid (64x32)
-    expected = LTX_VIDEO_091.sigmas(10, tokens)  # the schedule video generation uses for that many tokens
-    assert len(seen) == 3  # two Euler steps, then the pass whose features are read
+    if sampling_schedule == "scheduler":  # the schedule video generation uses for that many tokens
+        expected = LTX_VIDEO_091.sigmas(10, tokens)
+    else:  # the official feature loop's: 10 linear-quadratic levels, the same for any token count
+        expected = linear_quadratic_sigmas(10)
+        torch.testing.assert_close(expected[[0, 4, 9]], torch.tensor([1.0, 0.98, 0.347]), atol=1e-6, rtol=0)
+    assert len(seen) == denoise_step  # the Euler steps before it, then the pass whose features are read
     for index, sigma in enumerate(seen):
         assert torch.all(sigma[:, :4] == 0)  # history frames stay clean
         torch.testing.assert_close(sigma[:, 4:], torch.full_like(sigma[:, 4:], float(expected[index])))
-    assert model.features.feature_sigma((12, 2, 4)) == pytest.approx(float(expected[2]))
+    assert model.features.feature_sigma((12, 2, 4)) == pytest.approx(float(expected[denoise_step - 1]))
+    # what feature shards and the test report record
+    assert model.features.last_feature_sigma == pytest.approx(float(expected[denoise_step - 1]))
+    assert model.feature_sigma() == model.features.last_feature_sigma
+
+
+def test_the_test_report_records_the_features_noise_level(batch):
+    model = planner(denoise_step=10, sampling_schedule="linear_quadratic").eval()
+    logged = {}
+    model.log_dict = lambda values, **kwargs: logged.update(values)
+    model._evaluate(batch, 0, "test")
+    assert float(logged["test/feature_sigma"]) == pytest.approx(0.347, abs=1e-6)
 
 
 def test_evaluation_plans_do_not_depend_on_the_batch(batch):

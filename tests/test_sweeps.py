@@ -241,6 +241,7 @@ def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_m
     with open(sweep / "report.csv") as handle:
         records = list(csv.DictReader(handle))
     assert [int(r["model.init_args.denoise_step"]) for r in records] == [1, 5]
+    assert {r["model.init_args.sampling_schedule"] for r in records} == {"linear_quadratic"}  # the official feature loop's
     for record in records:
         folder = sweep / record["folder"]
         # Lightning's own printout of what the run logged under test/ (its test-metrics table)

@@ -222,6 +222,10 @@ class DenoiseStepLatentCache(Callback):
         if self.provenance.get("levels") is None:
             _, levels, tokens, dim = stacked.shape
             self.provenance.update(levels=int(levels), tokens=int(tokens), dim=int(dim))
+            # The noise level the denoise step sits at for these frames (informational: not compared on read).
+            sigma = getattr(pl_module.features, "last_feature_sigma", None)
+            if sigma is not None:
+                self.provenance["feature_sigma"] = float(sigma)
         for row, (key, meta) in enumerate(zip(keys, metas)):
             example = {name: value[row] for name, value in batch.items() if name != "features"}
             sample = feature_sample(key, example, encode_features(stacked[row], self.dtype), self.provenance, meta)

@@ -198,8 +198,16 @@ class PlanningMetricsReport(Callback):
                 payload["plans"] = {"action_noise_scale": float(noise_scale),
                                     "kind": "sampled" if noise_scale == 1 else "deterministic" if noise_scale == 0 else "tempered"}
                 print(f"plans: {payload['plans']['kind']} (action_noise_scale {noise_scale:g})", flush=True)
+            sigma = pl_module.feature_sigma() if callable(getattr(pl_module, "feature_sigma", None)) else None
+            if sigma is not None:  # the denoise step's noise level: what tells the denoise-step rows apart
+                denoise_step = int(pl_module.features.denoise_step)
+                payload["feature_source"] = {"denoise_step": denoise_step, "sampling_steps": int(pl_module.features.sampling_steps),
+                                             "feature_sigma": float(sigma)}
+                print(f"feature source: Video DiT features at denoise step {denoise_step}/{pl_module.features.sampling_steps}, "
+                      f"sigma {sigma:.4g}", flush=True)
             if getattr(pl_module, "random_feature_weights", False):
-                payload["feature_source"] = {"representation": pl_module.hparams.representation, "random_weights": True}
+                payload["feature_source"] = {**payload.get("feature_source", {}), "representation": pl_module.hparams.representation,
+                                             "random_weights": True}
                 print(f"feature source: {pl_module.hparams.representation} features from RANDOM weights (no pretrained "
                       "folder): this row measures a random projection of the frames", flush=True)  # fmt: skip
             print(self.tables(payload), flush=True)

@@ -280,6 +280,16 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             )
         return features if with_grad else [f.detach() for f in features]
 
+    def feature_sigma(self) -> float | None:
+        """Noise level of the future latent tokens in the Video DiT pass the features come from: the
+        source's last pass, else the feature shards' record (None: not video features, or not recorded)."""
+        if self.hparams.representation != "video":
+            return None
+        if self.features.last_feature_sigma is not None:
+            return self.features.last_feature_sigma
+        provenance = getattr(getattr(self._trainer, "datamodule", None), "provenance", None) or {}
+        return provenance.get("feature_sigma")
+
     def scene_features(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
         """What the Action DiT reads: the features, standardized when ``feature_norm`` is on."""
         return features if self.feature_normalizer is None else self.feature_normalizer.normalize(features)
@@ -378,6 +388,9 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         generator = torch.Generator(self.device).manual_seed(40_000 + batch_idx)
         metrics = l2_at_horizons(plan, batch["trajectory"])
         metrics["action_loss"] = self.action_loss(batch, features, generator)
+        sigma = self.feature_sigma()
+        if sigma is not None:  # where on the video schedule the features were read (the denoise-step ablation's rows)
+            metrics["feature_sigma"] = sigma
         self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
         return {"plan": plan, "features": features, **metrics}
 

@@ -101,6 +101,9 @@ class VideoDiTFeatures(nn.Module):
         self.history_rate_hz = history_rate_hz
         self.pool = pool
         self.constant_prompt = constant_prompt
+        self.last_feature_sigma: float | None = None
+        """Noise level of the generated tokens in the last captured pass (None before the first): what
+        feature shards and the test report record, since with a token-count shift it depends on the frames."""
 
     @property
     def feature_dims(self) -> tuple[int, ...]:
@@ -187,7 +190,8 @@ class VideoDiTFeatures(nn.Module):
             sigma = torch.where(clean, 0.0, sigmas[index]).to(dtype)
             sigma_next = torch.where(clean, 0.0, sigmas[index + 1]).to(dtype)
             latents = torch.where(clean.unsqueeze(1), latents, self.sampler.step(denoise(latents, sigma), sigma, sigma_next, latents))
-        sigma = torch.where(clean, 0.0, sigmas[self.denoise_step - 1]).to(dtype)  # (B, T+F, h, w)
+        self.last_feature_sigma = float(sigmas[self.denoise_step - 1])
+        sigma = torch.where(clean, 0.0, self.last_feature_sigma).to(dtype)  # (B, T+F, h, w)
         with capture_blocks(self.dit, self.blocks) as captured:
             denoise(latents, sigma)
         keep = {"all": slice(0, frames), "history": slice(0, past), "future": slice(past, frames)}[self.tokens]

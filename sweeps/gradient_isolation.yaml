@@ -1,14 +1,19 @@
 # Gradient-isolation ablation (paper sec. 3.5): the Video DiT frozen, trained on its own video
-# loss with the action loss kept out of it (isolated, the paper's stage 3), or trained jointly
-# with the action loss flowing into it.
+# loss with the action loss kept out of it (isolated, the paper's stage 3), trained jointly
+# with the action loss flowing into it, or trained on the action loss alone (the released
+# code's stage 3: configs/ablations/video_mode_official.yaml).
 name: gradient_isolation
 method: grid
 metric:
   name: test/l2_stp3_3s
   goal: minimize
 parameters:
-  model.init_args.video_mode:
-    values: [frozen, isolated, joint]
+  config:
+    values:
+      - configs/ablations/video_mode_frozen.yaml
+      - configs/ablations/video_mode_isolated.yaml
+      - configs/ablations/video_mode_joint.yaml
+      - configs/ablations/video_mode_official.yaml
 command:
   - ${env}
   - drivelaw

@@ -184,3 +184,8 @@ def test_the_denoise_step_rows_read_distinct_noise_levels():
         sigmas.append(float(schedule.sigmas(model["sampling_steps"], tokens)[step - 1]))
     assert sigmas == pytest.approx([1.0, 0.98, 0.347], abs=1e-6)
 
+
+def test_the_official_stage3_recipe_has_no_video_loss_and_decodes_no_future_frames():
+    config = parse(CONFIGS / "stage3.yaml", CONFIGS / "ablations" / "video_mode_official.yaml")
+    model, data = config["model"]["init_args"], config["data"]["init_args"]
+    assert (model["video_mode"], model["video_loss_weight"], data["with_future_frames"]) == ("joint", 0.0, False)

@@ -120,6 +120,28 @@ def test_isolated_mode_without_future_frames_says_what_to_set(batch):
         model.training_step(without, 0)
 
 
+def test_the_official_recipe_trains_the_dit_on_the_action_loss_alone_without_a_video_pass(batch):
+    """configs/ablations/video_mode_official.yaml: joint, video_loss_weight 0 (the released stage 3)."""
+    model = planner("joint", video_loss_weight=0.0)
+    with torch.no_grad():  # open the adaLN-Zero gates, as in dit_gradients
+        for parameter in model.action_dit.parameters():
+            parameter.add_(0.02 * torch.randn_like(parameter))
+    model.train()
+    passes = []
+    handle = model.features.dit.register_forward_pre_hook(lambda *_: passes.append(1))
+    logged = {}
+    model.log = lambda name, value, **kwargs: logged.__setitem__(name, value)
+    without = {k: v for k, v in batch.items() if k != "future"}  # with_future_frames: false
+    loss = model.training_step(without, 0)
+    handle.remove()
+    assert len(passes) == 1  # the feature pass (denoise step 1) only: no video-loss pass
+    assert "train/video_loss" not in logged and torch.isfinite(loss)
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.features.dit.parameters())
+    with pytest.raises(ValueError, match="video_loss_weight=-1.0 must be >= 0"):
+        planner("joint", video_loss_weight=-1.0)
+
+
 def test_frozen_mode_trains_only_the_action_dit(batch):
     model = planner("frozen")
     trainable = {name.split(".")[0] for name, p in model.named_parameters() if p.requires_grad}

@@ -11,7 +11,8 @@ computed once and reused by every action step.
   (``drivelaw cache-features``), in which case the DiT never runs;
 - ``isolated`` (the paper's gradient isolation): features reach the planner detached, and the DiT
   keeps training on its own flow loss over history + future frames (``future`` in the batch);
-- ``joint``: the action loss flows into the DiT as well.
+- ``joint``: the action loss flows into the DiT as well; with ``video_loss_weight: 0`` it is the
+  only loss (the released code's stage 3), and the video loss's DiT pass is skipped.
 
 ``representation`` picks the feature source of the ablation: ``video`` (default), ``image`` (a
 ResNet's perspective features: the paper's "BEV features" row) or ``vlm`` (LLaVA or Qwen2.5-VL
@@ -195,7 +196,10 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 plans from ego status, and the Action DiT's flow learns only the rest
                 (``trajectory - prior``, the prior detached), so its job is what the scene adds.
                 Off (the paper): the flow learns the whole trajectory. ``action_arch: paper`` only.
-            video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
+            video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint); 0 skips that
+                loss's DiT pass altogether, so no future frames are needed. ``joint`` with 0 is the
+                released code's stage 3 (every Video DiT weight trained by the action loss alone;
+                ``configs/ablations/video_mode_official.yaml``).
             normalizer_batches: Training batches used to fit the trajectory statistics (and the
                 ego prior's ego-status moments).
             reliance_checks: ``drivelaw test`` also plans with deranged / zeroed features and zeroed
@@ -221,6 +225,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
         if not 0.0 <= feature_dropout < 1.0:
             raise ValueError(f"feature_dropout={feature_dropout} must be in [0, 1): the share of training samples planned on blank features")
+        if video_loss_weight < 0:
+            raise ValueError(f"video_loss_weight={video_loss_weight} must be >= 0 (0: no video loss and no video pass)")
         if action_noise_scale < 0:
             raise ValueError(f"action_noise_scale={action_noise_scale} must be >= 0 (1: sample a plan, 0: the deterministic plan)")
         if representation != "video" and video_mode != "frozen":
@@ -372,7 +378,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         features = self.compute_features(batch, draws=draws)
         loss = self.action_loss(batch, features, draws=draws)
         self.log("train/action_loss", loss, prog_bar=True, batch_size=len(batch["key"]))
-        if self.hparams.representation == "video" and self.hparams.video_mode in ("isolated", "joint") and "features" not in batch:
+        trains_video = self.hparams.video_mode in ("isolated", "joint") and self.hparams.video_loss_weight != 0
+        if self.hparams.representation == "video" and trains_video and "features" not in batch:
             video = self.video_loss(batch, draws=draws)
             self.log("train/video_loss", video, batch_size=len(batch["key"]))
             loss = loss + self.hparams.video_loss_weight * video

@@ -11,7 +11,8 @@ computed once and reused by every action step.
   (``drivelaw cache-features``), in which case the DiT never runs;
 - ``isolated`` (the paper's gradient isolation): features reach the planner detached, and the DiT
   keeps training on its own flow loss over history + future frames (``future`` in the batch);
-- ``joint``: the action loss flows into the DiT as well.
+- ``joint``: the action loss flows into the DiT as well; with ``video_loss_weight: 0`` it is the
+  only loss (the released code's stage 3), and the video loss's DiT pass is skipped.
 
 ``representation`` picks the feature source of the ablation: ``video`` (default), ``image`` (a
 ResNet's perspective features: the paper's "BEV features" row) or ``vlm`` (LLaVA or Qwen2.5-VL
@@ -39,6 +40,7 @@ from drivelaw.diffusion.keyed_noise import (
     draw_randn,
     training_draws,
 )
+from drivelaw.diffusion.schedules import SamplingSchedule
 from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
 from drivelaw.errors import ConfigError
 from drivelaw.lit.frozen_parts import keep_out_of_state_dict
@@ -110,6 +112,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         denoise_step: int = 1,
         sampling_steps: int = 30,
         sampling_shift: float | None = None,
+        sampling_schedule: SamplingSchedule = "scheduler",
         feature_blocks: list[int] | None = None,
         feature_pool: int = 1,
         feature_tokens: Literal["all", "history", "future"] = "all",
@@ -156,6 +159,10 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             sampling_steps: Length of the video schedule the denoise step belongs to.
             sampling_shift: That schedule's time shift; null: the scheduler config's rule, as video
                 generation uses (LTX: from the token count), so step k sits where generation has it.
+            sampling_schedule: ``scheduler`` (the folder's scheduler config, as above) or
+                ``linear_quadratic``: LTX's linear-quadratic levels, unshifted, on which the official
+                pipeline computes the planner's features (10 steps: step 1 at sigma 1, 5 at 0.98, 10
+                at 0.347; ``sampling_shift`` must be null).
             feature_blocks: Video DiT blocks to read (null: all).
             feature_pool: Average-pool video tokens spatially by this factor.
             feature_tokens: Which latent frames' tokens the planner reads: ``all`` (history and the
@@ -201,7 +208,10 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 plans from ego status, and the Action DiT's flow learns only the rest
                 (``trajectory - prior``, the prior detached), so its job is what the scene adds.
                 Off (the paper): the flow learns the whole trajectory. ``action_arch: paper`` only.
-            video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint).
+            video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint); 0 skips that
+                loss's DiT pass altogether, so no future frames are needed. ``joint`` with 0 is the
+                released code's stage 3 (every Video DiT weight trained by the action loss alone;
+                ``configs/ablations/video_mode_official.yaml``).
             normalizer_batches: Training batches used to fit the trajectory statistics (and the
                 ego prior's ego-status moments).
             reliance_checks: ``drivelaw test`` also plans with deranged / zeroed features and zeroed
@@ -227,6 +237,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"action_steps={action_steps} and normalizer_batches={normalizer_batches} must be >= 1")
         if not 0.0 <= feature_dropout < 1.0:
             raise ValueError(f"feature_dropout={feature_dropout} must be in [0, 1): the share of training samples planned on blank features")
+        if video_loss_weight < 0:
+            raise ValueError(f"video_loss_weight={video_loss_weight} must be >= 0 (0: no video loss and no video pass)")
         if action_noise_scale < 0:
             raise ValueError(f"action_noise_scale={action_noise_scale} must be >= 0 (1: sample a plan, 0: the deterministic plan)")
         if representation != "video" and video_mode != "frozen":
@@ -285,6 +297,16 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 noise_salt=f"{draws.salt}/video-features" if draws is not None else "video-features",
             )
         return features if with_grad else [f.detach() for f in features]
+
+    def feature_sigma(self) -> float | None:
+        """Noise level of the future latent tokens in the Video DiT pass the features come from: the
+        source's last pass, else the feature shards' record (None: not video features, or not recorded)."""
+        if self.hparams.representation != "video":
+            return None
+        if self.features.last_feature_sigma is not None:
+            return self.features.last_feature_sigma
+        provenance = getattr(getattr(self._trainer, "datamodule", None), "provenance", None) or {}
+        return provenance.get("feature_sigma")
 
     def scene_features(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
         """What the Action DiT reads: the features, standardized when ``feature_norm`` is on."""
@@ -368,7 +390,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         features = self.compute_features(batch, draws=draws)
         loss = self.action_loss(batch, features, draws=draws)
         self.log("train/action_loss", loss, prog_bar=True, batch_size=len(batch["key"]))
-        if self.hparams.representation == "video" and self.hparams.video_mode in ("isolated", "joint") and "features" not in batch:
+        trains_video = self.hparams.video_mode in ("isolated", "joint") and self.hparams.video_loss_weight != 0
+        if self.hparams.representation == "video" and trains_video and "features" not in batch:
             video = self.video_loss(batch, draws=draws)
             self.log("train/video_loss", video, batch_size=len(batch["key"]))
             loss = loss + self.hparams.video_loss_weight * video
@@ -385,6 +408,9 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         metrics = l2_at_horizons(plan, batch["trajectory"])
         if plan.shape[1] == self.action_dit.config.horizon:  # the flow loss needs the whole horizon's ground truth
             metrics["action_loss"] = self.action_loss(batch, features, generator)
+        sigma = self.feature_sigma()
+        if sigma is not None:  # where on the video schedule the features were read (the denoise-step ablation's rows)
+            metrics["feature_sigma"] = sigma
         self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
         return {"plan": plan, "features": features, **metrics}
 

@@ -130,8 +130,7 @@ class PlanningView:
         first = float(timestamps_us[0])
         grid = first + np.arange(np.ceil((timestamps_us[valid[0]] - first) / period_us - 1e-6),
                                  np.floor((timestamps_us[valid[-1]] - first) / period_us + 1e-6) + 1) * period_us  # fmt: skip
-        nearest = np.clip(np.searchsorted(timestamps_us, grid), 1, len(timestamps_us) - 1)
-        nearest = np.where(np.abs(grid - timestamps_us[nearest - 1]) <= np.abs(timestamps_us[nearest] - grid), nearest - 1, nearest)
+        nearest = nearest_frames(timestamps_us, grid, tolerance_us=np.inf)
         close = np.abs(timestamps_us[nearest] - grid) <= 0.25 * period_us
         return np.intersect1d(nearest[close], valid)
 

@@ -9,7 +9,10 @@ conditioning); the sampler never builds a model.
 
 Conditioning tokens (the encoded past frames) are marked by ``clean_mask``: they are shown to the
 denoiser with sigma 0, and reset to ``clean_latents`` before every step, after the hooks and at
-the end, so sampling returns them bit-exact.
+the end, so sampling returns them bit-exact. With ``conditioning_noise_scale`` c > 0 they are shown
+as ``clean + c s^2 eps`` instead (fresh eps each step, before the hooks; still labelled sigma 0), as
+diffusers' ``LTXConditionPipeline`` does with ``image_cond_noise_scale`` (0.15 there); the returned
+conditioning tokens stay the clean ones.
 
 The schedule is a :class:`~drivelaw.diffusion.schedules.FlowSchedule` (LTX-Video's, read from the
 model folder) or a :class:`~drivelaw.diffusion.schedules.LinearQuadraticSchedule` (the official
@@ -162,6 +165,7 @@ class FlowEulerSampler:
         clean_mask: Tensor | None = None,
         hooks: Sequence[StepHook] = (),
         generator: torch.Generator | None = None,
+        conditioning_noise_scale: float = 0.0,
     ) -> SampleResult:
         """Run the schedule in ``self.sigmas``.
 
@@ -172,18 +176,31 @@ class FlowEulerSampler:
                 ``clean_mask`` is given, the conditioning values are taken from ``latents``.
             clean_mask: bool ``(B, 1 or C, F, h, w)`` or ``(B, F, h, w)``, True on conditioning tokens.
             hooks: called in order before each step; each may return new latents.
-            generator: handed to hooks (for example for reinjection noise).
+            generator: handed to hooks (for example for reinjection noise); also draws the
+                conditioning noise.
+            conditioning_noise_scale: c >= 0: at step level s the conditioning tokens are
+                ``clean + c s^2 eps``, eps ~ N(0, 1) of ``latents``' shape drawn from ``generator``
+                at the start of each step (0: exactly clean, no draw).
         """
+        if conditioning_noise_scale < 0:
+            raise ValueError(f"conditioning_noise_scale must be >= 0, got {conditioning_noise_scale}")
         clean_mask = _normalize_clean_mask(clean_mask, latents)
         if clean_latents is not None and clean_mask is None:
             raise ValueError("clean_latents needs a clean_mask saying which tokens are conditioning")
         if clean_mask is not None and clean_latents is None:
             clean_latents = latents.clone()
 
-        def reset_clean(current: Tensor) -> Tensor:
+        def reset_clean(current: Tensor, conditioning: Tensor | None = None) -> Tensor:
             if clean_mask is None:
                 return current
-            return torch.where(clean_mask, clean_latents, current)
+            return torch.where(clean_mask, clean_latents if conditioning is None else conditioning, current)
+
+        def noised_conditioning(sigma: float) -> Tensor | None:
+            if clean_mask is None or conditioning_noise_scale == 0:
+                return None
+            noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+            # The noise shrinks with s^2, so the last steps see nearly clean conditioning.
+            return clean_latents + (conditioning_noise_scale * sigma**2) * noise
 
         evaluations = 0
 
@@ -197,6 +214,8 @@ class FlowEulerSampler:
         previous_velocity = None
         for index in range(self.num_steps):
             sigma, sigma_next = sigmas[index], sigmas[index + 1]
+            conditioning = noised_conditioning(sigma)  # None: the clean tokens
+            latents = reset_clean(latents, conditioning)
             state = StepState(
                 index=index,
                 num_steps=self.num_steps,
@@ -212,7 +231,7 @@ class FlowEulerSampler:
                 new_latents = hook(state)
                 if new_latents is not None:
                     state.latents = new_latents
-            latents = reset_clean(state.latents)
+            latents = reset_clean(state.latents, conditioning)
 
             token_sigma = _token_sigma(sigma, latents, clean_mask)  # (B, F, h, w)
             token_sigma_next = _token_sigma(sigma_next, latents, clean_mask)  # (B, F, h, w)
@@ -220,4 +239,4 @@ class FlowEulerSampler:
             latents = reset_clean(self.step(velocity, token_sigma, token_sigma_next, latents))
             previous_velocity = velocity
 
-        return SampleResult(latents=latents, velocities_evaluated=evaluations)
+        return SampleResult(latents=reset_clean(latents), velocities_evaluated=evaluations)

@@ -9,9 +9,13 @@ neither runs in the loop.
 
 Generation: Euler over ``sampling_steps`` on LTX-Video's schedule (read from the ``pretrained``
 folder's ``scheduler/``, LTX-Video 0.9.1's otherwise) with the conditioning tokens kept clean,
-optional classifier-free guidance, step hooks (``self.sampling_hooks``, where the
-``NoiseReinjection`` callback installs its hook) and hybrid decoding (``hybrid_t1``: the
-timestep-conditioned decoder takes the last step in pixel space, as LTX-Video's pipeline does).
+optional classifier-free guidance (against ``negative_prompt``, else the empty prompt), step hooks
+(``self.sampling_hooks``, where the ``NoiseReinjection`` callback installs its hook) and hybrid
+decoding (``hybrid_t1``: the timestep-conditioned decoder takes the last step in pixel space, as
+LTX-Video's pipeline does). The released DriveLaW-Video inference (diffusers' ``LTXConditionPipeline``)
+adds what ``conditioning_noise_scale``, ``anchor_frame``, ``rope_frame_position`` / ``rope_fps``,
+``prompt_tokens`` / ``prompt_mask_in_encoder`` and ``conditioning_latents`` switch on; all of them are
+off by default (``configs/official/video_predict.yaml`` sets the released values).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from drivelaw.checkpoint_files import checkpoint_file
+from drivelaw.diffusion.anchor import AnchorFrame, anchored
 from drivelaw.diffusion.flow import (
     add_noise,
     conditioning_frame_mask,
@@ -80,6 +85,14 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         max_nonfinite_steps: int = 10,
         training_noise: Literal["batch", "keyed"] = "batch",
         frozen_dtype: Literal["float32", "bfloat16"] = "float32",
+        negative_prompt: str | None = None,
+        conditioning_noise_scale: float = 0.0,
+        anchor_frame: bool = False,
+        rope_frame_position: Literal["last", "first"] = "last",
+        rope_fps: float | None = None,
+        prompt_tokens: int | None = None,
+        prompt_mask_in_encoder: bool = False,
+        conditioning_latents: Literal["mean", "sample"] = "mean",
     ) -> None:
         """
         Args:
@@ -107,7 +120,8 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
                 0.9.5's unshifted scheduler: 1, .998, .997, ..., half the steps above .975; never
                 shifted, so ``sampling_shift`` must be null). The exported pipeline's scheduler config
                 is the folder's either way.
-            guidance_scale: Classifier-free guidance scale (1: off).
+            guidance_scale: Classifier-free guidance scale s >= 0 at generation, v_u + s (v_c - v_u), where
+                v_u is the velocity for ``negative_prompt`` (1: off; the released inference: 3).
             hybrid_t1: Hybrid decoding's timestep: decode D(z_t1, t1) with the timestep-conditioned
                 decoder (LTX-Video 0.9.1's ``decode_timestep``: 0.05; null: plain decoding).
             hybrid_noise_scale: Noise mixed into the raw latents before that decode (LTX-Video 0.9.1's
@@ -122,6 +136,32 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             frozen_dtype: Dtype of the frozen VAE and T5 encoder (``bfloat16`` halves their memory on
                 the host and on every GPU; a VAE in another dtype makes other latents, so latent
                 shards written by the float32 VAE no longer match its fingerprint).
+            negative_prompt: The prompt that guidance steers away from, encoded by the same T5 path and
+                cached (null: the empty prompt, which ``prompt_dropout`` trains). Only with
+                ``guidance_scale`` != 1. The release guides against a negative prompt of its own
+                (``DriveLaW-Video/Infer/infer.py``, ``--negative_prompt``; not copied into drivelaw).
+            conditioning_noise_scale: At generation, show the conditioning tokens to the DiT as
+                clean + c s^2 eps at step level s (fresh eps per step, from the sampling generator), still
+                labelled sigma 0: diffusers' ``LTXConditionPipeline`` ``image_cond_noise_scale`` (0.15
+                there and in the release; 0: clean). The returned conditioning latents stay clean.
+            anchor_frame: At generation, add the last conditioning frame, encoded alone, as extra clean
+                tokens at pixel frame ``history_frames`` (the first generated frame's place), as the
+                released inference's "transition anchor" (an image condition at that frame index).
+                They take the conditioning noise too and are dropped from the output.
+            rope_frame_position: The pixel frame whose time RoPE gives each latent frame f: ``last``
+                (8f, the last frame it encodes: LTX's grid, ``LTXPipeline`` and the trainers, drivelaw's
+                and the release's) or ``first`` (max(0, 8f - 7): ``LTXConditionPipeline``, the released
+                inference). Training and generation both use it.
+            rope_fps: Frame rate (Hz) that RoPE's time coordinate divides by (null: the batch's fps, as
+                the trainers). The released inference runs at ``LTXConditionPipeline``'s default 25: its
+                ``infer.py`` passes ``--frame_rate`` (8) only to the mp4 writer.
+            prompt_tokens: Prompt length in T5 tokens (null: the preset's, 128 as diffusers'
+                ``LTXPipeline``; the release trains and infers with 256).
+            prompt_mask_in_encoder: Run T5 with the padding mask (``LTXConditionPipeline``, the released
+                inference) instead of unmasked over the padded ids (``LTXPipeline``, both trainers).
+            conditioning_latents: At generation, the conditioning frames' latents: the VAE posterior
+                ``mean`` or a ``sample`` drawn from the sampling generator (the released inference); needs
+                the batch's pixel frames.
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
@@ -136,11 +176,15 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"hybrid_t1 must be in (0, 1), got {hybrid_t1}")
         if hybrid_noise_scale is not None and not 0.0 <= hybrid_noise_scale < 1.0:
             raise ValueError(f"hybrid_noise_scale must be in [0, 1), got {hybrid_noise_scale}")
+        check_generation_options(
+            guidance_scale, negative_prompt, conditioning_noise_scale, rope_fps, prompt_tokens, rope_frame_position,
+            conditioning_latents,
+        )
         # An FSDP2 rank but 0 builds the DiT on the meta device; configure_model fills it from rank 0.
         dit_device = sharded_init_device()
         models = build_video_models(
             preset, pretrained, seed=seed, vae=resolve_vae(vae, preset), dit_device=dit_device,
-            frozen_dtype=frozen,
+            frozen_dtype=frozen, prompt_tokens=prompt_tokens, prompt_mask_in_encoder=prompt_mask_in_encoder,
         )
         self.vae, self.dit, self.text = models.vae, models.dit, models.text
         keep_out_of_state_dict(self, FROZEN_PREFIXES)
@@ -193,14 +237,29 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         """Latent frames that hold the conditioning frames (causal VAE: frame 0, then groups of 8)."""
         return self.vae.latent_frames(self.hparams.history_frames)
 
+    def rope_frame_positions(self, latent_frames: int, device: torch.device) -> torch.Tensor | None:
+        """``(F,)`` pixel frame of each latent frame for RoPE, or None for LTX's own grid (8f)."""
+        if self.hparams.rope_frame_position == "last":
+            return None
+        stride = self.vae.temporal_compression
+        return (torch.arange(latent_frames, device=device, dtype=torch.float32) * stride - (stride - 1)).clamp(min=0)
+
+    def rope_fps(self, batch: dict) -> float:
+        """The frame rate RoPE's time coordinate divides by (``rope_fps``, else the batch's)."""
+        return self.hparams.rope_fps or self.batch_fps(batch)
+
     # -- inputs --------------------------------------------------------------------------------
 
     def encode_batch(
-        self, batch: dict, drop_prompts: bool = False, draws: KeyedDraws | None = None
+        self, batch: dict, drop_prompts: bool = False, draws: KeyedDraws | None = None, posterior: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(latents (B, C, F, h, w), prompt embeds (B, L, D), prompt mask (B, L)) from raw or cached inputs;
-        ``draws`` (keyed training noise) decides the prompt dropout per sample."""
-        latents = batch["latents"] if "latents" in batch else self.vae.encode(batch["video"])
+        ``draws`` (keyed training noise) decides the prompt dropout per sample; ``posterior``: encode the
+        frames to a posterior sample drawn from it (else the mean, or the cached latents)."""
+        if posterior is not None:
+            latents = self.vae.encode(self.pixel_frames(batch, "conditioning_latents: sample"), generator=posterior)
+        else:
+            latents = batch["latents"] if "latents" in batch else self.vae.encode(batch["video"])
         if "prompt_embeds" in batch:
             embeds, mask = batch["prompt_embeds"], batch["prompt_mask"]
         else:
@@ -235,7 +294,8 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         sigma, loss_mask = sample_token_sigmas(token_shape, self.history_latent_frames, device=latents.device, uniform=uniform)
         noise = draw_randn(latents.shape, "noise", draws, generator, latents.device, latents.dtype)
         noisy = add_noise(latents, noise, sigma)
-        velocity = self.dit(noisy, sigma.to(latents.dtype), embeds, mask, self.batch_fps(batch))
+        positions = self.rope_frame_positions(frames, latents.device)
+        velocity = self.dit(noisy, sigma.to(latents.dtype), embeds, mask, self.rope_fps(batch), frame_positions=positions)
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -293,19 +353,32 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         ``decode``, ``video`` ``(B, 3, T, H, W)`` in [-1, 1] whose first ``history_frames`` frames are
         the decoded conditioning frames.
         """
-        latents, embeds, mask = self.encode_batch(batch)
+        sample = self.hparams.conditioning_latents == "sample"
+        latents, embeds, mask = self.encode_batch(batch, posterior=(generator or torch.default_generator) if sample else None)
         batch_size, _, frames, height, width = latents.shape
-        fps = self.batch_fps(batch)
+        fps = self.rope_fps(batch)
         clean_mask = conditioning_frame_mask((batch_size, frames, height, width), self.history_latent_frames, latents.device)
+        positions = self.rope_frame_positions(frames, latents.device)
+        noise_scale = self.hparams.conditioning_noise_scale
+        anchor = None
+        if self.hparams.anchor_frame:
+            anchor = AnchorFrame(self.anchor_latents(batch, generator), self.hparams.history_frames, noise_scale, generator)
+            if positions is None:  # LTX's own grid, written out: the anchor needs a place of its own
+                positions = torch.arange(frames, device=latents.device, dtype=torch.float32) * self.vae.temporal_compression
         dit = self.sampling_dit
 
         def denoise_with(prompt_embeds, prompt_mask):
-            return lambda x, sigma: dit(x, sigma.to(x.dtype), prompt_embeds, prompt_mask, fps)
+            def denoise(x, sigma, frame_positions=positions):
+                return dit(x, sigma.to(x.dtype), prompt_embeds, prompt_mask, fps, frame_positions=frame_positions)
+
+            return denoise if anchor is None else anchored(denoise, anchor, positions)
 
         denoise = denoise_with(embeds, mask)
         if self.hparams.guidance_scale != 1.0:
-            empty_embeds, empty_mask = self.text([""] * batch_size)
-            denoise = guided(denoise, denoise_with(empty_embeds.to(embeds.dtype), empty_mask), self.hparams.guidance_scale)
+            # The text encoder caches each prompt: the negative one runs through T5 once.
+            negative = self.hparams.negative_prompt or ""
+            negative_embeds, negative_mask = self.text([negative] * batch_size)
+            denoise = guided(denoise, denoise_with(negative_embeds.to(embeds.dtype), negative_mask), self.hparams.guidance_scale)
         self.sampler.set_timesteps(
             steps or self.hparams.sampling_steps, num_tokens=frames * height * width, shift=self.hparams.sampling_shift
         )
@@ -317,11 +390,28 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             clean_mask=clean_mask,
             hooks=self.sampling_hooks if hooks is None else hooks,
             generator=generator,
+            conditioning_noise_scale=noise_scale,
         )
         out = {"latents": result.latents, "dit_calls": result.velocities_evaluated}
         if decode:
             out["video"] = self.decode(result.latents, generator)
         return out
+
+    def pixel_frames(self, batch: dict, option: str) -> torch.Tensor:
+        """The batch's frames ``(B, 3, T, H, W)``; an option that re-encodes them needs them."""
+        if "video" not in batch:
+            raise ValueError(
+                f"{option} encodes the conditioning frames itself, and this batch holds only cached latents; "
+                "generate from clip shards (VideoClipDataModule), or turn the option off"
+            )
+        return batch["video"]
+
+    def anchor_latents(self, batch: dict, generator: torch.Generator | None) -> torch.Tensor:
+        """The last conditioning frame encoded alone: ``(B, C, 1, h, w)``, at pixel frame ``history_frames``."""
+        last = self.hparams.history_frames - 1
+        video = self.pixel_frames(batch, "anchor_frame")[:, :, last : last + 1]  # (B, 3, 1, H, W)
+        sample = self.hparams.conditioning_latents == "sample"
+        return self.vae.encode(video, generator=(generator or torch.default_generator) if sample else None).to(self.dtype)
 
     def decode(self, latents: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Normalized latents -> frames ``(B, 3, T, H, W)`` in [-1, 1], with hybrid decoding if set."""
@@ -348,6 +438,35 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         # The VAE and T5 are out of the state dict (keep_out_of_state_dict); the VAE is named here.
         super().on_save_checkpoint(checkpoint)  # the non-finite step counts
         checkpoint["drivelaw"] = {"vae_fingerprint": model_fingerprint(self.vae)}
+
+
+def check_generation_options(
+    guidance_scale: float,
+    negative_prompt: str | None,
+    conditioning_noise_scale: float,
+    rope_fps: float | None,
+    prompt_tokens: int | None,
+    rope_frame_position: str,
+    conditioning_latents: str,
+) -> None:
+    """Refuse generation settings that would be ignored or make no sense, naming the fix."""
+    if guidance_scale < 0:
+        raise ValueError(f"guidance_scale must be >= 0 (1: off; the released inference: 3), got {guidance_scale}")
+    if negative_prompt is not None and guidance_scale == 1.0:
+        raise ValueError(
+            f"negative_prompt {negative_prompt[:40]!r} is used only by classifier-free guidance, which guidance_scale: 1 "
+            "turns off; set model.init_args.guidance_scale (the released inference: 3) or negative_prompt: null"
+        )
+    if conditioning_noise_scale < 0:
+        raise ValueError(f"conditioning_noise_scale must be >= 0 (0: clean; the released inference: 0.15), got {conditioning_noise_scale}")
+    if rope_fps is not None and rope_fps <= 0:
+        raise ValueError(f"rope_fps must be > 0 Hz (null: the batch's fps; the released inference: 25), got {rope_fps}")
+    if prompt_tokens is not None and prompt_tokens < 1:
+        raise ValueError(f"prompt_tokens must be >= 1 (null: the preset's; the release: 256), got {prompt_tokens}")
+    if rope_frame_position not in ("last", "first"):
+        raise ValueError(f"rope_frame_position must be 'last' or 'first', got {rope_frame_position!r}")
+    if conditioning_latents not in ("mean", "sample"):
+        raise ValueError(f"conditioning_latents must be 'mean' or 'sample', got {conditioning_latents!r}")
 
 
 def checkpoint_path_or_none(value: str | None, parameter: str) -> str | None:

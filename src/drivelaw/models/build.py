@@ -15,7 +15,7 @@ stage-0 export) replaces the VAE of the preset or of the pretrained folder.
 from __future__ import annotations
 
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -148,8 +148,11 @@ def _dtype_argument() -> str:
     return "dtype" if Version(transformers.__version__) >= Version("4.56") else "torch_dtype"
 
 
-def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None, dtype: torch.dtype | None = None) -> PromptEncoder:
-    """The T5 encoder of ``pretrained`` (read in ``dtype``), else random ``preset`` weights (cast to it)."""
+def build_text_encoder(
+    preset: VideoModelPreset, pretrained: str | None = None, dtype: torch.dtype | None = None, mask_in_encoder: bool = False
+) -> PromptEncoder:
+    """The T5 encoder of ``pretrained`` (read in ``dtype``), else random ``preset`` weights (cast to it);
+    prompts padded to ``preset.max_prompt_tokens`` (``mask_in_encoder``: see :class:`PromptEncoder`)."""
     from transformers import AutoTokenizer, T5Config, T5EncoderModel
 
     if pretrained:
@@ -162,7 +165,7 @@ def build_text_encoder(preset: VideoModelPreset, pretrained: str | None = None, 
         config = T5Config(vocab_size=len(tokenizer), pad_token_id=tokenizer.pad_token_id, eos_token_id=tokenizer.eos_token_id, **preset.text_encoder)
         encoder = T5EncoderModel(config)
         encoder = encoder if dtype is None else encoder.to(dtype)
-    return PromptEncoder(encoder, tokenizer, max_tokens=preset.max_prompt_tokens)
+    return PromptEncoder(encoder, tokenizer, max_tokens=preset.max_prompt_tokens, mask_in_encoder=mask_in_encoder)
 
 
 def build_video_models(
@@ -172,15 +175,20 @@ def build_video_models(
     vae: str | Path | None = None,
     dit_device: torch.device | None = None,
     frozen_dtype: torch.dtype | None = None,
+    prompt_tokens: int | None = None,
+    prompt_mask_in_encoder: bool = False,
 ) -> VideoModels:
     """The VAE, Video DiT and prompt encoder: random ``preset`` weights (seeded) or ``pretrained``;
-    ``vae`` (a diffusers VAE folder) replaces the VAE. ``dit_device: meta`` builds the Video DiT's
+    ``vae`` (a diffusers VAE folder) replaces the VAE. ``prompt_tokens`` replaces the preset's prompt
+    length (null: keep it); ``prompt_mask_in_encoder`` runs T5 with the padding mask. ``dit_device: meta`` builds the Video DiT's
     structure only (:func:`build_dit`); the other two are built as usual, in ``frozen_dtype`` when
     given (they stay frozen; their outputs are float32 whatever it is).
 
     The prompt encoder draws from its own seeded stream, so building the DiT on the meta device
     (which draws nothing) leaves its random weights those of every other rank."""
     spec = video_preset(preset)
+    if prompt_tokens is not None:
+        spec = replace(spec, max_prompt_tokens=prompt_tokens)
     if pretrained:
         check_pretrained_folder(pretrained)
     with torch.random.fork_rng(enabled=seed is not None):
@@ -191,7 +199,7 @@ def build_video_models(
     with torch.random.fork_rng(enabled=seed is not None):
         if seed is not None:
             torch.manual_seed(seed)
-        text = build_text_encoder(spec, pretrained, frozen_dtype)
+        text = build_text_encoder(spec, pretrained, frozen_dtype, mask_in_encoder=prompt_mask_in_encoder)
     if dit.transformer.config.in_channels != autoencoder.latent_channels:
         raise ValueError(
             f"the transformer takes {dit.transformer.config.in_channels} latent channels, the VAE makes "

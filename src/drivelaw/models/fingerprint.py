@@ -65,6 +65,8 @@ def fingerprint_config(module: nn.Module) -> dict:
             **_clean_config(module.encoder.config),
             "max_tokens": module.max_tokens,
             "tokenizer_vocab": hashlib.sha256(json.dumps(vocab).encode()).hexdigest(),
+            # Only when set, so that the fingerprints of caches written before the option stay as they were.
+            **({"mask_in_encoder": True} if module.mask_in_encoder else {}),
         }
     config = getattr(module, "config", None)
     return {"class": type(module).__name__, **(_clean_config(config) if config is not None else {})}

@@ -46,10 +46,20 @@ def prompt_tokenizer():
 
 
 class PromptEncoder(nn.Module):
-    """Frozen T5 encoder: prompts -> ``(embeds (B, L, D), mask (B, L))`` padded to ``max_tokens``."""
+    """Frozen T5 encoder: prompts -> ``(embeds (B, L, D), mask (B, L))`` padded to ``max_tokens``.
 
-    def __init__(self, encoder: nn.Module, tokenizer, max_tokens: int = 128, cache_size: int = 4096) -> None:
+    ``mask_in_encoder``: T5 runs with the padding mask (diffusers' ``LTXConditionPipeline``, which the
+    released DriveLaW-Video inference uses) instead of over the padded ids unmasked (``LTXPipeline`` and
+    the LTX trainers). Unmasked, the real tokens' states depend on the padding length too.
+    """
+
+    def __init__(
+        self, encoder: nn.Module, tokenizer, max_tokens: int = 128, cache_size: int = 4096, mask_in_encoder: bool = False
+    ) -> None:
         super().__init__()
+        if max_tokens < 1:
+            raise ValueError(f"max_tokens (the prompt length in tokens) must be >= 1, got {max_tokens}")
+        self.mask_in_encoder = mask_in_encoder
         self.encoder = encoder
         self.encoder.requires_grad_(False)
         self.encoder.eval()
@@ -93,7 +103,7 @@ class PromptEncoder(nn.Module):
 
     def _run(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         self.warn_if_truncated(texts)
-        return self.encode(texts)
+        return self.encode(texts, mask_in_encoder=self.mask_in_encoder)
 
     @torch.no_grad()
     def forward(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -3,7 +3,8 @@
 The wrapper only serializes latents to tokens (1x1x1 patches: token order frame, row, column)
 and back, converts per-token noise levels to LTX's timestep scale (sigma x 1000), and sets RoPE's
 fractional coordinates from the frame rate and the VAE's compression (LTX's
-``rope_interpolation_scale``). Per-block features are read with forward hooks on
+``rope_interpolation_scale``: latent frame f at pixel frame 8f; or, with ``frame_positions``, each
+latent frame at a pixel frame of the caller's choice, given to diffusers as ``video_coords``). Per-block features are read with forward hooks on
 ``transformer.transformer_blocks[i]``, which return plain ``(B, N, D)`` tensors.
 """
 
@@ -65,6 +66,7 @@ class VideoDiT(nn.Module):
         prompt_embeds: torch.Tensor,
         prompt_mask: torch.Tensor,
         fps: float,
+        frame_positions: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predict the velocity.
 
@@ -74,6 +76,8 @@ class VideoDiT(nn.Module):
             prompt_embeds: text-encoder states ``(B, L, D_text)``.
             prompt_mask: ``(B, L)``, 1 for real tokens.
             fps: frame rate of the pixel video (Hz), for RoPE's temporal coordinates.
+            frame_positions: ``(F,)`` pixel-frame index of each latent frame for RoPE (time
+                coordinate ``position / fps`` seconds); None: ``temporal_compression x f``, LTX's grid.
 
         Returns:
             velocity ``(B, C, F, h, w)``.
@@ -84,6 +88,9 @@ class VideoDiT(nn.Module):
         # float32: bf16 would round 998.3 to 1000 (diffusers' sinusoidal embedding computes in float32).
         timestep = sigma.reshape(batch, -1).float() * TIMESTEP_SCALE  # (B, N)
         rope_scale = (self.temporal_compression / fps, self.spatial_compression, self.spatial_compression)
+        video_coords = None
+        if frame_positions is not None:
+            video_coords = self.video_coords(frame_positions, batch, height, width, fps, latents.device)
         out = self.transformer(
             hidden_states=tokens,
             encoder_hidden_states=prompt_embeds.to(tokens.dtype),
@@ -93,6 +100,20 @@ class VideoDiT(nn.Module):
             height=height,
             width=width,
             rope_interpolation_scale=rope_scale,
+            video_coords=video_coords,
             return_dict=False,
         )[0]  # (B, N, C)
         return tokens_to_latents(out, frames, height, width).contiguous()  # not a view: FSDP2 hooks its backward on the output
+
+    def video_coords(
+        self, frame_positions: torch.Tensor, batch: int, height: int, width: int, fps: float, device: torch.device
+    ) -> torch.Tensor:
+        """diffusers' ``video_coords`` ``(B, 3, F*h*w)``: seconds, pixel row, pixel column of every token
+        (the transformer divides them by its base sizes, as it does LTX's own grid)."""
+        if frame_positions.ndim != 1:
+            raise ValueError(f"frame_positions must be (F,), one pixel frame per latent frame; got {tuple(frame_positions.shape)}")
+        seconds = frame_positions.to(device=device, dtype=torch.float32) / fps  # (F,)
+        rows = torch.arange(height, dtype=torch.float32, device=device) * self.spatial_compression
+        cols = torch.arange(width, dtype=torch.float32, device=device) * self.spatial_compression
+        grid = torch.stack(torch.meshgrid(seconds, rows, cols, indexing="ij"))  # (3, F, h, w), token order f, row, col
+        return grid.flatten(1).unsqueeze(0).expand(batch, -1, -1)  # (B, 3, N)

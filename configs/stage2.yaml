@@ -83,6 +83,14 @@ model:
         total_iters: 30000
     gradient_checkpointing: true
     sampling_steps: 30
+    # Guidance, conditioning noise, the anchor frame, the prompt length: the paper gives none of them,
+    # and these stay at drivelaw's defaults (no guidance, clean conditioning, no anchor, the preset's
+    # 128 tokens) rather than the release's (guidance 3 against a negative prompt, noise 0.15, the
+    # anchor, 256 tokens, RoPE at 25 fps: configs/official/video_predict.yaml; README, "Official
+    # weights"), because configs/tiny.yaml, which overlays every stage with shared fields only, could
+    # not switch them off for the README main job, whose tiny DiT never learned an unconditional
+    # branch (prompt_dropout 0; the release leans on LTX-Video's pretraining for it). Turn them on
+    # per run: --model.init_args.guidance_scale 3 --model.init_args.negative_prompt "...", etc.
     # Hybrid decoding as the paper writes it (sec. 3.2): z_t1 = (1 - t1) z0 + t1 eps, decoded at
     # D(z_t1, t1); hybrid_noise_scale stays null (= t1). t1 0.05 is LTX-Video 0.9.1's decode_timestep.
     # Not LTX's decode_noise_scale 0.025: the released code does not use it for this. Its video

@@ -217,3 +217,23 @@ def test_the_official_stage3_recipe_has_no_video_loss_and_decodes_no_future_fram
     config = parse(CONFIGS / "stage3.yaml", CONFIGS / "ablations" / "video_mode_official.yaml")
     model, data = config["model"]["init_args"], config["data"]["init_args"]
     assert (model["video_mode"], model["video_loss_weight"], data["with_future_frames"]) == ("joint", 0.0, False)
+
+
+def test_the_official_video_recipe_states_the_condition_pipelines_defaults():
+    """infer.py passes none of these, so LTXConditionPipeline's own defaults are the released values."""
+    import inspect
+
+    from diffusers import LTXConditionPipeline
+
+    defaults = {k: p.default for k, p in inspect.signature(LTXConditionPipeline.__call__).parameters.items()}
+    config = parse(CONFIGS / "stage2.yaml", CONFIGS / "official" / "video_predict.yaml")
+    model, data = config["model"]["init_args"], config["data"]["init_args"]
+    assert model["guidance_scale"] == defaults["guidance_scale"] == 3
+    assert model["conditioning_noise_scale"] == defaults["image_cond_noise_scale"] == 0.15
+    assert model["rope_fps"] == defaults["frame_rate"] == 25
+    assert model["prompt_tokens"] == defaults["max_sequence_length"] == 256
+    assert model["hybrid_t1"] is None and defaults["decode_timestep"] == 0.0
+    assert (model["anchor_frame"], model["rope_frame_position"], model["sampling_schedule"]) == (True, "first", "linear_quadratic")
+    assert (data["num_frames"], data["width"], data["height"], data["history_frames"]) == (33, 1280, 704, 9)
+    reinjection = [c for c in config["trainer"]["callbacks"] if c["class_path"].endswith("NoiseReinjection")][-1]["init_args"]
+    assert (reinjection["strength"], reinjection["steps"], reinjection["x0_estimate"]) == (0.3, 3, "official")

@@ -47,8 +47,8 @@ def guided_model():
 
 def test_guidance_uses_the_negative_prompts_embedding_and_combines_as_cfg(guided_model):
     model, batch = guided_model, one_clip()
-    clean = model.vae.encode(batch.pop("video"))
-    batch["latents"] = clean
+    del batch["video"]
+    batch["latents"] = clean = torch.randn(1, 64, 3, 2, 4, generator=torch.Generator().manual_seed(4))  # as cached
     model.dit.calls.clear()
     out = model.generate(batch, decode=False, generator=torch.Generator().manual_seed(3))
     calls = model.text.encoder_calls
@@ -110,23 +110,25 @@ def test_the_anchor_frame_is_an_extra_clean_noised_frame_at_its_pixel_position()
     assert positions.tolist() == [0.0, 1.0, 9.0, 9.0]
 
 
-def test_official_settings_reach_the_dit_in_one_generation():
+def test_posterior_samples_conditioning_noise_and_anchor_reach_the_dit_in_one_generation():
     model = VideoWorldModel(
-        preset="tiny", history_frames=9, sampling_steps=1, guidance_scale=3.0, negative_prompt=NEGATIVE,
-        conditioning_noise_scale=0.15, anchor_frame=True, rope_frame_position="first", rope_fps=25.0,
-        prompt_tokens=64, prompt_mask_in_encoder=True, conditioning_latents="sample",
+        preset="tiny", history_frames=9, sampling_steps=1, conditioning_noise_scale=0.15, anchor_frame=True,
+        rope_frame_position="first", rope_fps=25.0, prompt_tokens=64, prompt_mask_in_encoder=True, conditioning_latents="sample",
     ).eval()
     model.dit = RecordingDiT(model.dit)
-    out = model.generate(one_clip(), decode=False, generator=torch.Generator().manual_seed(0))
+    batch = one_clip()
+    out = model.generate(batch, decode=False, generator=torch.Generator().manual_seed(0))
+    (call,) = model.dit.calls
     assert out["latents"].shape == (1, 64, 3, 2, 4) and out["dit_calls"] == 1
-    assert len(model.dit.calls) == 2  # the negative prompt's pass and the prompt's
-    call = model.dit.calls[0]
     assert call["fps"] == 25.0 and call["frames"] == 4  # 3 latent frames + the anchor
     assert call["positions"].tolist() == [0.0, 1.0, 9.0, 9.0]  # max(0, 8f - 7), then the anchor at frame 9
     assert call["embeds"].shape[1] == 64
+    # The posterior sample is generate's first draw from its generator, and comes back clean.
+    sample = model.vae.encode(batch["video"], generator=torch.Generator().manual_seed(0))[:, :, :2]
+    assert torch.equal(out["latents"][:, :, :2], sample)
+    cached = {"latents": out["latents"], "prompt": batch["prompt"], "key": ["k"], "fps": 8.0}
     with pytest.raises(ValueError, match="conditioning_latents: sample encodes the conditioning frames itself"):
-        model.generate({"latents": out["latents"], "prompt_embeds": call["embeds"][:1], "prompt_mask": torch.ones(1, 64),
-                        "prompt": ["x"], "key": ["k"], "fps": 8.0}, decode=False)
+        model.generate(cached, decode=False)
 
 
 def test_t5_with_the_padding_mask_makes_the_prompt_length_matter_only_by_truncation(guided_model):
@@ -166,3 +168,38 @@ def test_dit_frame_positions_on_ltx_grid_equal_ltx_own_coordinates(guided_model)
 def test_bad_generation_values_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         VideoWorldModel(preset="tiny", **kwargs)
+
+
+def test_generation_matches_ltx_condition_pipeline_as_the_release_calls_it(monkeypatch):
+    """infer.py's call on tiny random parts: 9 history frames at index 0 plus the last one as an image at
+    index 9, guidance 3 against a negative prompt, 256 tokens with T5 masked, frame_rate 25, linear-quadratic
+    levels, latents out. Not compared here: the posterior draws and the conditioning noise (their random
+    draws come in another order; both are tested above), so the pipeline encodes the posterior mean."""
+    import numpy as np
+    from diffusers import FlowMatchEulerDiscreteScheduler, LTXConditionPipeline
+    from diffusers.pipelines.ltx import pipeline_ltx_condition
+    from diffusers.pipelines.ltx.pipeline_ltx_condition import LTXVideoCondition
+    from PIL import Image
+
+    model = VideoWorldModel(
+        preset="tiny", history_frames=9, sampling_steps=2, sampling_schedule="linear_quadratic", guidance_scale=3.0,
+        negative_prompt=NEGATIVE, anchor_frame=True, rope_frame_position="first", rope_fps=25.0, prompt_tokens=256,
+        prompt_mask_in_encoder=True, seed=5,
+    ).eval()
+    pixels = np.random.default_rng(0).integers(0, 256, (17, 32, 64, 3), dtype=np.uint8)  # exact in PIL and as floats
+    batch = {"video": torch.from_numpy(pixels).permute(3, 0, 1, 2)[None].float() / 127.5 - 1, "prompt": ["turning left"],
+             "key": ["k"], "fps": 8.0}
+    ours = model.generate(batch, decode=False, generator=torch.Generator().manual_seed(2))["latents"]
+
+    monkeypatch.setattr(pipeline_ltx_condition, "retrieve_latents", lambda encoded, generator=None: encoded.latent_dist.mode())
+    pipeline = LTXConditionPipeline(
+        scheduler=FlowMatchEulerDiscreteScheduler(), vae=model.vae.vae, text_encoder=model.text.encoder,
+        tokenizer=model.text.tokenizer, transformer=model.dit.transformer,
+    )
+    frames = [Image.fromarray(frame) for frame in pixels[:9]]
+    theirs = pipeline(
+        conditions=[LTXVideoCondition(video=frames, frame_index=0), LTXVideoCondition(image=frames[-1], frame_index=9)],
+        prompt="turning left", negative_prompt=NEGATIVE, height=32, width=64, num_frames=17, num_inference_steps=2,
+        image_cond_noise_scale=0.0, generator=torch.Generator().manual_seed(2), output_type="latent",
+    ).frames  # (1, C, F, h, w); guidance 3, frame_rate 25, 256 tokens: the pipeline's defaults
+    torch.testing.assert_close(ours, theirs, atol=2e-5, rtol=1e-5)

@@ -5,6 +5,7 @@ Plain torch, no Lightning. One convention throughout (details in ``flow.py``):
 ``v = eps - x0``; latents are ``(B, C, F, h, w)`` and noise levels are per token ``(B, F, h, w)``.
 """
 
+from drivelaw.diffusion.anchor import AnchorFrame, anchored
 from drivelaw.diffusion.flow import (
     TokenSigmas,
     add_noise,
@@ -29,6 +30,7 @@ from drivelaw.diffusion.schedules import (
 
 __all__ = [
     "LTX_VIDEO_091",
+    "AnchorFrame",
     "PLAIN",
     "FlowEulerSampler",
     "FlowSchedule",
@@ -38,6 +40,7 @@ __all__ = [
     "StepState",
     "TokenSigmas",
     "add_noise",
+    "anchored",
     "conditioning_frame_mask",
     "expand_sigma",
     "flow_matching_loss",

@@ -90,6 +90,10 @@ model:
     # arguments, so decode_timestep 0.0 and noise = timestep = 0; only DriveLaW-Act's video
     # previews (runner/ge_inferencer.py, ge_trainer.py) pass decode_timestep 0.03 with noise 0.025.
     hybrid_t1: 0.05
+    # Generation (predict, test metrics, FVDLogger, reinjection's decodes) encodes and decodes with
+    # diffusers' VAE tiling, as the released video inference (DriveLaW-Video/Infer/infer.py:
+    # pipe.vae.enable_tiling()); 1280x704: three tiles across, two down. Training losses encode untiled (as preprocess).
+    vae_tiling: true
 data:
   class_path: drivelaw.data.VideoClipDataModule
   init_args:

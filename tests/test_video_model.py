@@ -109,6 +109,38 @@ def test_hybrid_decoding_is_refused_without_a_timestep_conditioned_vae(tmp_path)
         plain.vae.decode(plain.vae.encode(video_batch(batch_size=1)["video"]), timestep=0.05)
 
 
+def test_tiled_vae_matches_untiled_away_from_the_tile_overlap(model):
+    """A frame wider than diffusers' 512-pixel tile: tiled and untiled agree outside the 448-512 overlap
+    (exactly) and closely inside it; the VAE's own setting comes back after the block."""
+    vae = model.vae
+    coarse = torch.rand(1, 3, 1, 1, 40, generator=torch.Generator().manual_seed(0))
+    video = torch.nn.functional.interpolate(coarse, size=(1, 16, 640), mode="trilinear") * 2 - 1  # (1, 3, 1, 16, 640)
+    latents = vae.encode(video)
+    decode = lambda: vae.decode(latents, timestep=0.05, generator=torch.Generator().manual_seed(1))  # noqa: E731
+    plain = decode()
+    with vae.tiled():
+        assert vae.vae.use_tiling
+        tiled, tiled_latents = decode(), vae.encode(video)
+    assert not vae.vae.use_tiling
+    assert tiled.shape == plain.shape == video.shape and tiled_latents.shape == latents.shape == (1, 64, 1, 1, 40)
+    far = torch.cat([torch.arange(0, 300), torch.arange(560, 640)])  # pixel columns away from the overlap
+    torch.testing.assert_close(tiled[..., far], plain[..., far], rtol=0, atol=1e-5)
+    assert (tiled - plain).abs().max() > 1e-3  # the tiles did run
+    assert (tiled - plain).pow(2).mean().sqrt() < 0.1 * plain.std()
+    assert (tiled_latents - latents).pow(2).mean().sqrt() < 0.1 * latents.std()
+
+
+def test_vae_tiling_is_on_while_generating_and_off_for_the_loss():
+    model = VideoWorldModel(preset="tiny", history_frames=1, sampling_steps=1, vae_tiling=True).eval()
+    seen = []
+    for part in (model.vae.vae.encoder, model.vae.vae.decoder):
+        part.register_forward_pre_hook(lambda module, _: seen.append((module is model.vae.vae.encoder, model.vae.vae.use_tiling)))
+    batch = video_batch(batch_size=1, frames=9, height=32, width=64)
+    model.generate(batch, generator=torch.Generator().manual_seed(0))
+    model.flow_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert seen == [(True, True), (False, True), (True, False)] and not model.vae.vae.use_tiling
+
+
 @pytest.mark.parametrize("x0_from, extra_calls", [("extra_pass", 3), ("previous_step", 1)])
 def test_noise_reinjection_callback_installs_a_hook_that_costs_what_it_says(x0_from, extra_calls):
     model = tiny_model().eval()

@@ -80,6 +80,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         max_nonfinite_steps: int = 10,
         training_noise: Literal["batch", "keyed"] = "batch",
         frozen_dtype: Literal["float32", "bfloat16"] = "float32",
+        vae_tiling: bool = False,
     ) -> None:
         """
         Args:
@@ -122,6 +123,12 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             frozen_dtype: Dtype of the frozen VAE and T5 encoder (``bfloat16`` halves their memory on
                 the host and on every GPU; a VAE in another dtype makes other latents, so latent
                 shards written by the float32 VAE no longer match its fingerprint).
+            vae_tiling: Generation (``generate``: ``drivelaw predict``, the video metrics, W&B clips, noise
+                reinjection's decodes) encodes and decodes with diffusers' spatial VAE tiling
+                (:meth:`~drivelaw.models.vae.VideoVAE.tiled`: 512-pixel tiles, blended), as the released
+                video inference does (``pipe.vae.enable_tiling()``); training and validation losses
+                encode untiled, as ``drivelaw preprocess`` does, so in-loop and cached latents agree.
+                Frames within one tile are unaffected (the tiny preset).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
@@ -293,6 +300,10 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         ``decode``, ``video`` ``(B, 3, T, H, W)`` in [-1, 1] whose first ``history_frames`` frames are
         the decoded conditioning frames.
         """
+        with self.vae.tiled(self.hparams.vae_tiling):
+            return self._generate(batch, steps, hooks, generator, decode)
+
+    def _generate(self, batch, steps, hooks, generator, decode) -> dict:
         latents, embeds, mask = self.encode_batch(batch)
         batch_size, _, frames, height, width = latents.shape
         fps = self.batch_fps(batch)

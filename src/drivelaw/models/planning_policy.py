@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping, Sequence
-from contextlib import contextmanager
 from dataclasses import replace
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from torch import nn
@@ -31,6 +30,9 @@ from drivelaw.models.official_action import (
     official_sample,
 )
 from drivelaw.models.trajectory_norm import TrajectoryNormalizer
+
+if TYPE_CHECKING:
+    from drivelaw.models.vae import VideoVAE
 
 ActionArch = Literal["paper", "official"]
 """``paper``: drivelaw's :class:`~drivelaw.models.action_dit.ActionDiT` as the paper describes it;
@@ -375,15 +377,8 @@ def official_prompt_embeds(text: nn.Module, prompts: list[str], max_length: int 
     return text.encode(prompts, max_tokens=max_length, mask_in_encoder=True)
 
 
-@contextmanager
-def official_vae_tiling(vae: nn.Module):
+def official_vae_tiling(vae: VideoVAE):
     """diffusers' VAE tiling (its default tiles) on inside the block, as the official agent sets it
-    (``pipe.vae.enable_tiling()``); the VAE's own setting afterwards. Frames up to the tile size (512
-    pixels) encode the same either way; at 1344 x 768 the latents differ."""
-    autoencoder = vae.vae
-    before = autoencoder.use_tiling
-    autoencoder.enable_tiling()
-    try:
-        yield
-    finally:
-        autoencoder.use_tiling = before
+    (``pipe.vae.enable_tiling()``); the VAE's own setting afterwards (:meth:`VideoVAE.tiled`). Frames up
+    to the tile size (512 pixels) encode the same either way; at 1344 x 768 the latents differ."""
+    return vae.tiled()

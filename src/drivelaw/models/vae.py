@@ -9,6 +9,9 @@ encodes pixel frame 0, latent frame j >= 1 pixel frames 8(j-1)+1 .. 8j.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from diffusers import AutoencoderKLLTXVideo
 from torch import nn
@@ -50,6 +53,27 @@ class VideoVAE(nn.Module):
 
     def pixel_frames(self, latent_frames: int) -> int:
         return 1 + (latent_frames - 1) * self.temporal_compression
+
+    # -- memory ----------------------------------------------------------------------------------
+
+    @contextmanager
+    def tiled(self, enabled: bool = True) -> Iterator[None]:
+        """diffusers' spatial tiling on inside the block when ``enabled``; the VAE's own setting after.
+
+        Frames wider or taller than diffusers' tile (512 pixels, stride 448: 16 latent tokens, 14 apart
+        at 32x) are encoded and decoded tile by tile, all frames and clips of the batch at once, and
+        blended over the 64-pixel overlaps: outside the overlaps the result is the untiled one. The
+        peak activation shrinks with the tile (1280x704: six 512x512 tiles). diffusers'
+        ``enable_slicing`` is not offered: in 0.43 it breaks every timestep-conditioned decode of more
+        than one clip (``decode(z, temb)`` unpacks ``(z.split(1), temb.split(1))`` as pairs).
+        """
+        before = self.vae.use_tiling
+        if enabled:
+            self.vae.enable_tiling()
+        try:
+            yield
+        finally:
+            self.vae.use_tiling = before
 
     # -- encode / decode -------------------------------------------------------------------------
 

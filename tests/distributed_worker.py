@@ -23,6 +23,7 @@ from drivelaw.distributed import (
     sharded_build,
     sharded_init_device,
 )
+from drivelaw.lit.vae import vae_fsdp_units
 from drivelaw.models.action_dit import build_action_dit
 from drivelaw.models.build import build_dit, build_video_models
 from drivelaw.models.presets import video_preset
@@ -144,6 +145,29 @@ def timestep_case(world: int) -> dict:
             **{name: {"dtype": str(t.dtype), "values": t.detach().flatten().tolist()} for name, t in seen.items()}}  # fmt: skip
 
 
+def vae_timestep_case(world: int) -> dict:
+    """The tiny VAE sharded with bf16 parameters and activation checkpointing as stage 0 shards it
+    (``vae_fsdp_units``): what each decoder timestep embedding receives for decode timesteps that bf16
+    would round (0.1987 -> 198 after the x1000), one decode and backward."""
+    from diffusers import AutoencoderKLLTXVideo
+
+    torch.manual_seed(0)
+    mesh = init_device_mesh("cpu", (world,))
+    vae = AutoencoderKLLTXVideo(**video_preset("tiny").vae)
+    vae.enable_gradient_checkpointing()
+    seen = {}
+    for name, module in vae.decoder.named_modules():
+        if name.endswith("time_proj"):  # the sinusoidal projection of (temb x 1000), in the root and in every up block
+            module.register_forward_pre_hook(lambda m, args, name=name: seen.update({name: args[0]}))
+    for module, blocks in vae_fsdp_units(vae):
+        parallelize(module, blocks, mesh, ParallelConfig(param_dtype="bfloat16", activation_checkpointing=True))
+    temb = torch.tensor([0.0123, 0.1987])
+    out = vae.decode(torch.randn(2, 64, 1, 1, 2), temb=temb).sample
+    out.float().square().mean().backward()
+    return {"temb": temb.tolist(), "output_dtype": str(out.dtype),
+            "seen": {name: {"dtype": str(t.dtype), "values": t.tolist()} for name, t in seen.items()}}  # fmt: skip
+
+
 def main() -> None:
     out = Path(sys.argv[1])
     dist.init_process_group("gloo")
@@ -152,6 +176,7 @@ def main() -> None:
         (out / f"{case}-rank{rank}.json").write_text(json.dumps(run_case(case, rank, world)))
     (out / f"meta-rank{rank}.json").write_text(json.dumps(meta_case(rank, world)))
     (out / f"timestep-rank{rank}.json").write_text(json.dumps(timestep_case(world)))
+    (out / f"vae-timestep-rank{rank}.json").write_text(json.dumps(vae_timestep_case(world)))
     # Both ranks done before either tears gloo down: a rank that exits while its peer still has work
     # in flight aborted once ("terminate called without an active exception", exit -6) under load.
     dist.barrier()

@@ -63,6 +63,18 @@ def test_sharded_dits_embed_float32_timesteps_under_bf16_parameters(sharded_runs
         assert record["action"]["values"] == record["sigma"]
 
 
+def test_sharded_vae_decoder_embeds_float32_timesteps_under_bf16_parameters(sharded_runs):
+    """Stage 0 under FSDP2: the decoder and its up blocks (FSDP units) keep ``temb`` float32, so every
+    timestep embedding sees 1000 t unrounded (bf16 gave 198.0 for t = 0.1987), while the blocks run in bf16."""
+    for rank in range(2):
+        record = json.loads((sharded_runs / f"vae-timestep-rank{rank}.json").read_text())
+        assert record["output_dtype"] == "torch.bfloat16"
+        assert len(record["seen"]) == 5  # the mid block's, three up blocks', the decoder's own
+        for name, seen in record["seen"].items():
+            assert seen["dtype"] == "torch.float32", name
+            assert seen["values"] == pytest.approx([1000 * t for t in record["temb"]], abs=1e-3), name
+
+
 def test_sharded_init_device_is_none_outside_a_sharded_build():
     from drivelaw.distributed import sharded_build, sharded_init_device
 

@@ -14,7 +14,9 @@ single-device runs are unchanged.
 3. ``fully_shard`` per block, then the root, with a ``MixedPrecisionPolicy`` whose parameters are
    ``param_dtype`` (bf16 by default) and whose gradients are reduced in float32. A root module with
    ``casts_own_inputs = True`` (the Video DiT, the Action DiT) receives its inputs uncast and casts
-   them itself, keeping its noise levels float32.
+   them itself, keeping its noise levels float32. A root or block with ``uncast_inputs`` (names of
+   its ``forward`` arguments: the LTX VAE decoder's and its up blocks' ``temb``) gets those uncast
+   and the others cast to ``param_dtype``, as FSDP2 would cast them.
 
 Building: the whole model exists on rank 0's host only. While the ``drivelaw`` CLI builds the
 model of an FSDP2 run it holds :func:`sharded_build`; under it, :func:`sharded_init_device` tells the
@@ -31,6 +33,7 @@ own launcher for ``devices: N`` on one machine).
 from __future__ import annotations
 
 import contextvars
+import inspect
 import shutil
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -186,6 +189,35 @@ def average_replicated_grads(module: nn.Module) -> None:
             parameter.grad.div_(mesh.size())
 
 
+def _cast_all_but(unit: nn.Module, keep: tuple[str, ...], dtype: torch.dtype) -> None:
+    """Cast ``unit``'s floating tensor inputs to ``dtype`` before its forward, but for the arguments named in ``keep``."""
+    names = list(inspect.signature(unit.forward).parameters)
+
+    def cast(name: str | None, value):
+        if name in keep or not (isinstance(value, torch.Tensor) and value.is_floating_point()):
+            return value
+        return value.to(dtype)
+
+    def hook(_module, args, kwargs):
+        args = tuple(cast(names[i] if i < len(names) else None, value) for i, value in enumerate(args))
+        return args, {name: cast(name, value) for name, value in kwargs.items()}
+
+    unit.register_forward_pre_hook(hook, with_kwargs=True)
+
+
+def _input_policy(unit: nn.Module, policy, root: bool):
+    """The ``MixedPrecisionPolicy`` of one FSDP unit: ``policy`` itself, or without FSDP2's input cast for
+    a root that casts its own inputs and for a unit with ``uncast_inputs`` (cast here, but those)."""
+    from torch.distributed.fsdp import MixedPrecisionPolicy
+
+    keep = tuple(getattr(unit, "uncast_inputs", ()))
+    if not keep and not (root and getattr(unit, "casts_own_inputs", False)):
+        return policy
+    if keep:
+        _cast_all_but(unit, keep, policy.param_dtype)
+    return MixedPrecisionPolicy(param_dtype=policy.param_dtype, reduce_dtype=policy.reduce_dtype, cast_forward_inputs=False)
+
+
 def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: ParallelConfig) -> nn.Module:
     """Shard ``module`` in place: each of ``blocks`` (its transformer blocks) is one FSDP unit, the
     rest (embeddings, final layers) the root's. Returns ``module``. A module already sharded is left
@@ -198,11 +230,11 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
     if is_sharded(module):
         return module
     policy = MixedPrecisionPolicy(param_dtype=DTYPES[config.param_dtype], reduce_dtype=DTYPES[config.reduce_dtype])
-    # FSDP2's cast of the root's floating inputs to ``param_dtype`` would round a DiT's noise levels
-    # before it scales them to timesteps (bf16: sigma 0.9983 -> 1.0, timestep 1000 not 998.3). A
-    # module that casts its own inputs (``casts_own_inputs``) gets them as they come, as on one GPU.
-    root_policy = MixedPrecisionPolicy(param_dtype=policy.param_dtype, reduce_dtype=policy.reduce_dtype,
-                                       cast_forward_inputs=not getattr(module, "casts_own_inputs", False))  # fmt: skip
+    # FSDP2's cast of the floating inputs to ``param_dtype`` would round noise levels before they are
+    # scaled to timesteps (bf16: sigma 0.9983 -> 1.0, timestep 1000 not 998.3; the VAE decoder's temb
+    # 0.1987 -> timestep 198 not 198.7). ``casts_own_inputs`` / ``uncast_inputs`` keep them float32,
+    # as they are under one GPU's autocast.
+    root_policy = _input_policy(module, policy, root=True)
     blocks = list(blocks)
     # FSDP2 cannot shard 0-d parameters (the LTX VAE decoder's timestep_scale_multiplier): each rank
     # keeps them whole; average_replicated_grads averages their gradients after each backward.
@@ -214,7 +246,7 @@ def parallelize(module: nn.Module, blocks: Iterable[nn.Module], mesh, config: Pa
     for block in blocks:
         if config.compile:
             block.compile()
-        fully_shard(block, mesh=mesh, mp_policy=policy, reshard_after_forward=config.reshard_after_forward,
+        fully_shard(block, mesh=mesh, mp_policy=_input_policy(block, policy, root=False), reshard_after_forward=config.reshard_after_forward,
                     ignored_params=scalars or None)  # fmt: skip
     # The root's parameters are gathered for its whole forward and kept for the backward.
     fully_shard(module, mesh=mesh, mp_policy=root_policy, reshard_after_forward=False, ignored_params=scalars or None)

@@ -79,6 +79,17 @@ def zero_timestep_embeddings(vae) -> None:
             torch.nn.init.zeros_(module.bias)
 
 
+def vae_fsdp_units(vae) -> list[tuple[torch.nn.Module, list[torch.nn.Module]]]:
+    """The FSDP2 units of a diffusers LTX VAE: ``(encoder, its down blocks)``, ``(decoder, its up blocks)``.
+
+    The decoder and each up block take the raw decode timestep ``temb`` (0..1, scaled x1000 and
+    embedded inside): they keep it float32 (``uncast_inputs``, :func:`~drivelaw.distributed.parallelize`),
+    where FSDP2's bf16 input cast would round t = 0.1987 to timestep 198."""
+    for unit in (vae.decoder, *vae.decoder.up_blocks):
+        unit.uncast_inputs = ("temb",)
+    return [(vae.encoder, list(vae.encoder.down_blocks)), (vae.decoder, list(vae.decoder.up_blocks))]
+
+
 class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
     def __init__(
         self,
@@ -302,8 +313,7 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
         config = parallel_config(self._trainer)
         if config is not None and config.activation_checkpointing:
             self.vae.enable_gradient_checkpointing()  # diffusers' own switch, on the encoder and the decoder
-        sharded = [(self.vae.encoder, list(self.vae.encoder.down_blocks)), (self.vae.decoder, list(self.vae.decoder.up_blocks))]
-        parallelize_for_trainer(self._trainer, sharded, whole=self.vae)  # with the latent statistics
+        parallelize_for_trainer(self._trainer, vae_fsdp_units(self.vae), whole=self.vae)  # with the latent statistics
         if self.discriminator is not None:
             parallelize_for_trainer(self._trainer, [(self.discriminator, [])])
 

@@ -71,6 +71,22 @@ def test_prompt_embeddings_are_cached_per_prompt(model):
     assert model.text.encoder_calls == calls + 1
 
 
+def test_prompt_cache_is_bounded_in_bytes_as_well_as_in_prompts(model):
+    """At T5-XXL size an entry is 2 MiB; 4096 of them would be 8 GiB on every rank: ``cache_bytes`` stops it."""
+    from drivelaw.models.text import PromptEncoder
+
+    text = PromptEncoder(model.text.encoder, model.text.tokenizer, max_tokens=model.text.max_tokens)
+    entry = text.max_tokens * (text.hidden_size * 4 + 8)  # float32 embedding row + int64 mask row
+    assert text.cache_bytes == 2**30 and 2**30 // (128 * (4096 * 4 + 8)) == 511  # paper: ~512 prompts, not 4096
+    text.cache_bytes = 2 * entry
+    embeds, _ = text(["moving at low speed", "turning left", "steady motion"])
+    assert list(text._cache) == ["turning left", "steady motion"] and text._cached_bytes == 2 * entry
+    again, _ = text(["steady motion"])
+    torch.testing.assert_close(again[0], embeds[2], rtol=0, atol=0)
+    text(["moving at low speed"])  # back in, the least recently used goes
+    assert list(text._cache) == ["steady motion", "moving at low speed"] and text._cached_bytes == 2 * entry
+
+
 @pytest.mark.parametrize("noise_scale, expected", [(None, 0.05), (0.025, 0.025)])  # the paper's (the stages'), LTX's
 def test_hybrid_decoding_noises_raw_latents_and_conditions_diffusers_decoder_on_t1(noise_scale, expected):
     model = tiny_model(hybrid_t1=0.05, hybrid_noise_scale=noise_scale).eval()

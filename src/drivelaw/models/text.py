@@ -1,7 +1,10 @@
 """The frozen T5 prompt encoder (transformers ``T5EncoderModel``) with a per-prompt embedding cache.
 
-Motion-conditioned prompts repeat a lot (the bins are coarse), so each unique prompt runs
-through T5 once and its padded embedding is kept on the CPU in an LRU cache.
+Each unique prompt runs through T5 once and its padded embedding is kept on the CPU in an LRU
+cache, bounded by a count and by bytes: validation and generation repeat their prompts, while
+training windows rarely do (the ``[Technical: ...]`` numbers change with the window). At T5-XXL
+size one entry is 128 x 4096 float32 = 2 MiB, so the count alone (4096) would let the cache grow
+to 8 GiB of host memory on every rank; ``cache_bytes`` (1 GiB: 512 such entries) stops it first.
 
 For the ``tiny`` preset, where no tokenizer can be downloaded, :func:`prompt_tokenizer` builds a
 word-level tokenizer from the vocabulary of drivelaw's prompt templates (numbers split into
@@ -48,7 +51,10 @@ def prompt_tokenizer():
 class PromptEncoder(nn.Module):
     """Frozen T5 encoder: prompts -> ``(embeds (B, L, D), mask (B, L))`` padded to ``max_tokens``."""
 
-    def __init__(self, encoder: nn.Module, tokenizer, max_tokens: int = 128, cache_size: int = 4096) -> None:
+    def __init__(
+        self, encoder: nn.Module, tokenizer, max_tokens: int = 128, cache_size: int = 4096, cache_bytes: int = 2**30
+    ) -> None:
+        """``cache_size`` prompts at most, and at most ``cache_bytes`` bytes of cached embeddings and masks."""
         super().__init__()
         self.encoder = encoder
         self.encoder.requires_grad_(False)
@@ -56,7 +62,9 @@ class PromptEncoder(nn.Module):
         self.tokenizer = tokenizer
         self.max_tokens = max_tokens
         self.cache_size = cache_size
+        self.cache_bytes = cache_bytes
         self._cache: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._cached_bytes = 0
         self.encoder_calls = 0
 
     def train(self, mode: bool = True) -> PromptEncoder:
@@ -101,12 +109,19 @@ class PromptEncoder(nn.Module):
         if missing:
             embeds, masks = self._run(missing)
             for text, embed, mask in zip(missing, embeds.cpu(), masks.cpu()):
+                embed, mask = embed.clone(), mask.clone()  # rows of their own: a kept row would keep its whole batch
                 self._cache[text] = (embed, mask)
+                self._cached_bytes += _nbytes(embed) + _nbytes(mask)
         device = next(self.encoder.parameters()).device
         embeds = torch.stack([self._cache[p][0] for p in prompts]).to(device)  # (B, L, D)
         masks = torch.stack([self._cache[p][1] for p in prompts]).to(device)  # (B, L)
         for text in prompts:
             self._cache.move_to_end(text)
-        while len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
+        while self._cache and (len(self._cache) > self.cache_size or self._cached_bytes > self.cache_bytes):
+            _, (embed, mask) = self._cache.popitem(last=False)
+            self._cached_bytes -= _nbytes(embed) + _nbytes(mask)
         return embeds, masks
+
+
+def _nbytes(tensor: torch.Tensor) -> int:
+    return tensor.numel() * tensor.element_size()

@@ -55,7 +55,9 @@ def test_stage_config_parses_with_the_papers_values(stage):
         assert model["optimizer"]["init_args"]["weight_decay"] == 0.05
         assert config["data"]["init_args"]["batch_size"] == 4
         assert config["trainer"]["max_steps"] == 30000
+        assert model["vae_tiling"] and model["gradient_checkpointing"]  # the released inference tiles; 121 / 25 frames need recompute
     if stage.name == "stage3.yaml":
+        assert model["gradient_checkpointing"]  # the Video DiT's video loss: 147k tokens per rank at batch 24
         assert model["optimizer"]["init_args"]["lr"] == 3e-5
         assert model["optimizer"]["init_args"]["weight_decay"] == 1e-5
         assert (model["action_steps"], model["denoise_step"]) == (5, 1)

@@ -112,6 +112,22 @@ def test_isolated_mode_trains_the_dit_on_its_own_video_loss(batch):
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.action_dit.parameters())
 
 
+def test_gradient_checkpointing_of_the_video_dit_gives_the_same_training_gradients(batch):
+    models = [planner("isolated", gradient_checkpointing=flag) for flag in (False, True)]  # one seed: the same weights
+    assert [m.features.dit.transformer.gradient_checkpointing for m in models] == [False, True]
+    generator = torch.Generator().manual_seed(0)  # one clip's latents, 2 history + 2 future frames (no VAE pass)
+    latents = {"prompt": batch["prompt"][:1], "history_latents": torch.randn(1, 64, 2, 2, 4, generator=generator),
+               "future_latents": torch.randn(1, 64, 2, 2, 4, generator=generator)}  # fmt: skip
+    grads = []
+    for model in models:
+        model.train()
+        model.video_loss(latents, generator=torch.Generator().manual_seed(1)).backward()
+        grads.append([p.grad for p in model.features.dit.parameters()])
+    assert any(g is not None and g.abs().sum() > 0 for g in grads[0])
+    for plain, checkpointed in zip(*grads):
+        torch.testing.assert_close(checkpointed, plain, rtol=1e-5, atol=1e-7)
+
+
 def test_isolated_mode_without_future_frames_says_what_to_set(batch):
     model = planner("isolated")
     model.train()

@@ -141,6 +141,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         max_nonfinite_steps: int = 10,
         training_noise: Literal["batch", "keyed"] = "batch",
         frozen_dtype: Literal["float32", "bfloat16"] = "float32",
+        gradient_checkpointing: bool = False,
     ) -> None:
         """
         Args:
@@ -228,6 +229,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             frozen_dtype: Dtype of the frozen VAE and T5 encoder of ``representation: video`` (``bfloat16`` halves their memory on
                 the host and on every GPU; a VAE in another dtype makes other latents, so latent
                 shards written by the float32 VAE no longer match its fingerprint).
+            gradient_checkpointing: Recompute the Video DiT's block activations in the backward pass of its
+                training (``isolated``: its video loss; ``joint``: the action loss too), as the released
+                stage 3 does (``gradient_checkpointing: True``). At the paper's sizes that pass holds 4 + 8
+                latent frames of 16 x 32 tokens (1024x512) = 6144 tokens per sample, 147k at batch 24: about
+                28 blocks x 100 KiB of saved activations per token (bf16) without it, far beyond one GPU.
+                Same gradients either way; no effect without a trained Video DiT (``frozen``, other representations).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
@@ -258,6 +265,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
+        if representation == "video":
+            self.features.dit.set_gradient_checkpointing(gradient_checkpointing)
 
     def _build_features(self):
         hp = self.hparams

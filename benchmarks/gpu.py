@@ -15,7 +15,9 @@ Rows:
   ``torch.cuda.max_memory_allocated``.
 - **generation**: seconds per generated frame of a ``--frames`` clip (``--history`` conditioning
   frames) with ``--steps`` (30) Euler steps, VAE decode included, at 768x512, 1024x512 and
-  1280x704, without and with noise reinjection (``NoiseReinjection``'s defaults).
+  1280x704, without and with noise reinjection (``NoiseReinjection``'s defaults); the VAE tiles
+  frames above 512 pixels as ``configs/stage1.yaml`` / ``stage2.yaml`` set it (``vae_tiling``;
+  ``--no-vae-tiling``: untiled).
 - **plan**: one plan's latency at the stage-3 shapes (4 history frames at ``--plan-size``):
   the Video DiT features at denoise step 1 (one DiT pass) and 5 Action DiT Euler steps.
 
@@ -96,11 +98,20 @@ def peak_gib(device: torch.device) -> float | None:
     return torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None
 
 
-def video_model(preset: str, device: torch.device, steps: int, history: int) -> VideoWorldModel:
+def check_clip_frames(option: str, frames: int, history: int | None = None) -> None:
+    """Refuse a clip length the 8x-in-time VAE would cut (1 + 8k frames), or one without frames to generate."""
+    if frames < 1 or (frames - 1) % 8:
+        raise SystemExit(f"benchmarks/gpu.py: {option} {frames} is not 1 + 8k frames (the VAE is 8x in time and "
+                         f"would cut it to {1 + (max(frames, 1) - 1) // 8 * 8}); use e.g. 17, 25 or 121")  # fmt: skip
+    if history is not None and history >= frames:
+        raise SystemExit(f"benchmarks/gpu.py: --history {history} leaves none of the {frames} frames to generate; lower it")
+
+
+def video_model(preset: str, device: torch.device, steps: int, history: int, vae_tiling: bool) -> VideoWorldModel:
     from drivelaw.lit.video import VideoWorldModel
 
     with torch.device(device):  # random weights initialized on the device: seconds, not minutes
-        model = VideoWorldModel(preset=preset, history_frames=history, sampling_steps=steps)
+        model = VideoWorldModel(preset=preset, history_frames=history, sampling_steps=steps, vae_tiling=vae_tiling)
     freeze(device, model.vae, model.text)
     return model
 
@@ -161,7 +172,8 @@ def generation_rows(model: VideoWorldModel, args, device: torch.device) -> list[
                     model.generate(batch, steps=args.steps, generator=torch.Generator(device).manual_seed(0))
 
             seconds = timed(generate, device, args.repeats)
-            rows.append({"row": f"generation {width}x{height}, {args.steps} steps" + (", reinjection" if reinjection else ""),
+            label = f"generation {width}x{height}, {args.steps} steps" + (", reinjection" if reinjection else "")
+            rows.append({"row": label + (", tiled VAE" if args.vae_tiling and max(width, height) > 512 else ""),
                          "value": f"{seconds / generated:.3f} s/frame", "seconds": seconds, "mfu": None,
                          "memory": peak_gib(device)})  # fmt: skip
     model.sampling_hooks.clear()
@@ -207,11 +219,15 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=30, help="Euler steps of generation and of the features' schedule")
     parser.add_argument("--plan-size", default="1024x512", help="stage-3 history frame WxH")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-vae-tiling", dest="vae_tiling", action="store_false",
+                        help="decode generation rows untiled (the stage configs tile: vae_tiling: true)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="toy sizes and 2 steps (a smoke test of the script)")
     args = parser.parse_args()
     if args.quick:
         args.train_size, args.sample_sizes, args.plan_size = "128x64x17", ["128x64"], "128x64"
         args.frames, args.steps, args.repeats = 17, 2, 1
+    check_clip_frames("--frames", args.frames, args.history)
+    check_clip_frames("--train-size frames", size(args.train_size)[2])
 
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -222,7 +238,7 @@ def main() -> int:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     peak = matmul_peak(device, 8192 if device.type == "cuda" and not args.quick else 512, args.repeats)
 
-    model = video_model(args.preset, device, args.steps, args.history)
+    model = video_model(args.preset, device, args.steps, args.history, args.vae_tiling)
     rows = [training_row(model, args, device, peak)]
     rows += generation_rows(model, args, device)
     del model

@@ -27,3 +27,16 @@ def test_its_table_at_toy_size_on_the_cpu():
     rows = [line for line in done.stdout.splitlines() if line.startswith("| ") and "measurement" not in line]
     assert [row.split("|")[1].split(",")[0].strip() for row in rows] == ["training step", *["generation 128x64"] * 2, "plan"]
     assert "tokens/s" in rows[0] and "s/frame" in rows[1] and "ms" in rows[3]
+
+
+def test_clip_lengths_the_vae_would_cut_are_refused():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gpu_benchmark", SCRIPT)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    bench.check_clip_frames("--frames", 25, 9)
+    with pytest.raises(SystemExit, match="--frames 30 is not 1 \\+ 8k frames.*cut it to 25"):
+        bench.check_clip_frames("--frames", 30, 9)  # it would time 16 generated frames as 21
+    with pytest.raises(SystemExit, match="--history 17 leaves none of the 17 frames"):
+        bench.check_clip_frames("--frames", 17, 17)

@@ -55,9 +55,9 @@ model:
     # The Video DiT's training pass (its video loss) holds 4 + 8 latent frames of 16 x 32 tokens = 6144
     # tokens per sample, 147k per rank at batch 24: recompute its block activations in the backward,
     # as the released stage 3 does (video_model_infer_navsim.yaml: gradient_checkpointing: True).
-    # Even so one 80 GB GPU under DDP holds the DiT's 31 GB of fp32 weights, gradients and AdamW
-    # moments and 22 GB of frozen VAE + T5 besides ~17 GB of saved block inputs: use
-    # configs/trainer/fsdp.yaml at batch 24, or lower the batch and accumulate.
+    # Even so one 80 GB GPU under DDP holds the DiT's fp32 weights, gradients and AdamW moments
+    # (29 GiB) and the frozen VAE + T5 (21 GiB) besides ~16 GiB of saved block inputs: use
+    # configs/trainer/fsdp.yaml at batch 24, or lower the batch and accumulate (README "What the paper's sizes need").
     gradient_checkpointing: true
     optimizer:
       class_path: torch.optim.AdamW

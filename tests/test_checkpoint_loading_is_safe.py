@@ -29,3 +29,14 @@ def test_every_checkpoint_load_says_weights_only_true():
     assert any("navsim.py" in where for where, _ in loads)  # the scan sees the calls it must check
     unsafe = [where for where, call in loads if "weights_only=True" not in call]
     assert not unsafe, f"checkpoint loads without weights_only=True: {unsafe}"
+
+
+def test_training_checkpoints_are_memory_mapped_where_only_the_weights_are_read():
+    """A stage-1/2 checkpoint at the paper preset is 21.5 GiB, two thirds AdamW moments: the Video DiT
+    loads of stages 2-3 (on every DDP rank) and ``read_checkpoint`` (predict, export, the notebook
+    facade) map the file instead of reading it whole."""
+    sites = [(where, call) for where, call in checkpoint_loads()
+             if (where.startswith("src/drivelaw/lit/video.py") and "checkpoint_path" in call)
+             or (where.startswith("src/drivelaw/checkpoint_files.py") and "torch.load(file" in call)]  # fmt: skip
+    assert len(sites) == 2, sites
+    assert all("mmap=True" in call for _, call in sites), sites

@@ -101,8 +101,9 @@ def checkpoint_file(path: str | os.PathLike) -> str:
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """A Lightning checkpoint file, or a sharded (FSDP2) checkpoint folder through its consolidated
-    copy, loaded on the CPU with ``weights_only=True``."""
+    copy, loaded on the CPU with ``weights_only=True``, memory-mapped (the tensors a caller never
+    touches, such as the optimizer's moments, are never read)."""
     file = Path(checkpoint_file(path))
     if not file.is_file():
         raise FileNotFoundError(f"checkpoint {str(file)!r} does not exist")
-    return torch.load(file, map_location="cpu", weights_only=True)
+    return torch.load(file, map_location="cpu", weights_only=True, mmap=True)

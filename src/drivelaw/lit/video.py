@@ -391,7 +391,9 @@ def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str, parameter: str 
             "or to none"
         )
     try:
-        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+        # Memory-mapped: only the DiT's tensors are read, not the AdamW moments beside them (2/3 of a
+        # stage-1/2 checkpoint: 14 of its 21.5 GiB at the paper preset), on every rank of a DDP run.
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line answer
         reason = f"{type(error).__name__}: {str(error).splitlines()[0][:80]}"
         raise ValueError(

@@ -12,6 +12,7 @@ than the folder. Only torch is needed here (the NAVSIM environment has no Lightn
 
 from __future__ import annotations
 
+import inspect
 import os
 import re
 import shutil
@@ -99,11 +100,18 @@ def checkpoint_file(path: str | os.PathLike) -> str:
     return str(output)
 
 
+def load_checkpoint_file(file: str | os.PathLike) -> dict:
+    """``torch.load`` of one checkpoint file on the CPU with ``weights_only=True``, memory-mapped: the
+    tensors a caller never touches (the optimizer's moments: 14 of a paper-preset stage-1/2
+    checkpoint's 21.5 GiB) are never read. torch < 2.1 (NAVSIM v1.1 pins 2.0.1) reads the whole file."""
+    mapped = {"mmap": True} if "mmap" in inspect.signature(torch.load).parameters else {}
+    return torch.load(file, map_location="cpu", weights_only=True, **mapped)
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """A Lightning checkpoint file, or a sharded (FSDP2) checkpoint folder through its consolidated
-    copy, loaded on the CPU with ``weights_only=True``, memory-mapped (the tensors a caller never
-    touches, such as the optimizer's moments, are never read)."""
+    copy, read by :func:`load_checkpoint_file`."""
     file = Path(checkpoint_file(path))
     if not file.is_file():
         raise FileNotFoundError(f"checkpoint {str(file)!r} does not exist")
-    return torch.load(file, map_location="cpu", weights_only=True, mmap=True)
+    return load_checkpoint_file(file)

@@ -24,7 +24,7 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from drivelaw.checkpoint_files import checkpoint_file
+from drivelaw.checkpoint_files import checkpoint_file, load_checkpoint_file
 from drivelaw.diffusion.flow import (
     add_noise,
     conditioning_frame_mask,
@@ -391,9 +391,8 @@ def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str, parameter: str 
             "or to none"
         )
     try:
-        # Memory-mapped: only the DiT's tensors are read, not the AdamW moments beside them (2/3 of a
-        # stage-1/2 checkpoint: 14 of its 21.5 GiB at the paper preset), on every rank of a DDP run.
-        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True, mmap=True)
+        # Memory-mapped: only the DiT's tensors are read, not the AdamW moments beside them, on every DDP rank.
+        checkpoint = load_checkpoint_file(checkpoint_path)
     except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line answer
         reason = f"{type(error).__name__}: {str(error).splitlines()[0][:80]}"
         raise ValueError(

@@ -62,7 +62,8 @@ class VideoVAE(nn.Module):
 
         Frames wider or taller than diffusers' tile (512 pixels, stride 448: 16 latent tokens, 14 apart
         at 32x) are encoded and decoded tile by tile, all frames and clips of the batch at once, and
-        blended over the 64-pixel overlaps: outside the overlaps the result is the untiled one. The
+        blended over the 64-pixel overlaps: beyond the network's reach of an overlap (about 50 pixels
+        on the tiny preset) the result is the untiled one (``tests/test_video_model.py``). The
         peak activation shrinks with the tile (1280x704: six 512x512 tiles). diffusers'
         ``enable_slicing`` is not offered: in 0.43 it breaks every timestep-conditioned decode of more
         than one clip (``decode(z, temb)`` unpacks ``(z.split(1), temb.split(1))`` as pairs).

@@ -71,6 +71,22 @@ def test_prompt_embeddings_are_cached_per_prompt(model):
     assert model.text.encoder_calls == calls + 1
 
 
+def test_prompt_cache_is_bounded_in_bytes_as_well_as_in_prompts(model):
+    """At T5-XXL size an entry is 2 MiB; 4096 of them would be 8 GiB on every rank: ``cache_bytes`` stops it."""
+    from drivelaw.models.text import PromptEncoder
+
+    text = PromptEncoder(model.text.encoder, model.text.tokenizer, max_tokens=model.text.max_tokens)
+    entry = text.max_tokens * (text.hidden_size * 4 + 8)  # float32 embedding row + int64 mask row
+    assert text.cache_bytes == 2**30 and 2**30 // (128 * (4096 * 4 + 8)) == 511  # paper: ~512 prompts, not 4096
+    text.cache_bytes = 2 * entry
+    embeds, _ = text(["moving at low speed", "turning left", "steady motion"])
+    assert list(text._cache) == ["turning left", "steady motion"] and text._cached_bytes == 2 * entry
+    again, _ = text(["steady motion"])
+    torch.testing.assert_close(again[0], embeds[2], rtol=0, atol=0)
+    text(["moving at low speed"])  # back in, the least recently used goes
+    assert list(text._cache) == ["steady motion", "moving at low speed"] and text._cached_bytes == 2 * entry
+
+
 @pytest.mark.parametrize("noise_scale, expected", [(None, 0.05), (0.025, 0.025)])  # the paper's (the stages'), LTX's
 def test_hybrid_decoding_noises_raw_latents_and_conditions_diffusers_decoder_on_t1(noise_scale, expected):
     model = tiny_model(hybrid_t1=0.05, hybrid_noise_scale=noise_scale).eval()
@@ -107,6 +123,38 @@ def test_hybrid_decoding_is_refused_without_a_timestep_conditioned_vae(tmp_path)
     plain = tiny_model(vae=str(tmp_path / "vae")).eval()
     with pytest.raises(ValueError, match="timestep-conditioned"):
         plain.vae.decode(plain.vae.encode(video_batch(batch_size=1)["video"]), timestep=0.05)
+
+
+def test_tiled_vae_matches_untiled_away_from_the_tile_overlap(model):
+    """A frame wider than diffusers' 512-pixel tile: tiled and untiled agree outside the 448-512 overlap
+    (exactly) and closely inside it; the VAE's own setting comes back after the block."""
+    vae = model.vae
+    coarse = torch.rand(1, 3, 1, 1, 40, generator=torch.Generator().manual_seed(0))
+    video = torch.nn.functional.interpolate(coarse, size=(1, 16, 640), mode="trilinear") * 2 - 1  # (1, 3, 1, 16, 640)
+    latents = vae.encode(video)
+    decode = lambda: vae.decode(latents, timestep=0.05, generator=torch.Generator().manual_seed(1))  # noqa: E731
+    plain = decode()
+    with vae.tiled():
+        assert vae.vae.use_tiling
+        tiled, tiled_latents = decode(), vae.encode(video)
+    assert not vae.vae.use_tiling
+    assert tiled.shape == plain.shape == video.shape and tiled_latents.shape == latents.shape == (1, 64, 1, 1, 40)
+    far = torch.cat([torch.arange(0, 300), torch.arange(560, 640)])  # pixel columns away from the overlap
+    torch.testing.assert_close(tiled[..., far], plain[..., far], rtol=0, atol=1e-5)
+    assert (tiled - plain).abs().max() > 1e-3  # the tiles did run
+    assert (tiled - plain).pow(2).mean().sqrt() < 0.1 * plain.std()
+    assert (tiled_latents - latents).pow(2).mean().sqrt() < 0.1 * latents.std()
+
+
+def test_vae_tiling_is_on_while_generating_and_off_for_the_loss():
+    model = VideoWorldModel(preset="tiny", history_frames=1, sampling_steps=1, vae_tiling=True).eval()
+    seen = []
+    for part in (model.vae.vae.encoder, model.vae.vae.decoder):
+        part.register_forward_pre_hook(lambda module, _: seen.append((module is model.vae.vae.encoder, model.vae.vae.use_tiling)))
+    batch = video_batch(batch_size=1, frames=9, height=32, width=64)
+    model.generate(batch, generator=torch.Generator().manual_seed(0))
+    model.flow_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert seen == [(True, True), (False, True), (True, False)] and not model.vae.vae.use_tiling
 
 
 @pytest.mark.parametrize("x0_from, extra_calls", [("extra_pass", 3), ("previous_step", 1)])

@@ -28,7 +28,7 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from drivelaw.checkpoint_files import checkpoint_file
+from drivelaw.checkpoint_files import checkpoint_file, load_checkpoint_file
 from drivelaw.diffusion.anchor import AnchorFrame, anchored
 from drivelaw.diffusion.flow import (
     add_noise,
@@ -93,6 +93,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         prompt_tokens: int | None = None,
         prompt_mask_in_encoder: bool = False,
         conditioning_latents: Literal["mean", "sample"] = "mean",
+        vae_tiling: bool = False,
     ) -> None:
         """
         Args:
@@ -162,6 +163,12 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             conditioning_latents: At generation, the conditioning frames' latents: the VAE posterior
                 ``mean`` or a ``sample`` drawn from the sampling generator (the released inference); needs
                 the batch's pixel frames.
+            vae_tiling: Generation (``generate``: ``drivelaw predict``, the video metrics, W&B clips, noise
+                reinjection's decodes) encodes and decodes with diffusers' spatial VAE tiling
+                (:meth:`~drivelaw.models.vae.VideoVAE.tiled`: 512-pixel tiles, blended), as the released
+                video inference does (``pipe.vae.enable_tiling()``); training and validation losses
+                encode untiled, as ``drivelaw preprocess`` does, so in-loop and cached latents agree.
+                Frames within one tile are unaffected (the tiny preset).
         """
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "lr_scheduler"])
@@ -353,6 +360,10 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         ``decode``, ``video`` ``(B, 3, T, H, W)`` in [-1, 1] whose first ``history_frames`` frames are
         the decoded conditioning frames.
         """
+        with self.vae.tiled(self.hparams.vae_tiling):
+            return self._generate(batch, steps, hooks, generator, decode)
+
+    def _generate(self, batch, steps, hooks, generator, decode) -> dict:
         sample = self.hparams.conditioning_latents == "sample"
         latents, embeds, mask = self.encode_batch(batch, posterior=(generator or torch.default_generator) if sample else None)
         batch_size, _, frames, height, width = latents.shape
@@ -499,7 +510,8 @@ def load_dit_weights(dit: torch.nn.Module, checkpoint_path: str, parameter: str 
             "or to none"
         )
     try:
-        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+        # Memory-mapped: only the DiT's tensors are read, not the AdamW moments beside them, on every DDP rank.
+        checkpoint = load_checkpoint_file(checkpoint_path)
     except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line answer
         reason = f"{type(error).__name__}: {str(error).splitlines()[0][:80]}"
         raise ValueError(

@@ -2,6 +2,11 @@
 # (paper sec. 3.4 / 4.1): 4 history frames at 2 Hz, 8 poses at 0.5 s over 4 s, batch 192,
 # 44k steps, AdamW lr 3e-5 (fixed), weight decay 1e-5, 5 action steps, features of the first
 # video denoise step, gradient isolation (the Video DiT keeps its own video loss).
+# Where the paper is silent the values are the released DriveLaW-Act trainer's
+# (DriveLaW-Act/navsim/agents/videodrive/run_training_videodrive.py, run by its
+# scripts/training/run_videodrive_train.sh with configs/ltx_model/video_model_infer_navsim.yaml):
+# AdamW betas (0.9, 0.95), a 1000-step warm-up to the fixed rate, gradient-norm clipping at 1.0,
+# an EMA of the trained weights, 6% prompt dropout and logit-normal action flow times.
 # Set model.init_args.pretrained (LTX-Video folder). video_checkpoint: auto takes the newest stage-2
 # checkpoint under the same output root (<default_root_dir>/stage2) and stops if there is none;
 # give a path instead, or none. Outputs go to <default_root_dir>/stage3.
@@ -9,9 +14,9 @@
 seed_everything: 0
 stage: stage3
 trainer:
-  max_steps: 44000
+  max_steps: 44000  # paper (the released trainer's config says 100k steps or 100 epochs, whichever first)
   precision: bf16-mixed
-  gradient_clip_val: 1.0
+  gradient_clip_val: 1.0  # the paper is silent; the released trainer's max_grad_norm (by norm, Lightning's default)
   log_every_n_steps: 50
   val_check_interval: 2000
   check_val_every_n_epoch: null
@@ -51,13 +56,39 @@ model:
     video_checkpoint: auto
     denoise_step: 1
     sampling_steps: 30
-    action_steps: 5
+    action_steps: 5  # paper ("5 steps for trajectory planning"; the released agent samples 10)
+    # Flow times of the action loss: the paper is silent; the released trainer draws them from its
+    # shifted logit-normal sampler, whose shift for the 8 poses is 0.586 (std 1): t = sigmoid(0.586 + n).
+    action_time_sampling: logit_normal
+    action_time_logit_mean: 0.586
+    action_time_logit_std: 1.0
+    # The paper is silent; the released trainer's caption_dropout_p. It drops to a fixed negative
+    # prompt written in its trainer (not copied here): set dropout_prompt to that text to match it.
+    prompt_dropout: 0.06
+    # The paper is silent; the released trainer keeps diffusers' EMAModel of every trained weight with
+    # these settings and validates with it: a plain copy up to step 3000, then a decay rising
+    # to 0.999 (about step 8000). Evaluation, test and predict plan with the average.
+    ema:
+      decay: 0.999
+      min_decay: 0.0
+      update_after_step: 3000
+      use_ema_warmup: true
+      inv_gamma: 0.5
+      power: 0.75
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 3.0e-05
-        weight_decay: 1.0e-05
+        lr: 3.0e-05  # paper
+        weight_decay: 1.0e-05  # paper
         betas: [0.9, 0.95]  # the paper is silent; the released code's (its stage-3 yaml: beta1 0.9, beta2 0.95)
+    # "A fixed learning rate" (paper) after the released trainer's warm-up (constant_with_warmup,
+    # lr_warmup_steps 1000: from 0; LinearLR cannot start at 0, so from a thousandth).
+    lr_scheduler:
+      class_path: torch.optim.lr_scheduler.LinearLR
+      init_args:
+        start_factor: 1.0e-03
+        end_factor: 1.0
+        total_iters: 1000
 data:
   class_path: drivelaw.data.PlanningDataModule
   init_args:

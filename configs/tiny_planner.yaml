@@ -22,6 +22,12 @@ model:
     feature_tokens: history
     # Score the plan from the noise's mean (the measured figures); 1 samples as the paper does.
     action_noise_scale: 0.0
+    # The recipe the figures were measured with, where stage3.yaml now takes the released trainer's
+    # (its logit-normal flow times, prompt dropout and EMA): uniform times, no dropout (the cached
+    # features carry their prompts), no EMA (its 3000 plain-copy steps outlast this run).
+    action_time_sampling: uniform
+    prompt_dropout: 0.0
+    ema: null
     # tiny.yaml's lr of 1e-3 decays to 1e-5 over the run; T_max below trainer.max_steps is refused.
     # The ego-status MLP stacked after this file trains on the same schedule (at a constant 1e-3
     # its 3 s L2 swings to 1.83 m; the planner's does not move).

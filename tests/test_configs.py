@@ -66,6 +66,24 @@ def test_stage_config_parses_with_the_papers_values(stage):
         assert (data["history_frames"], data["future_poses"], data["future_rate_hz"]) == (4, 8, 2.0)
 
 
+def test_stage3_takes_the_released_trainers_recipe_where_the_paper_is_silent_but_not_the_tiny_chain():
+    """Warm-up, EMA, prompt dropout and action flow times of run_training_videodrive.py and its
+    video_model_infer_navsim.yaml; tiny_planner.yaml keeps the recipe its figures were measured with."""
+    config = parse(CONFIGS / "stage3.yaml")
+    model = config["model"]["init_args"]
+    warmup = model["lr_scheduler"]
+    assert warmup["class_path"] == "torch.optim.lr_scheduler.LinearLR"
+    assert (warmup["init_args"]["start_factor"], warmup["init_args"]["end_factor"], warmup["init_args"]["total_iters"]) == (1e-3, 1.0, 1000)
+    assert model["ema"] == {"decay": 0.999, "min_decay": 0.0, "update_after_step": 3000, "use_ema_warmup": True,
+                            "inv_gamma": 0.5, "power": 0.75}  # fmt: skip
+    assert (model["prompt_dropout"], model["action_time_sampling"]) == (0.06, "logit_normal")
+    assert (model["action_time_logit_mean"], model["action_time_logit_std"]) == (0.586, 1.0)
+    assert config["trainer"]["gradient_clip_val"] == 1.0
+    tiny = parse(CONFIGS / "stage3.yaml", CONFIGS / "tiny.yaml", CONFIGS / "tiny_planner.yaml")["model"]["init_args"]
+    assert (tiny["ema"], tiny["prompt_dropout"], tiny["action_time_sampling"]) == (None, 0.0, "uniform")
+    assert tiny["lr_scheduler"]["class_path"] == "torch.optim.lr_scheduler.CosineAnnealingLR"
+
+
 def test_the_nuscenes_overlay_scores_every_keyframe_anchor_at_3_s():
     from drivelaw.metrics.planning.protocols import HORIZONS_S, horizon_indices
 

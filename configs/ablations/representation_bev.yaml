@@ -5,6 +5,7 @@ model:
   init_args:
     representation: image
     video_mode: frozen
+    prompt_dropout: 0.0  # no prompt reaches a ResNet (stage3.yaml's prompt dropout is the Video DiT's)
     # image_pretrained (a local transformers ResNet folder; paper: BEVFormer's ResNet-101) stays unset (null, the default): give it as
     # --model.init_args.image_pretrained=DIR; random weights are refused off the tiny preset
 data:

@@ -7,6 +7,7 @@ model:
   init_args:
     representation: pixels
     video_mode: frozen
+    prompt_dropout: 0.0  # no prompt reaches raw pixels (stage3.yaml's prompt dropout is the Video DiT's)
     pixel_patch: 16
 data:
   init_args:

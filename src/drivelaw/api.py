@@ -114,11 +114,14 @@ class DriveLaW:
 
     def load_weights(self, checkpoint: str | Path | dict) -> None:
         """Load a Lightning checkpoint (a path, or the loaded dict) into the model as Lightning's
-        trainer restores one: ``on_load_checkpoint``, then ``load_state_dict`` with ``strict_loading``."""
+        trainer restores one: ``on_load_checkpoint``, then ``load_state_dict`` with ``strict_loading``;
+        a planner kept with an EMA then plans with the averaged weights."""
         if not isinstance(checkpoint, dict):
             checkpoint = read_checkpoint(checkpoint)
         self.model.on_load_checkpoint(checkpoint)
         self.model.load_state_dict(checkpoint["state_dict"], strict=self.model.strict_loading)
+        if callable(getattr(self.model, "use_averaged_weights", None)):  # a planner with an EMA plans with it, as its tests did
+            self.model.use_averaged_weights(True)
 
     def to(self, device: str | torch.device) -> DriveLaW:
         self.model.to(device).eval()

@@ -13,8 +13,17 @@ def scheduler_config(optimizer: torch.optim.Optimizer, lr_scheduler: LRScheduler
     """Lightning's scheduler entry for ``lr_scheduler`` built on ``optimizer``, stepped every step.
     A cosine schedule shorter than ``max_steps`` (its ``T_max``) would raise the learning rate again
     after ``T_max`` steps, so it is refused. A ``LinearLR`` shorter than the run needs no such
-    guard: past ``total_iters`` it holds ``end_factor`` (a warm-up is meant to be shorter)."""
+    guard: past ``total_iters`` it holds ``end_factor`` (a warm-up is meant to be shorter). A
+    ``LinearLR`` warm-up (rising) longer than the run never reaches the rate it was given, so it is
+    refused too."""
     scheduler = lr_scheduler(optimizer)
+    if isinstance(scheduler, torch.optim.lr_scheduler.LinearLR) and scheduler.start_factor < scheduler.end_factor:
+        if 0 < max_steps < scheduler.total_iters:
+            raise ConfigError(
+                f"lr_scheduler LinearLR warms up over total_iters={scheduler.total_iters} steps but trainer.max_steps="
+                f"{max_steps}: the run would end before reaching its learning rate. Fix: set "
+                f"--model.init_args.lr_scheduler.init_args.total_iters={max_steps} (or less), or lr_scheduler: null"
+            )
     period = getattr(scheduler, "T_max", None)
     if period is not None and 0 < period < max_steps:
         raise ConfigError(

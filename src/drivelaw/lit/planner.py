@@ -1,9 +1,11 @@
 """``ChainedPlanner``: DriveLaW-Act (stage 3), a flow-matching Action DiT on Video DiT features.
 
 Loss (paper eq. 10, in drivelaw's sign convention): with normalized GT poses a0, eps ~ N(0, I)
-and t ~ U[0, 1], a_t = (1 - t) a0 + t eps, and the Action DiT predicts v = eps - a0 (the paper's
-target a0 - eps is -v). Inference integrates 5 Euler steps from t = 1 to 0; the features are
-computed once and reused by every action step.
+and t ~ U[0, 1] (or logit-normal, as the released trainer draws it: ``action_time_sampling``),
+a_t = (1 - t) a0 + t eps, and the Action DiT predicts v = eps - a0 (the paper's target a0 - eps is
+-v). Inference integrates 5 Euler steps from t = 1 to 0; the features are computed once and reused
+by every action step. With ``ema`` the planner is evaluated with a moving average of the weights
+it trains (``drivelaw.lit.planner_ema``).
 
 ``video_mode`` says how the Video DiT takes part:
 
@@ -33,6 +35,7 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
+from drivelaw.diffusion.flow_times import FlowTimeSampling, check_flow_time_sampling, draw_flow_times
 from drivelaw.diffusion.keyed_noise import (
     KeyedDraws,
     check_training_noise,
@@ -46,6 +49,7 @@ from drivelaw.errors import ConfigError
 from drivelaw.lit.frozen_parts import keep_out_of_state_dict
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
+from drivelaw.lit.planner_ema import PlannerEMA
 from drivelaw.metrics.planning.reliance import derangement
 from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.official_action import OfficialActionExpert
@@ -131,6 +135,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         action_arch: ActionArch = "paper",
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
+        action_time_sampling: FlowTimeSampling = "uniform",
+        action_time_logit_mean: float = 0.0,
+        action_time_logit_std: float = 1.0,
+        prompt_dropout: float = 0.0,
+        dropout_prompt: str = "",
+        ema: dict[str, bool | int | float] | None = None,
         ego_prior: bool = False,
         video_loss_weight: float = 1.0,
         normalizer_batches: int = 50,
@@ -203,6 +213,23 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 deterministic plan near the distribution's centre. L2 scores a sample with the
                 distribution's spread added (about sqrt(2) x the error of its mean where the future is
                 uncertain), so the two settings answer different questions; the test report says which.
+            action_time_sampling: Distribution of the flow times t of the action loss (``drivelaw.diffusion.flow_times``):
+                ``uniform`` (default; the paper gives none) or ``logit_normal``, t = sigmoid(mean + std n),
+                the released trainer's (``configs/stage3.yaml``: mean 0.586, std 1).
+            action_time_logit_mean: The logit-normal's mean (``action_time_sampling: logit_normal``).
+            action_time_logit_std: The logit-normal's standard deviation.
+            prompt_dropout: In training, the share of samples whose prompt the Video DiT reads as
+                ``dropout_prompt`` instead, in the feature pass and the video loss alike (the released
+                trainer's ``caption_dropout_p``: 0.06); 0 (default) never. Needs prompts or prompt
+                embeddings in the batch, not cached features.
+            dropout_prompt: The text a dropped prompt becomes (default: empty; the released trainer
+                drops to a fixed negative prompt written in its trainer, not copied here).
+            ema: Keep an exponential moving average of the trained weights (the Action DiT, the ego
+                prior, and the Video DiT unless frozen) and evaluate, test and predict with it; keys
+                are diffusers ``EMAModel``'s (``decay``, ``min_decay``, ``update_after_step``,
+                ``use_ema_warmup``, ``inv_gamma``, ``power``; ``configs/stage3.yaml`` holds the
+                released trainer's). Null (default): none. An EMA of a trained Video DiT holds a
+                float copy of it (about 8 GB for the paper's 2B).
             ego_prior: Plan ego prior + flow residual: an :class:`~drivelaw.models.ego_prior.EgoPrior`
                 (kinematic plan + an Ego Status MLP on standardized ego status, its own L1 loss)
                 plans from ego status, and the Action DiT's flow learns only the rest
@@ -243,6 +270,11 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             raise ValueError(f"action_noise_scale={action_noise_scale} must be >= 0 (1: sample a plan, 0: the deterministic plan)")
         if representation != "video" and video_mode != "frozen":
             raise ValueError(f"video_mode={video_mode!r} needs representation: video; image and vlm features are frozen")
+        check_flow_time_sampling(action_time_sampling, action_time_logit_std)
+        if not 0.0 <= prompt_dropout < 1.0:
+            raise ValueError(f"prompt_dropout={prompt_dropout} must be in [0, 1): the share of training samples whose prompt is dropped")
+        if prompt_dropout > 0 and representation != "video":
+            raise ValueError(f"prompt_dropout={prompt_dropout} needs representation: video (only the Video DiT reads prompts); set it to 0")
         torch.manual_seed(seed)
         self.features = self._build_features()
         if representation == "video":  # the frozen VAE and T5 are rebuilt from the config, not saved
@@ -258,6 +290,23 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
+        self.ema = PlannerEMA(self.ema_parts(), ema) if ema is not None else None
+        self._ema_step = 0  # the optimizer step the EMA last saw
+
+    def ema_parts(self) -> dict[str, torch.nn.Module]:
+        """The parts stage 3 trains, by their :class:`~drivelaw.lit.planner_ema.PlannerEMA` names."""
+        parts = {"action_dit": self.action_dit}
+        if self.ego_prior is not None:
+            parts["ego_prior"] = self.ego_prior
+        if self.hparams.representation == "video" and self.hparams.video_mode != "frozen":
+            parts["video_dit"] = self.features.dit
+        return parts
+
+    def use_averaged_weights(self, on: bool = True) -> None:
+        """Plan with the EMA weights (``on``) or the trained ones; nothing without an EMA. Lightning's
+        evaluation loops switch them; ``drivelaw.api`` calls it after loading a checkpoint."""
+        if self.ema is not None and self.ema.in_use != on:
+            self.ema.swap(self.ema_parts())
 
     def _build_features(self):
         hp = self.hparams
@@ -345,7 +394,10 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             prior_loss = F.l1_loss(prior, trajectory)
             trajectory = trajectory - prior.detach()
         a0 = self.normalizer.normalize(trajectory)  # (B, H, 3)
-        t = draw_rand((a0.shape[0],), "t", draws, generator, a0.device, a0.dtype)  # (B,)
+        hp = self.hparams
+        t = draw_flow_times(
+            a0.shape[0], hp.action_time_sampling, hp.action_time_logit_mean, hp.action_time_logit_std, draws, generator, a0.device, a0.dtype
+        )  # (B,)
         noise = draw_randn(a0.shape, "action_noise", draws, generator, a0.device, a0.dtype)
         a_t = add_noise(a0, noise, t)
         features = self.scene_features(self.drop_features(features, generator, draws))
@@ -385,8 +437,35 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         velocity = source.dit(add_noise(latents, noise, sigma), sigma.to(latents.dtype), prompt_embeds.to(latents.dtype), prompt_mask, source.fps)
         return flow_matching_loss(velocity, velocity_target(latents, noise), loss_mask)
 
+    def drop_prompts(self, batch: dict, draws: KeyedDraws | None = None) -> dict:
+        """In training, the batch with each sample's prompt embedding ``(B, L, D)`` and mask ``(B, L)``
+        replaced by ``dropout_prompt``'s with probability ``prompt_dropout``; as it is otherwise.
+        The feature pass and the video loss then both read the embeddings it carries."""
+        share = self.hparams.prompt_dropout
+        if share == 0:
+            return batch
+        if "features" in batch:
+            raise ConfigError(
+                f"prompt_dropout={share} changes the prompts the Video DiT reads, but this batch brings cached features "
+                "(computed with the prompts): set model.init_args.prompt_dropout: 0, or train from frames or planning latents"
+            )
+        source: VideoDiTFeatures = self.features
+        size = len(batch["key"])
+        with torch.no_grad():  # T5 is frozen
+            if "prompt_embeds" in batch:
+                embeds, mask = batch["prompt_embeds"], batch["prompt_mask"]
+            else:
+                prompts = [source.constant_prompt] * size if source.constant_prompt is not None else list(batch["prompt"])
+                embeds, mask = source.text(prompts)
+            dropped_embeds, dropped_mask = source.text([self.hparams.dropout_prompt])  # (1, L, D), (1, L)
+        drop = draw_rand((size,), "prompt_dropout", draws, None, embeds.device) < share  # (B,)
+        embeds = torch.where(drop[:, None, None], dropped_embeds.to(embeds.device, embeds.dtype), embeds)
+        mask = torch.where(drop[:, None], dropped_mask.to(mask.device, mask.dtype), mask)
+        return {**batch, "prompt_embeds": embeds, "prompt_mask": mask}
+
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         draws = training_draws(self.hparams.training_noise, batch["key"], self.global_step)
+        batch = self.drop_prompts(batch, draws)
         features = self.compute_features(batch, draws=draws)
         loss = self.action_loss(batch, features, draws=draws)
         self.log("train/action_loss", loss, prog_bar=True, batch_size=len(batch["key"]))
@@ -399,6 +478,39 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         if loss is not None:
             self.log("train/loss", loss, batch_size=len(batch["key"]))
         return loss
+
+    # -- EMA: updated after every optimizer step, swapped in for evaluation -------------------------
+
+    def on_train_start(self) -> None:
+        self._ema_step = self.global_step  # a resumed run's EMA already saw the steps before
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        # Once per optimizer step: not for a step skipped (non-finite loss) or a batch accumulated.
+        if self.ema is not None and self.global_step > self._ema_step:
+            self.ema.update(self.ema_parts())
+            self._ema_step = self.global_step
+
+    def on_validation_model_eval(self) -> None:
+        super().on_validation_model_eval()
+        self.use_averaged_weights(True)
+
+    def on_validation_epoch_end(self) -> None:
+        # After the callbacks' epoch end (the trajectory plots plan with the EMA), before any checkpoint.
+        self.use_averaged_weights(False)
+
+    def on_test_model_eval(self) -> None:
+        super().on_test_model_eval()
+        self.use_averaged_weights(True)
+
+    def on_test_end(self) -> None:
+        self.use_averaged_weights(False)
+
+    def on_predict_model_eval(self) -> None:
+        super().on_predict_model_eval()
+        self.use_averaged_weights(True)
+
+    def on_predict_end(self) -> None:
+        self.use_averaged_weights(False)
 
     def _evaluate(self, batch: dict, batch_idx: int, prefix: str) -> dict:
         # Noise per sample key: a sample's plan does not depend on its batch (see keyed_noise.py).
@@ -489,6 +601,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         planning view of the data module (frame size, history and future rates; the shards' record for
         feature and planning-latent shards), from which the NAVSIM agent builds its input."""
         super().on_save_checkpoint(checkpoint)  # the non-finite step counts
+        if self.ema is not None and self.ema.in_use:  # saved mid-evaluation: each weight back where it belongs
+            self.ema.swap_in_state_dict(checkpoint["state_dict"])
         record = {}
         if self.hparams.representation == "video":
             from drivelaw.models.fingerprint import encoder_fingerprint, model_fingerprint
@@ -504,6 +618,19 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             record["planning_view"] = dict(view)
         if record:
             checkpoint["drivelaw"] = record
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """A checkpoint without EMA weights gives an EMA planner its own as the average's start; one
+        with them, loaded into a planner without an EMA (``ema: null``), leaves them out."""
+        super().on_load_checkpoint(checkpoint)  # the non-finite step counts
+        state = checkpoint.get("state_dict")
+        if state is None:  # a sharded checkpoint is read elsewhere
+            return
+        if self.ema is None:
+            for key in [key for key in state if key.startswith("ema.")]:
+                del state[key]
+        elif self.ema.fill_missing(state):
+            rank_zero_warn("ChainedPlanner: the checkpoint holds no EMA weights; the EMA starts from its weights")
 
     def setup(self, stage: str) -> None:
         # Feature shards (FeatureDataModule) must come from this planner's feature source and settings,
@@ -565,6 +692,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             sharded.append((self.ego_prior, []))
         if self.hparams.representation == "video":
             sharded.append((self.features.dit, self.features.dit.blocks))
+        if self.ema is not None:
+            sharded += [(part, getattr(part, "blocks", [])) for part in self.ema.averaged.module.values()]
         parallelize_for_trainer(self._trainer, sharded)
 
     def configure_optimizers(self):

@@ -39,6 +39,22 @@ ActionArch = Literal["paper", "official"]
 FROZEN_PARTS = ("features.vae.", "features.text.")
 """State-dict prefixes of a ``representation: video`` planner that are rebuilt from the config, never saved."""
 
+EMA_PREFIX = "ema.averaged.module."
+"""State-dict prefix of a planner's EMA weights (``ChainedPlanner(ema=...)``, :mod:`drivelaw.lit.planner_ema`)."""
+EMA_PART_PREFIXES = {"action_dit": "action_dit.", "ego_prior": "ego_prior.", "video_dit": "features.dit."}
+"""The parts an EMA averages, by their names under :data:`EMA_PREFIX`, and their live state-dict prefixes."""
+
+
+def averaged_planning_state(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A planner state dict with its EMA weights (if it holds any) in place of the live ones and no
+    ``ema.`` entries: the weights the planner is evaluated with."""
+    out = {key: value for key, value in state.items() if not key.startswith("ema.")}
+    for key, value in state.items():
+        if key.startswith(EMA_PREFIX):
+            part, rest = key[len(EMA_PREFIX):].split(".", 1)
+            out[EMA_PART_PREFIXES[part] + rest] = value
+    return out
+
 
 def build_feature_source(hp: Mapping[str, Any], vae: str | None = None, dit_device: torch.device | None = None) -> tuple[nn.Module, bool]:
     """The planner's feature source from ``ChainedPlanner``'s hyperparameters, and whether its
@@ -243,7 +259,8 @@ def load_planning_policy(
 ) -> PlanningPolicy:
     """A ``ChainedPlanner`` checkpoint (file or FSDP2 folder) as a :class:`PlanningPolicy` in eval mode.
 
-    Read with ``weights_only=True`` (a checkpoint cannot run code). The frozen VAE and T5 are rebuilt
+    Read with ``weights_only=True`` (a checkpoint cannot run code). A planner trained with an EMA
+    plans with its averaged weights, as its evaluation did. The frozen VAE and T5 are rebuilt
     as training built them: from ``pretrained`` / the preset's seed, and the VAE from ``vae`` when
     given, else from the folder the checkpoint names (``vae:`` a folder, or the ``vae: synthetic``
     cache folder it recorded); the VAE's fingerprint must match the one recorded at training.
@@ -276,7 +293,7 @@ def load_planning_policy(
         ego_prior,
     )
     frozen = FROZEN_PARTS if hp["representation"] == "video" else ()
-    incompatible = policy.load_state_dict(checkpoint["state_dict"], strict=False)
+    incompatible = policy.load_state_dict(averaged_planning_state(checkpoint["state_dict"]), strict=False)
     missing = [key for key in incompatible.missing_keys if not key.startswith(frozen)]
     if missing or incompatible.unexpected_keys:
         raise ValueError(

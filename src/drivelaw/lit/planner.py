@@ -244,7 +244,8 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             reliance_checks: ``drivelaw test`` also plans with deranged / zeroed features and zeroed
                 ego status and reports the paired differences (feature reliance).
             optimizer: Optimizer over the trainable parameters (paper: AdamW, lr 3e-5, wd 1e-5).
-            lr_scheduler: Optional scheduler, stepped every optimizer step.
+            lr_scheduler: Optional scheduler, stepped every optimizer step (``configs/stage3.yaml``: the released
+                trainer's 1000-step linear warm-up to the paper's fixed rate).
             seed: Seed of random initializations.
             max_nonfinite_steps: Non-finite training losses in a row that stop the run (each one
                 skips its step; ``drivelaw.lit.nonfinite``).

@@ -71,11 +71,13 @@ def test_prompt_dropout_drops_whole_prompts_for_the_feature_pass_and_the_video_l
     assert (is_empty ^ is_kept).all() and 8 < int(is_empty.sum()) < 32
     assert torch.equal(dropped["prompt_mask"][is_empty][0], empty_mask[0])
 
-    # Both Video DiT passes of a training step (features, video loss) read the same prompts.
+    # Both Video DiT passes of a training step (features, video loss) read the same prompts; latents
+    # as planning-latent shards bring them (B, C, T, h, w), so that no VAE runs.
+    latents = {"history_latents": torch.randn(2, 64, 4, 2, 4), "future_latents": torch.randn(2, 64, 8, 2, 4)}
     prompts = []
     model.features.dit.register_forward_pre_hook(lambda _module, args: prompts.append(args[2]))
     model.log = lambda *args, **kwargs: None
-    model.training_step(batch, 0)
+    model.training_step({**{k: batch[k] for k in ("key", "prompt", "trajectory", "ego_status")}, **latents}, 0)
     assert len(prompts) == 2 and torch.equal(prompts[0], prompts[1])
     assert model.eval().drop_prompts(batch) is batch or not model.training  # only training_step drops
 
@@ -167,50 +169,49 @@ class RepeatedBatch(L.LightningDataModule):
 
 
 class Rates(L.Callback):
-    """The learning rate of every step; with ``kill_at``, the run stops there as a killed one would."""
+    """The learning rate of every step; with ``save_at``, a checkpoint saved there as ModelCheckpoint
+    saves one (in a callback's ``on_train_batch_end``, before the module's): what a run killed
+    after that step leaves."""
 
-    def __init__(self, kill_at: int | None = None) -> None:
-        self.rates, self.kill_at = [], kill_at
+    def __init__(self, save_at: int | None = None, path=None) -> None:
+        self.rates, self.save_at, self.path = [], save_at, path
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         self.rates.append(trainer.optimizers[0].param_groups[0]["lr"])
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        if trainer.global_step == self.kill_at:
-            trainer.should_stop = True
+        if trainer.global_step == self.save_at:
+            trainer.save_checkpoint(self.path)
 
 
-def fit(batch, root, kill_at=None, ckpt_path=None) -> tuple[ChainedPlanner, list[float]]:
-    """4 steps of the frozen tiny planner from cached features (a feature-shard batch) with stage 3's
+def fit(batch, root, save_at=None, ckpt_path=None) -> tuple[ChainedPlanner, list[float]]:
+    """3 steps of the frozen tiny planner from cached features (a feature-shard batch) with stage 3's
     warm-up, EMA and logit-normal times at tiny sizes, keyed noise: every step's draws depend on the step alone."""
     torch.manual_seed(0)
     model = planner(
         "frozen", ema={"decay": 0.9, "update_after_step": 1, "use_ema_warmup": True, "inv_gamma": 0.5, "power": 0.75},
         training_noise="keyed", action_time_sampling="logit_normal",
         optimizer=functools.partial(torch.optim.AdamW, lr=1e-3),
-        lr_scheduler=functools.partial(torch.optim.lr_scheduler.LinearLR, start_factor=0.1, total_iters=3),
+        lr_scheduler=functools.partial(torch.optim.lr_scheduler.LinearLR, start_factor=0.1, total_iters=2),
     )
-    rates = Rates(kill_at)
+    rates = Rates(save_at, root / "killed.ckpt")
     trainer = L.Trainer(
-        max_steps=4, accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+        max_steps=3, accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
         enable_checkpointing=False, default_root_dir=root, callbacks=[rates], limit_val_batches=0, num_sanity_val_steps=0,
     )
-    trainer.fit(model, datamodule=RepeatedBatch(batch, 4), ckpt_path=ckpt_path)
-    if kill_at is not None:
-        trainer.save_checkpoint(root / "killed.ckpt")
+    trainer.fit(model, datamodule=RepeatedBatch(batch, 3), ckpt_path=ckpt_path)
     return model, rates.rates
 
 
 def test_a_resumed_fit_continues_the_warm_up_and_the_ema_where_it_stopped(batch, tmp_path):
-    with torch.no_grad():
-        features = planner("frozen").compute_features(batch, keyed=True)
+    generator = torch.Generator().manual_seed(1)  # features as a feature shard brings them: (B, N, C) per level
+    features = [torch.randn(2, 8, dim, generator=generator) for dim in planner("frozen").features.feature_dims]
     cached = {"key": batch["key"], "features": features, "trajectory": batch["trajectory"], "ego_status": batch["ego_status"]}
-    whole, whole_rates = fit(cached, tmp_path)
-    _, first_rates = fit(cached, tmp_path, kill_at=2)
+    whole, whole_rates = fit(cached, tmp_path, save_at=1)
     resumed, resumed_rates = fit(cached, tmp_path, ckpt_path=tmp_path / "killed.ckpt")
-    assert whole_rates == pytest.approx([1e-4, 4e-4, 7e-4, 1e-3])  # 0.1 -> 1 x lr over 3 steps, then held
-    assert first_rates + resumed_rates == pytest.approx(whole_rates)
-    assert resumed.ema.updates == whole.ema.updates == 4
+    assert whole_rates == pytest.approx([1e-4, 5.5e-4, 1e-3])  # 0.1 -> 1 x lr over 2 steps, then held
+    assert resumed_rates == pytest.approx(whole_rates[1:])
+    assert resumed.ema.updates == whole.ema.updates == 3
     for ours, theirs in zip(resumed.state_dict().values(), whole.state_dict().values()):
         torch.testing.assert_close(ours, theirs)  # live and averaged weights, as if never stopped
     average = whole.ema.averaged.module["action_dit"].final_layer.proj.weight

@@ -292,7 +292,6 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
         self.ema = PlannerEMA(self.ema_parts(), ema) if ema is not None else None
-        self._ema_step = 0  # the optimizer step the EMA last saw
 
     def ema_parts(self) -> dict[str, torch.nn.Module]:
         """The parts stage 3 trains, by their :class:`~drivelaw.lit.planner_ema.PlannerEMA` names."""
@@ -482,14 +481,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
 
     # -- EMA: updated after every optimizer step, swapped in for evaluation -------------------------
 
-    def on_train_start(self) -> None:
-        self._ema_step = self.global_step  # a resumed run's EMA already saw the steps before
-
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
-        # Once per optimizer step: not for a step skipped (non-finite loss) or a batch accumulated.
-        if self.ema is not None and self.global_step > self._ema_step:
+    def optimizer_step(self, *args, **kwargs) -> None:
+        super().optimizer_step(*args, **kwargs)
+        # Here, once per optimizer step, not in on_train_batch_end: ModelCheckpoint saves in its own
+        # on_train_batch_end, which runs before the module's, and would miss this step's update.
+        if self.ema is not None:
             self.ema.update(self.ema_parts())
-            self._ema_step = self.global_step
 
     def on_validation_model_eval(self) -> None:
         super().on_validation_model_eval()

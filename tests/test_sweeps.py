@@ -70,7 +70,9 @@ def test_every_spec_dry_runs_into_commands_that_lightningcli_parses(spec_path, m
     assert printed == [shlex.join(run_command(run, sweep_dir)) for run in runs] and len(runs) >= 2
     for extra in ([], ["configs/tiny.yaml"]):
         for run in expand(spec, extra_configs=extra):
-            assert run.command[:3] == ["/usr/bin/env", "drivelaw", "fit"] and "--test_after_fit=true" in run.command
+            # fit and test in one run, or test alone (training_strategy tests Video DiTs trained before)
+            assert run.command[:3] in (["/usr/bin/env", "drivelaw", "fit"], ["/usr/bin/env", "drivelaw", "test"])
+            assert ("--test_after_fit=true" in run.command) == (run.command[2] == "fit")
             config = ParseOnly(args=[*run.command[3:], "--run_dir=/tmp/x"], run=False).config
             for name, value in run.params.items():
                 if name != "config":
@@ -168,7 +170,7 @@ def test_a_shorter_rerun_keeps_the_runs_it_does_not_list(tmp_path, capsys):
 def test_a_failed_retry_shows_no_metrics_of_its_last_try(tmp_path, capsys):
     spec = write_spec(tmp_path, metric={"name": "test/l2_uniad_3s"}, parameters={"code": {"values": [1]}},
                       command=["${interpreter}", "-c", "import sys; sys.exit(int(sys.argv[1].split('=')[1]))", "${args}"])  # fmt: skip
-    folder = tmp_path / "sweep" / "runs" / "000-code=1"
+    folder = tmp_path / "sweep" / "runs" / "000"  # a one-value list is constant: not in the name
     folder.mkdir(parents=True)
     (folder / "test_metrics.json").write_text(json.dumps({"planning": {"metrics": {"l2_uniad_3s": 1.5}}}))  # an earlier try's
     assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 1
@@ -242,6 +244,74 @@ def test_a_dry_run_prints_the_commands_the_runs_start_with(tmp_path, capsys):
     assert printed == entry["command"] and "--run_dir=" in printed
 
 
+def test_run_names_show_only_what_varies(tmp_path):
+    spec = load_spec(write_spec(tmp_path, parameters={
+        "model.init_args.denoise_step": {"values": [1, 5]}, "model.init_args.sampling_steps": {"value": 10},
+        "model.init_args.sampling_schedule": {"values": ["linear_quadratic"]}, "config": {"values": ["configs/ablations/a b.yaml"]},
+        "model.init_args.video_checkpoint": {"values": ["auto:stage1", "/ckpts/x.ckpt"]}}))  # fmt: skip
+    assert [run.name for run in expand(spec)] == ["000-denoise_step=1-video_checkpoint=auto_stage1", "001-denoise_step=1-video_checkpoint=_ckpts_x.ckpt",
+                                                  "002-denoise_step=5-video_checkpoint=auto_stage1", "003-denoise_step=5-video_checkpoint=_ckpts_x.ckpt"]  # fmt: skip
+    assert expand(spec, max_runs=1)[0].name == "000-denoise_step=1-video_checkpoint=auto_stage1"  # as in the full sweep
+
+
+def test_a_sweep_folder_of_older_run_names_resumes_in_its_folders(tmp_path, capsys):
+    """Runs finished when names still held the constants (or in a sweep folder since moved) are kept where they are."""
+    spec_path = write_spec(tmp_path, parameters={"model.init_args.a": {"values": [1, 2]}, "model.init_args.c": {"value": 0}})
+    sweep = tmp_path / "sweep"
+    entries = []
+    for index, run in enumerate(expand(load_spec(spec_path))):
+        old = f"{index:03d}-a={run.params['model.init_args.a']}-c=0"
+        (sweep / "runs" / old).mkdir(parents=True)
+        entries.append({"index": index, "name": old, "params": run.params, "folder": f"runs/{old}", "status": "ok",
+                        "command": shlex.join([*run.command, f"--run_dir=/moved/sweep/runs/{old}"])})  # fmt: skip
+    (sweep / "sweep.json").write_text(json.dumps({"name": "spec", "parameters": ["model.init_args.a", "model.init_args.c"], "runs": entries}))
+    assert main(["sweep", str(spec_path), "--out", str(sweep), "--quiet"]) == 0  # a drivelaw fit started would fail
+    assert "001-a=2: finished before, kept (in runs/001-a=2-c=0)" in capsys.readouterr().out
+    ledger = json.loads((sweep / "sweep.json").read_text())
+    assert [r["folder"] for r in ledger["runs"]] == ["runs/000-a=1-c=0", "runs/001-a=2-c=0"] and ledger["varying"] == ["model.init_args.a"]
+    assert sorted(p.name for p in (sweep / "runs").iterdir()) == ["000-a=1-c=0", "001-a=2-c=0"]
+    assert main(["sweep", "report", str(sweep)]) == 0
+    out = capsys.readouterr().out
+    assert "constant: c=0" in out and "| run | a | test/x | status | folder |" in out
+
+
+def test_each_run_is_named_grouped_and_tagged_for_wandb(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_RUN_GROUP", "mine")  # the user's own group is kept
+    monkeypatch.setenv("WANDB_NAME", "one-name-for-all")  # but every run gets its own name
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    script = "import json, os, sys; json.dump({k: v for k, v in os.environ.items() if k.startswith('WANDB_')}, open(sys.argv[1].split('=')[1], 'w'))"
+    spec = write_spec(tmp_path, name="lr", parameters={"out": {"values": [str(tmp_path / "env.json")]}}, command=["${interpreter}", "-c", script, "${args}"])
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "sweep"), "--quiet"]) == 0
+    env = json.loads((tmp_path / "env.json").read_text())
+    assert env["WANDB_NAME"] == "000" and env["WANDB_RUN_GROUP"] == "mine" and env["WANDB_MODE"] == "offline"
+    assert env["WANDB_JOB_TYPE"] == "sweep" and env["WANDB_TAGS"] == "sweep,lr"  # "fit" for a drivelaw fit command
+
+
+def test_wandb_name_names_the_run_over_the_stage_configs_name(monkeypatch):
+    from drivelaw.commands.lightning import name_wandb_run
+
+    monkeypatch.chdir(ROOT)
+    monkeypatch.setenv("WANDB_NAME", "001-denoise_step=5")
+    config = ParseOnly(args=["--config", "configs/stage3.yaml", "--config", "configs/tiny.yaml", "--run_dir=/tmp/x"], run=False).config
+    assert config["trainer"]["logger"]["init_args"]["name"] == "001-denoise_step=5"  # not the config's "tiny"
+    monkeypatch.delenv("WANDB_NAME")
+    monkeypatch.setenv("WANDB_SWEEP_ID", "abc")  # a wandb agent's run: the sweep names it
+    init_args = {"name": "stage3"}
+    name_wandb_run(init_args)
+    assert init_args["name"] is None
+
+
+@pytest.mark.parametrize("spec_path", SPECS, ids=lambda p: p.stem)
+def test_wandb_sweep_creates_each_sweep_in_the_project_its_runs_log_to(spec_path):
+    """`wandb sweep SPEC` puts the sweep in the spec's `project`; a run logging elsewhere would not join it."""
+    import yaml
+
+    spec = load_spec(spec_path)
+    stage = spec.command[spec.command.index("--config") + 1]
+    logger = yaml.safe_load((ROOT / stage).read_text())["trainer"]["logger"]
+    assert spec.raw["project"] == logger["init_args"]["project"] == "drivelaw"
+
+
 @pytest.mark.slow
 def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_metrics(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)
@@ -266,4 +336,5 @@ def test_the_denoise_step_sweep_runs_on_tiny_and_its_report_matches_the_logged_m
         assert logged and float(record["test/l2_uniad_3s"]) == pytest.approx(float(logged.group(1)), rel=1e-6)
         saved = json.loads((folder / "test_metrics.json").read_text())["planning"]["metrics"]["l2_uniad_3s"]
         assert float(record["test/l2_uniad_3s"]) == pytest.approx(saved, rel=1e-9)
-    assert (sweep / "report.png").stat().st_size > 0 and (sweep / "report.md").read_text().startswith("| run")
+    assert (sweep / "report.png").stat().st_size > 0
+    assert (sweep / "report.md").read_text().startswith("constant: sampling_steps=10, sampling_schedule=linear_quadratic\n\n| run | denoise_step |")

@@ -21,6 +21,8 @@ What this subclass adds to LightningCLI:
 - ``--run_dir DIR`` writes the whole run (checkpoints, logs, ``test_metrics.json``) under ``DIR``
   while ``auto`` still finds the previous stage under ``<default_root_dir>/<previous stage>``:
   ``drivelaw sweep`` gives every run a folder of its own this way;
+- ``WANDB_NAME`` names the W&B run over the stage config's logger ``name`` (``drivelaw sweep``
+  sets it per run; under ``wandb agent`` without it, the sweep names its runs);
 - ``--test_after_fit true`` runs ``test`` on the fitted model (its ``last.ckpt``) in the same
   process and W&B run, so that one ``fit`` command reports the test metrics a sweep ranks on;
 - ``--model.init_args.X=V`` given on the command line beside ``--ckpt_path`` wins over the
@@ -98,6 +100,17 @@ def model_arguments(args: list[str]) -> list[str]:
         elif arg.startswith("--model.") and index + 1 < len(args):
             found.append(f"{arg}={args[index + 1]}")
     return found
+
+
+def name_wandb_run(init_args) -> None:
+    """Let W&B's environment name the run over a stage config's ``name: stage3``, which wandb.init
+    would otherwise take over its own ``WANDB_NAME``: ``WANDB_NAME`` (``drivelaw sweep`` sets it to
+    the run's folder name) wins, and under a ``wandb agent`` (``WANDB_SWEEP_ID``) without it the
+    name is left to the sweep, so its runs are not all called ``stage3``."""
+    if os.environ.get("WANDB_NAME"):
+        init_args["name"] = os.environ["WANDB_NAME"]
+    elif os.environ.get("WANDB_SWEEP_ID"):
+        init_args["name"] = None
 
 
 class DriveLawCLI(LightningCLI):
@@ -183,6 +196,9 @@ class DriveLawCLI(LightningCLI):
             if init_args is not None and "save_dir" in init_args and init_args["save_dir"] in (None, "."):
                 init_args["save_dir"] = str(root)
                 root.mkdir(parents=True, exist_ok=True)  # W&B warns of a folder that is not there yet
+            if init_args is not None and str(getattr(logger, "class_path", "")).endswith("WandbLogger"):
+                name_wandb_run(init_args)
+
 
     def check_data_paths(self) -> None:
         """Before any model is built: the shard patterns this command reads match files, and the

@@ -140,12 +140,27 @@ def bar_chart(title: str, labels: list[str], values: list[float | None], width: 
     return image
 
 
+def constants_line(ledger: dict) -> str:
+    """``constant: sampling_steps=10, sampling_schedule=linear_quadratic``: the parameters every run
+    of the spec shares (the ledger's ``parameters`` less its ``varying``; "" for ledgers written
+    before ``varying`` was recorded, whose tables keep every parameter's column)."""
+    varying = ledger.get("varying", ledger["parameters"])
+    constant = [p for p in ledger["parameters"] if p not in varying]
+    values = {p: ledger["runs"][0]["params"].get(p) for p in constant} if ledger["runs"] else {}
+    return ("constant: " + ", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(v)}" for p, v in values.items())) if values else ""
+
+
 def write_sweep_report(sweep_dir: str | Path, metrics: list[str] | None = None) -> tuple[str, dict[str, Path]]:
-    """Write ``report.md``, ``report.csv`` and ``report.png`` into ``sweep_dir``; the Markdown and the paths."""
+    """Write ``report.md``, ``report.csv`` and ``report.png`` into ``sweep_dir``; the Markdown and the
+    paths. The CSV has a column per parameter; the Markdown and the chart's labels only the
+    parameters that vary, the constant ones said once above the table (:func:`constants_line`)."""
     sweep_dir = Path(sweep_dir)
     ledger = read_ledger(sweep_dir)
     header, rows = build_table(sweep_dir, ledger, metrics)
-    text = markdown(header, rows)
+    varying = ledger.get("varying", ledger["parameters"])
+    keep = [i for i, name in enumerate(header) if name not in ledger["parameters"] or name in varying]
+    constants = constants_line(ledger)
+    text = (constants + "\n\n" if constants else "") + markdown([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
     paths = {"markdown": sweep_dir / "report.md", "csv": sweep_dir / "report.csv", "png": sweep_dir / "report.png"}
     paths["markdown"].write_text(text + "\n")
     with open(paths["csv"], "w", newline="") as handle:
@@ -153,7 +168,8 @@ def write_sweep_report(sweep_dir: str | Path, metrics: list[str] | None = None) 
         writer.writerow(header)
         writer.writerows([["" if v is None else v for v in row] for row in rows])
     parameters = ledger["parameters"]
-    labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters)) for row in rows]
+    labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters) if p in varying)
+              or f"run {row[0]}" for row in rows]  # fmt: skip
     metric_count = len(header) - len(parameters) - 3 - ("notes" in header)
     panels = [bar_chart(header[1 + len(parameters) + m], labels, [row[1 + len(parameters) + m] for row in rows])
               for m in range(min(metric_count, 3))]  # fmt: skip

@@ -43,16 +43,21 @@ ARGS_MACROS = ("${args}", "${args_no_hyphens}", "${args_json}")
 
 @dataclass(frozen=True)
 class SweepRun:
-    """One configuration of a sweep: its parameter values and the command that runs it."""
+    """One configuration of a sweep: its parameter values, the command that runs it, and the
+    parameters that vary across the sweep (``None``: all of them), which alone name the run."""
 
     index: int
     params: dict[str, Any]
     command: list[str]
+    varying: tuple[str, ...] | None = None
 
     @property
     def name(self) -> str:
-        """A folder name: the run index and its values, e.g. ``003-denoise_step=5``."""
-        values = "-".join(f"{key.rsplit('.', 1)[-1].replace('/', '_')}={short_value(value)}" for key, value in self.params.items())
+        """A folder name: the run index and the values that vary across the sweep, e.g.
+        ``001-denoise_step=5`` (the constant ``sampling_steps=10`` left out). The index makes it
+        unique; characters other than letters, digits and ``_.=+-`` become ``_``."""
+        shown = [key for key in self.params if self.varying is None or key in self.varying]
+        values = "-".join(f"{key.rsplit('.', 1)[-1]}={short_value(self.params[key])}" for key in shown)
         return re.sub(r"[^A-Za-z0-9_.=+-]", "_", f"{self.index:03d}-{values}" if values else f"{self.index:03d}")[:120]
 
 
@@ -167,6 +172,17 @@ def _distribution(definition: dict) -> str:
     return "uniform"
 
 
+def varying_parameters(spec: SweepSpec) -> tuple[str, ...]:
+    """The parameters whose value can differ between runs: not ``value:`` constants nor one-value
+    lists. Read from the spec, not from the runs drawn, so that ``--max-runs 1`` names its run as
+    the full sweep does."""
+    def varies(definition: dict) -> bool:
+        distribution = _distribution(definition)
+        return distribution != "constant" and not (distribution == "categorical" and len(definition["values"]) == 1)
+
+    return tuple(name for name, definition in spec.parameters.items() if varies(definition))
+
+
 def grid_values(definition: dict) -> list[Any]:
     distribution = _distribution(definition)
     if distribution == "constant":
@@ -255,7 +271,8 @@ def expand(
     spec: SweepSpec, max_runs: int | None = None, extra_configs: list[str] = (), extra_args: list[str] = (), seed: int = 0
 ) -> list[SweepRun]:
     """Every run of ``spec`` as W&B's agent would start it, offline."""
+    varying = varying_parameters(spec)
     return [
-        SweepRun(index, params, render_command(spec, params, extra_configs, extra_args))
+        SweepRun(index, params, render_command(spec, params, extra_configs, extra_args), varying)
         for index, params in enumerate(configurations(spec, max_runs, seed))
     ]

@@ -6,6 +6,7 @@
 #   drivelaw sweep sweeps/denoise_step.yaml                                      (offline, no server)
 #   drivelaw sweep sweeps/denoise_step.yaml --extra-config configs/tiny.yaml     (CPU, tiny models)
 name: denoise_step
+project: drivelaw  # the stage configs' WandbLogger project: `wandb sweep` creates the sweep where its runs log
 method: grid
 metric:
   name: test/l2_uniad_3s  # L2 at 3 s (UniAD: the error at t), the convention of the paper's nuScenes table

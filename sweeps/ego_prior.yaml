@@ -4,6 +4,7 @@
 # constant velocity). Read each planner run's derangement penalty in test_metrics.json beside its
 # L2. scripts/gpu_chain_check.sh runs it on cached features.
 name: ego_prior
+project: drivelaw  # the stage configs' WandbLogger project: `wandb sweep` creates the sweep where its runs log
 method: grid
 metric:
   name: test/l2_uniad_3s  # L2 at 3 s (UniAD: the error at t), the convention of the paper's nuScenes table

@@ -3,6 +3,7 @@
 # with the action loss flowing into it, or trained on the action loss alone (the released
 # code's stage 3: configs/ablations/video_mode_official.yaml).
 name: gradient_isolation
+project: drivelaw  # the stage configs' WandbLogger project: `wandb sweep` creates the sweep where its runs log
 method: grid
 metric:
   name: test/l2_uniad_3s  # L2 at 3 s (UniAD: the error at t), the convention of the paper's nuScenes table

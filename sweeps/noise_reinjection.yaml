@@ -5,6 +5,7 @@
 # Reinjection acts at inference only, so the runs train the same model; the rows differ in how the
 # test clips are generated.
 name: noise_reinjection
+project: drivelaw  # the stage configs' WandbLogger project: `wandb sweep` creates the sweep where its runs log
 method: grid
 metric:
   name: test/fvd

@@ -4,6 +4,7 @@
 #   drivelaw fit --config configs/stage2.yaml --stage stage2_76k --data.init_args.train_shards='[...]'
 # and add "auto:stage2_76k" to the values.
 name: pretraining_size
+project: drivelaw  # the stage configs' WandbLogger project: `wandb sweep` creates the sweep where its runs log
 method: grid
 metric:
   name: test/l2_uniad_3s  # L2 at 3 s (UniAD: the error at t), the convention of the paper's nuScenes table

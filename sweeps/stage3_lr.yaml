@@ -1,6 +1,7 @@
 # Learning-rate search for stage 3 (the paper trains at a fixed 3e-5): 8 draws, log-uniform
 # between 1e-5 and 1e-3. Offline, `drivelaw sweep` draws them from a seeded generator (--seed).
 name: stage3_lr
+project: drivelaw  # the stage configs' WandbLogger project: `wandb sweep` creates the sweep where its runs log
 method: random
 run_cap: 8
 metric:

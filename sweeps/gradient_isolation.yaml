@@ -1,4 +1,6 @@
-# Gradient-isolation ablation (paper sec. 3.5): the Video DiT frozen, trained on its own video
+# Gradient-isolation ablation (no paper table; the introduction's "avoids gradient interference
+# between the video generator and the planner", sec. 4.1's "updating both the Video DiT and the
+# Planning DiT"): the Video DiT frozen, trained on its own video
 # loss with the action loss kept out of it (isolated, the paper's stage 3), trained jointly
 # with the action loss flowing into it, or trained on the action loss alone (the released
 # code's stage 3: configs/ablations/video_mode_official.yaml).

@@ -224,11 +224,14 @@ def test_the_report_says_when_a_row_is_not_what_its_label_says(tmp_path, capsys)
         ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, video_model),  # auto found nothing
         ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, trained_model),
         ({"model.init_args.video_checkpoint": "auto"}, "ok", random_bev, bev_model),  # no Video DiT in this row
+        ({"model.init_args.video_checkpoint": "auto"}, "ok", planning, {"model": {"init_args": {"init_checkpoint": "none"}}}),  # not asked
+        ({"model.init_args.init_checkpoint": "auto:stage1"}, "ok", planning, {"model": {"init_args": {"init_checkpoint": "none"}}}),
     ], metric="test/l2_uniad_3s")  # fmt: skip
     assert main(["sweep", "report", str(sweep)]) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     notes = [line.split(" | ")[-3] for line in lines]
-    assert notes == ["notes", "", "video_checkpoint none (asked auto): untrained Video DiT", "", "random image weights"]
+    assert notes == ["notes", "", "video_checkpoint none (asked auto): untrained Video DiT", "", "random image weights", "",
+                     "init_checkpoint none (asked auto:stage1): not that stage's Video DiT"]  # fmt: skip
     with open(sweep / "report.csv") as handle:
         assert [r["notes"] for r in csv.DictReader(handle)] == notes[1:]
 

@@ -6,7 +6,8 @@ FID, FVD, the test loss and the clip count under ``video``), read from the run f
 is needed. One row per configuration, one column per parameter and per metric, and a ``notes``
 column (only when a row has one) for what a row's label does not say: a stage-3 run whose
 ``video_checkpoint`` resolved to ``none`` (an untrained Video DiT, e.g. ``auto`` found no stage-2
-checkpoint; read from the run's saved ``config.yaml``) and a feature source on random weights.
+checkpoint; read from the run's saved ``config.yaml``; likewise a row's ``init_checkpoint: auto:<stage>``
+that found nothing) and a feature source on random weights.
 Written as Markdown (printed), CSV and a PNG bar chart beside the ledger.
 """
 
@@ -64,6 +65,9 @@ def run_notes(run: dict, run_folder: Path) -> str:
         resolved = str(model_args["video_checkpoint"] or "none")
         if resolved == "none" and asked != "none":
             notes.append(f"video_checkpoint none (asked {asked}): untrained Video DiT")
+    asked_init = run["params"].get("model.init_args.init_checkpoint")  # a row naming its Video DiT (training_strategy)
+    if asked_init not in (None, "none") and "init_checkpoint" in model_args and str(model_args["init_checkpoint"] or "none") == "none":
+        notes.append(f"init_checkpoint none (asked {asked_init}): not that stage's Video DiT")
     metrics_path = run_folder / "test_metrics.json"
     report = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     source = report.get("planning", {}).get("feature_source", {})

@@ -6,10 +6,12 @@ runs are the ones :func:`~drivelaw.experiments.sweep_spec.expand` lists, W&B log
 checkpoints, W&B files and ``test_metrics.json`` stay apart. The ledger ``<sweep>/sweep.json``
 is rewritten after every run: parameters, command, folder, status (``ok`` / ``failed``), exit
 code and seconds. A failed run is recorded and the sweep goes on; running the same sweep into
-the same folder again keeps the runs that finished and repeats the rest, and the ledger keeps the
+the same folder again keeps the runs that finished (matched by values and command, less
+``--run_dir``, in the folders they finished in: see :func:`identity`) and repeats the rest, and the ledger keeps the
 runs of earlier invocations that this one does not list (``--max-runs 1`` after a full sweep). A
 run that starts again first moves the ``test_metrics.json`` of its last try to
-``test_metrics.previous.json``, so a failed retry never shows the old try's metrics.
+``test_metrics.previous.json``, so a failed retry never shows the old try's metrics. Each run's
+W&B name, group, job type and tags come through its environment (:func:`wandb_environment`).
 """
 
 from __future__ import annotations

@@ -2,12 +2,14 @@
 
 A spec is W&B's own sweep format, so ``wandb sweep SPEC`` + ``wandb agent`` run it unchanged::
 
+    project: drivelaw                 # wandb sweep creates it where the runs' WandbLogger logs
     method: grid                      # grid | random (bayes needs W&B's server)
     metric: {name: test/l2_uniad_3s, goal: minimize}
     parameters:
       model.init_args.denoise_step: {values: [1, 5, 10]}
     command: [${env}, drivelaw, fit, --config, configs/stage3.yaml, --test_after_fit=true, ${args}]
 
+A run is named by its index and the values of the parameters that vary (:func:`varying_parameters`).
 :func:`expand` turns it into :class:`SweepRun` s the way a W&B agent would: ``grid`` is the
 cartesian product of every parameter's values in spec order, ``random`` draws ``run_cap`` (or
 ``max_runs``) configurations from a seeded generator. The command macros are W&B's: ``${env}``,

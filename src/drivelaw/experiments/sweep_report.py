@@ -6,7 +6,8 @@ FID, FVD, the test loss and the clip count under ``video``), read from the run f
 is needed. One row per configuration, one column per parameter and per metric, and a ``notes``
 column (only when a row has one) for what a row's label does not say: a stage-3 run whose
 ``video_checkpoint`` resolved to ``none`` (an untrained Video DiT, e.g. ``auto`` found no stage-2
-checkpoint; read from the run's saved ``config.yaml``) and a feature source on random weights.
+checkpoint; read from the run's saved ``config.yaml``; likewise a row's ``init_checkpoint: auto:<stage>``
+that found nothing) and a feature source on random weights.
 Written as Markdown (printed), CSV and a PNG bar chart beside the ledger.
 """
 
@@ -64,6 +65,9 @@ def run_notes(run: dict, run_folder: Path) -> str:
         resolved = str(model_args["video_checkpoint"] or "none")
         if resolved == "none" and asked != "none":
             notes.append(f"video_checkpoint none (asked {asked}): untrained Video DiT")
+    asked_init = run["params"].get("model.init_args.init_checkpoint")  # a row naming its Video DiT (training_strategy)
+    if asked_init not in (None, "none") and "init_checkpoint" in model_args and str(model_args["init_checkpoint"] or "none") == "none":
+        notes.append(f"init_checkpoint none (asked {asked_init}): not that stage's Video DiT")
     metrics_path = run_folder / "test_metrics.json"
     report = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     source = report.get("planning", {}).get("feature_source", {})
@@ -140,12 +144,27 @@ def bar_chart(title: str, labels: list[str], values: list[float | None], width: 
     return image
 
 
+def constants_line(ledger: dict) -> str:
+    """``constant: sampling_steps=10, sampling_schedule=linear_quadratic``: the parameters every run
+    of the spec shares (the ledger's ``parameters`` less its ``varying``; "" for ledgers written
+    before ``varying`` was recorded, whose tables keep every parameter's column)."""
+    varying = ledger.get("varying", ledger["parameters"])
+    constant = [p for p in ledger["parameters"] if p not in varying]
+    values = {p: ledger["runs"][0]["params"].get(p) for p in constant} if ledger["runs"] else {}
+    return ("constant: " + ", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(v)}" for p, v in values.items())) if values else ""
+
+
 def write_sweep_report(sweep_dir: str | Path, metrics: list[str] | None = None) -> tuple[str, dict[str, Path]]:
-    """Write ``report.md``, ``report.csv`` and ``report.png`` into ``sweep_dir``; the Markdown and the paths."""
+    """Write ``report.md``, ``report.csv`` and ``report.png`` into ``sweep_dir``; the Markdown and the
+    paths. The CSV has a column per parameter; the Markdown and the chart's labels only the
+    parameters that vary, the constant ones said once above the table (:func:`constants_line`)."""
     sweep_dir = Path(sweep_dir)
     ledger = read_ledger(sweep_dir)
     header, rows = build_table(sweep_dir, ledger, metrics)
-    text = markdown(header, rows)
+    varying = ledger.get("varying", ledger["parameters"])
+    keep = [i for i, name in enumerate(header) if name not in ledger["parameters"] or name in varying]
+    constants = constants_line(ledger)
+    text = (constants + "\n\n" if constants else "") + markdown([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
     paths = {"markdown": sweep_dir / "report.md", "csv": sweep_dir / "report.csv", "png": sweep_dir / "report.png"}
     paths["markdown"].write_text(text + "\n")
     with open(paths["csv"], "w", newline="") as handle:
@@ -153,7 +172,8 @@ def write_sweep_report(sweep_dir: str | Path, metrics: list[str] | None = None) 
         writer.writerow(header)
         writer.writerows([["" if v is None else v for v in row] for row in rows])
     parameters = ledger["parameters"]
-    labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters)) for row in rows]
+    labels = [", ".join(f"{p.rsplit('.', 1)[-1]}={short_value(row[1 + i])}" for i, p in enumerate(parameters) if p in varying)
+              or f"run {row[0]}" for row in rows]  # fmt: skip
     metric_count = len(header) - len(parameters) - 3 - ("notes" in header)
     panels = [bar_chart(header[1 + len(parameters) + m], labels, [row[1 + len(parameters) + m] for row in rows])
               for m in range(min(metric_count, 3))]  # fmt: skip

@@ -1,6 +1,7 @@
 """The video world model on the tiny preset: shapes end to end, clean conditioning, reinjection,
 hybrid decoding, export round trip, start-up errors."""
 
+import lightning as L
 import pytest
 import torch
 from diffusers import AutoencoderKLLTXVideo, LTXVideoTransformer3DModel
@@ -340,14 +341,38 @@ def test_gradient_checkpointing_gives_the_same_gradients():
 
 def test_ema_follows_the_dit_and_is_used_for_sampling():
     model = tiny_model(ema_decay=0.5)
-    for step in range(2):
+    for _ in range(2):
         with torch.no_grad():
             for parameter in model.dit.parameters():
                 parameter.add_(1.0)
-        model.on_train_batch_end(None, None, step)  # first update copies, the second averages
+        model.update_ema()  # the first update copies, the second averages
     assert model.sampling_dit is model.ema.module
     raw, ema = next(model.dit.parameters()), next(model.ema.module.parameters())
     torch.testing.assert_close(raw - ema, torch.full_like(raw, 0.5))
+
+
+class SaveAfterStep(L.Callback):
+    """Saves a checkpoint where ModelCheckpoint saves one: a callback's ``on_train_batch_end``, which
+    Lightning runs before the module's."""
+
+    def __init__(self, path) -> None:
+        self.path = path
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        trainer.save_checkpoint(self.path)
+
+
+def test_a_checkpoint_saved_after_a_step_holds_that_steps_ema_update(tmp_path):
+    model = tiny_model(ema_decay=0.5)
+    batch = video_batch(batch_size=1, height=32, width=64)
+    loader = torch.utils.data.DataLoader([batch] * 2, batch_size=None)
+    trainer = L.Trainer(
+        max_steps=2, accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+        enable_checkpointing=False, callbacks=[SaveAfterStep(tmp_path / "last.ckpt")], limit_val_batches=0,
+    )
+    trainer.fit(model, train_dataloaders=loader)
+    state = torch.load(tmp_path / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+    assert int(state["ema.n_averaged"]) == 2  # in on_train_batch_end, the step-2 checkpoint held 1
 
 
 def test_frozen_parts_in_bfloat16_give_float32_outputs_and_nearly_the_same_loss():

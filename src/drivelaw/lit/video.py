@@ -325,7 +325,15 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         self.log("test/loss", loss, batch_size=len(batch["key"]), sync_dist=True)
         return loss
 
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+    def optimizer_step(self, *args, **kwargs) -> None:
+        super().optimizer_step(*args, **kwargs)
+        # Here, once per optimizer step (not per micro-batch under gradient accumulation), and not in
+        # on_train_batch_end: ModelCheckpoint saves in its own on_train_batch_end, which runs before
+        # the module's, so a step-N checkpoint would miss step N's update and a resume would lose it.
+        self.update_ema()
+
+    def update_ema(self) -> None:
+        """Fold the DiT's current weights into the EMA (nothing without ``ema_decay``)."""
         if self.ema is not None:
             self.ema.update_parameters(self.dit)
 

@@ -120,8 +120,29 @@ class DriveLawCLI(LightningCLI):
             )
 
     def parse_arguments(self, parser, args) -> None:
+        """LightningCLI's; a misspelled key, a value of the wrong type or a missing ``--config``
+        file becomes one :class:`StartupError` line naming the key and the fix, instead of the
+        whole usage and jsonargparse's union report (``--debug`` shows that report)."""
+        from argparse import ArgumentError
+
+        from drivelaw.commands.parse_errors import short_parse_error
+
         self.command_line = list(sys.argv[1:] if args is None else args)
-        super().parse_arguments(parser, args)
+        subparsers = getattr(parser, "_subcommands_action", None)
+        parsers = [parser, *(subparsers._name_parser_map.values() if subparsers is not None else ())]
+        before = [each.exit_on_error for each in parsers]
+        for each in parsers:
+            each.exit_on_error = False
+        try:
+            super().parse_arguments(parser, args)
+        except ArgumentError as error:
+            names = subparsers._name_parser_map if subparsers is not None else {}
+            command = self.command_line[0] if self.command_line and self.command_line[0] in names else "fit"
+            options = names.get(command, parser)._option_string_actions
+            raise StartupError(short_parse_error(str(error), command, options)) from error
+        finally:  # later parses (the checkpoint's hyperparameters) report as LightningCLI does
+            for each, value in zip(parsers, before):
+                each.exit_on_error = value
 
     def _parse_ckpt_path(self) -> None:
         """LightningCLI's: the checkpoint's hyperparameters replace the config's; then the model

@@ -8,6 +8,7 @@ kind imports the other's stack.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 
@@ -80,6 +81,24 @@ USAGE = """usage: drivelaw {{{commands}}} ...
   import-official                   the released DriveLaW-Video / DriveLaW-Act folders as a planner checkpoint"""
 
 
+def run_tool(command: str, argv: list[str]) -> int:
+    """A tool sub-command; a :class:`~drivelaw.errors.ConfigError` from the config it builds (a
+    missing checkpoint or pretrained folder, a misspelled key) is one line on stderr and exit code 2,
+    as for ``fit`` (``--debug`` or ``DRIVELAW_DEBUG=1``: the traceback instead)."""
+    from drivelaw.errors import ConfigError
+
+    own = argv.index("--") if "--" in argv else len(argv)  # `drivelaw sweep ... -- ARGS`: ARGS are the runs'
+    debug = "--debug" in argv[:own] or os.environ.get("DRIVELAW_DEBUG", "") not in ("", "0")
+    argv = [arg for arg in argv[:own] if arg != "--debug"] + argv[own:]
+    try:
+        return TOOLS[command](argv)
+    except ConfigError as error:
+        if debug:
+            raise
+        print(f"drivelaw {command}: error: {' '.join(str(error).split())}", file=sys.stderr)
+        return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     configure_logging()
@@ -93,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return lightning_main(argv)
     if command in TOOLS:
-        return TOOLS[command](rest)
+        return run_tool(command, rest)
     print(f"drivelaw: unknown command {command!r}; choose one of {', '.join(commands)}", file=sys.stderr)
     return 2
 

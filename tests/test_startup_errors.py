@@ -1,0 +1,51 @@
+"""Mistakes a new user makes on the command line or in a YAML stop at once in one line that names
+the key and the fix, not with the whole usage and jsonargparse's union report, nor a traceback."""
+
+from pathlib import Path
+
+import pytest
+
+from drivelaw.commands.lightning import DriveLawCLI  # noqa: F401  (Lightning's log handler binds to the session's stderr)
+from drivelaw.commands.main import main
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TINY_STAGE2 = ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml")]
+
+
+def one_line_error(capsys, argv: list[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "usage:" not in err, err
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(lines) == 1 and lines[0].startswith(f"drivelaw {argv[0]}: error: "), err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        (["--model.init_args.sampling_stepz=3"],
+         "model.init_args.sampling_stepz is not an option of VideoWorldModel; did you mean sampling_steps"),
+        (["--data.init_args.batch_sise=3"],  # an option of the DataModule's base class
+         "data.init_args.batch_sise is not an option of VideoClipDataModule; did you mean batch_size"),
+        (["--model.init_args.preset=tinyy"], "model.init_args.preset: Expected a typing.Literal['tiny', 'paper', 'paper-0.9.5']. Got value: tinyy"),
+        (["--trainer.max_stepz=3"], "unrecognized arguments: --trainer.max_stepz=3; did you mean --trainer.max_steps"),
+        (["--model=drivelaw.lit.video.VideoWorldModle"], "did you mean VideoWorldModel?"),
+    ],
+)  # fmt: skip
+def test_a_misspelled_key_or_value_is_one_line_naming_it_and_the_fix(capsys, extra, expected):
+    assert expected in one_line_error(capsys, ["fit", *TINY_STAGE2, *extra])
+
+
+def test_a_misspelled_key_in_a_stacked_yaml_is_named_too(tmp_path, capsys):
+    overlay = tmp_path / "mine.yaml"
+    overlay.write_text("trainr:\n  max_steps: 3\n")
+    err = one_line_error(capsys, ["fit", *TINY_STAGE2, "--config", str(overlay)])
+    assert "trainr.max_steps is not an option of drivelaw fit; did you mean trainer.max_steps" in err
+
+
+def test_a_tool_command_reports_a_config_error_in_one_line(tmp_path, capsys):
+    # preprocess builds the stage's CLI itself: a stage 2 without a stage-1 checkpoint stops there.
+    err = one_line_error(capsys, ["preprocess", "--config", str(CONFIGS / "stage2.yaml"), "--out", str(tmp_path / "latents"),
+                                  "--split", "train", f"--trainer.default_root_dir={tmp_path}"])
+    assert "model.init_args.init_checkpoint: auto found no stage1 checkpoint" in err

@@ -49,3 +49,23 @@ def test_a_tool_command_reports_a_config_error_in_one_line(tmp_path, capsys):
     err = one_line_error(capsys, ["preprocess", "--config", str(CONFIGS / "stage2.yaml"), "--out", str(tmp_path / "latents"),
                                   "--split", "train", f"--trainer.default_root_dir={tmp_path}"])
     assert "model.init_args.init_checkpoint: auto found no stage1 checkpoint" in err
+
+
+def test_import_official_names_its_own_option_for_a_missing_video_folder(tmp_path, capsys):
+    assert main(["import-official", "--video", str(tmp_path / "nope"), "--act", str(tmp_path), "--out", str(tmp_path / "o.ckpt")]) == 2
+    err = capsys.readouterr().err
+    assert f"pretrained folder '{tmp_path / 'nope'}' does not exist; point `--video` at" in err and "null" not in err
+
+
+def test_logger_off_leaves_the_stage_configs_learning_rate_monitor_out(tmp_path):
+    import lightning as L
+    from lightning.pytorch.callbacks import LearningRateMonitor
+    from lightning.pytorch.demos.boring_classes import BoringModel
+
+    from drivelaw.commands.lightning import drop_monitors_without_a_logger
+
+    trainer = L.Trainer(logger=False, callbacks=[LearningRateMonitor()], max_steps=1, accelerator="cpu",
+                        default_root_dir=tmp_path, enable_progress_bar=False, enable_model_summary=False)  # fmt: skip
+    drop_monitors_without_a_logger(trainer)
+    trainer.fit(BoringModel())  # Lightning refuses a LearningRateMonitor without a logger at the fit's start
+    assert trainer.global_step == 1

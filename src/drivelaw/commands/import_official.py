@@ -151,7 +151,7 @@ def import_official(video: Path, act: Path, out: Path, preset: str = "paper", co
     from drivelaw.models.official_action import OFFICIAL_ACTION_PRESETS, OfficialActionExpert
     from drivelaw.models.presets import ltx_version
 
-    check_pretrained_folder(video)
+    check_pretrained_folder(video, option="--video")
     vae_config = json.loads((video / "vae" / "config.json").read_text()) if (video / "vae" / "config.json").is_file() else {}
     version = ltx_version(vae_config)
     if preset == "paper" and version != "0.9.5":

@@ -338,6 +338,7 @@ class DriveLawCLI(LightningCLI):
         trainer = super().instantiate_trainer(**kwargs)
         if not any(isinstance(callback, ProgressBar) for callback in configured):
             use_step_progress_bar(trainer)  # the default bar, counting steps (every stage is step-limited)
+        drop_monitors_without_a_logger(trainer)
         return trainer
 
     # -- before the run --------------------------------------------------------------------------
@@ -386,6 +387,20 @@ class DriveLawCLI(LightningCLI):
             folder = getattr(callback, "last_output_dir", None)
             if folder:
                 print(f"predictions: {folder}", flush=True)
+
+
+def drop_monitors_without_a_logger(trainer: L.Trainer) -> None:
+    """``--trainer.logger=false`` on a stage config: its ``LearningRateMonitor`` has nothing to log
+    to, and Lightning would stop the fit at its start (``MisconfigurationException``); leave it out."""
+    from lightning.pytorch.callbacks import LearningRateMonitor
+
+    if trainer.loggers:
+        return
+    monitors = [callback for callback in trainer.callbacks if isinstance(callback, LearningRateMonitor)]
+    for monitor in monitors:
+        trainer.callbacks.remove(monitor)
+    if monitors:
+        log.info("trainer.logger is off: LearningRateMonitor left out (it logs the learning rate to a logger)")
 
 
 def lightning_main(args: list[str]) -> int:

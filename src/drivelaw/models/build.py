@@ -45,12 +45,15 @@ class VideoModels:
     text: PromptEncoder
 
 
-def check_pretrained_folder(folder: str | Path, parts: tuple[str, ...] = PRETRAINED_PARTS) -> Path:
+def check_pretrained_folder(folder: str | Path, parts: tuple[str, ...] = PRETRAINED_PARTS, option: str | None = None) -> Path:
+    """``folder`` as a path, or a ``FileNotFoundError`` naming ``option`` (the setting the user
+    gives it by: ``--video`` for ``import-official``; default the model's ``pretrained``)."""
     path = Path(folder).expanduser()
     if not path.is_dir():
+        null = ", or set it to null for random init" if option is None else ""
         raise FileNotFoundError(
-            f"pretrained folder {str(path)!r} does not exist; point `pretrained` at a local diffusers LTX-Video "
-            f"folder with {', '.join(p + '/' for p in parts)} (nothing is downloaded), or set it to null for random init"
+            f"pretrained folder {str(path)!r} does not exist; point `{option or 'pretrained'}` at a local diffusers LTX-Video "
+            f"folder with {', '.join(p + '/' for p in parts)} (nothing is downloaded){null}"
         )
     missing = [part for part in parts if not (path / part).is_dir()]
     if missing:

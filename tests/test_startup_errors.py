@@ -69,3 +69,14 @@ def test_logger_off_leaves_the_stage_configs_learning_rate_monitor_out(tmp_path)
     drop_monitors_without_a_logger(trainer)
     trainer.fit(BoringModel())  # Lightning refuses a LearningRateMonitor without a logger at the fit's start
     assert trainer.global_step == 1
+
+
+def test_a_checkpoint_of_another_stage_given_to_test_names_both_stages(tmp_path, capsys):
+    import torch
+
+    checkpoint = tmp_path / "stage2.ckpt"  # what a stage-2 fit saves, as far as the CLI reads it
+    torch.save({"hyper_parameters": {"_class_path": "drivelaw.lit.video.VideoWorldModel", "preset": "tiny"}, "state_dict": {}}, checkpoint)
+    err = one_line_error(capsys, ["test", "--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+                                  f"--ckpt_path={checkpoint}", f"--trainer.default_root_dir={tmp_path}"])
+    assert f"--ckpt_path {checkpoint} is a stage-1/2 video model checkpoint (VideoWorldModel)" in err
+    assert "the config's model is a stage-3 planner (ChainedPlanner)" in err and "video_checkpoint=" in err

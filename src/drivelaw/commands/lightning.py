@@ -100,6 +100,50 @@ def model_arguments(args: list[str]) -> list[str]:
     return found
 
 
+CHECKPOINT_KINDS = {
+    "drivelaw.lit.vae.VideoAutoencoder": ("stage-0 VAE", "configs/stage0_vae.yaml"),
+    "drivelaw.lit.video.VideoWorldModel": ("stage-1/2 video model", "configs/stage2.yaml (or stage1.yaml)"),
+    "drivelaw.lit.planner.ChainedPlanner": ("stage-3 planner", "configs/stage3.yaml"),
+    "drivelaw.lit.baselines.BaselinePlanner": ("stage-3 planner", "configs/stage3.yaml with its baseline overlay last"),
+}
+"""LightningModule class -> (the kind of checkpoint it writes, the config it is tested with)."""
+
+
+def checkpoint_kind(class_path: str | None) -> tuple[str, str] | None:
+    """The :data:`CHECKPOINT_KINDS` entry of ``class_path`` or of a drivelaw class it subclasses."""
+    if not class_path or "." not in class_path:
+        return None
+    if class_path in CHECKPOINT_KINDS:
+        return CHECKPOINT_KINDS[class_path]
+    module, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):
+        return None
+    for base in getattr(cls, "__mro__", ()):
+        kind = CHECKPOINT_KINDS.get(f"{base.__module__}.{base.__qualname__}")
+        if kind is not None:
+            return kind
+    return None
+
+
+def check_checkpoint_kind(ckpt_path: str | None, configured: str | None, saved: str | None) -> None:
+    """``--ckpt_path`` of another stage than the config's (a stage-2 checkpoint given to ``drivelaw
+    test --config configs/stage3.yaml``) stops here, naming both, instead of a model of the
+    checkpoint's class meeting the config's data and failing on whatever disagrees first."""
+    config_kind, ckpt_kind = checkpoint_kind(configured), checkpoint_kind(saved)
+    if config_kind is None or ckpt_kind is None or config_kind[0] == ckpt_kind[0]:
+        return
+    hint = ""
+    if config_kind[0] == "stage-3 planner" and ckpt_kind[0] == "stage-1/2 video model":
+        hint = " (to plan on this world model, fit stage 3 with --model.init_args.video_checkpoint=" + str(ckpt_path) + ")"
+    raise StartupError(
+        f"--ckpt_path {ckpt_path} is a {ckpt_kind[0]} checkpoint ({saved.rpartition('.')[2]}), but the config's model is a "
+        f"{config_kind[0]} ({configured.rpartition('.')[2]}): give a {config_kind[0]} checkpoint, or test this one with "
+        f"{ckpt_kind[1]}{hint}"
+    )
+
+
 class DriveLawCLI(LightningCLI):
     def __init__(self, args: list[str] | None = None, run: bool = True, **kwargs) -> None:
         # Nothing may wait for a W&B login: without an API key, log offline.
@@ -151,7 +195,9 @@ class DriveLawCLI(LightningCLI):
         if not subcommand:  # run=False (preprocess, cache-features, the api): no --ckpt_path to read
             return
         before = self.config[subcommand].get("model")
+        configured = getattr(before, "class_path", None)
         super()._parse_ckpt_path()
+        check_checkpoint_kind(self.config[subcommand].get("ckpt_path"), configured, getattr(self.config[subcommand].get("model"), "class_path", None))
         explicit = model_arguments(self.command_line)
         if not explicit or self.config[subcommand].get("model") is before:
             return

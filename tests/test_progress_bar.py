@@ -5,7 +5,12 @@ import pytest
 from lightning.pytorch.callbacks import RichProgressBar, TQDMProgressBar
 from lightning.pytorch.demos.boring_classes import BoringDataModule, BoringModel
 
-from drivelaw.callbacks.progress import StepRichProgressBar, StepTQDMProgressBar, step_progress_bar
+from drivelaw.callbacks.progress import (
+    FILE_REFRESH_STEPS,
+    StepRichProgressBar,
+    StepTQDMProgressBar,
+    step_progress_bar,
+)
 from drivelaw.commands.lightning import DriveLawCLI
 
 BORING = ["--model", "lightning.pytorch.demos.boring_classes.BoringModel",
@@ -55,3 +60,17 @@ def test_the_cli_swaps_only_the_default_bar(tmp_path):
     configured = DriveLawCLI(args=[*BORING, *root, "--trainer.callbacks+=TQDMProgressBar"], run=False).trainer
     assert type(configured.progress_bar_callback) is TQDMProgressBar
     assert DriveLawCLI(args=[*BORING, *root, "--trainer.enable_progress_bar=false"], run=False).trainer.progress_bar_callback is None
+
+
+class Stream:
+    def __init__(self, tty: bool) -> None:
+        self.tty = tty
+
+    def isatty(self) -> bool:
+        return self.tty
+
+
+def test_a_log_file_gets_the_tqdm_bar_which_writes_as_it_goes():
+    bar = step_progress_bar(Stream(tty=False))  # rich, there, prints one line when the fit ends
+    assert type(bar) is StepTQDMProgressBar and bar.refresh_rate == FILE_REFRESH_STEPS
+    assert type(step_progress_bar(Stream(tty=True))) in (StepRichProgressBar, StepTQDMProgressBar)

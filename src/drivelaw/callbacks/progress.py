@@ -3,10 +3,14 @@
 Every stage config bounds its fit by ``max_steps`` (``max_epochs: -1``), while Lightning's bars count
 the batches of one epoch: on the README's main job (16 scenes, batch 2) the bar restarts every few
 steps, and the rich bar reads "Epoch 24/-2" (``max_epochs - 1``). These bars put ``step: 193/200``
-in front of the metrics and drop the "/-2"; everything else is Lightning's bar as it is.
+in front of the metrics and drop the "/-2"; everything else is Lightning's bar as it is. Where stdout
+is not a terminal the bar is tqdm's, which writes its updates to a log as they come.
 """
 
 from __future__ import annotations
+
+import sys
+from typing import TextIO
 
 from lightning.pytorch.callbacks import ProgressBar, RichProgressBar, TQDMProgressBar
 from lightning.pytorch.callbacks.progress.rich_progress import _RICH_AVAILABLE
@@ -36,8 +40,17 @@ class StepRichProgressBar(_StepCount, RichProgressBar):
         return super()._get_train_description(current_epoch)
 
 
-def step_progress_bar() -> ProgressBar:
-    """The bar Lightning would choose (rich when installed, else tqdm), with the step count."""
+FILE_REFRESH_STEPS = 10
+"""Steps between the tqdm bar's updates when stdout is a file or a pipe (a SLURM log): one line each."""
+
+
+def step_progress_bar(stream: TextIO | None = None) -> ProgressBar:
+    """The bar Lightning would choose (rich when installed, else tqdm), with the step count; tqdm,
+    updated every :data:`FILE_REFRESH_STEPS` batches, when ``stream`` (stdout, where both bars write)
+    is not a terminal: rich draws nothing there until the fit ends (measured: one line, after 120
+    steps), so a SLURM log or a redirected run showed no progress for the whole fit."""
+    if not (stream or sys.stdout).isatty():
+        return StepTQDMProgressBar(refresh_rate=FILE_REFRESH_STEPS)
     return StepRichProgressBar() if _RICH_AVAILABLE else StepTQDMProgressBar()
 
 

@@ -9,6 +9,8 @@ x0 estimate with the model's VAE (clean decode, t = 0) before each of the first 
 Cost per reinjected step: one VAE decode, plus one DiT pass with ``x0_from: extra_pass`` (the
 paper, and the published implementation) or none with ``previous_step`` (reuses the previous
 step's velocity; step 0 still pays one extra pass). ``benchmarks/video_sampling.py`` measures both.
+``recipe: official`` runs the released inference's step instead of drivelaw's paper-following one
+(:class:`~drivelaw.diffusion.reinjection.ReinjectionHook`; README "Official weights").
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ class NoiseReinjection(Callback):
         strength: float = 0.3,
         steps: int = 3,
         x0_from: Literal["extra_pass", "previous_step"] = "extra_pass",
-        x0_estimate: Literal["paper", "official"] = "paper",
+        x0_estimate: Literal["paper", "official"] | None = None,
+        recipe: Literal["paper", "official"] = "paper",
     ) -> None:
         """
         Args:
@@ -37,11 +40,19 @@ class NoiseReinjection(Callback):
             steps: Reinject before the first ``steps`` sampler steps (0: never; ``configs/ablations/reinjection_off.yaml``).
             x0_from: ``extra_pass`` (one more DiT pass per reinjected step) or ``previous_step`` (reuse).
             x0_estimate: ``paper`` (``x_s - s v``, the clean estimate) or ``official`` (the released
-                code's ``x_s + s v``; ``configs/ablations/reinjection_official_x0.yaml``).
+                code's ``x_s + s v``; with ``recipe: paper`` the sign alone,
+                ``configs/ablations/reinjection_official_x0.yaml``); null: the recipe's.
+            recipe: ``paper`` (default: drivelaw's step, the paper's eq. 6-8) or ``official``: the
+                released inference's step (x0 pass without the anchor frame, history tokens at the
+                step's level, ``x_s + s v``, its mask arithmetic, noise on the history tokens too;
+                ``configs/official/video_predict.yaml``). Needs ``x0_from: extra_pass``.
         """
         if steps < 0 or strength < 0 or beta < 0:
             raise ValueError(f"beta={beta}, strength={strength} and steps={steps} must be >= 0")
         self.beta, self.strength, self.steps, self.x0_from, self.x0_estimate = beta, strength, steps, x0_from, x0_estimate
+        self.recipe = recipe
+        # Bad x0_from / x0_estimate / recipe values are refused now, not at the first prediction.
+        ReinjectionHook(lambda latents: latents, beta, strength, steps, x0_from, x0_estimate, recipe)
         self.hook: ReinjectionHook | None = None
 
     def install(self, pl_module) -> ReinjectionHook | None:
@@ -49,7 +60,8 @@ class NoiseReinjection(Callback):
             rank_zero_warn(f"NoiseReinjection does nothing on {type(pl_module).__name__}: it samples no video")
             return None
         self.hook = ReinjectionHook(
-            lambda latents: pl_module.vae.decode(latents), self.beta, self.strength, self.steps, self.x0_from, self.x0_estimate
+            lambda latents: pl_module.vae.decode(latents), self.beta, self.strength, self.steps, self.x0_from,
+            self.x0_estimate, self.recipe,
         )
         # an earlier NoiseReinjection's hook (the stage's, when an overlay appended this one) makes way
         pl_module.sampling_hooks[:] = [hook for hook in pl_module.sampling_hooks if not isinstance(hook, ReinjectionHook)]

@@ -12,7 +12,10 @@ denoiser with sigma 0, and reset to ``clean_latents`` before every step, after t
 the end, so sampling returns them bit-exact. With ``conditioning_noise_scale`` c > 0 they are shown
 as ``clean + c s^2 eps`` instead (fresh eps each step, before the hooks; still labelled sigma 0), as
 diffusers' ``LTXConditionPipeline`` does with ``image_cond_noise_scale`` (0.15 there); the returned
-conditioning tokens stay the clean ones.
+conditioning tokens stay the clean ones. A hook whose ``writes_conditioning`` attribute is true (the
+release's noise reinjection, ``recipe: official``) may change the conditioning tokens too: the step's
+denoiser pass sees its values, which stay until conditioning noise next replaces them (every step with
+c > 0, never with c = 0, as in that pipeline); the returned ones are still the clean ones.
 
 The schedule is a :class:`~drivelaw.diffusion.schedules.FlowSchedule` (LTX-Video's, read from the
 model folder) or a :class:`~drivelaw.diffusion.schedules.LinearQuadraticSchedule` (the official
@@ -52,6 +55,9 @@ class StepState:
     """Bool ``(B, 1 or C, F, h, w)``, True on conditioning tokens, or None."""
     denoise: Denoiser
     """The sampler's denoiser; calls made through it are counted in ``velocities_evaluated``."""
+    denoise_unanchored: Denoiser
+    """The same denoiser on the sampled tokens alone, without extra conditioning tokens such as the
+    anchor frame (``anchor.py``); ``denoise`` where there are none. Counted the same way."""
     previous_velocity: Tensor | None
     """``(B, C, F, h, w)``: the velocity of the previous Euler step (None at step 0)."""
     generator: torch.Generator | None
@@ -59,6 +65,10 @@ class StepState:
     def token_sigma(self, sigma: float | None = None) -> Tensor:
         """Per-token noise levels ``(B, F, h, w)`` as the denoiser sees them (0 on clean tokens)."""
         return _token_sigma(self.sigma if sigma is None else sigma, self.latents, self.clean_mask)
+
+    def uniform_sigma(self) -> Tensor:
+        """``(B, F, h, w)`` filled with ``sigma``, conditioning tokens included."""
+        return _token_sigma(self.sigma, self.latents, None)
 
 
 StepHook = Callable[[StepState], "Tensor | None"]
@@ -166,6 +176,7 @@ class FlowEulerSampler:
         hooks: Sequence[StepHook] = (),
         generator: torch.Generator | None = None,
         conditioning_noise_scale: float = 0.0,
+        denoise_unanchored: Denoiser | None = None,
     ) -> SampleResult:
         """Run the schedule in ``self.sigmas``.
 
@@ -181,6 +192,8 @@ class FlowEulerSampler:
             conditioning_noise_scale: c >= 0: at step level s the conditioning tokens are
                 ``clean + c s^2 eps``, eps ~ N(0, 1) of ``latents``' shape drawn from ``generator``
                 at the start of each step (0: exactly clean, no draw).
+            denoise_unanchored: ``denoise`` without extra conditioning tokens (the anchor frame),
+                for hooks that need that pass (``StepState.denoise_unanchored``); None: ``denoise``.
         """
         if conditioning_noise_scale < 0:
             raise ValueError(f"conditioning_noise_scale must be >= 0, got {conditioning_noise_scale}")
@@ -204,17 +217,25 @@ class FlowEulerSampler:
 
         evaluations = 0
 
-        def counted_denoise(current: Tensor, sigma: Tensor) -> Tensor:
-            nonlocal evaluations
-            evaluations += 1
-            return denoise(current, sigma)
+        def counted(function: Denoiser) -> Denoiser:
+            def run(current: Tensor, sigma: Tensor) -> Tensor:
+                nonlocal evaluations
+                evaluations += 1
+                return function(current, sigma)
 
+            return run
+
+        counted_denoise = counted(denoise)
+        counted_unanchored = counted_denoise if denoise_unanchored is None else counted(denoise_unanchored)
         sigmas = self.sigma_values
         latents = reset_clean(latents)
         previous_velocity = None
+        carried = None  # conditioning values a hook wrote, kept while no conditioning noise replaces them
         for index in range(self.num_steps):
             sigma, sigma_next = sigmas[index], sigmas[index + 1]
             conditioning = noised_conditioning(sigma)  # None: the clean tokens
+            if conditioning is None:
+                conditioning = carried
             latents = reset_clean(latents, conditioning)
             state = StepState(
                 index=index,
@@ -224,19 +245,27 @@ class FlowEulerSampler:
                 latents=latents,
                 clean_mask=clean_mask,
                 denoise=counted_denoise,
+                denoise_unanchored=counted_unanchored,
                 previous_velocity=previous_velocity,
                 generator=generator,
             )
+            wrote_conditioning = False
             for hook in hooks:
                 new_latents = hook(state)
                 if new_latents is not None:
                     state.latents = new_latents
-            latents = reset_clean(state.latents, conditioning)
+                    wrote_conditioning |= bool(getattr(hook, "writes_conditioning", False))
+            if wrote_conditioning:
+                latents = state.latents  # the denoiser sees the hook's conditioning values
+                if clean_mask is not None and conditioning_noise_scale == 0:
+                    carried = latents
+            else:
+                latents = reset_clean(state.latents, conditioning)
 
             token_sigma = _token_sigma(sigma, latents, clean_mask)  # (B, F, h, w)
             token_sigma_next = _token_sigma(sigma_next, latents, clean_mask)  # (B, F, h, w)
             velocity = counted_denoise(latents, token_sigma)  # (B, C, F, h, w)
-            latents = reset_clean(self.step(velocity, token_sigma, token_sigma_next, latents))
+            latents = reset_clean(self.step(velocity, token_sigma, token_sigma_next, latents), carried)
             previous_velocity = velocity
 
         return SampleResult(latents=reset_clean(latents), velocities_evaluated=evaluations)

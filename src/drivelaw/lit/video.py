@@ -386,18 +386,24 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
                 positions = torch.arange(frames, device=latents.device, dtype=torch.float32) * self.vae.temporal_compression
         dit = self.sampling_dit
 
-        def denoise_with(prompt_embeds, prompt_mask):
+        def denoise_with(prompt_embeds, prompt_mask, with_anchor=True):
             def denoise(x, sigma, frame_positions=positions):
                 return dit(x, sigma.to(x.dtype), prompt_embeds, prompt_mask, fps, frame_positions=frame_positions)
 
-            return denoise if anchor is None else anchored(denoise, anchor, positions)
+            return denoise if anchor is None or not with_anchor else anchored(denoise, anchor, positions)
 
-        denoise = denoise_with(embeds, mask)
-        if self.hparams.guidance_scale != 1.0:
+        def guided_denoise(with_anchor=True):
+            denoise = denoise_with(embeds, mask, with_anchor)
+            if self.hparams.guidance_scale == 1.0:
+                return denoise
             # The text encoder caches each prompt: the negative one runs through T5 once.
-            negative = self.hparams.negative_prompt or ""
-            negative_embeds, negative_mask = self.text([negative] * batch_size)
-            denoise = guided(denoise, denoise_with(negative_embeds.to(embeds.dtype), negative_mask), self.hparams.guidance_scale)
+            negative_embeds, negative_mask = self.text([self.hparams.negative_prompt or ""] * batch_size)
+            negative = denoise_with(negative_embeds.to(embeds.dtype), negative_mask, with_anchor)
+            return guided(denoise, negative, self.hparams.guidance_scale)
+
+        denoise = guided_denoise()
+        # The released reinjection's x0 pass runs without the anchor (ReinjectionHook, recipe: official).
+        denoise_unanchored = None if anchor is None else guided_denoise(with_anchor=False)
         self.sampler.set_timesteps(
             steps or self.hparams.sampling_steps, num_tokens=frames * height * width, shift=self.hparams.sampling_shift
         )
@@ -410,6 +416,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             hooks=self.sampling_hooks if hooks is None else hooks,
             generator=generator,
             conditioning_noise_scale=noise_scale,
+            denoise_unanchored=denoise_unanchored,
         )
         out = {"latents": result.latents, "dit_calls": result.velocities_evaluated}
         if decode:

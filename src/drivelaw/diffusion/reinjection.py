@@ -185,7 +185,7 @@ class ReinjectionHook:
         if self.recipe == "official":
             # The release's pass: the sampled tokens alone, all labelled s (the history tokens too).
             sigma = state.uniform_sigma()  # (B, F, h, w)
-            velocity = state.denoise_unanchored(state.latents, sigma)  # (B, C, F, h, w)
+            velocity = (state.denoise_unanchored or state.denoise)(state.latents, sigma)  # (B, C, F, h, w)
         else:
             sigma = state.token_sigma()  # (B, F, h, w), 0 on conditioning tokens
             if self.x0_from == "previous_step" and state.previous_velocity is not None:

@@ -55,12 +55,12 @@ class StepState:
     """Bool ``(B, 1 or C, F, h, w)``, True on conditioning tokens, or None."""
     denoise: Denoiser
     """The sampler's denoiser; calls made through it are counted in ``velocities_evaluated``."""
-    denoise_unanchored: Denoiser
-    """The same denoiser on the sampled tokens alone, without extra conditioning tokens such as the
-    anchor frame (``anchor.py``); ``denoise`` where there are none. Counted the same way."""
     previous_velocity: Tensor | None
     """``(B, C, F, h, w)``: the velocity of the previous Euler step (None at step 0)."""
     generator: torch.Generator | None
+    denoise_unanchored: Denoiser | None = None
+    """The same denoiser on the sampled tokens alone, without extra conditioning tokens such as the
+    anchor frame (``anchor.py``), counted the same way; None where there are none (use ``denoise``)."""
 
     def token_sigma(self, sigma: float | None = None) -> Tensor:
         """Per-token noise levels ``(B, F, h, w)`` as the denoiser sees them (0 on clean tokens)."""
@@ -226,7 +226,7 @@ class FlowEulerSampler:
             return run
 
         counted_denoise = counted(denoise)
-        counted_unanchored = counted_denoise if denoise_unanchored is None else counted(denoise_unanchored)
+        counted_unanchored = None if denoise_unanchored is None else counted(denoise_unanchored)
         sigmas = self.sigma_values
         latents = reset_clean(latents)
         previous_velocity = None

@@ -17,18 +17,22 @@ from drivelaw.diffusion import (
 from drivelaw.lit.video import VideoWorldModel
 
 
-def release_pixel_mask(frames, beta):
-    """The release's ``_compute_high_frequency_mask``: per frame, |conv2d(gray, K, padding=1)| > beta * torch.std."""
+def release_response(frames):
+    """The release's ``Hf = |conv2d(gray, K, padding=1)|`` of each frame: ``(B, T, H, W)``."""
     gray = 0.299 * frames[:, 0] + 0.587 * frames[:, 1] + 0.114 * frames[:, 2]  # (B, T, H, W)
     kernel = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]]).view(1, 1, 3, 3)
-    masks = []
-    for b in range(gray.shape[0]):
-        per_frame = []
-        for f in range(gray.shape[1]):
-            response = F.conv2d(gray[b, f][None, None], kernel, padding=1).squeeze().abs()
-            per_frame.append((response > beta * torch.std(response)).float())
-        masks.append(torch.stack(per_frame))
-    return torch.stack(masks)  # (B, T, H, W)
+    return torch.stack([
+        torch.stack([F.conv2d(gray[b, f][None, None], kernel, padding=1)[0, 0].abs() for f in range(gray.shape[1])])
+        for b in range(gray.shape[0])
+    ])  # fmt: skip
+
+
+def release_pixel_mask(frames, beta):
+    """The release's ``_compute_high_frequency_mask``: per frame, ``Hf > beta * torch.std(Hf)``: ``(B, T, H, W)``."""
+    response = release_response(frames)
+    return torch.stack([
+        torch.stack([(frame > beta * torch.std(frame)).float() for frame in sample]) for sample in response
+    ])  # fmt: skip
 
 
 def release_latent_mask(pixel_mask, latent_shape):
@@ -128,6 +132,14 @@ def test_official_mask_arithmetic_is_the_releases_and_the_paper_recipe_keeps_its
     frames = torch.rand(2, 3, 9, 16, 16, generator=torch.Generator().manual_seed(1)) * 2 - 1
     pixel = high_frequency_mask(frames, 1.0, recipe="official")  # (2, 1, 9, 16, 16)
     assert torch.equal(pixel[:, 0].float(), release_pixel_mask(frames, 1.0))
+    # A threshold between beta * the population std and beta * torch.std's sample std: the median response
+    # is marked by the former only, and the official recipe leaves it out, as the release does.
+    response = release_response(frames[:1, :, :1])[0, 0]  # (16, 16)
+    median = response.flatten().median()
+    beta = float(median / ((response.std() + response.std(correction=0)) / 2))
+    official = high_frequency_mask(frames[:1, :, :1], beta, recipe="official")[0, 0, 0]
+    assert torch.equal(official.float(), release_pixel_mask(frames[:1, :, :1], beta)[0, 0])
+    assert not official[response == median].any() and (response == median).any()
     assert torch.equal(to_latent_mask(pixel, (3, 4, 4), recipe="official"), release_latent_mask(pixel[:, 0].float(), (3, 4, 4)))
     # 9 pixel frames in 3 latent frames: the release reads pixel frames floor(3j) = 0, 3, 6; the paper
     # recipe the newest frame each latent frame encodes, 0, 4, 8.

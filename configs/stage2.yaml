@@ -57,6 +57,7 @@ trainer:
         beta: 1.0
         strength: 0.3
         steps: 3
+        recipe: paper  # the paper's eq. 6-8 (x0 = x_s - s v); official: the released inference's step (README "Official weights")
 model:
   class_path: drivelaw.lit.video.VideoWorldModel
   init_args:

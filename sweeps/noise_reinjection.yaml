@@ -15,7 +15,7 @@ parameters:
     values:
       - configs/ablations/reinjection_on.yaml
       - configs/ablations/reinjection_off.yaml
-      - configs/ablations/reinjection_official_x0.yaml  # the released code's x0 estimate (README, "Official weights")
+      - configs/ablations/reinjection_official_x0.yaml  # the released code's x0 sign alone (README, "Official weights")
 command:
   - ${env}
   - drivelaw

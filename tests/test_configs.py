@@ -171,12 +171,12 @@ def reinjection_in_effect(config):
         if callback.class_path.endswith("NoiseReinjection"):
             NoiseReinjection(**dict(callback.get("init_args") or {})).install(model)
     (hook,) = model.sampling_hooks
-    return hook.steps, hook.x0_estimate
+    return hook.steps, hook.x0_estimate, hook.recipe
 
 
 @pytest.mark.parametrize("stage", ["stage1", "stage2"])
-@pytest.mark.parametrize("overlay, effect", [("reinjection_on", (3, "paper")), ("reinjection_off", (0, "paper")),
-                                             ("reinjection_official_x0", (3, "official"))])  # fmt: skip
+@pytest.mark.parametrize("overlay, effect", [("reinjection_on", (3, "paper", "paper")), ("reinjection_off", (0, "paper", "paper")),
+                                             ("reinjection_official_x0", (3, "official", "paper"))])  # fmt: skip
 def test_reinjection_rows_change_only_the_reinjection(stage, overlay, effect, tmp_path):
     """The noise_reinjection sweep ranks on test/fvd: a row's overlay must keep the metric weights
     the user gave (here in an overlay stacked before it) and change nothing but the reinjection."""
@@ -256,4 +256,5 @@ def test_the_official_video_recipe_states_the_condition_pipelines_defaults():
     assert (model["anchor_frame"], model["rope_frame_position"], model["sampling_schedule"]) == (True, "first", "linear_quadratic")
     assert (data["num_frames"], data["width"], data["height"], data["history_frames"]) == (33, 1280, 704, 9)
     reinjection = [c for c in config["trainer"]["callbacks"] if c["class_path"].endswith("NoiseReinjection")][-1]["init_args"]
-    assert (reinjection["strength"], reinjection["steps"], reinjection["x0_estimate"]) == (0.3, 3, "official")
+    assert (reinjection["strength"], reinjection["steps"], reinjection["recipe"]) == (0.3, 3, "official")
+    assert reinjection_in_effect(config) == (3, "official", "official")  # the release's whole step

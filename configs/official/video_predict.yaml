@@ -8,7 +8,8 @@
 # folder itself: nothing to import, init_checkpoint none. Also works on a drivelaw stage-2 checkpoint
 # (--ckpt_path; its saved settings win over this file's, so pass these as --model.init_args.* there).
 # Not reproduced: the random draws themselves (one generator seeded 42 there), diffusers' VAE tiling
-# (vae.enable_tiling(), on at this size), and its resize (stretch, no crop; drivelaw covers and crops).
+# (vae.enable_tiling(), on at this size), its resize (stretch, no crop; drivelaw covers and crops), and
+# the mask in bfloat16 (drivelaw computes it in float32).
 model:
   init_args:
     preset: paper-0.9.5           # DriveLaW-Video fine-tunes LTX-Video 0.9.5
@@ -39,4 +40,7 @@ data:
 trainer:
   callbacks+:
     - class_path: drivelaw.callbacks.NoiseReinjection  # replaces the stage's: one reinjection per model
-      init_args: {beta: 1.0, strength: 0.3, steps: 3, x0_from: extra_pass, x0_estimate: official}  # infer.sh's values
+      # infer.sh's values, and the release's step (recipe: official, not the paper's eq. 6-8): its x0 pass runs
+      # without the anchor with the history tokens at the step's level, x0 = x_s + s v; the mask zero-pads the
+      # Laplacian, thresholds at torch.std and folds by F.interpolate; its noise lands on the history too.
+      init_args: {beta: 1.0, strength: 0.3, steps: 3, x0_from: extra_pass, recipe: official}

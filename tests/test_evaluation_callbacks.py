@@ -113,11 +113,14 @@ def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
 
 
 def stopped_scenes_with_an_agent_ahead(ego_shape: torch.Tensor | None) -> dict:
-    """Two scenes of a car standing still, an agent whose rear is 3.5 m ahead of the pose (x in [3.5, 7.5])."""
+    """Two scenes of a car standing still, an agent whose rear is 3.5 m ahead of the pose (x in [3.5, 7.5]);
+    the expert stood 10 m further back, clear of it (collisions of the GT box would not count)."""
     agents = torch.zeros(2, 9, 1, 8)
     agents[..., 0, :] = torch.tensor([1.0, 5.5, 0.0, 0.0, 4.0, 2.0, 0.0, 0.0])
     road = {"drivable_area": [np.array([[-20, -5], [20, -5], [20, 5], [-20, 5]], np.float32)], "lane_centerlines": []}
-    batch = {"key": ["navsim", "nuscenes"], "trajectory": torch.zeros(2, 8, 3), "agents": agents, "map": [road, road],
+    expert = torch.zeros(2, 8, 3)
+    expert[..., 0] = -10.0
+    batch = {"key": ["navsim", "nuscenes"], "trajectory": expert, "agents": agents, "map": [road, road],
              "velocity": torch.zeros(2, 2), "ego_status": torch.zeros(2, 8)}  # fmt: skip
     return batch if ego_shape is None else {**batch, "ego_shape": ego_shape}
 

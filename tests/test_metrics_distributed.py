@@ -45,7 +45,7 @@ def evaluate(data: dict, rank: int, world: int) -> dict:
     l2, collision, pdms = PlanningL2(), CollisionRate(), PDMSLocal()
     frechet = FrechetFeatureMetric(nn.Identity(), FEATURES, verbose=False)
     l2.update(data["trajectory"][take], data["target"][take])
-    collision.update(data["trajectory"][take], data["agents"][take])
+    collision.update(data["trajectory"][take], data["agents"][take], target=data["target"][take])
     pdms.update(data["trajectory"][take], data["target"][take], data["agents"][take], data["maps"][take], data["velocity"][take])
     frechet.update(data["real"][take], real=True)
     frechet.update(data["fake"][take], real=False)

@@ -42,6 +42,13 @@ def static_agent(x: float, y: float = 0.0, length: float = 4.0, width: float = 2
     return agents_at([[[x, y, 0.0, length, width, 0.0, 0.0]]] * (STEPS + 1))
 
 
+def clear_target(batch: int = 1) -> torch.Tensor:
+    """GT poses (batch, 8, 3) of an expert standing 50 m to the side, clear of these tests' agents."""
+    target = torch.zeros(batch, STEPS, 3, dtype=torch.float64)
+    target[..., 1] = 50.0
+    return target
+
+
 ROAD = {
     "drivable_area": [np.array([[-10, -4], [60, -4], [60, 4], [-10, 4]], np.float32)],
     "lane_centerlines": [np.array([[-10, 0], [60, 0]], np.float32), np.array([[-10, 30], [60, 30]], np.float32)],
@@ -98,7 +105,7 @@ def test_collision_at_second_step_only():
     # Ego at x = 5, 10, 15, ... m; a 4 m box at x = 10 overlaps only the ego box at step index 1 (1.0 s):
     # at 0.5 s ego spans [2.96, 7.04] vs [8, 12]; at 1.5 s [12.96, 17.04].
     metric = CollisionRate()
-    metric.update(straight(), static_agent(10.0))
+    metric.update(straight(), static_agent(10.0), target=clear_target())
     out = {name: float(value) for name, value in metric.compute().items()}
     assert out["collision_uniad_1s"] == 1 and out["collision_uniad_2s"] == 0 and out["collision_uniad_3s"] == 0
     assert out["collision_stp3_1s"] == pytest.approx(1 / 2)
@@ -111,7 +118,7 @@ def test_collision_at_two_seconds_and_rates_over_scenes():
     # Box at x = 20 overlaps only step index 3 (2.0 s); a second scene without agents.
     metric = CollisionRate()
     agents = torch.cat([static_agent(20.0), torch.zeros(1, STEPS + 1, 1, 8, dtype=torch.float64)])
-    metric.update(torch.cat([straight(), straight()]), agents)
+    metric.update(torch.cat([straight(), straight()]), agents, target=clear_target(2))
     out = {name: float(value) for name, value in metric.compute().items()}
     assert [out[f"collision_uniad_{t}s"] for t in (1, 2, 3)] == [0, 0.5, 0]
     assert [out[f"collision_stp3_{t}s"] for t in (1, 2, 3)] == pytest.approx([0, 1 / 8, 1 / 12])
@@ -123,8 +130,62 @@ def test_invalid_agents_are_ignored():
     agents = static_agent(10.0)
     agents[..., 0] = 0.0
     metric = CollisionRate()
-    metric.update(straight(), agents)
+    metric.update(straight(), agents, target=clear_target())
     assert float(metric.compute()["collision_any_3s"]) == 0
+
+
+def test_steps_where_the_ground_truth_collides_do_not_count():
+    # ST-P3 / UniAD / VAD mask (m2 = ~gt_box_coll): the plan (10 m/s along +x) hits the 4 m box at x = 10
+    # at step 1 (1.0 s) in both scenes; in scene 0 the expert drove the same path, so its box hits it
+    # too and the step does not count; in scene 1 the expert stood aside. Rates divide by both scenes.
+    agents = static_agent(10.0).repeat(2, 1, 1, 1)
+    plan, target = torch.cat([straight(), straight()]), torch.cat([straight(), clear_target()])
+    masked, counted = CollisionRate(), CollisionRate(exclude_gt_collisions=False)
+    masked.update(plan, agents, target=target)
+    counted.update(plan, agents, target=target)
+    out = {name: float(value) for name, value in masked.compute().items()}
+    assert [out[f"collision_uniad_{t}s"] for t in (1, 2, 3)] == [0.5, 0, 0]
+    assert [out[f"collision_stp3_{t}s"] for t in (1, 2, 3)] == pytest.approx([1 / 4, 1 / 8, 1 / 12])
+    assert out["collision_any_3s"] == 0.5
+    assert float(counted.compute()["collision_uniad_1s"]) == 1.0
+    with pytest.raises(ValueError, match="needs the GT poses as target.*exclude_gt_collisions=False"):
+        CollisionRate().update(plan, agents)
+
+
+def test_ego_footprint_keeps_the_anchor_heading_unless_asked_to_turn():
+    # At (10, 0) with a planned heading of 90 deg. An agent 1 m x 0.5 m at (10, 1.6) spans y in [1.35, 1.85].
+    # The reference code's fixed footprint (4.084 along x, 1.85 across) reaches y = 0.925: clear; turned by
+    # the planned heading it reaches y = 2.042: a hit.
+    plan = torch.zeros(1, STEPS, 3, dtype=torch.float64)
+    plan[0, :, 0], plan[0, :, 2] = 10.0, math.pi / 2
+    agents = static_agent(10.0, y=1.6, length=1.0, width=0.5)
+    assert not collisions_per_step(plan, agents, NUSCENES_EGO, "anchor").any()
+    assert collisions_per_step(plan, agents, NUSCENES_EGO, "plan").all()
+    fixed, turned = CollisionRate(), CollisionRate(ego_heading="plan")
+    for metric in (fixed, turned):
+        metric.update(plan, agents, target=clear_target())
+    assert float(fixed.compute()["collision_uniad_1s"]) == 0.0 and float(turned.compute()["collision_uniad_1s"]) == 1.0
+    with pytest.raises(ValueError, match="ego_heading must be one of .*'yaw'"):
+        CollisionRate(ego_heading="yaw")
+
+
+@pytest.mark.filterwarnings("ignore:.*compute.*before.*update.*")
+def test_metrics_without_scenes_are_nan_not_zero():
+    values = {**PlanningL2().compute(), **CollisionRate().compute(), **PDMSLocal().compute()}
+    rates = {name: float(value) for name, value in values.items() if not name.endswith("scenes")}
+    assert rates and all(math.isnan(value) for value in rates.values())
+    unscored = PDMSLocal()  # one scene without a drivable area: skipped, and the means are NaN
+    unscored.update(straight(), straight(), torch.zeros(1, STEPS + 1, 0, 8), [{"drivable_area": []}], VELOCITY)
+    assert math.isnan(float(unscored.compute()["pdms_local/score"])) and float(unscored.compute()["pdms_local/skipped_scenes"]) == 1
+
+
+def test_non_finite_plans_are_refused_with_the_count():
+    plan = straight()
+    plan[0, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="1 of 1 trajectories hold NaN or inf"):
+        PlanningL2().update(plan, straight())
+    with pytest.raises(ValueError, match="1 of 1 trajectories hold NaN or inf"):
+        CollisionRate().update(plan, static_agent(10.0), target=clear_target())
 
 
 def test_box_overlap_agrees_with_shapely():
@@ -265,10 +326,10 @@ def test_per_sample_ego_shapes_score_each_scene_with_its_own_box():
     assert collisions_per_step(stopped(2), agents, shapes).all(dim=1).tolist() == [True, False]
 
     metric = CollisionRate()
-    metric.update(stopped(2), agents, shapes)
+    metric.update(stopped(2), agents, shapes, clear_target(2))
     assert float(metric.compute()["collision_any_1s"]) == 0.5
     default = CollisionRate()
-    default.update(stopped(2), agents)  # no shapes: the metric's own (nuScenes) box
+    default.update(stopped(2), agents, target=clear_target(2))  # no shapes: the metric's own (nuScenes) box
     assert float(default.compute()["collision_any_1s"]) == 0.0
 
     scores = PDMSLocal().per_scene(stopped(2), stopped(2), agents, [ROAD, ROAD], torch.zeros(2, 2), shapes)

@@ -19,7 +19,7 @@ are fractions in the JSON and percent in the printed tables, as in the paper.
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import torch
@@ -65,6 +65,8 @@ class PlanningMetricsReport(Callback):
         ego_width: float = 1.85,
         ego_pose_to_center: float = 0.0,
         pdms_local: bool = True,
+        collision_ego_heading: Literal["anchor", "plan"] = "anchor",
+        exclude_gt_collisions: bool = True,
     ) -> None:
         """
         Args:
@@ -77,11 +79,20 @@ class PlanningMetricsReport(Callback):
             ego_pose_to_center: Pose to box centre along the heading (m; 0: centred pose), for
                 batches without ``ego_shape``.
             pdms_local: Also score the PDMS-style (local, not NAVSIM) sub-scores (needs map and agents).
+            collision_ego_heading: Open-loop collision: ``anchor`` keeps the ego footprint at the
+                anchor's heading and only moves it to each planned (x, y), as the ST-P3 / UniAD /
+                VAD code does; ``plan`` turns it with the planned heading (not comparable with
+                published tables). The PDMS-style NC always turns it.
+            exclude_gt_collisions: Open-loop collision: steps at which the ground-truth ego box
+                already overlaps an agent do not count (ST-P3 / UniAD / VAD).
         """
         super().__init__()
         self.output, self.pdms_local = output, pdms_local
         ego = {"ego_length": ego_length, "ego_width": ego_width, "ego_pose_to_center": ego_pose_to_center}
-        metrics = {"l2": PlanningL2(step_s=step_s), "collision": CollisionRate(step_s=step_s, **ego)}
+        collision = CollisionRate(
+            step_s=step_s, ego_heading=collision_ego_heading, exclude_gt_collisions=exclude_gt_collisions, **ego
+        )
+        metrics = {"l2": PlanningL2(step_s=step_s), "collision": collision}
         if pdms_local:
             metrics["pdms"] = PDMSLocal(step_s=step_s, **ego)
         self.metrics = nn.ModuleDict({**metrics, "scenes": SumMetric()})
@@ -115,7 +126,7 @@ class PlanningMetricsReport(Callback):
         self.updated.add("l2")
         ego_shape = batch.get("ego_shape")  # (B, 3) per-sample boxes; None: the configured box
         if "agents" in batch:
-            self.metrics["collision"].update(plan, batch["agents"], ego_shape)
+            self.metrics["collision"].update(plan, batch["agents"], ego_shape, target)
             self.updated.add("collision")
         if self.pdms_local and all(name in batch for name in ("agents", "map", "velocity")):
             self.metrics["pdms"].update(plan, target, batch["agents"], batch["map"], batch["velocity"], ego_shape)

@@ -120,6 +120,12 @@ class GaussianStats:
         if features.ndim != 2 or features.shape[1] != self.num_features:
             raise ValueError(f"{self.name}: expected features (N, {self.num_features}), got {tuple(features.shape)}")
         features = features.detach().to(device=self.total.device, dtype=torch.float64)
+        bad = ~torch.isfinite(features).all(dim=1)
+        if bool(bad.any()):  # one NaN row would turn the whole distance into NaN at the end of the run
+            raise ValueError(
+                f"{self.name}: {int(bad.sum())} of {features.shape[0]} feature rows hold NaN or inf; check the "
+                "inputs (a diverged generator's NaN pixels) before they reach the detector"
+            )
         self.total += features.sum(dim=0)
         self.outer += features.T @ features
         self.count += features.shape[0]

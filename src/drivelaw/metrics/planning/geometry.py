@@ -88,26 +88,48 @@ def agent_boxes(agents: Tensor) -> tuple[Tensor, Tensor]:
     return agents[..., columns], agents[..., AGENT["valid"]] > 0.5
 
 
-def collisions_per_step(trajectory: Tensor, agents: Tensor, ego: EgoLike) -> Tensor:
+EGO_HEADINGS = ("plan", "anchor")
+"""How the ego box is oriented at each planned pose: ``"plan"``, by the planned heading; ``"anchor"``,
+kept at the anchor's heading (0 in the anchor frame): ST-P3 / UniAD / VAD's ``evaluate_single_coll``
+only translates one fixed footprint to each planned (x, y)."""
+
+
+def collisions_per_step(trajectory: Tensor, agents: Tensor, ego: EgoLike, ego_heading: str = "plan") -> Tensor:
     """Whether the ego box at each planned pose overlaps a valid GT agent box at that time.
 
     Args:
         trajectory: planned poses ``(B, F, 3)``, anchor ego frame, at the future pose times.
         agents: ``(B, 1 + F, A, 8)``: agents at the anchor and at each future pose time.
         ego: one :class:`EgoShape` or per-sample ``(B, 3)`` boxes (:func:`ego_shape_rows`).
+        ego_heading: one of :data:`EGO_HEADINGS`.
 
     Returns:
         ``(B, F)`` bool.
     """
     check_agents(trajectory, agents)
+    if ego_heading not in EGO_HEADINGS:
+        raise ValueError(f"ego_heading must be one of {EGO_HEADINGS}, got {ego_heading!r}")
+    if ego_heading == "anchor":
+        trajectory = torch.cat([trajectory[..., :2], torch.zeros_like(trajectory[..., 2:])], dim=-1)
     boxes, valid = agent_boxes(agents[:, 1:].to(trajectory.dtype))  # (B, F, A, 5), (B, F, A)
     overlap = boxes_overlap(ego_boxes(trajectory, ego)[:, :, None], boxes)  # (B, F, A)
     return (overlap & valid).any(dim=-1)
 
 
+def check_finite_poses(poses: Tensor, name: str = "trajectory") -> None:
+    """Refuse NaN / inf poses ``(B, F, 3)``: a NaN box "overlaps" everything and a NaN L2 spoils the mean."""
+    bad = ~torch.isfinite(poses).flatten(1).all(dim=1)  # (B,)
+    if bool(bad.any()):
+        raise ValueError(
+            f"{name}: {int(bad.sum())} of {poses.shape[0]} trajectories hold NaN or inf (first: sample "
+            f"{int(bad.nonzero()[0])}); the planner diverged or its output was not decoded: fix the plans before scoring"
+        )
+
+
 def check_agents(trajectory: Tensor, agents: Tensor) -> None:
     if trajectory.ndim != 3 or trajectory.shape[-1] != 3:
         raise ValueError(f"trajectory must be (B, F, 3) x, y, heading; got {tuple(trajectory.shape)}")
+    check_finite_poses(trajectory)
     batch, steps = trajectory.shape[:2]
     if agents.ndim != 4 or agents.shape[0] != batch or agents.shape[1] != steps + 1 or agents.shape[3] != 8:
         raise ValueError(

@@ -3,7 +3,7 @@
 Per step: the Euclidean distance (metres) between planned and GT x, y (anchor ego frame); heading is
 not used. ``l2_stp3_{t}`` averages it over the steps up to t; ``l2_uniad_{t}`` takes it at t (see
 :mod:`~drivelaw.metrics.planning.protocols`); ``*_avg`` is the mean over the horizons. All outputs
-are means over scenes, in metres.
+are means over scenes, in metres (NaN before any scene).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from drivelaw.metrics.planning.geometry import check_finite_poses
 from drivelaw.metrics.planning.protocols import (
     HORIZONS_S,
     horizon_indices,
@@ -27,6 +28,8 @@ def l2_per_step(trajectory: Tensor, target: Tensor) -> Tensor:
     """``(B, F)`` metres between planned and GT positions of poses ``(B, F, 3)``."""
     if trajectory.shape != target.shape or trajectory.ndim != 3 or trajectory.shape[-1] < 2:
         raise ValueError(f"trajectory {tuple(trajectory.shape)} and target {tuple(target.shape)} must both be (B, F, 3)")
+    check_finite_poses(trajectory)
+    check_finite_poses(target, "target")
     return torch.linalg.vector_norm(trajectory[..., :2].double() - target[..., :2].double(), dim=-1)
 
 
@@ -61,7 +64,7 @@ class PlanningL2(Metric):
     def compute(self) -> dict[str, Tensor]:
         out = {}
         for protocol, total in (("stp3", self.stp3_sum), ("uniad", self.uniad_sum)):
-            means = total / self.count.clamp(min=1)
+            means = total / torch.where(self.count > 0, self.count, torch.nan)  # no scenes: NaN, not 0 m
             for horizon, value in zip(self.horizons_s, means):
                 out[f"l2_{protocol}_{horizon_name(horizon)}"] = value
             out[f"l2_{protocol}_avg"] = means.mean()

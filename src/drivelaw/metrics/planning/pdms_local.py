@@ -207,7 +207,7 @@ class PDMSLocal(Metric):
         self.skipped += int((~scored).sum())
 
     def compute(self) -> dict[str, Tensor]:
-        count = self.scored.clamp(min=1)
+        count = torch.where(self.scored > 0, self.scored, torch.nan)  # no scored scene: NaN, not a score of 0
         out = {f"{PREFIX}/{name}": getattr(self, f"{name}_sum") / count for name in SUBSCORES}
         out[f"{PREFIX}/scenes"] = self.scored.clone()
         out[f"{PREFIX}/skipped_scenes"] = self.skipped.clone()

@@ -7,7 +7,10 @@
 # A nuScenes scene is one clip; every anchor with 1.5 s of history and 3 s of future on the 2 Hz
 # keyframe grid (from the scene's first keyframe) is one example, keyed <clip>-a<frame>. The
 # ground truth is 6 poses at 0.5 s (3 s); a planner trained on 8 (4 s) is scored on its first 6,
-# with the 4 s motion prompt it was trained with. Compare with the paper on the UniAD rows
+# with the 4 s motion prompt it was trained with. Collision counts vehicle and human boxes only
+# (agent_categories), as ST-P3 / UniAD / VAD's rasterised check does; PlanningMetricsReport's
+# defaults already follow their footprint (anchor heading) and skip steps where the GT box
+# collides. Compare with the paper on the UniAD rows
 # (test/l2_uniad_*, test/collision_uniad_*). Run it on one device (several ranks: set
 # data.init_args.rank_split: batch).
 data:
@@ -17,6 +20,7 @@ data:
     eval_anchors: all
     anchor_rate_hz: 2.0
     prompt_future_s: 4.0
+    agent_categories: [vehicle., human.]  # no barriers, cones, debris, bicycle racks, animals
     with_future_frames: false  # nothing trains at test time: no future frames to decode
     test_shards:
       - data/shards/val-nuscenes-*.tar

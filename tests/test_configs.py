@@ -92,6 +92,7 @@ def test_the_nuscenes_overlay_scores_every_keyframe_anchor_at_3_s():
     data = parse(CONFIGS / "stage3.yaml", CONFIGS / "nuscenes_eval.yaml")["data"]["init_args"]
     assert (data["future_poses"], data["future_rate_hz"]) == (6, 2.0)  # 3 s at 2 Hz
     assert (data["eval_anchors"], data["anchor_rate_hz"], data["prompt_future_s"]) == ("all", 2.0, 4.0)
+    assert data["agent_categories"] == ["vehicle.", "human."]  # the boxes ST-P3 / UniAD / VAD count for collision
     assert horizon_indices(HORIZONS_S, 1 / data["future_rate_hz"], data["future_poses"]) == [1, 3, 5]
 
 

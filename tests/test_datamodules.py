@@ -157,3 +157,27 @@ def test_evaluation_at_every_anchor_on_several_ranks_says_what_to_set(shards):
     dm.trainer = SimpleNamespace(global_rank=0, world_size=2)
     with pytest.raises(ValueError, match="rank_split: batch"):
         dm.setup("test")
+
+
+def test_agent_categories_keep_vehicles_and_humans_valid_only():
+    """configs/nuscenes_eval.yaml: ST-P3 / UniAD / VAD rasterise vehicle.* and human.* boxes for
+    collision; a barrier (or cone, debris, animal) is marked invalid, its row otherwise kept."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from drivelaw.data.planning_view import PlanningView
+    from drivelaw.data.schema import AGENT, SchemaError
+
+    agents = np.zeros((3, 4, 8), np.float32)
+    agents[..., AGENT["valid"]] = 1.0
+    agents[..., AGENT["x"]] = np.arange(4.0)
+    names = ["vehicle.car", "movable_object.barrier", "human.pedestrian.adult", "animal"]
+    clip = SimpleNamespace(key="nuscenes-scene-0001", agents=agents, meta={"agent_categories": names})
+    frames, anchor = np.array([0, 1, 2]), np.zeros(3)
+    kept = PlanningView._agents(clip, frames, anchor, ("vehicle.", "human."))
+    assert kept[..., AGENT["valid"]].tolist() == [[1.0, 0.0, 1.0, 0.0]] * 3
+    np.testing.assert_array_equal(kept[..., AGENT["x"]], agents[..., AGENT["x"]])
+    assert PlanningView._agents(clip, frames, anchor)[..., AGENT["valid"]].all()  # null: every agent
+    with pytest.raises(SchemaError, match="nuscenes-scene-0001: agent_categories=.*agent_categories: null"):
+        PlanningView._agents(SimpleNamespace(key=clip.key, agents=agents, meta={}), frames, anchor, ("vehicle.",))

@@ -276,6 +276,35 @@ def wandb_logger(tmp_path, monkeypatch):
     wandb.finish()
 
 
+def test_video_report_fvd_frames_takes_the_first_predicted_frames_for_fvd_only():
+    """fvd_frames: 16 is FVD-16 (StyleGAN-V / TATS): I3D sees the first 16 predicted frames; FID all of them."""
+    from contextlib import nullcontext
+    from types import SimpleNamespace
+
+    class Recorder(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def update(self, videos, real):
+            self.seen.append((tuple(videos.shape), real))
+
+    callback = VideoMetricsReport(metrics=[], fvd_frames=16)
+    callback.frechet = {"fvd": Recorder(), "fid": Recorder()}
+    truth = torch.zeros(2, 3, 9 + 20, 8, 8)  # 9 conditioning frames, 20 predicted
+    module = SimpleNamespace(hparams=SimpleNamespace(history_frames=9), device=torch.device("cpu"),
+                             generate=lambda batch, generator: {"video": truth.clone()})  # fmt: skip
+    run = SimpleNamespace(precision_plugin=SimpleNamespace(forward_context=nullcontext))
+    callback.score(run, module, {"video": truth}, seed=0)
+    assert callback.frechet["fvd"].seen == [((2, 3, 16, 8, 8), True), ((2, 3, 16, 8, 8), False)]
+    assert callback.frechet["fid"].seen == [((2, 3, 20, 8, 8), True), ((2, 3, 20, 8, 8), False)]
+    callback.fvd_frames = 24
+    with pytest.raises(ValueError, match="fvd_frames=24 but the model predicts 20 frames after its 9 conditioning"):
+        callback.score(run, module, {"video": truth}, seed=0)
+    with pytest.raises(ValueError, match="fvd_frames=0 must be >= 1"):
+        VideoMetricsReport(metrics=[], fvd_frames=0)
+
+
 def test_fvd_logger_writes_mp4s_and_logs_a_video_table(shards, tmp_path, wandb_logger):
     logger, logged = wandb_logger
     callback = FVDLogger(every_n_steps=1, num_clips=2, metrics=["fvd"], min_samples=2, **RANDOM_DETECTORS)

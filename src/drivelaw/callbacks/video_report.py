@@ -99,6 +99,7 @@ class VideoMetricsReport(Callback):
         sampler: Literal["epona", "spread", "vista"] = "spread",
         per_scene: int | None = 3,
         fvd_frame_size: int = 224,
+        fvd_frames: int | None = None,
         fid_image_size: int = 299,
         fid_image_batch: int = 64,
         min_samples: int | None = None,
@@ -122,6 +123,10 @@ class VideoMetricsReport(Callback):
                 ``drivelaw.metrics.eval_sampler``.
             per_scene: Windows per scene: ``spread``: how many; ``epona``: the most (null: all that fit).
             fvd_frame_size: Frame size fed to I3D (224 is the FVD convention).
+            fvd_frames: Frames per FVD clip: the first ``fvd_frames`` predicted frames (16: the
+                FVD-16 of StyleGAN-V / TATS / VideoGPT); null: every predicted frame (stage 2's 25 - 9
+                conditioning = 16; stage 1's 121 - 9 = 112, an FVD-112 not comparable with FVD-16).
+                FID always takes every predicted frame.
             fid_image_size: Image size fed to InceptionV3 (299 is the FID convention).
             fid_image_batch: Frames per InceptionV3 call.
             min_samples: Fewest samples per side for a distance (null: feature dims + 1; lower only for smoke tests).
@@ -134,7 +139,10 @@ class VideoMetricsReport(Callback):
             raise ValueError(f"sampler must be 'epona', 'spread' or 'vista', got {sampler!r}")
         if sampler == "spread" and per_scene is None:
             raise ValueError("sampler spread needs per_scene (windows per val scene, e.g. 3)")
+        if fvd_frames is not None and fvd_frames < 1:
+            raise ValueError(f"fvd_frames={fvd_frames} must be >= 1 (16 for FVD-16) or null (every predicted frame)")
         self.sampler, self.per_scene, self.seed, self.output = sampler, per_scene, seed, output
+        self.fvd_frames = fvd_frames
         self.frechet, self.skipped = build_frechet_metrics(
             ["fid", "fvd"] if metrics is None else list(metrics), i3d_weights, inception_weights, fvd_detector,
             torchscript_preprocessing, fvd_frame_size, fid_image_size, fid_image_batch, allow_random_weights, min_samples,
@@ -238,9 +246,17 @@ class VideoMetricsReport(Callback):
         length = min(generated.shape[2], truth.shape[2])
         real = truth[:, :, history:length].float()  # (B, 3, T - history, H, W)
         fake = generated[:, :, history:length].float().clamp(-1, 1)
-        for metric in self.frechet.values():
-            metric.update(real, real=True)
-            metric.update(fake, real=False)
+        for name, metric in self.frechet.items():
+            clip = slice(None)
+            if name == "fvd" and self.fvd_frames is not None:
+                if real.shape[2] < self.fvd_frames:
+                    raise ValueError(
+                        f"VideoMetricsReport fvd_frames={self.fvd_frames} but the model predicts {real.shape[2]} frames after "
+                        f"its {history} conditioning frames; lower fvd_frames or set it to null"
+                    )
+                clip = slice(0, self.fvd_frames)
+            metric.update(real[:, :, clip], real=True)
+            metric.update(fake[:, :, clip], real=False)
 
     def _score_extra_windows(self, trainer, pl_module) -> None:
         from drivelaw.data.collate import collate_clips
@@ -285,6 +301,7 @@ class VideoMetricsReport(Callback):
                 "per_scene": None if self.sampler == "vista" else self.per_scene,
                 "n_windows": self.planned_windows,
                 "fvd_min_clips": needed_samples(self.frechet["fvd"]) if "fvd" in self.frechet else None,
+                "fvd_frames": self.fvd_frames,  # frames per FVD clip; null: every predicted frame
                 "fid_min_frames": needed_samples(self.frechet["fid"]) if "fid" in self.frechet else None,
                 "test_loss": loss,
             }

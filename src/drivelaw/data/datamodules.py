@@ -296,6 +296,7 @@ class PlanningDataModule(ClipDataModule):
         eval_anchors: Literal["first", "all"] = "first",
         anchor_rate_hz: float | None = None,
         prompt_future_s: float | None = None,
+        agent_categories: list[str] | None = None,
         **kwargs,
     ) -> None:
         """
@@ -319,12 +320,16 @@ class PlanningDataModule(ClipDataModule):
                 nuScenes keyframes: 2); null: every frame.
             prompt_future_s: Future (s) the motion prompt names; null: ``future_poses / future_rate_hz``.
                 Scoring a planner trained at 4 s on a 3 s horizon, keep 4: its prompts as in training.
+            agent_categories: Category prefixes of the agents the metrics see (the clip json's
+                ``agent_categories``); the others are marked invalid. Null: every agent.
+                ``configs/nuscenes_eval.yaml`` keeps ``vehicle.`` and ``human.``, the boxes ST-P3 /
+                UniAD / VAD rasterise for collision (no barriers, cones, debris, bicycle racks, animals).
             **kwargs: The shared fields of :class:`ClipDataModule`.
         """
         self.view = PlanningView(
             history_frames, history_rate_hz, future_poses, future_rate_hz, width, height, with_future_frames,
             uint8_frames=uint8_frames, eval_anchors=eval_anchors, anchor_rate_hz=anchor_rate_hz,
-            prompt_future_s=prompt_future_s,
+            prompt_future_s=prompt_future_s, agent_categories=None if agent_categories is None else tuple(agent_categories),
         )
         super().__init__(**kwargs)
 

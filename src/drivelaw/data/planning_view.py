@@ -73,6 +73,9 @@ class PlanningView:
     prompt_future_s: float | None = None
     """Seconds of future the motion prompt names; null: the view's horizon. Scoring a planner on a
     shorter horizon than it was trained on, keep its training prompt (``configs/nuscenes_eval.yaml``: 4)."""
+    agent_categories: tuple[str, ...] | None = None
+    """Category prefixes (``json["agent_categories"]``) of the agents kept valid for the metrics, e.g.
+    ``("vehicle.", "human.")``: the boxes ST-P3 / UniAD / VAD's collision check rasterises; null: all."""
     train: bool = True
     seed: int = 0
     prompt_bins: PromptBins = field(default_factory=PromptBins)
@@ -226,7 +229,7 @@ class PlanningView:
             "command": torch.from_numpy(command.copy()),  # (4,)
             "ego_status": torch.from_numpy(ego_status),
             "trajectory": torch.from_numpy(trajectory.astype(np.float32)),  # (future_poses, 3)
-            "agents": torch.from_numpy(self._agents(clip, np.concatenate([[anchor], future_index]), anchor_pose)),
+            "agents": torch.from_numpy(self._agents(clip, np.concatenate([[anchor], future_index]), anchor_pose, self.agent_categories)),
             "ego_shape": torch.from_numpy(clip.ego_shape.as_array()),  # (3,) length, width, pose_to_center (m)
             "map": self._map(clip, anchor_pose),
             # Kinds of the recorded events (synthetic clips) whose onset lies in this example's future,
@@ -243,11 +246,24 @@ class PlanningView:
         return example
 
     @staticmethod
-    def _agents(clip: Clip, frame_index: np.ndarray, anchor_pose: np.ndarray) -> np.ndarray:
-        """Agents at the anchor and each future time, anchor ego frame: float32 ``[1 + F, A, 8]``."""
+    def _agents(
+        clip: Clip, frame_index: np.ndarray, anchor_pose: np.ndarray, categories: tuple[str, ...] | None = None
+    ) -> np.ndarray:
+        """Agents at the anchor and each future time, anchor ego frame: float32 ``[1 + F, A, 8]``;
+        with ``categories``, agents whose category starts with none of them are marked invalid."""
         if clip.agents is None:
             return np.zeros((len(frame_index), 0, 8), np.float32)
         agents = clip.agents[frame_index].astype(np.float64)
+        if categories is not None:
+            names = clip.meta.get("agent_categories")
+            if names is None or len(names) != agents.shape[1]:
+                raise SchemaError(
+                    f"{clip.key}: agent_categories={list(categories)} needs the json's agent_categories, one per agent "
+                    f"({agents.shape[1]}), got {None if names is None else len(names)}; reconvert the clip, or set "
+                    "data.init_args.agent_categories: null"
+                )
+            keep = np.array([str(name).startswith(tuple(categories)) for name in names], dtype=bool)
+            agents[..., ~keep, AGENT["valid"]] = 0.0
         out = agents.copy()
         out[..., [AGENT["x"], AGENT["y"], AGENT["yaw"]]] = to_ego_frame(
             agents[..., [AGENT["x"], AGENT["y"], AGENT["yaw"]]], anchor_pose

@@ -46,6 +46,7 @@ trainer:
         # epona: non-overlapping windows only, per_scene at most (one 15 s window fits a scene).
         sampler: spread
         per_scene: 3
+        fvd_frames: null          # I3D sees all 112 predicted frames (FVD-112); 16: FVD-16 on the first 16
     - class_path: drivelaw.callbacks.FVDLogger  # generated val clips to W&B every 2000 steps
       init_args:
         every_n_steps: 2000

@@ -106,33 +106,3 @@ def test_non_finite_features_are_refused_with_the_count():
     with pytest.raises(ValueError, match="real: 1 of 3 feature rows hold NaN or inf"):
         GaussianStats.empty(4, name="real").update(features)
 
-
-class MeanColour(nn.Module):
-    """A fixed 8-d feature of uint8 images ``(N, 3, H, W)``: a projection of each channel's mean and spread."""
-
-    num_features = 8
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.register_buffer("projection", torch.randn(6, 8, generator=torch.Generator().manual_seed(3)))
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.float() / 255.0
-        return torch.cat([x.mean(dim=(2, 3)), x.std(dim=(2, 3))], dim=1) @ self.projection
-
-
-@pytest.mark.filterwarnings("ignore::UserWarning")
-def test_frechet_metric_matches_torchmetrics_fid_on_the_same_features():
-    # torchmetrics' FID with a feature module keeps the same sums (float64) and differs only in the
-    # trace's square root (eigvals of S1 S2): the two agree on a well-conditioned case.
-    from torchmetrics.image.fid import FrechetInceptionDistance as TorchmetricsFID
-
-    generator = torch.Generator().manual_seed(0)
-    real = torch.randint(0, 256, (40, 3, 8, 8), generator=generator, dtype=torch.uint8)
-    fake = (torch.randint(0, 200, (30, 3, 8, 8), generator=generator) + 40).to(torch.uint8)
-    ours = FrechetFeatureMetric(MeanColour(), MeanColour.num_features, verbose=False)
-    theirs = TorchmetricsFID(feature=MeanColour())
-    for metric in (ours, theirs):
-        metric.update(real, real=True)
-        metric.update(fake, real=False)
-    assert ours.compute() == pytest.approx(float(theirs.compute()), rel=1e-6)

@@ -14,7 +14,9 @@ generated frames. Both return a float from ``compute()`` (float64, symmetric squ
 torchmetrics' own ``torchmetrics.image.fid.FrechetInceptionDistance(feature=InceptionFeatures(...))``
 also works without torch-fidelity (the module exposes ``num_features`` and accepts uint8), but its
 ``compute`` takes ``eigvals`` of the non-symmetric ``S1 S2``; these classes keep the symmetric
-float64 form shared with FVD and the sample-count check.
+float64 form shared with FVD and the sample-count check. Feed it uint8 images: with a custom
+feature module torchmetrics (1.9) ignores ``normalize=True`` and passes floats on unchanged, and
+floats here mean [-1, 1], so [0, 1] floats would silently read as mid-grey to white.
 """
 
 from __future__ import annotations

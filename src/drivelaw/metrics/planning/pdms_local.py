@@ -13,6 +13,11 @@ Per scene, from the planned and GT poses, the GT agents and the map of the plann
   finite-difference velocity, heading fixed) and the agents (their GT velocity, yaw fixed) are
   projected ``ttc_horizon_s`` (1 s) ahead at ``ttc_step_s`` (0.1 s) steps; 0 if any projection
   overlaps, else 1. Times where the ego is stopped (< ``stopped_speed`` m/s) are skipped, as in NAVSIM.
+  NAVSIM v1 (``PDMScorer._calculate_ttc``) instead moves the ego along its heading at its speed by
+  0, 0.3, 0.6, 0.9 s on the 10 Hz rollout, takes the agents' own (interpolated GT) boxes at those
+  times, and counts only at-fault cases (agent ahead, or ego in an intersection / several lanes and
+  the agent not behind) of tracks not already collided with; at 2 Hz the agents' boxes between pose
+  times are not known, hence the constant-velocity projection here.
 - **C** (comfort): NAVSIM v1 bounds on finite-difference kinematics (:mod:`.comfort`).
 - **EP** (ego progress): progress along the route relative to the expert's, in [0, 1]
   (:mod:`~drivelaw.metrics.planning.map_geometry`).
@@ -22,9 +27,10 @@ rear-axle pose for NAVSIM / nuPlan clips, the centred nuScenes box for nuScenes)
 the metric's ``ego_length`` / ``ego_width`` / ``ego_pose_to_center``.
 
 Differences from NAVSIM: the plan's own 2 Hz poses are scored (no LQR tracking, no 10 Hz
-simulation), the expert replaces the PDM-Closed proposals as EP reference, and agents come from the
-GT future rather than NAVSIM's constant-velocity agent forecast. Official PDMS goes through
-``integrations/navsim.py``. Scenes whose map has no drivable area are skipped (and counted).
+simulation), the expert replaces the PDM-Closed proposals as EP reference, and NC / DAC / TTC use
+the GT agents at the 2 Hz pose times only (NAVSIM scores against the same logged GT future,
+interpolated to 10 Hz, ``MetricCacheProcessor._interpolate_gt_observation``). Official PDMS goes
+through ``integrations/navsim.py``. Scenes whose map has no drivable area are skipped (and counted).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ from torch import nn
 from drivelaw.metrics.frechet_metric import FrechetFeatureMetric
 from drivelaw.metrics.planning import CollisionRate, PDMSLocal, PlanningL2
 
-SCENES, STEPS, FEATURES = 6, 8, 5
+SCENES, STEPS, FEATURES = 7, 8, 5  # odd counts: ranks hold 4 and 3 scenes (21 and 20 real rows), so a mean of per-rank means would differ
 ROAD = {"drivable_area": [np.array([[-10, -6], [80, -6], [80, 6], [-10, 6]], np.float32)], "lane_centerlines": []}
 
 
@@ -34,7 +34,7 @@ def make_data() -> dict:
         "agents": agents,
         "maps": [ROAD] * SCENES,
         "velocity": torch.tensor([[10.0, 0.0]]).repeat(SCENES, 1),
-        "real": torch.randn(40, FEATURES, generator=generator, dtype=torch.float64),
+        "real": torch.randn(41, FEATURES, generator=generator, dtype=torch.float64),
         "fake": torch.randn(30, FEATURES, generator=generator, dtype=torch.float64) * 1.5 + 0.5,
     }
 
@@ -74,11 +74,11 @@ def free_port() -> int:
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_two_processes_match_one():
     single = evaluate(make_data(), rank=0, world=1)
-    assert single.pop("local_real_samples") == 40 and 0 < single["pdms_local/score"] < 1
+    assert single.pop("local_real_samples") == 41 and 0 < single["pdms_local/score"] < 1
     with mp.Manager() as manager:
         results = manager.dict()
         mp.spawn(worker, args=(2, free_port(), results), nprocs=2, join=True)
         synced = dict(results)
-    for rank in (0, 1):
-        assert synced[rank].pop("local_real_samples") == 20
+    for rank, local in ((0, 21), (1, 20)):
+        assert synced[rank].pop("local_real_samples") == local
         assert synced[rank] == pytest.approx(single, rel=1e-9, abs=1e-12)

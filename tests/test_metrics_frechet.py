@@ -106,3 +106,9 @@ def test_non_finite_features_are_refused_with_the_count():
     with pytest.raises(ValueError, match="real: 1 of 3 feature rows hold NaN or inf"):
         GaussianStats.empty(4, name="real").update(features)
 
+
+
+def test_a_single_sample_never_gives_a_covariance():
+    stats = stats_of(random_features(8, 1, 3), batches=1)
+    with pytest.raises(NotEnoughSamplesError, match="1 samples of 3-d features .* at least 2 samples"):
+        stats.mean_cov(min_samples=1)  # N - 1 = 0: the unbiased covariance is undefined, whatever min_samples says

@@ -104,6 +104,14 @@ def test_a_planner_of_8_poses_is_scored_on_the_first_6_at_every_keyframe_anchor(
         )
 
 
+def test_planning_report_refuses_a_step_that_is_not_the_datas_pose_period():
+    from types import SimpleNamespace
+
+    run = SimpleNamespace(datamodule=SimpleNamespace(planning_view={"future_rate_hz": 4.0}))
+    with pytest.raises(ValueError, match=r"step_s=0.5 s but the data's poses come every 0.25 s"):
+        PlanningMetricsReport().on_test_start(run, None)
+
+
 def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
     trainer(tmp_path, [PlanningMetricsReport(pdms_local=False)]).test(
         BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False

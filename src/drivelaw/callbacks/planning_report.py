@@ -106,6 +106,13 @@ class PlanningMetricsReport(Callback):
         self.subsets_seen = False
 
     def on_test_start(self, trainer, pl_module) -> None:
+        view = getattr(getattr(trainer, "datamodule", None), "planning_view", None)
+        if isinstance(view, dict) and view.get("future_rate_hz") and abs(1.0 / view["future_rate_hz"] - self.step_s) > 1e-6:
+            # Horizons are pose indices round(t / step_s) - 1: a wrong step_s labels 0.5 s errors "1 s".
+            raise ValueError(
+                f"PlanningMetricsReport step_s={self.step_s} s but the data's poses come every "
+                f"{1.0 / view['future_rate_hz']:g} s (future_rate_hz {view['future_rate_hz']:g}); set step_s to match"
+            )
         self.metrics.to(pl_module.device)
         self.reliance.to(pl_module.device)
         self.subsets.to(pl_module.device)

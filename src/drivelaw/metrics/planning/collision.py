@@ -8,7 +8,7 @@ of ST-P3 / UniAD / VAD (``PlanningMetric.evaluate_coll`` / ``evaluate_single_col
 
 - ``ego_heading="anchor"``: the ego footprint keeps the anchor's heading and is only translated to
   each planned (x, y), as their code does (``"plan"`` turns it with the planned heading, the
-  correction later papers such as BEV-Planner apply; numbers then differ from the published ones);
+  physically right footprint; numbers then differ from the published ones, most on curves);
 - ``exclude_gt_collisions=True``: a step at which the *ground-truth* ego box already overlaps an
   agent (annotation noise, the agent's box reaching into the ego's) does not count, whatever the
   plan does (their ``m2 = ~gt_box_coll`` mask); the rate still divides by all scenes.

@@ -104,6 +104,14 @@ def test_a_planner_of_8_poses_is_scored_on_the_first_6_at_every_keyframe_anchor(
         )
 
 
+def test_planning_report_refuses_a_step_that_is_not_the_datas_pose_period():
+    from types import SimpleNamespace
+
+    run = SimpleNamespace(datamodule=SimpleNamespace(planning_view={"future_rate_hz": 4.0}))
+    with pytest.raises(ValueError, match=r"step_s=0.5 s but the data's poses come every 0.25 s"):
+        PlanningMetricsReport().on_test_start(run, None)
+
+
 def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
     trainer(tmp_path, [PlanningMetricsReport(pdms_local=False)]).test(
         BaselinePlanner(kind="constant_velocity"), datamodule=planning_data(shards), verbose=False
@@ -113,11 +121,14 @@ def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
 
 
 def stopped_scenes_with_an_agent_ahead(ego_shape: torch.Tensor | None) -> dict:
-    """Two scenes of a car standing still, an agent whose rear is 3.5 m ahead of the pose (x in [3.5, 7.5])."""
+    """Two scenes of a car standing still, an agent whose rear is 3.5 m ahead of the pose (x in [3.5, 7.5]);
+    the expert stood 10 m further back, clear of it (collisions of the GT box would not count)."""
     agents = torch.zeros(2, 9, 1, 8)
     agents[..., 0, :] = torch.tensor([1.0, 5.5, 0.0, 0.0, 4.0, 2.0, 0.0, 0.0])
     road = {"drivable_area": [np.array([[-20, -5], [20, -5], [20, 5], [-20, 5]], np.float32)], "lane_centerlines": []}
-    batch = {"key": ["navsim", "nuscenes"], "trajectory": torch.zeros(2, 8, 3), "agents": agents, "map": [road, road],
+    expert = torch.zeros(2, 8, 3)
+    expert[..., 0] = -10.0
+    batch = {"key": ["navsim", "nuscenes"], "trajectory": expert, "agents": agents, "map": [road, road],
              "velocity": torch.zeros(2, 2), "ego_status": torch.zeros(2, 8)}  # fmt: skip
     return batch if ego_shape is None else {**batch, "ego_shape": ego_shape}
 
@@ -271,6 +282,35 @@ def wandb_logger(tmp_path, monkeypatch):
     monkeypatch.setattr(logger.experiment, "log", record)
     yield logger, logged
     wandb.finish()
+
+
+def test_video_report_fvd_frames_takes_the_first_predicted_frames_for_fvd_only():
+    """fvd_frames: 16 is FVD-16 (StyleGAN-V / TATS): I3D sees the first 16 predicted frames; FID all of them."""
+    from contextlib import nullcontext
+    from types import SimpleNamespace
+
+    class Recorder(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def update(self, videos, real):
+            self.seen.append((tuple(videos.shape), real))
+
+    callback = VideoMetricsReport(metrics=[], fvd_frames=16)
+    callback.frechet = {"fvd": Recorder(), "fid": Recorder()}
+    truth = torch.zeros(2, 3, 9 + 20, 8, 8)  # 9 conditioning frames, 20 predicted
+    module = SimpleNamespace(hparams=SimpleNamespace(history_frames=9), device=torch.device("cpu"),
+                             generate=lambda batch, generator: {"video": truth.clone()})  # fmt: skip
+    run = SimpleNamespace(precision_plugin=SimpleNamespace(forward_context=nullcontext))
+    callback.score(run, module, {"video": truth}, seed=0)
+    assert callback.frechet["fvd"].seen == [((2, 3, 16, 8, 8), True), ((2, 3, 16, 8, 8), False)]
+    assert callback.frechet["fid"].seen == [((2, 3, 20, 8, 8), True), ((2, 3, 20, 8, 8), False)]
+    callback.fvd_frames = 24
+    with pytest.raises(ValueError, match="fvd_frames=24 but the model predicts 20 frames after its 9 conditioning"):
+        callback.score(run, module, {"video": truth}, seed=0)
+    with pytest.raises(ValueError, match="fvd_frames=0 must be >= 1"):
+        VideoMetricsReport(metrics=[], fvd_frames=0)
 
 
 def test_fvd_logger_writes_mp4s_and_logs_a_video_table(shards, tmp_path, wandb_logger):

@@ -150,6 +150,28 @@ def tiny_clip_overrides(train_scenes: int = 4, val_scenes: int = 2) -> list[str]
     ]
 
 
+def tiny_planning_batch(folder: Path) -> dict:
+    """One training batch of 2 planning samples (64 x 32 frames with their future frames) from clip
+    shards written into ``folder``."""
+    from drivelaw.data import PlanningDataModule
+
+    shards = write_clip_shards(folder, shards=1, per_shard=2, num_frames=49, width=64, height=32)
+    dm = PlanningDataModule(width=64, height=32, with_future_frames=True, train_shards=shards, batch_size=2, num_workers=0)
+    dm.setup("fit")
+    return next(iter(dm.train_dataloader()))
+
+
+def tiny_planner(video_mode: str = "isolated", **kwargs):
+    """A tiny ChainedPlanner with trajectory statistics fitted on random poses (no normalizer pass)."""
+    import torch
+
+    from drivelaw.lit.planner import ChainedPlanner
+
+    model = ChainedPlanner(preset="tiny", video_mode=video_mode, normalizer_batches=1, sampling_steps=10, **kwargs)
+    model.normalizer.fit(torch.randn(16, 8, 3) * torch.tensor([10.0, 1.0, 0.1]))
+    return model
+
+
 def save_tiny_planner_checkpoint(path: Path) -> Path:
     """A tiny frozen-video ChainedPlanner with fitted trajectory statistics, saved by Lightning, with
     the planning data module's hyperparameters (64 x 32 frames, 4 at 2 Hz, 8 poses at 2 Hz)."""

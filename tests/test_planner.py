@@ -3,25 +3,18 @@
 import pytest
 import torch
 
-from drivelaw.data import PlanningDataModule
 from drivelaw.lit.baselines import BaselinePlanner
 from drivelaw.lit.planner import ChainedPlanner
 
-from helpers import write_clip_shards
+from helpers import tiny_planner, tiny_planning_batch
 
 
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
-    shards = write_clip_shards(tmp_path_factory.mktemp("plan"), shards=1, per_shard=2, num_frames=49, width=64, height=32)
-    dm = PlanningDataModule(width=64, height=32, with_future_frames=True, train_shards=shards, batch_size=2, num_workers=0)
-    dm.setup("fit")
-    return next(iter(dm.train_dataloader()))
+    return tiny_planning_batch(tmp_path_factory.mktemp("plan"))
 
 
-def planner(video_mode="isolated", **kwargs) -> ChainedPlanner:
-    model = ChainedPlanner(preset="tiny", video_mode=video_mode, normalizer_batches=1, sampling_steps=10, **kwargs)
-    model.normalizer.fit(torch.randn(16, 8, 3) * torch.tensor([10.0, 1.0, 0.1]))
-    return model
+planner = tiny_planner
 
 
 def test_plan_is_b_by_8_by_3_and_finite(batch):

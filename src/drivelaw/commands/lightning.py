@@ -37,7 +37,6 @@ What this subclass adds to LightningCLI:
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
 import re
@@ -50,6 +49,7 @@ import lightning as L
 from lightning.pytorch.cli import LightningCLI
 
 from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint, recover_replaced_folders
+from drivelaw.commands.class_paths import import_class
 from drivelaw.errors import ConfigError
 
 log = logging.getLogger("drivelaw")
@@ -124,16 +124,9 @@ CHECKPOINT_KINDS = {
 
 def checkpoint_kind(class_path: str | None) -> tuple[str, str] | None:
     """The :data:`CHECKPOINT_KINDS` entry of ``class_path`` or of a drivelaw class it subclasses."""
-    if not class_path or "." not in class_path:
-        return None
     if class_path in CHECKPOINT_KINDS:
         return CHECKPOINT_KINDS[class_path]
-    module, _, name = class_path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):
-        return None
-    for base in getattr(cls, "__mro__", ()):
+    for base in getattr(import_class(class_path), "__mro__", ()):
         kind = CHECKPOINT_KINDS.get(f"{base.__module__}.{base.__qualname__}")
         if kind is not None:
             return kind
@@ -367,14 +360,9 @@ class DriveLawCLI(LightningCLI):
         class_path = getattr(strategy, "class_path", strategy)
         if isinstance(strategy, FSDP2Strategy):
             return True
-        if not isinstance(class_path, str) or "." not in class_path:
-            return False  # a registered name ("ddp", "auto")
-        module, _, name = class_path.rpartition(".")
-        try:
-            cls = getattr(importlib.import_module(module), name)
-        except (ImportError, AttributeError):
-            return False  # jsonargparse names the bad class_path when it instantiates it
-        return isinstance(cls, type) and issubclass(cls, FSDP2Strategy)
+        # None for a registered name ("ddp", "auto"), or a bad class_path, which jsonargparse names later
+        cls = import_class(class_path)
+        return cls is not None and issubclass(cls, FSDP2Strategy)
 
     def instantiate_classes(self) -> None:
         from drivelaw.distributed import sharded_build

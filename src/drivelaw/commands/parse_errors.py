@@ -24,6 +24,8 @@ import inspect
 import re
 from collections.abc import Iterable
 
+from drivelaw.commands.class_paths import import_class
+
 _CLASS_PROBLEM = re.compile(r"Problem with given class_path '([^']+)':\s*(.*)", re.S)
 _NOT_ACCEPTED = re.compile(r"Option '([^']+)' is not accepted")
 _NESTED_KEY = re.compile(r'Parser key "([^"]+)":\s*(.*)', re.S)
@@ -35,10 +37,8 @@ _NO_ATTRIBUTE = re.compile(r"module '([^']+)' has no attribute '([^']+)'")
 def class_options(class_path: str) -> list[str]:
     """The ``__init__`` parameter names of ``class_path``, with its bases' while an ``__init__``
     passes ``**kwargs`` on (as jsonargparse resolves them); empty when it cannot be imported."""
-    module, _, name = class_path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError, ValueError):
+    cls = import_class(class_path)
+    if cls is None:
         return []
     names: list[str] = []
     for base in cls.__mro__:

@@ -15,7 +15,7 @@ and each update's decay is diffusers' ``EMAModel.get_decay`` of that count, so t
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 
 import torch
 from diffusers.training_utils import EMAModel
@@ -89,9 +89,7 @@ class PlannerEMA(nn.Module):
         missing = count_key not in state
         if missing:
             state[count_key] = torch.zeros((), dtype=torch.long)
-        for name, _ in self.averaged.module.named_parameters():
-            part, rest = name.split(".", 1)
-            average_key, live_key = f"{prefix}{EMA_PREFIX}{name}", f"{prefix}{EMA_PART_PREFIXES[part]}{rest}"
+        for average_key, live_key in self._state_keys(prefix):
             if average_key not in state and live_key in state:
                 state[average_key], missing = state[live_key], True
         return missing
@@ -99,7 +97,11 @@ class PlannerEMA(nn.Module):
     def swap_in_state_dict(self, state: dict, prefix: str = "") -> None:
         """Exchange the live and averaged weights in a planner ``state`` dict (in place): a
         checkpoint written while the averaged weights are in use keeps each where it belongs."""
+        for average_key, live_key in self._state_keys(prefix):
+            state[average_key], state[live_key] = state[live_key], state[average_key]
+
+    def _state_keys(self, prefix: str) -> Iterator[tuple[str, str]]:
+        """``(averaged, live)`` state-dict keys of every averaged weight."""
         for name, _ in self.averaged.module.named_parameters():
             part, rest = name.split(".", 1)
-            average_key, live_key = f"{prefix}{EMA_PREFIX}{name}", f"{prefix}{EMA_PART_PREFIXES[part]}{rest}"
-            state[average_key], state[live_key] = state[live_key], state[average_key]
+            yield f"{prefix}{EMA_PREFIX}{name}", f"{prefix}{EMA_PART_PREFIXES[part]}{rest}"

@@ -244,12 +244,15 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         """Latent frames that hold the conditioning frames (causal VAE: frame 0, then groups of 8)."""
         return self.vae.latent_frames(self.hparams.history_frames)
 
-    def rope_frame_positions(self, latent_frames: int, device: torch.device) -> torch.Tensor | None:
-        """``(F,)`` pixel frame of each latent frame for RoPE, or None for LTX's own grid (8f)."""
-        if self.hparams.rope_frame_position == "last":
+    def rope_frame_positions(self, latent_frames: int, device: torch.device, explicit: bool = False) -> torch.Tensor | None:
+        """``(F,)`` pixel frame of each latent frame for RoPE, or None for LTX's own grid (8f) unless
+        ``explicit`` (that grid written out, for tokens that need a place of their own beside it)."""
+        last = self.hparams.rope_frame_position == "last"
+        if last and not explicit:
             return None
         stride = self.vae.temporal_compression
-        return (torch.arange(latent_frames, device=device, dtype=torch.float32) * stride - (stride - 1)).clamp(min=0)
+        positions = torch.arange(latent_frames, device=device, dtype=torch.float32) * stride  # the last pixel frame each encodes
+        return positions if last else (positions - (stride - 1)).clamp(min=0)
 
     def rope_fps(self, batch: dict) -> float:
         """The frame rate RoPE's time coordinate divides by (``rope_fps``, else the batch's)."""
@@ -377,13 +380,12 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         batch_size, _, frames, height, width = latents.shape
         fps = self.rope_fps(batch)
         clean_mask = conditioning_frame_mask((batch_size, frames, height, width), self.history_latent_frames, latents.device)
-        positions = self.rope_frame_positions(frames, latents.device)
+        # With the anchor, LTX's own grid is written out: the anchor needs a place of its own beside it.
+        positions = self.rope_frame_positions(frames, latents.device, explicit=self.hparams.anchor_frame)
         noise_scale = self.hparams.conditioning_noise_scale
         anchor = None
         if self.hparams.anchor_frame:
             anchor = AnchorFrame(self.anchor_latents(batch, generator), self.hparams.history_frames, noise_scale, generator)
-            if positions is None:  # LTX's own grid, written out: the anchor needs a place of its own
-                positions = torch.arange(frames, device=latents.device, dtype=torch.float32) * self.vae.temporal_compression
         dit = self.sampling_dit
 
         def denoise_with(prompt_embeds, prompt_mask, with_anchor=True):

@@ -39,6 +39,7 @@ SCENES = {
 }
 CAR = dict(size=[1.8, 4.5, 1.5], yaw=0.1, speed=2.0)  # moves +x, annotated at every keyframe
 PEDESTRIAN = dict(size=[0.6, 0.7, 1.8], yaw=math.pi / 2, speed=1.0)  # moves +y, keyframes 2 and 3
+LIDAR_FORWARD_M = (0.943713, 0.985793)  # LIDAR_TOP's x in the ego frame on nuScenes' two cars, by scene index
 
 
 def _quaternion(yaw: float) -> list[float]:
@@ -106,16 +107,16 @@ def write_nuscenes(root, version="v1.0-mini", names=tuple(SCENES), annotations=T
                 "filename": f"maps/{s}.png",
             }
         )
-        for sensor, intrinsic in (
-            ("cam-front", [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]]),
-            ("cam-back", [[809.2, 0.0, 829.2], [0.0, 809.2, 481.8], [0.0, 0.0, 1.0]]),
-            ("lidar", []),
+        for sensor, intrinsic, translation in (
+            ("cam-front", [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]], [1.70, 0.016, 1.51]),
+            ("cam-back", [[809.2, 0.0, 829.2], [0.0, 809.2, 481.8], [0.0, 0.0, 1.0]], [1.70, 0.016, 1.51]),
+            ("lidar", [], [LIDAR_FORWARD_M[s % 2], 0.0, 1.84]),
         ):
             tables["calibrated_sensor"].append(
                 {
                     "token": f"cs-{s}-{sensor}",
                     "sensor_token": f"sensor-{sensor}",
-                    "translation": [1.70, 0.016, 1.51],
+                    "translation": translation,
                     "rotation": [0.4998, -0.5030, 0.4997, -0.4969],
                     "camera_intrinsic": intrinsic,
                 }
@@ -315,8 +316,8 @@ def test_mini_converts_to_valid_shards_with_the_official_split(converted):
     assert (train.meta["split"], val.meta["split"]) == ("train", "val")  # mini_train / mini_val
     assert train.meta["scene_token"] == "scene-0" and train.meta["location"] == "singapore-onenorth"
     assert train.meta["camera"]["name"] == "CAM_FRONT" and train.meta["camera"]["intrinsics"][0][0] == 1266.4
-    for clip in (train, val):  # the ST-P3 / UniAD ego box, centred at the pose
-        assert clip.meta["ego_shape"] == {"length": 4.084, "width": 1.85, "pose_to_center": 0.0}
+    for clip, forward in ((train, LIDAR_FORWARD_M[0]), (val, LIDAR_FORWARD_M[1])):  # the ST-P3 / UniAD box, 0.5 m ahead of the LiDAR
+        assert clip.meta["ego_shape"] == {"length": 4.084, "width": 1.85, "pose_to_center": pytest.approx(forward + 0.5)}
 
 
 def test_frames_follow_the_token_links_at_12hz_resampled_to_8hz(converted):

@@ -13,7 +13,6 @@ from drivelaw.data.schema import (
     COMMAND_UNKNOWN,
     DEFAULT_EGO,
     NAVSIM_EGO,
-    NUSCENES_EGO,
     SchemaError,
     decode_json,
     encode_json,
@@ -104,10 +103,10 @@ def test_planning_examples_carry_their_clips_ego_box_and_batches_stack_them():
     view = PlanningView(width=64, height=32, train=False)
     navsim = view(clip_with_meta("clip-a", ego_shape=NAVSIM_EGO.to_json()))
     old_navsim = view(clip_with_meta("clip-b", source="navsim"))  # converted before json["ego_shape"]
-    handmade = view(clip_with_meta("clip-c"))  # unknown source, no box: the nuScenes default
+    handmade = view(clip_with_meta("clip-c"))  # unknown source, no box: the ST-P3 size, centred
     assert navsim["ego_shape"].dtype == torch.float32 and navsim["ego_shape"].shape == (3,)
     batch = collate_clips([navsim, old_navsim, handmade])
-    expected = np.stack([NAVSIM_EGO.as_array(), NAVSIM_EGO.as_array(), NUSCENES_EGO.as_array()])
+    expected = np.stack([NAVSIM_EGO.as_array(), NAVSIM_EGO.as_array(), DEFAULT_EGO.as_array()])
     np.testing.assert_array_equal(batch["ego_shape"].numpy(), expected)  # (B, 3)
 
 

@@ -121,10 +121,10 @@ def test_planning_report_defaults_to_the_root_dir(shards, tmp_path):
 
 
 def stopped_scenes_with_an_agent_ahead(ego_shape: torch.Tensor | None) -> dict:
-    """Two scenes of a car standing still, an agent whose rear is 3.5 m ahead of the pose (x in [3.5, 7.5]);
+    """Two scenes of a car standing still, an agent whose rear is 3.6 m ahead of the pose (x in [3.6, 7.6]);
     the expert stood 10 m further back, clear of it (collisions of the GT box would not count)."""
     agents = torch.zeros(2, 9, 1, 8)
-    agents[..., 0, :] = torch.tensor([1.0, 5.5, 0.0, 0.0, 4.0, 2.0, 0.0, 0.0])
+    agents[..., 0, :] = torch.tensor([1.0, 5.6, 0.0, 0.0, 4.0, 2.0, 0.0, 0.0])
     road = {"drivable_area": [np.array([[-20, -5], [20, -5], [20, 5], [-20, 5]], np.float32)], "lane_centerlines": []}
     expert = torch.zeros(2, 8, 3)
     expert[..., 0] = -10.0
@@ -138,7 +138,7 @@ def test_planning_report_scores_each_sample_with_its_batch_ego_box_else_its_own(
     shapes = torch.from_numpy(np.stack([NAVSIM_EGO.as_array(), NUSCENES_EGO.as_array()]))  # (B, 3)
     per_sample = PlanningMetricsReport()
     per_sample.on_test_batch_end(None, None, {"plan": plan}, stopped_scenes_with_an_agent_ahead(shapes), 0)
-    values = per_sample.compute()  # the Pacifica at its rear axle reaches 4.049 m ahead, nuScenes' box 2.042 m
+    values = per_sample.compute()  # the Pacifica at its rear axle reaches 4.049 m ahead, nuScenes' box 3.502 m
     assert values["collision_any_1s"] == 0.5 and values["pdms_local/nc"] == 0.5
     reliance = per_sample_values(plan, stopped_scenes_with_an_agent_ahead(shapes), ego=NUSCENES_EGO)
     assert reliance["collision_any_3s"].tolist() == [1.0, 0.0]

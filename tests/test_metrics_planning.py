@@ -296,14 +296,19 @@ def stopped(batch: int = 1) -> torch.Tensor:
     return torch.zeros(batch, STEPS, 3, dtype=torch.float64)
 
 
-def test_navsim_box_at_its_rear_axle_pose_hits_what_the_centred_nuscenes_box_misses():
-    # An agent whose rear bumper is 3.5 m ahead of the pose (x in [3.5, 7.5]). NAVSIM's Pacifica at its
-    # rear-axle pose reaches 1.461 + 5.176 / 2 = 4.049 m ahead: a hit; nuScenes' centred box 2.042 m: clear.
-    agents = static_agent(5.5, length=4.0)
-    assert collisions_per_step(stopped(), agents, NAVSIM_EGO).all()
-    assert not collisions_per_step(stopped(), agents, NUSCENES_EGO).any()
+def test_rear_axle_boxes_reach_as_far_ahead_as_their_offset_says():
+    # Agents whose rear bumper is 3.0 / 3.6 m ahead of the pose. NAVSIM's Pacifica at its rear-axle pose
+    # reaches 1.461 + 5.176 / 2 = 4.049 m ahead: it hits both; the nuScenes box, 0.5 m ahead of a LiDAR
+    # 0.96 m ahead of the rear axle, reaches 1.46 + 4.084 / 2 = 3.502 m: it hits the first only; the
+    # same box centred at the pose reaches 2.042 m and misses both.
+    near, far = static_agent(5.0, length=4.0), static_agent(5.6, length=4.0)
+    assert collisions_per_step(stopped(), near, NAVSIM_EGO).all() and collisions_per_step(stopped(), far, NAVSIM_EGO).all()
+    assert collisions_per_step(stopped(), near, NUSCENES_EGO).all()
+    assert not collisions_per_step(stopped(), far, NUSCENES_EGO).any()
+    centred = EgoShape(NUSCENES_EGO.length, NUSCENES_EGO.width)
+    assert not collisions_per_step(stopped(), near, centred).any()
     centred_pacifica = EgoShape(NAVSIM_EGO.length, NAVSIM_EGO.width)  # 2.588 m ahead: the offset decides it
-    assert not collisions_per_step(stopped(), agents, centred_pacifica).any()
+    assert not collisions_per_step(stopped(), far, centred_pacifica).any()
 
 
 def test_ego_boxes_take_one_shape_or_a_row_per_sample():
@@ -313,15 +318,15 @@ def test_ego_boxes_take_one_shape_or_a_row_per_sample():
     # Facing +y, the Pacifica's centre is 1.461 m up from its rear-axle pose.
     torch.testing.assert_close(boxes[0, 0], torch.tensor([1.0, 2.0 + 1.461, math.pi / 2, 5.176, 2.297], dtype=torch.float64),
                                atol=1e-6, rtol=0)  # fmt: skip
-    torch.testing.assert_close(boxes[1, 0], torch.tensor([0.0, 0.0, 0.0, 4.084, 1.85], dtype=torch.float64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(boxes[1, 0], torch.tensor([1.46, 0.0, 0.0, 4.084, 1.85], dtype=torch.float64), atol=1e-6, rtol=0)
     torch.testing.assert_close(ego_boxes(poses[:1], NAVSIM_EGO), boxes[:1], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match=r"\(B, 3\) = \(2, 3\) per-sample boxes .* got \(3, 3\)"):
         ego_boxes(poses, torch.zeros(3, 3))
 
 
 def test_per_sample_ego_shapes_score_each_scene_with_its_own_box():
-    # Two identical scenes, a NAVSIM clip and a nuScenes clip: only the Pacifica reaches the agent.
-    agents = static_agent(5.5, length=4.0).repeat(2, 1, 1, 1)
+    # Two identical scenes, a NAVSIM clip and a nuScenes clip: only the Pacifica reaches the agent 3.6 m ahead.
+    agents = static_agent(5.6, length=4.0).repeat(2, 1, 1, 1)
     shapes = ego_rows(NAVSIM_EGO, NUSCENES_EGO)  # (2, 3) float32, as batches carry it
     assert collisions_per_step(stopped(2), agents, shapes).all(dim=1).tolist() == [True, False]
 

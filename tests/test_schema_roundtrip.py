@@ -128,11 +128,12 @@ def test_ego_shape_round_trips_through_a_shard(tmp_path):
     np.testing.assert_array_equal(clip.ego_shape.as_array(), np.float32([5.176, 2.297, 1.461]))
 
 
-def test_a_clip_without_ego_shape_reads_its_sources_box_or_the_nuscenes_default():
+def test_a_clip_without_ego_shape_reads_its_sources_box_or_the_centred_default():
     meta = decode_json(make_clip_sample(num_frames=9)["json"])
     assert "ego_shape" not in meta
     validate_meta(meta)  # older shards stay valid
-    assert ego_shape_of(meta) == DEFAULT_EGO == NUSCENES_EGO == EgoShape(4.084, 1.85, 0.0)  # source "handmade"
+    assert ego_shape_of(meta) == DEFAULT_EGO == EgoShape(4.084, 1.85, 0.0)  # source "handmade"
+    assert ego_shape_of({**meta, "source": "nuscenes"}) == NUSCENES_EGO == EgoShape(4.084, 1.85, 0.96 + 0.5)
     assert ego_shape_of({**meta, "source": "navsim"}) == ego_shape_of({**meta, "source": "nuplan"}) == NAVSIM_EGO
     assert ego_shape_of({**meta, "source": "synthetic"}) == SYNTHETIC_EGO
     assert ego_shape_of({}) == DEFAULT_EGO  # a derived sample's json without clip meta

@@ -63,7 +63,7 @@ def draw_bev(plan: np.ndarray | None, truth: np.ndarray | None, history: np.ndar
              map_data: dict | None, ego_shape: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """RGB BEV plot ``uint8 (H, W, 3)`` of one planning sample, arrays in the anchor ego frame: map
     (drivable area grey, centerlines light), agents at the anchor (blue), ego (white; ``ego_shape``
-    ``(3,)`` length, width, pose to centre in m, default the nuScenes box), history poses (black
+    ``(3,)`` length, width, pose to centre in m, default the ST-P3 size, centred), history poses (black
     dots), ground truth (green) and plan (red); ``None`` leaves a part out."""
     canvas = BEVCanvas()
     for polygon in (map_data or {}).get("drivable_area", []):

@@ -73,7 +73,7 @@ class EgoShape:
     whose centre lies ``pose_to_center`` ahead of the pose ``ego.npy`` records, along its heading.
 
     A clip's ``json`` carries it as ``"ego_shape": {"length": .., "width": .., "pose_to_center": ..}``
-    (metres). Defaults: the nuScenes box of the ST-P3/UniAD protocols, centred at the pose.
+    (metres). Defaults: the size of the ST-P3/UniAD protocols' box, centred at the pose.
     """
 
     length: float = 4.084
@@ -92,18 +92,35 @@ class EgoShape:
         return np.asarray(astuple(self), dtype=np.float32)
 
 
-NUSCENES_EGO = EgoShape(4.084, 1.85, 0.0)
-"""nuScenes: the ego box of the ST-P3 / UniAD planning metrics (``PlanningMetric``: ``ego_width,
-ego_length = 1.85, 4.084``), centred at the pose. Their occupancy-grid code also shifts the footprint
-0.5 m along its length, which these box-based metrics leave out (values differ slightly anyway)."""
+STP3_BOX_AHEAD_OF_LIDAR_M = 0.5
+"""ST-P3 / UniAD / VAD place their ego box 0.5 m ahead of the LiDAR along the heading (their planning
+metrics' footprint; SparseDrive's collision check says "follow uniad, add a 0.5m offset")."""
+NUSCENES_LIDAR_FORWARD_M = 0.96
+"""LIDAR_TOP's forward offset from the rear axle (the nuScenes ego frame's origin), metres: 0.9437
+and 0.9858 in the calibrations of nuScenes' two cars. The converter reads each scene's own; this is
+the box of nuScenes clips whose ``json`` has no ``ego_shape``."""
+
+
+def nuscenes_ego(lidar_forward_m: float = NUSCENES_LIDAR_FORWARD_M) -> EgoShape:
+    """The ego box of the ST-P3 / UniAD planning metrics (``PlanningMetric``: ``ego_width, ego_length
+    = 1.85, 4.084``) for nuScenes' rear-axle poses: their trajectories are LiDAR-frame and their box
+    sits :data:`STP3_BOX_AHEAD_OF_LIDAR_M` ahead of the LiDAR, so its centre is ``lidar_forward_m +
+    0.5`` m ahead of the rear axle (about 1.46 m; a box centred at the rear axle would reach only
+    2 m forward and miss what the car's front hits)."""
+    return EgoShape(4.084, 1.85, lidar_forward_m + STP3_BOX_AHEAD_OF_LIDAR_M)
+
+
+NUSCENES_EGO = nuscenes_ego()
+"""nuScenes clips without their own ``ego_shape``: the ST-P3 / UniAD box at the fleet's LiDAR offset."""
 NAVSIM_EGO = EgoShape(5.176, 2.297, 1.461)
 """NAVSIM / nuPlan: nuplan-devkit's ``get_pacifica_parameters()`` (length 5.176, width 2.297,
 ``rear_axle_to_center`` 1.461), which NAVSIM's PDM score uses; their poses are rear-axle poses."""
 SYNTHETIC_EGO = EgoShape(4.6, 1.9, 0.0)
 """The synthetic world's ego car (``drivelaw.data.synth.world.WorldParams.ego_length_m`` /
 ``ego_width_m``); the world places a vehicle by its centre, so the pose is the box centre."""
-DEFAULT_EGO = NUSCENES_EGO
-"""The box of a clip of an unknown source without ``json["ego_shape"]``."""
+DEFAULT_EGO = EgoShape(4.084, 1.85, 0.0)
+"""The box of a clip of an unknown source without ``json["ego_shape"]``: the ST-P3 / UniAD size,
+centred at the pose (where such a pose sits in the car is not known)."""
 SOURCE_EGO_SHAPES = {"nuscenes": NUSCENES_EGO, "navsim": NAVSIM_EGO, "nuplan": NAVSIM_EGO, "synthetic": SYNTHETIC_EGO}
 """Per source, the box its clips were written with: shards converted before ``json["ego_shape"]``
 existed read with their dataset's box, other sources with :data:`DEFAULT_EGO`."""

@@ -31,10 +31,11 @@ from drivelaw.data.convert.common import (
     yaw_from_quaternion,
 )
 from drivelaw.data.ego import wrap_angle
-from drivelaw.data.schema import NUSCENES_EGO
+from drivelaw.data.schema import NUSCENES_EGO, EgoShape, nuscenes_ego
 
 VERSIONS = ("v1.0-trainval", "v1.0-test", "v1.0-mini")
 CAMERA = "CAM_FRONT"
+LIDAR = "LIDAR_TOP"
 TABLES = (
     "scene",
     "sample",
@@ -99,6 +100,8 @@ class SceneIndex:
     poses: np.ndarray | None = None
     """float64 ``[T, 3]`` ego x, y, yaw of each frame (``ego_pose``)."""
     camera: dict = field(default_factory=dict)
+    ego_shape: EgoShape = NUSCENES_EGO
+    """The ST-P3 / UniAD box at this scene's LIDAR_TOP calibration (the fleet's offset without one)."""
     tracks: list[Track] | None = None
     """``None`` when the version has no annotations (``v1.0-test``)."""
     map_data: dict | None = None
@@ -127,9 +130,12 @@ class NuScenesConverter(Converter):
     - Split: the scene-name lists of nuscenes-devkit's utils/splits.py (shipped as
       nuscenes_splits.json). v1.0-trainval: val if in the val list, else train; v1.0-mini:
       mini_val -> val, else train (mini_train); v1.0-test: test. A scene in no list is train.
-    - Ego: ego_pose of each frame's sample_data (x, y, yaw of the rotation quaternion); speeds
-      and accelerations are finite differences. Camera: calibrated_sensor.camera_intrinsic of
-      the 1600x900 images (plus image_size and the sensor-to-ego extrinsics).
+    - Ego: ego_pose of each frame's sample_data (x, y, yaw of the rotation quaternion; the rear
+      axle); speeds and accelerations are finite differences. json ego_shape: the ST-P3 / UniAD
+      box, its centre 0.5 m ahead of the scene's LIDAR_TOP (calibrated_sensor of its first
+      keyframe's lidar sample_data; about 1.46 m ahead of the rear axle), as their metrics place
+      it. Camera: calibrated_sensor.camera_intrinsic of the 1600x900 images (plus image_size and
+      the sensor-to-ego extrinsics).
     - Agents [T, A, 8]: A = the instances annotated in the scene (column order: first
       annotation time, then token; json agent_categories / agent_instance_tokens name them).
       Boxes exist at the 2 Hz keyframes only and are placed at each stored frame's time (the
@@ -145,7 +151,7 @@ class NuScenesConverter(Converter):
       through them (the clip format has no holes, and their union keeps them out);
       lane_centerlines are the lane and lane_connector arcline_path_3 paths discretised every
       1 m, those with a point in that box. Without the expansion file: no map.json.
-    - Left out: the other five cameras, lidar, radar, attributes and visibility.
+    - Left out: the other five cameras, lidar points, radar, attributes and visibility.
     """
 
     source = "nuscenes"
@@ -255,12 +261,17 @@ class NuScenesConverter(Converter):
         logs = {r["token"]: r for r in self._load("log")}
         samples = {r["token"]: r for r in self._load("sample")}
         sensors = {r["token"]: r["channel"] for r in self._load("sensor")}
-        calibrations = {
-            r["token"]: r for r in self._load("calibrated_sensor") if sensors.get(r["sensor_token"]) == CAMERA
+        calibrated = self._load("calibrated_sensor")
+        calibrations = {r["token"]: r for r in calibrated if sensors.get(r["sensor_token"]) == CAMERA}
+        lidar_forward = {r["token"]: float(r["translation"][0]) for r in calibrated if sensors.get(r["sensor_token"]) == LIDAR}
+        sample_data = self._load("sample_data")
+        cam_data = {r["token"]: r for r in sample_data if r["calibrated_sensor_token"] in calibrations}
+        lidar_forward_of_sample = {
+            r["sample_token"]: lidar_forward[r["calibrated_sensor_token"]]
+            for r in sample_data
+            if r["is_key_frame"] and r["calibrated_sensor_token"] in lidar_forward
         }
-        cam_data = {
-            r["token"]: r for r in self._load("sample_data") if r["calibrated_sensor_token"] in calibrations
-        }
+        del calibrated, sample_data
         keyframe_of = {r["sample_token"]: r["token"] for r in cam_data.values() if r["is_key_frame"]}
 
         indices: dict[str, SceneIndex] = {}
@@ -293,6 +304,8 @@ class NuScenesConverter(Converter):
             pose_tokens[scene["token"]] = [r["ego_pose_token"] for r in frames]
             index.files = [r["filename"] for r in frames]
             index.timestamps_us = np.array([r["timestamp"] for r in frames], dtype=np.int64)
+            if in_scene[0] in lidar_forward_of_sample:
+                index.ego_shape = nuscenes_ego(lidar_forward_of_sample[in_scene[0]])
             calibration = calibrations[frames[0]["calibrated_sensor_token"]]
             index.camera = {
                 "name": CAMERA,
@@ -303,7 +316,7 @@ class NuScenesConverter(Converter):
                     "rotation_wxyz": calibration["rotation"],
                 },
             }
-        del cam_data, keyframe_of
+        del cam_data, keyframe_of, lidar_forward_of_sample
 
         self._add_poses(indices, pose_tokens)
         self._add_tracks(indices, scene_samples, samples)
@@ -437,7 +450,7 @@ class NuScenesConverter(Converter):
             poses=index.poses,
             agents_at=boxes,
             map_data=index.map_data,
-            ego_shape=NUSCENES_EGO,  # the ST-P3 / UniAD box, centred at the pose
+            ego_shape=index.ego_shape,
             extra={
                 "scene_token": index.token,
                 "location": index.location,

@@ -1,7 +1,7 @@
 """Collision rate of the planned ego box against GT agent boxes at 1/2/3 s.
 
 At each future pose time the ego box (each sample's ``ego_shape`` when the batch has one, else the
-metric's: default 4.084 m x 1.85 m centred at the planned pose) is tested against every valid GT
+metric's: default 4.084 m x 1.85 m centred at the planned pose, for batches without shapes) is tested against every valid GT
 agent box at that time (exact oriented-rectangle overlap,
 :func:`~drivelaw.metrics.planning.geometry.boxes_overlap`). Two choices follow the reference code
 of ST-P3 / UniAD / VAD (``PlanningMetric.evaluate_coll`` / ``evaluate_single_coll``) by default:
@@ -21,7 +21,8 @@ The per-step 0/1 series is reduced per protocol (:mod:`~drivelaw.metrics.plannin
 
 Outputs are fractions of scenes in [0, 1] (the paper's tables print percent: multiply by 100). Boxes
 replace the BEV occupancy grids (0.5 m cells) of ST-P3's code, so values differ slightly from it;
-their footprint is also shifted 0.5 m forward, which the per-sample ``ego_shape`` leaves out.
+their footprint's 0.5 m shift ahead of the LiDAR is in the nuScenes clips' ``ego_shape``
+(:func:`~drivelaw.data.schema.nuscenes_ego`).
 Without scenes, ``compute()`` gives NaN rates, not 0.
 """
 

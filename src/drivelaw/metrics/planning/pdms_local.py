@@ -23,7 +23,7 @@ Per scene, from the planned and GT poses, the GT agents and the map of the plann
   (:mod:`~drivelaw.metrics.planning.map_geometry`).
 
 The ego box is each scene's own (the planning batch's ``ego_shape``: NAVSIM's Pacifica at its
-rear-axle pose for NAVSIM / nuPlan clips, the centred nuScenes box for nuScenes) when given, else
+rear-axle pose for NAVSIM / nuPlan clips, the ST-P3 / UniAD box ahead of the LiDAR for nuScenes) when given, else
 the metric's ``ego_length`` / ``ego_width`` / ``ego_pose_to_center``.
 
 Differences from NAVSIM: the plan's own 2 Hz poses are scored (no LQR tracking, no 10 Hz

@@ -59,7 +59,7 @@ def per_sample_values(
     L2 (m) per protocol and horizon, ``collision_any_3s`` (0/1) when the batch has agents, and
     ``pdms_local`` (NaN for scenes it cannot score) when ``pdms`` (a ``PDMSLocal``) is given and the
     batch has map, agents and velocity. The ego box is the batch's per-sample ``ego_shape`` ``(B, 3)``
-    when it has one, else ``ego`` (default :class:`EgoShape`, the nuScenes box).
+    when it has one, else ``ego`` (default :class:`EgoShape`: the ST-P3 size, centred).
     """
     target = batch["trajectory"].float()
     plan = plan.float()

@@ -4,9 +4,12 @@ the key and the fix, not with the whole usage and jsonargparse's union report, n
 from pathlib import Path
 
 import pytest
+import torch
 
+from drivelaw.commands import lightning as lightning_command
 from drivelaw.commands.lightning import DriveLawCLI  # noqa: F401  (Lightning's log handler binds to the session's stderr)
 from drivelaw.commands.main import main
+from drivelaw.data.skips import TooManyBadSamples
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TINY_STAGE2 = ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml")]
@@ -80,3 +83,27 @@ def test_a_checkpoint_of_another_stage_given_to_test_names_both_stages(tmp_path,
                                   f"--ckpt_path={checkpoint}", f"--trainer.default_root_dir={tmp_path}"])
     assert f"--ckpt_path {checkpoint} is a stage-1/2 video model checkpoint (VideoWorldModel)" in err
     assert "the config's model is a stage-3 planner (ChainedPlanner)" in err and "video_checkpoint=" in err
+
+
+class RaisingDataset(torch.utils.data.Dataset):
+    def __len__(self) -> int:
+        return 1
+
+    def __getitem__(self, index: int):
+        raise TooManyBadSamples(BAD_DATA)
+
+
+BAD_DATA = "7 of 20 samples were bad (35.0% > max_skip_fraction=0.1); worst shard: train-x-000001.tar (7 bad)."
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_run_stopped_by_bad_data_says_why_in_one_line(monkeypatch, capsys, workers):
+    # Raised in the training process (SkipReport) or in a DataLoader worker, whose re-raise carries the
+    # worker's whole traceback as its message: either way one line with the ledger's own message, exit 1.
+    def fit_on_bad_data(args):
+        next(iter(torch.utils.data.DataLoader(RaisingDataset(), num_workers=workers)))
+
+    monkeypatch.setattr(lightning_command, "DriveLawCLI", fit_on_bad_data)
+    assert main(["fit", *TINY_STAGE2]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == f"drivelaw fit: stopped: {BAD_DATA}", err

@@ -50,7 +50,8 @@ from lightning.pytorch.cli import LightningCLI
 
 from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint, recover_replaced_folders
 from drivelaw.commands.class_paths import import_class
-from drivelaw.errors import ConfigError
+from drivelaw.data.skips import TooManyBadSamples
+from drivelaw.errors import ConfigError, one_line, original_message
 
 log = logging.getLogger("drivelaw")
 
@@ -454,22 +455,28 @@ def drop_monitors_without_a_logger(trainer: L.Trainer) -> None:
 
 
 def lightning_main(args: list[str]) -> int:
-    """Run a LightningCLI command; a :class:`ConfigError` becomes one line on stderr and exit code 2
+    """Run a LightningCLI command; a :class:`ConfigError` becomes one line on stderr and exit code 2,
+    a run stopped by :class:`~drivelaw.data.skips.TooManyBadSamples` one line and exit code 1
     (``--debug`` or ``DRIVELAW_DEBUG=1``: the traceback instead)."""
     debug = "--debug" in args or os.environ.get("DRIVELAW_DEBUG", "") not in ("", "0")
     args = [arg for arg in args if arg != "--debug"]
+    command = args[0] if args else "fit"
     try:
         DriveLawCLI(args=args)
     except ConfigError as error:
         if debug:
             raise
-        command = args[0] if args else "fit"
-        message = re.sub(r"\s+", " ", str(error)).strip()
-        print(f"drivelaw {command}: error: {message}", file=sys.stderr)
+        print(f"drivelaw {command}: error: {one_line(str(error))}", file=sys.stderr)
         return 2
+    except TooManyBadSamples as error:
+        if debug:
+            raise
+        print(f"drivelaw {command}: stopped: {one_line(original_message(error))}", file=sys.stderr)
+        return 1
     finally:
         finish_wandb_run()
     return 0
+
 
 
 def finish_wandb_run() -> None:

@@ -85,7 +85,7 @@ def run_tool(command: str, argv: list[str]) -> int:
     """A tool sub-command; a :class:`~drivelaw.errors.ConfigError` from the config it builds (a
     missing checkpoint or pretrained folder, a misspelled key) is one line on stderr and exit code 2,
     as for ``fit`` (``--debug`` or ``DRIVELAW_DEBUG=1``: the traceback instead)."""
-    from drivelaw.errors import ConfigError
+    from drivelaw.errors import ConfigError, one_line
 
     own = argv.index("--") if "--" in argv else len(argv)  # `drivelaw sweep ... -- ARGS`: ARGS are the runs'
     debug = "--debug" in argv[:own] or os.environ.get("DRIVELAW_DEBUG", "") not in ("", "0")
@@ -95,7 +95,7 @@ def run_tool(command: str, argv: list[str]) -> int:
     except ConfigError as error:
         if debug:
             raise
-        print(f"drivelaw {command}: error: {' '.join(str(error).split())}", file=sys.stderr)
+        print(f"drivelaw {command}: error: {one_line(str(error))}", file=sys.stderr)
         return 2
 
 

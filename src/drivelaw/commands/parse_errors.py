@@ -25,6 +25,7 @@ import re
 from collections.abc import Iterable
 
 from drivelaw.commands.class_paths import import_class
+from drivelaw.errors import one_line
 
 _CLASS_PROBLEM = re.compile(r"Problem with given class_path '([^']+)':\s*(.*)", re.S)
 _NOT_ACCEPTED = re.compile(r"Option '([^']+)' is not accepted")
@@ -88,7 +89,7 @@ def short_parse_error(message: str, command: str, options: Iterable[str] = ()) -
         return f"{key} is not an option of drivelaw {command}{hint.replace('--', '')} (drivelaw {command} --help lists the options)"
     outer = _NESTED_KEY.match(text)
     if not outer:
-        return " ".join(text.split())
+        return one_line(text)
     key, rest = outer.groups()
     for reason in _reasons(rest):
         problem = _CLASS_PROBLEM.match(reason)
@@ -103,11 +104,11 @@ def short_parse_error(message: str, command: str, options: Iterable[str] = ()) -
             return f"{key}.init_args.{name} is not an option of {short}{did_you_mean(name, class_options(class_path))} ({listing})"
         nested = _NESTED_KEY.match(detail)
         if nested:
-            return f"{key}.init_args.{nested.group(1)}: {' '.join(nested.group(2).split())} ({listing})"
+            return f"{key}.init_args.{nested.group(1)}: {one_line(nested.group(2))} ({listing})"
         missing = _NO_ATTRIBUTE.search(detail)
         if missing:
             module, name = missing.groups()
             names = dir(importlib.import_module(module))
             return f"{key}: {class_path} does not exist (no {name} in {module}{did_you_mean(name, names)})"
-        return f"{key} ({class_path}): {' '.join(detail.split())}"
-    return f"{key}: {' '.join(rest.split())}"
+        return f"{key} ({class_path}): {one_line(detail)}"
+    return f"{key}: {one_line(rest)}"

@@ -25,6 +25,7 @@ from tqdm import tqdm
 from drivelaw.data.pipeline import ClipStream, expand_shards
 from drivelaw.data.skips import TooManyBadSamples
 from drivelaw.data.writer import ShardSink
+from drivelaw.errors import one_line, original_message
 
 SKIPS_ITEM = "__skips__"
 
@@ -159,7 +160,7 @@ def run_encoding(loader, encoder, sink: ShardSink, out: Path, entries: Callable[
                 progress.set_postfix(samples=encoder.written + len(encoder.pending), skipped=skipped)
             encoder.flush()
     except TooManyBadSamples as error:
-        print(f"drivelaw preprocess: {error}", file=sys.stderr)
+        print(f"drivelaw preprocess: {one_line(original_message(error))}", file=sys.stderr)
         print(f"the {len(sink.written)} shard(s) finished so far stay in {out}; rerun with --overwrite", file=sys.stderr)
         return 1
     written = sink.written

@@ -152,6 +152,22 @@ def test_planning_report_scores_each_sample_with_its_batch_ego_box_else_its_own(
     assert default.compute()["collision_any_1s"] == 0.0
 
 
+def test_reliance_counts_collisions_as_the_collision_table_does():
+    # The expert stood where the plan stands, its Pacifica inside the agent: a ground-truth collision,
+    # which the table leaves out (exclude_gt_collisions). A variant plan 10 m back is clear of it.
+    plan = torch.zeros(2, 8, 3)
+    batch = {**stopped_scenes_with_an_agent_ahead(torch.from_numpy(np.stack([NAVSIM_EGO.as_array()] * 2))),
+             "trajectory": plan.clone()}  # fmt: skip
+    back = plan.clone()
+    back[..., 0] = -10.0
+    outputs = {"plan": plan, "variants": {"deranged_features": back}}
+    for exclude, table, change in ((True, 0.0, 0.0), (False, 1.0, -1.0)):
+        report = PlanningMetricsReport(exclude_gt_collisions=exclude)
+        report.on_test_batch_end(None, None, outputs, batch, 0)
+        assert report.compute()["collision_any_3s"] == table
+        assert report.compute_reliance()["deranged_features"]["collision_any_3s"]["mean"] == change
+
+
 class ShiftedVariants(BaselinePlanner):
     """Constant velocity (exact on the handmade clips) with variants of known error."""
 

@@ -19,6 +19,7 @@ are fractions in the JSON and percent in the printed tables, as in the paper.
 from __future__ import annotations
 
 import warnings
+from functools import partial
 from typing import Any, Literal
 
 import lightning as L
@@ -158,11 +159,14 @@ class PlanningMetricsReport(Callback):
 
     def update_reliance(self, plan: torch.Tensor, variants: dict[str, torch.Tensor], batch: dict) -> None:
         pdms = self.metrics["pdms"] if self.pdms_local else None
-        base = per_sample_values(plan, batch, self.step_s, self.ego, pdms)
+        collision = self.metrics["collision"]  # the reliance columns count collisions as the main table does
+        score = partial(per_sample_values, batch=batch, step_s=self.step_s, ego=self.ego, pdms=pdms,
+                        ego_heading=collision.ego_heading, exclude_gt_collisions=collision.exclude_gt_collisions)  # fmt: skip
+        base = score(plan)
         for variant, variant_plan in variants.items():
             if variant not in self.reliance:
                 continue
-            values = per_sample_values(variant_plan.detach().float(), batch, self.step_s, self.ego, pdms)
+            values = score(variant_plan.detach().float())
             self.reliance[variant].update({name: values[name] - base[name] for name in base})
             self.reliance_updated.add(variant)
 

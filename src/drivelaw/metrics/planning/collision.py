@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from drivelaw.metrics.planning.geometry import EGO_HEADINGS, EgoShape, collisions_per_step
+from drivelaw.metrics.planning.geometry import EGO_HEADINGS, EgoLike, EgoShape, collisions_per_step
 from drivelaw.metrics.planning.protocols import (
     HORIZONS_S,
     any_reduce,
@@ -45,6 +45,28 @@ from drivelaw.metrics.planning.protocols import (
 )
 
 PROTOCOLS = {"stp3": stp3_reduce, "uniad": uniad_reduce, "any": any_reduce}
+
+
+def counted_collisions(
+    trajectory: Tensor,
+    agents: Tensor,
+    ego: EgoLike,
+    target: Tensor | None,
+    ego_heading: str = "anchor",
+    exclude_gt_collisions: bool = True,
+) -> Tensor:
+    """The collisions ``(B, F)`` bool that count: the plan's ego box (``trajectory (B, F, 3)``) overlaps
+    an agent, at a step where the GT ego box (``target (B, F, 3)``) does not when ``exclude_gt_collisions``."""
+    per_step = collisions_per_step(trajectory.double(), agents, ego, ego_heading)  # (B, F)
+    if exclude_gt_collisions:
+        if target is None or target.shape != trajectory.shape:
+            raise ValueError(
+                f"CollisionRate(exclude_gt_collisions=True) needs the GT poses as target {tuple(trajectory.shape)}, "
+                f"got {None if target is None else tuple(target.shape)}: call update(plan, agents, ego_shape, "
+                "target) or set exclude_gt_collisions=False"
+            )
+        per_step &= ~collisions_per_step(target.double(), agents, ego, ego_heading)
+    return per_step
 
 
 class CollisionRate(Metric):
@@ -93,16 +115,7 @@ class CollisionRate(Metric):
         self, trajectory: Tensor, agents: Tensor, ego_shape: Tensor | None = None, target: Tensor | None = None
     ) -> None:
         ego = self.ego if ego_shape is None else ego_shape
-        per_step = collisions_per_step(trajectory.double(), agents, ego, self.ego_heading)  # (B, F)
-        if self.exclude_gt_collisions:
-            if target is None or target.shape != trajectory.shape:
-                raise ValueError(
-                    f"CollisionRate(exclude_gt_collisions=True) needs the GT poses as target {tuple(trajectory.shape)}, "
-                    f"got {None if target is None else tuple(target.shape)}: call update(plan, agents, ego_shape, "
-                    "target) or set exclude_gt_collisions=False"
-                )
-            per_step &= ~collisions_per_step(target.double(), agents, ego, self.ego_heading)
-        per_step = per_step.double()
+        per_step = counted_collisions(trajectory, agents, ego, target, self.ego_heading, self.exclude_gt_collisions).double()
         indices = horizon_indices(self.horizons_s, self.step_s, per_step.shape[1])
         for protocol, reduce in PROTOCOLS.items():
             total = getattr(self, f"{protocol}_sum")

@@ -21,7 +21,8 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from drivelaw.metrics.planning.geometry import EgoShape, collisions_per_step
+from drivelaw.metrics.planning.collision import counted_collisions
+from drivelaw.metrics.planning.geometry import EgoShape
 from drivelaw.metrics.planning.l2 import l2_per_step
 from drivelaw.metrics.planning.protocols import (
     HORIZONS_S,
@@ -53,13 +54,17 @@ def per_sample_values(
     step_s: float = 0.5,
     ego: EgoShape | None = None,
     pdms=None,
+    ego_heading: str = "anchor",
+    exclude_gt_collisions: bool = True,
 ) -> dict[str, Tensor]:
     """``{name: (B,)}`` float64 scores of ``plan`` ``(B, F, 3)`` against the batch's ground truth.
 
     L2 (m) per protocol and horizon, ``collision_any_3s`` (0/1) when the batch has agents, and
     ``pdms_local`` (NaN for scenes it cannot score) when ``pdms`` (a ``PDMSLocal``) is given and the
     batch has map, agents and velocity. The ego box is the batch's per-sample ``ego_shape`` ``(B, 3)``
-    when it has one, else ``ego`` (default :class:`EgoShape`: the ST-P3 size, centred).
+    when it has one, else ``ego`` (default :class:`EgoShape`: the ST-P3 size, centred); collisions
+    count as the report's :class:`~drivelaw.metrics.planning.collision.CollisionRate` counts them
+    (``ego_heading``, ``exclude_gt_collisions``).
     """
     target = batch["trajectory"].float()
     plan = plan.float()
@@ -72,7 +77,8 @@ def per_sample_values(
             out[f"l2_{protocol}_{horizon_name(horizon)}"] = values[:, column]
     if "agents" in batch:
         ego_shape = batch.get("ego_shape", ego or EgoShape())  # (B, 3) per-sample boxes, else one box
-        hits = collisions_per_step(plan, batch["agents"].to(plan.device), ego_shape)  # (B, F)
+        agents = batch["agents"].to(plan.device)
+        hits = counted_collisions(plan, agents, ego_shape, target, ego_heading, exclude_gt_collisions)  # (B, F)
         out["collision_any_3s"] = any_reduce(hits, indices)[:, -1]
     if pdms is not None and all(name in batch for name in ("agents", "map", "velocity")):
         scores = pdms.per_scene(plan, target, batch["agents"], batch["map"], batch["velocity"], batch.get("ego_shape"))

@@ -95,11 +95,16 @@ def test_parallel_config_refuses_unknown_dtypes():
 CONFIGS = HERE.parent / "configs"
 EXACT = ["--data.init_args.rank_split=batch", "--model.init_args.training_noise=keyed"]
 """One process's batches sliced over the ranks, and noise per sample key: N ranks train as one process."""
+EMA_AVERAGING = ["--model.init_args.ema.update_after_step=0", "--model.init_args.ema.decay=0.9"]
+"""Stage 3's EMA averaging from the first step (configs/stage3.yaml's copies the weights for 3000 steps):
+decays 0, 0.56, 0.70, 0.77 in 4 steps (the released warm-up)."""
 
 
-def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = None) -> list[str]:
-    """A 4-step tiny ``stage`` fit logging its step losses to ``root/steps.jsonl``: on 2 processes at
-    batch 1 under ``configs/trainer/<trainer>``, or on one at batch 2 without it."""
+def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = None, step_log: bool = True) -> list[str]:
+    """A 4-step tiny ``stage`` fit validating on one batch after step 3 (stage 3) or 4 (stage 2): on
+    2 processes at batch 1 under ``configs/trainer/<trainer>``, or on one at batch 2 without it;
+    ``step_log``: logging its step losses to ``root/steps.jsonl`` and its ``val/`` metrics to
+    ``root/val.jsonl``."""
     if trainer:
         stacked = ["--config", str(CONFIGS / "trainer" / trainer), "--trainer.devices=2", "--data.init_args.batch_size=1"]
         if trainer == "fsdp.yaml":
@@ -111,12 +116,14 @@ def tiny_fit_args(stage: str, root: Path, cache: Path, trainer: str | None = Non
                     "--model.init_args.ema_decay=0.9"]  # fmt: skip
     else:  # 4 history frames at 2 Hz and 8 poses at 2 Hz need 49 frames at 8 fps
         specific = ["--model.init_args.video_checkpoint=none", "--data.init_args.synthetic.frames=49",
-                    "--model.init_args.normalizer_batches=2", "--trainer.limit_val_batches=0"]  # fmt: skip
+                    "--model.init_args.normalizer_batches=2", "--trainer.val_check_interval=3", "--trainer.limit_val_batches=1",
+                    *EMA_AVERAGING]  # fmt: skip
+    log = ["--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={root / 'steps.jsonl'}",
+           f"--trainer.callbacks.val_path={root / 'val.jsonl'}"] if step_log else []  # fmt: skip
     return ["--config", str(CONFIGS / f"{stage}.yaml"), "--config", str(CONFIGS / "tiny.yaml"), *stacked,
             "--trainer.accelerator=cpu", "--trainer.max_steps=4", "--data.init_args.num_workers=0",
             *tiny_clip_overrides(), *specific, *EXACT,
-            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}",
-            "--trainer.callbacks+=step_log.StepLog", f"--trainer.callbacks.path={root / 'steps.jsonl'}"]  # fmt: skip
+            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}", *log]  # fmt: skip
 
 
 def fit(args: list[str], torchrun: bool = False) -> None:
@@ -188,7 +195,7 @@ def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_a
     assert ema and int(ours["ema.n_averaged"]) == int(theirs["ema.n_averaged"]) == 4
     assert all(torch.allclose(ours[key], theirs[key], atol=2e-4) for key in ema)
 
-    single = tiny_fit_args("stage2", root, cache)[:-2]  # without the step log
+    single = tiny_fit_args("stage2", root, cache, step_log=False)
     assert main(["predict", *single, f"--ckpt_path={folder}", "--trainer.limit_predict_batches=1"]) == 0
     assert list(root.rglob("predictions/*.png"))
     assert main(["export", "--ckpt", str(folder), "--out", str(tmp_path / "export")]) == 0
@@ -203,11 +210,57 @@ def test_ddp_stage2_fit_matches_one_process(tmp_path, cache, single_runs):
     assert checkpoint.is_file()
 
 
+def validation_plans(root: Path) -> dict[int, dict[str, float]]:
+    """Per validation (by step): the L2 errors of its plans (``val/l2_*``, averaged over the ranks).
+    Not ``val/action_loss``: its noise is drawn per batch, so a rank's batch of 1 gets other draws."""
+    records = map(json.loads, (root / "val.jsonl").read_text().splitlines())
+    return {r["step"]: {name: value for name, value in r["metrics"].items() if name.startswith("val/l2_")} for r in records}
+
+
+def last_state(root: Path) -> dict[str, torch.Tensor]:
+    """The ``state_dict`` of the run's ``last.ckpt`` (a sharded folder read through its consolidated copy)."""
+    from drivelaw.checkpoint_files import checkpoint_file
+
+    (path,) = root.rglob("last.ckpt")
+    return torch.load(checkpoint_file(path), map_location="cpu", weights_only=True)["state_dict"]
+
+
+def ema_pairs(state: dict[str, torch.Tensor]) -> list[tuple[str, str]]:
+    """``(averaged, live)`` keys of every EMA weight in a planner ``state``."""
+    from drivelaw.models.planning_policy import EMA_PART_PREFIXES, EMA_PREFIX
+
+    pairs = []
+    for key in (key for key in state if key.startswith(EMA_PREFIX)):
+        part, rest = key[len(EMA_PREFIX) :].split(".", 1)
+        pairs.append((key, EMA_PART_PREFIXES[part] + rest))
+    return pairs
+
+
 @pytest.mark.parametrize("trainer", ["fsdp.yaml", "ddp.yaml"])
 def test_stage3_fit_on_two_processes_matches_one_process(tmp_path, cache, single_runs, trainer):
-    """The tiny planner with its Video DiT (video_mode: isolated: action and video losses)."""
-    fit(tiny_fit_args("stage3", tmp_path / "run", cache, trainer), torchrun=True)
-    assert_same_training(tmp_path / "run", single_runs("stage3"))
+    """The tiny planner with its Video DiT (video_mode: isolated: action and video losses) and an EMA
+    that averages: the validation after step 3 plans with the EMA swapped in (under FSDP2 into the
+    sharded modules, whose roots stay gathered after a forward without backward), step 4 trains the
+    live weights again, and last.ckpt holds one process's EMA, which planning from it uses."""
+    root, reference = tmp_path / "run", single_runs("stage3")
+    fit(tiny_fit_args("stage3", root, cache, trainer), torchrun=True)
+    assert_same_training(root, reference)
+    plans, reference_plans = validation_plans(root), validation_plans(reference)
+    assert sorted(plans) == sorted(reference_plans) == [3]
+    assert plans[3] == pytest.approx(reference_plans[3], rel=1e-5)
+    # The EMA's weights end where one process's do (here within 8e-6); they stand apart from the live
+    # weights (by 1.6e-3), so an average of other weights, or none, would show.
+    ours, theirs = last_state(root), last_state(reference)
+    pairs = ema_pairs(theirs)
+    assert pairs and int(ours["ema.averaged.n_averaged"]) == int(theirs["ema.averaged.n_averaged"]) == 4
+    assert all(torch.allclose(ours[average], theirs[average], atol=1e-4) for average, _ in pairs)
+    assert max((theirs[average] - theirs[live]).abs().max().item() for average, live in pairs) > 1e-3
+    if trainer == "fsdp.yaml":  # the sharded checkpoint, read on one process, plans with the average
+        from drivelaw.api import DriveLaW
+
+        (folder,) = root.rglob("last.ckpt")
+        planning = DriveLaW.from_checkpoint(folder).model.state_dict()
+        assert all(torch.equal(planning[live], ours[average]) for average, live in pairs)
 
 
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):

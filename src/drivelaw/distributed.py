@@ -163,6 +163,20 @@ def is_sharded(module: nn.Module) -> bool:
     return isinstance(module, FSDPModule)
 
 
+def reshard(module: nn.Module) -> None:
+    """Register the shards as the parameters of every FSDP unit in ``module`` again, freeing the
+    gathered ones; nothing for a module that is not sharded. :func:`parallelize` shards a root with
+    ``reshard_after_forward=False``, so after a forward no backward follows (evaluation, a plan) the
+    root's ``parameters()`` are its gathered full tensors, not DTensor shards, and the next forward
+    would reuse them as they are: code that writes parameters in place (the planner's EMA swap) must
+    write the shards, and the next forward then gathers what it wrote."""
+    from torch.distributed.fsdp import FSDPModule
+
+    for unit in module.modules():
+        if isinstance(unit, FSDPModule):
+            unit.reshard()  # not recursive; a no-op for a unit already sharded
+
+
 def enable_activation_checkpointing(module: nn.Module) -> None:
     """Per-block recomputation through the model's own switch (drivelaw's DiTs, or diffusers')."""
     if hasattr(module, "set_gradient_checkpointing"):

@@ -21,6 +21,7 @@ import torch
 from diffusers.training_utils import EMAModel
 from torch import nn
 
+from drivelaw.distributed import reshard
 from drivelaw.errors import ConfigError
 from drivelaw.models.planning_policy import EMA_PART_PREFIXES, EMA_PREFIX
 
@@ -70,12 +71,12 @@ class PlannerEMA(nn.Module):
         if self.in_use:
             raise RuntimeError("PlannerEMA.update while the averaged weights are swapped in: swap them out first")
         self._decay = self.schedule.get_decay(self.updates + 1)
-        self.averaged.update_parameters(nn.ModuleDict(dict(parts)))
+        self.averaged.update_parameters(_sharded(parts))
 
     @torch.no_grad()
     def swap(self, parts: Mapping[str, nn.Module]) -> None:
         """Exchange the live weights of ``parts`` with the averaged ones (a second call undoes it)."""
-        live = nn.ModuleDict(dict(parts)).parameters()
+        live = _sharded(parts).parameters()
         for current, average in zip(live, self.averaged.module.parameters(), strict=True):
             kept = current.detach().clone()
             current.detach().copy_(average)
@@ -105,3 +106,13 @@ class PlannerEMA(nn.Module):
         for name, _ in self.averaged.module.named_parameters():
             part, rest = name.split(".", 1)
             yield f"{prefix}{EMA_PREFIX}{name}", f"{prefix}{EMA_PART_PREFIXES[part]}{rest}"
+
+
+def _sharded(parts: Mapping[str, nn.Module]) -> nn.ModuleDict:
+    """``parts`` as the ``ModuleDict`` the average mirrors, their FSDP2 units resharded first: the
+    averaged copies are DTensor shards, and a sharded root keeps its gathered (full, plain) weights
+    after a forward without backward, such as every validation forward (see
+    :func:`~drivelaw.distributed.reshard`)."""
+    for part in parts.values():
+        reshard(part)
+    return nn.ModuleDict(dict(parts))

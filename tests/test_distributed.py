@@ -211,10 +211,11 @@ def test_ddp_stage2_fit_matches_one_process(tmp_path, cache, single_runs):
 
 
 def validation_plans(root: Path) -> dict[int, dict[str, float]]:
-    """Per validation (by step): the L2 errors of its plans (``val/l2_*``, averaged over the ranks).
-    Not ``val/action_loss``: its noise is drawn per batch, so a rank's batch of 1 gets other draws."""
+    """Per validation (by step): the L2 errors of its plans (``val/l2_*``) and its action loss (noise
+    per sample key, as the plans'), averaged over the ranks."""
     records = map(json.loads, (root / "val.jsonl").read_text().splitlines())
-    return {r["step"]: {name: value for name, value in r["metrics"].items() if name.startswith("val/l2_")} for r in records}
+    wanted = ("val/l2_", "val/action_loss")
+    return {r["step"]: {name: value for name, value in r["metrics"].items() if name.startswith(wanted)} for r in records}
 
 
 def last_state(root: Path) -> dict[str, torch.Tensor]:

@@ -60,17 +60,23 @@ def test_the_test_report_records_the_features_noise_level(batch):
     model = planner(denoise_step=10, sampling_schedule="linear_quadratic").eval()
     logged = {}
     model.log_dict = lambda values, **kwargs: logged.update(values)
-    model._evaluate(batch, 0, "test")
+    model._evaluate(batch, "test")
     assert float(logged["test/feature_sigma"]) == pytest.approx(0.347, abs=1e-6)
 
 
-def test_evaluation_plans_do_not_depend_on_the_batch(batch):
+def test_evaluation_plans_and_losses_do_not_depend_on_the_batch(batch):
     model = planner().eval()
     together = model.plan(batch)
-    one = {k: (v[:1] if isinstance(v, (torch.Tensor, list)) else v) for k, v in batch.items()}
-    alone = model.plan(one)
+    halves = [{k: (v[rows] if isinstance(v, (torch.Tensor, list)) else v) for k, v in batch.items()} for rows in (slice(0, 1), slice(1, 2))]
+    alone = model.plan(halves[0])
     torch.testing.assert_close(together[:1], alone, atol=1e-5, rtol=1e-5)
     assert not torch.allclose(together[0], together[1])
+    # val/test action loss: noise per sample key, so a batch's loss is its samples' mean, on any batch or rank layout
+    logged = []
+    model.log_dict = lambda values, **kwargs: logged.append(float(values["val/action_loss"]))
+    for part in (batch, *halves):
+        model._evaluate(part, "val")
+    assert logged[0] == pytest.approx((logged[1] + logged[2]) / 2, rel=1e-5)
 
 
 def dit_gradients(model, batch):

@@ -519,14 +519,14 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     def on_predict_end(self) -> None:
         self.use_averaged_weights(False)
 
-    def _evaluate(self, batch: dict, batch_idx: int, prefix: str) -> dict:
+    def _evaluate(self, batch: dict, prefix: str) -> dict:
         # Noise per sample key: a sample's plan does not depend on its batch (see keyed_noise.py).
         features = self.compute_features(batch, keyed=True)
         plan = scored_plan(self.plan(batch, features=features), batch["trajectory"])  # (B, F, 3)
-        generator = torch.Generator(self.device).manual_seed(40_000 + batch_idx)
         metrics = l2_at_horizons(plan, batch["trajectory"])
         if plan.shape[1] == self.action_dit.config.horizon:  # the flow loss needs the whole horizon's ground truth
-            metrics["action_loss"] = self.action_loss(batch, features, generator)
+            draws = KeyedDraws([str(key) for key in batch["key"]], f"{prefix}-action-loss")  # as the plans: per sample
+            metrics["action_loss"] = self.action_loss(batch, features, draws=draws)
         sigma = self.feature_sigma()
         if sigma is not None:  # where on the video schedule the features were read (the denoise-step ablation's rows)
             metrics["feature_sigma"] = sigma
@@ -534,14 +534,14 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         return {"plan": plan, "features": features, **metrics}
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict:
-        out = self._evaluate(batch, batch_idx, "val")
+        out = self._evaluate(batch, "val")
         out.pop("features")
         return out
 
     def test_step(self, batch: dict, batch_idx: int) -> dict:
         """The plan, and with ``reliance_checks`` the plans of :data:`~drivelaw.metrics.planning.reliance.VARIANTS`
         (same action noise) under ``variants``, which ``PlanningMetricsReport`` turns into paired differences."""
-        out = self._evaluate(batch, batch_idx, "test")
+        out = self._evaluate(batch, "test")
         features = out.pop("features")
         if self.hparams.reliance_checks and len(batch["key"]) >= 2:
             variants = self.reliance_plans(batch, features)

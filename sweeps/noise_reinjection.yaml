@@ -16,6 +16,7 @@ parameters:
       - configs/ablations/reinjection_on.yaml
       - configs/ablations/reinjection_off.yaml
       - configs/ablations/reinjection_official_x0.yaml  # the released code's x0 sign alone (README, "Official weights")
+      - configs/ablations/reinjection_official.yaml  # the released inference's whole reinjection step
 command:
   - ${env}
   - drivelaw

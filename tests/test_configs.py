@@ -177,7 +177,8 @@ def reinjection_in_effect(config):
 
 @pytest.mark.parametrize("stage", ["stage1", "stage2"])
 @pytest.mark.parametrize("overlay, effect", [("reinjection_on", (3, "paper", "paper")), ("reinjection_off", (0, "paper", "paper")),
-                                             ("reinjection_official_x0", (3, "official", "paper"))])  # fmt: skip
+                                             ("reinjection_official_x0", (3, "official", "paper")),
+                                             ("reinjection_official", (3, "official", "official"))])  # fmt: skip
 def test_reinjection_rows_change_only_the_reinjection(stage, overlay, effect, tmp_path):
     """The noise_reinjection sweep ranks on test/fvd: a row's overlay must keep the metric weights
     the user gave (here in an overlay stacked before it) and change nothing but the reinjection."""

@@ -182,8 +182,13 @@ def test_fsdp_stage2_fit_matches_one_process_and_its_checkpoint_serves_predict_a
     from drivelaw.commands.main import main
 
     root = tmp_path / "fsdp"
-    fit(tiny_fit_args("stage2", root, cache, "fsdp.yaml"), torchrun=True)
+    # Clips generated with the sharded EMA after steps 2 and 4: every rank runs the generation (its
+    # forwards gather from all ranks), and the EMA, gathered by it, is averaged on its shards after.
+    generations = ["--trainer.callbacks+=drivelaw.callbacks.FVDLogger", "--trainer.callbacks.every_n_steps=2",
+                   "--trainer.callbacks.num_clips=1", "--trainer.callbacks.sampling_steps=2"]  # fmt: skip
+    fit([*tiny_fit_args("stage2", root, cache, "fsdp.yaml"), *generations], torchrun=True)
     assert_same_training(root, single_runs("stage2"))
+    assert sorted(path.parent.name for path in root.rglob("generations/*/*.mp4")) == ["step_0000002", "step_0000004"]
     (folder,) = root.rglob("last.ckpt")
     assert is_sharded_checkpoint(folder) and len(list(folder.glob("*.distcp"))) == 2  # one shard per rank
     # The EMA of the Video DiT, sharded like it, ends where one process's does (Adam turns the

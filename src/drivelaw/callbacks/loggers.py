@@ -12,9 +12,10 @@
 
 Files go under ``<default_root_dir>/media/`` (or ``output_dir``). Media reach W&B only through a
 ``WandbLogger`` among ``trainer.loggers`` (offline runs included: ``WANDB_MODE=offline``); without
-one the files are still written and nothing else happens. Both run on global rank zero only, on
-that rank's samples, and never synchronise with the other ranks (their metrics do not sync), so
-the other ranks simply go on.
+one the files are still written and nothing else happens. Both score, write and log on global
+rank zero only, on that rank's samples, and their metrics do not sync. ``FVDLogger`` generates on
+rank zero alone, and the other ranks go on, unless the Video DiT is sharded (FSDP2): then every
+rank runs the same number of generations, as each forward gathers weights from all of them.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from drivelaw.callbacks.planning_writer import draw_bev
 from drivelaw.callbacks.video_report import build_frechet_metrics, frechet_result
 from drivelaw.callbacks.video_writer import side_by_side, to_uint8_frames
 from drivelaw.data.video_codec import encode_mp4
+from drivelaw.distributed import is_sharded
 
 
 def wandb_loggers(trainer) -> list[WandbLogger]:
@@ -58,6 +60,15 @@ def take_rows(batch: dict, count: int) -> dict:
 
 def batch_size_of(batch: dict) -> int:
     return len(batch["key"])
+
+
+def fewest_on_any_rank(count: int, device: torch.device) -> int:
+    """The smallest ``count`` over the ranks (one all-reduce; ``count`` itself in one process)."""
+    if not torch.distributed.is_available() or not torch.distributed.is_initialized():
+        return count
+    fewest = torch.tensor(count, device=device)
+    torch.distributed.all_reduce(fewest, op=torch.distributed.ReduceOp.MIN)
+    return int(fewest)
 
 
 def media_folder(trainer, output_dir: str | None, kind: str) -> Path:
@@ -155,9 +166,15 @@ class FVDLogger(Callback):
 
     def run(self, trainer, pl_module) -> None:
         self.last_step = trainer.global_step
-        if not trainer.is_global_zero:
+        # A sharded DiT (FSDP2) gathers its weights from every rank in each forward, so every rank
+        # generates (its own first clips, as many batches as the rank with fewest); rank zero alone
+        # scores, writes and logs. Unsharded, rank zero generates alone and the others go on.
+        sharded = is_sharded(pl_module.sampling_dit)
+        if not trainer.is_global_zero and not sharded:
             return
         subset = self.val_subset(trainer)
+        if sharded:
+            subset = subset[: fewest_on_any_rank(len(subset), pl_module.device)]
         if not subset or "video" not in subset[0]:
             if "subset" not in self.reported:
                 rank_zero_info("FVDLogger: no val clips with pixel video to generate from; nothing logged")
@@ -176,6 +193,8 @@ class FVDLogger(Callback):
                 generator = torch.Generator(pl_module.device).manual_seed(self.seed + index)
                 with trainer.precision_plugin.forward_context():
                     generated = pl_module.generate(batch, steps=self.sampling_steps, generator=generator)["video"]
+                if not trainer.is_global_zero:
+                    continue
                 truth = batch["video"]
                 length = min(generated.shape[2], truth.shape[2])
                 real, fake = truth[:, :, history:length].float(), generated[:, :, history:length].float().clamp(-1, 1)
@@ -190,6 +209,8 @@ class FVDLogger(Callback):
                     rows.append((key, batch["prompt"][row], path))
         finally:
             pl_module.train(was_training)
+        if not trainer.is_global_zero:
+            return
         numbers = {"val/generated_clips": float(clips)}
         for name, unit, samples in (("fid", "frames", frames), ("fvd", "clips", clips)):
             if name in self.frechet:

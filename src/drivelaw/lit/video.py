@@ -46,7 +46,7 @@ from drivelaw.diffusion.keyed_noise import (
 )
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
 from drivelaw.diffusion.schedules import FlowSchedule, SamplingSchedule, build_sampling_schedule
-from drivelaw.distributed import parallelize_for_trainer, sharded_init_device
+from drivelaw.distributed import parallelize_for_trainer, reshard, sharded_init_device
 from drivelaw.errors import ConfigError
 from drivelaw.lit.frozen_parts import keep_out_of_state_dict
 from drivelaw.lit.lr_schedules import step_schedule
@@ -336,8 +336,11 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         self.update_ema()
 
     def update_ema(self) -> None:
-        """Fold the DiT's current weights into the EMA (nothing without ``ema_decay``)."""
+        """Fold the DiT's current weights into the EMA (nothing without ``ema_decay``). Under FSDP2 the
+        EMA's root keeps its gathered weights after a generation (a forward without backward): it is
+        put back on its shards first, which the average is taken on (:func:`~drivelaw.distributed.reshard`)."""
         if self.ema is not None:
+            reshard(self.ema.module)
             self.ema.update_parameters(self.dit)
 
     def configure_model(self) -> None:

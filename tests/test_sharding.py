@@ -2,7 +2,10 @@
 
 from pathlib import Path
 
+import lightning as L
 import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 from drivelaw.data.collate import collate_clips
@@ -244,3 +247,51 @@ def test_a_pass_resumed_with_other_workers_warns_and_keeps_the_count_of_batches(
         rest = [list(batch["key"]) for batch in resumed]
     assert "saved on 1 x 2" in caplog.text and "reads and drops its first 5 batches" in caplog.text
     assert len(rest) == 12 - 5
+
+
+class KeyLog(L.LightningModule):
+    """Records ``(global step, epoch, keys)`` of every training step."""
+
+    def __init__(self, log: list) -> None:
+        super().__init__()
+        self.weight, self.log_ = torch.nn.Parameter(torch.zeros(1)), log
+
+    def training_step(self, batch, batch_idx):
+        self.log_.append((self.global_step + 1, self.current_epoch, tuple(batch["key"])))
+        return (self.weight - 1).pow(2).sum()
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+class EpochData(L.LightningDataModule):
+    def __init__(self, shards: list[str]) -> None:
+        super().__init__()
+        self.shards = shards
+
+    def train_dataloader(self):
+        stream = ClipStream(self.shards, key_only, shuffle=True, seed=3)
+        return EpochLoader(stream, batch_size=2, collate_fn=collate_clips, epoch_source=lambda: self.trainer.current_epoch,
+                           progress_source=lambda: self.trainer.fit_loop.epoch_loop.batch_progress.current.processed)  # fmt: skip
+
+
+@pytest.mark.xfail(strict=True, reason="known bug, not fixed yet: see the test's docstring")
+def test_a_fit_resumed_from_the_last_batch_of_an_epoch_trains_the_next_epochs_batches(tmp_path):
+    """A checkpoint saved at on_train_batch_end of an epoch's last batch (``every_n_train_steps``;
+    stage3.yaml's 2000 with an even number of batches per epoch) resumes two epochs on, not one:
+    Lightning (2.6) makes the pass's iterator before it moves ``current_epoch`` on, so EpochLoader
+    resumes the finished pass (nothing left), Lightning spends an epoch on it, and the run goes on
+    with the epoch after (other batches). A fix must also keep Lightning's per-pass batch count
+    right there: for a loader without a length it is not reset in that resumed pass, and
+    ``progress_source`` reads it. Checkpoints at validation end or epoch end resume correctly."""
+    def fit(log: list, folder: Path, ckpt: Path | None = None) -> None:
+        checkpoints = ModelCheckpoint(folder, every_n_train_steps=2, save_top_k=-1)
+        trainer = L.Trainer(max_steps=6, callbacks=[checkpoints], logger=False, enable_progress_bar=False,
+                            enable_model_summary=False, limit_val_batches=0, accelerator="cpu")  # fmt: skip
+        trainer.fit(KeyLog(log), datamodule=EpochData(shards), ckpt_path=ckpt)
+
+    shards = write_clip_shards(tmp_path / "shards", shards=4, per_shard=2, num_frames=9)  # 4 batches of 2 an epoch
+    whole, resumed = [], []
+    fit(whole, tmp_path / "whole")
+    fit(resumed, tmp_path / "resumed", ckpt=tmp_path / "whole" / "epoch=0-step=4.ckpt")
+    assert resumed == [step for step in whole if step[0] > 4]

@@ -165,17 +165,18 @@ def test_a_resumed_pass_counts_what_the_whole_pass_counts(shard_folder, tmp_path
 
     def loader(trained):
         clips = ClipStream(str(tmp_path / "cut" / "*.tar"), rejecting, max_skip_fraction=0.3)
-        return EpochLoader(clips, batch_size=1, collate_fn=collate_clips, progress_source=lambda: trained)
+        return EpochLoader(clips, batch_size=1, collate_fn=collate_clips, progress_source=lambda: trained[0])
 
-    whole = loader(0)
+    whole = loader([0])
     total = sum(1 for _ in whole)
     expected = whole.dataset.skips.summary()
-    trained = total - 3
-    interrupted = loader(trained)
+    trained, count = total - 3, [0]
+    interrupted = loader(count)
     batches = iter(interrupted)
     for _ in range(trained + 1):
         next(batches)
-    resumed = loader(trained)
+    count[0] = trained
+    resumed = loader(count)
     resumed.load_state_dict(interrupted.state_dict())
     assert sum(1 for _ in resumed) == 3  # and no TooManyBadSamples
     found = resumed.dataset.skips.summary()

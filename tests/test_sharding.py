@@ -9,6 +9,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 from drivelaw.data.collate import collate_clips
+from drivelaw.data.datamodules import training_epoch
 from drivelaw.data.pipeline import ClipStream, EpochLoader
 
 from helpers import write_clip_shards
@@ -150,28 +151,30 @@ class CountingKeys:
         return key_only(sample, epoch)
 
 
-def stateful_loader(shards, transform, workers, trained):
+def stateful_loader(shards, transform, workers, trained: list[int]):
+    """``trained``: the run's count of trained batches (``[n]``, changed by the test as Lightning's grows)."""
     stream = ClipStream(shards, transform, shuffle=True, seed=3)
     return EpochLoader(stream, batch_size=2, num_workers=workers, collate_fn=collate_clips,
-                       persistent_workers=workers > 0, progress_source=lambda: trained)  # fmt: skip
+                       persistent_workers=workers > 0, progress_source=lambda: trained[0])  # fmt: skip
 
 
 @pytest.mark.parametrize("workers", [0, 2])
 def test_a_resumed_pass_starts_each_reader_after_its_position_without_decoding_what_came_before(shards, workers):
-    whole = stateful_loader(shards, key_only, workers, 0)
+    whole = stateful_loader(shards, key_only, workers, [0])
     reference, next_pass = ([list(batch["key"]) for batch in whole] for _ in range(2))
     whole.shutdown_workers()
-    trained = 5
-    interrupted = stateful_loader(shards, key_only, workers, trained)
+    trained, count = 5, [0]
+    interrupted = stateful_loader(shards, key_only, workers, count)
     batches = iter(interrupted)
     for _ in range(trained + 1):  # Lightning has fetched one batch more than it trained on
         next(batches)
+    count[0] = trained
     state = interrupted.state_dict()
     interrupted.shutdown_workers()
     assert sorted(state["positions"][0]) == list(range(max(workers, 1)))  # every reader's position
 
     counting = CountingKeys()
-    resumed = stateful_loader(shards, counting, workers, trained)
+    resumed = stateful_loader(shards, counting, workers, count)
     resumed.load_state_dict(state)
     assert [list(batch["key"]) for batch in resumed] == reference[trained:]
     assert [list(batch["key"]) for batch in resumed] == next_pass  # and the next pass as it was
@@ -190,14 +193,16 @@ def test_a_pass_resumed_after_its_readers_reread_their_shards_still_gives_every_
         def loader(trained, rank=rank):
             stream = ClipStream(shards, key_only, shuffle=True, seed=3)
             stream.set_distributed(rank, 2, 1)  # 5 batches of 1 per rank; one rank holds 2 samples
-            return EpochLoader(stream, batch_size=1, num_workers=0, collate_fn=collate_clips, progress_source=lambda: trained)
+            return EpochLoader(stream, batch_size=1, num_workers=0, collate_fn=collate_clips, progress_source=lambda: trained[0])
 
-        reference = [list(batch["key"]) for batch in loader(0)]
-        interrupted = loader(4)
+        reference = [list(batch["key"]) for batch in loader([0])]
+        count = [0]
+        interrupted = loader(count)
         batches = iter(interrupted)
         for _ in range(5):
             next(batches)
-        resumed = loader(4)
+        count[0] = 4
+        resumed = loader(count)
         resumed.load_state_dict(interrupted.state_dict())
         assert [list(batch["key"]) for batch in resumed] == reference[4:] and len(reference) == 5
 
@@ -215,33 +220,36 @@ def test_a_pass_resumed_after_one_reader_ran_out_keeps_the_order_of_the_turns(tm
 
     def loader(trained):
         return EpochLoader(ClipStream(shards, folder_and_key), batch_size=1, num_workers=3, collate_fn=collate_clips,
-                           persistent_workers=True, progress_source=lambda: trained)  # fmt: skip
+                           persistent_workers=True, progress_source=lambda: trained[0])  # fmt: skip
 
-    whole = loader(0)
+    whole = loader([0])
     reference = [batch["key"][0] for batch in whole]
     whole.shutdown_workers()
-    trained = 8  # past reader 1's end: the batches then alternate between readers 0 and 2
-    interrupted = loader(trained)
+    trained, count = 8, [0]  # past reader 1's end: the batches then alternate between readers 0 and 2
+    interrupted = loader(count)
     batches = iter(interrupted)
     for _ in range(trained + 1):
         next(batches)
+    count[0] = trained
     state = interrupted.state_dict()
     interrupted.shutdown_workers()
-    resumed = loader(trained)
+    resumed = loader(count)
     resumed.load_state_dict(state)
     assert [batch["key"][0] for batch in resumed] == reference[trained:]
     resumed.shutdown_workers()
 
 
 def test_a_pass_resumed_with_other_workers_warns_and_keeps_the_count_of_batches(shards, caplog):
-    interrupted = stateful_loader(shards, key_only, 2, 5)
+    count = [0]
+    interrupted = stateful_loader(shards, key_only, 2, count)
     batches = iter(interrupted)
     for _ in range(6):
         next(batches)
+    count[0] = 5
     state = interrupted.state_dict()
     interrupted.shutdown_workers()
     assert state["readers"] == [1, 2]
-    resumed = stateful_loader(shards, key_only, 0, 5)  # the same run restarted without DataLoader workers
+    resumed = stateful_loader(shards, key_only, 0, count)  # the same run restarted without DataLoader workers
     resumed.load_state_dict(state)
     with caplog.at_level("WARNING", logger="drivelaw.data"):
         rest = [list(batch["key"]) for batch in resumed]
@@ -265,28 +273,30 @@ class KeyLog(L.LightningModule):
 
 
 class EpochData(L.LightningDataModule):
+    """The training loader as ``ClipDataModule`` wires it: the epoch the fit loop trains, Lightning's total of trained batches."""
+
     def __init__(self, shards: list[str]) -> None:
         super().__init__()
         self.shards = shards
 
     def train_dataloader(self):
         stream = ClipStream(self.shards, key_only, shuffle=True, seed=3)
-        return EpochLoader(stream, batch_size=2, collate_fn=collate_clips, epoch_source=lambda: self.trainer.current_epoch,
-                           progress_source=lambda: self.trainer.fit_loop.epoch_loop.batch_progress.current.processed)  # fmt: skip
+        return EpochLoader(stream, batch_size=2, collate_fn=collate_clips, epoch_source=lambda: training_epoch(self.trainer),
+                           progress_source=lambda: self.trainer.fit_loop.epoch_loop.batch_progress.total.processed)  # fmt: skip
 
 
-@pytest.mark.xfail(strict=True, reason="known bug, not fixed yet: see the test's docstring")
-def test_a_fit_resumed_from_the_last_batch_of_an_epoch_trains_the_next_epochs_batches(tmp_path):
-    """A checkpoint saved at on_train_batch_end of an epoch's last batch (``every_n_train_steps``;
-    stage3.yaml's 2000 with an even number of batches per epoch) resumes two epochs on, not one:
-    Lightning (2.6) makes the pass's iterator before it moves ``current_epoch`` on, so EpochLoader
-    resumes the finished pass (nothing left), Lightning spends an epoch on it, and the run goes on
-    with the epoch after (other batches). A fix must also keep Lightning's per-pass batch count
-    right there: for a loader without a length it is not reset in that resumed pass, and
-    ``progress_source`` reads it. Checkpoints at validation end or epoch end resume correctly."""
+@pytest.mark.parametrize("saved_at", ["train_batch_end", "train_epoch_end"])
+def test_a_fit_resumed_from_the_last_batch_of_an_epoch_trains_the_next_epochs_batches(tmp_path, saved_at):
+    """A checkpoint saved after an epoch's last batch, at on_train_batch_end (``every_n_train_steps``;
+    stage3.yaml's 2000 with an even number of batches per epoch) or at epoch end. At batch end
+    Lightning (2.6) makes the next pass's iterator before it moves ``current_epoch`` on: the loader
+    resumed the finished pass (nothing left), Lightning spent an epoch on it and the run went on two
+    epochs later (other batches). A checkpoint of the resumed run resumes right too: Lightning's
+    count of the epoch's batches is not reset in that pass, so the loader counts from its total."""
     def fit(log: list, folder: Path, ckpt: Path | None = None) -> None:
-        checkpoints = ModelCheckpoint(folder, every_n_train_steps=2, save_top_k=-1)
-        trainer = L.Trainer(max_steps=6, callbacks=[checkpoints], logger=False, enable_progress_bar=False,
+        every = {"every_n_train_steps": 2} if saved_at == "train_batch_end" else {"every_n_epochs": 1, "save_on_train_epoch_end": True}
+        checkpoints = ModelCheckpoint(folder, save_top_k=-1, **every)
+        trainer = L.Trainer(max_steps=7, callbacks=[checkpoints], logger=False, enable_progress_bar=False,
                             enable_model_summary=False, limit_val_batches=0, accelerator="cpu")  # fmt: skip
         trainer.fit(KeyLog(log), datamodule=EpochData(shards), ckpt_path=ckpt)
 
@@ -295,3 +305,7 @@ def test_a_fit_resumed_from_the_last_batch_of_an_epoch_trains_the_next_epochs_ba
     fit(whole, tmp_path / "whole")
     fit(resumed, tmp_path / "resumed", ckpt=tmp_path / "whole" / "epoch=0-step=4.ckpt")
     assert resumed == [step for step in whole if step[0] > 4]
+    if saved_at == "train_batch_end":  # mid-pass in the resumed epoch
+        again = []
+        fit(again, tmp_path / "again", ckpt=tmp_path / "resumed" / "epoch=1-step=6.ckpt")
+        assert again == [step for step in whole if step[0] > 6]

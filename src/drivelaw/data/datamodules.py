@@ -37,6 +37,19 @@ PREFETCH_FACTOR = 2
 """Batches each DataLoader worker prepares ahead (torch's default)."""
 
 
+def training_epoch(trainer: L.Trainer) -> int:
+    """The epoch of the training pass the fit loop asks its loader for: ``current_epoch``, or the
+    next one when it restores a checkpoint written at ``on_train_batch_end`` of an epoch's last batch
+    (``ModelCheckpoint(every_n_train_steps)``): Lightning (2.6) then makes the pass's iterator
+    first and moves ``current_epoch`` on after. The rule is Lightning's own (``_FitLoop.reset``)."""
+    epoch, loop = trainer.current_epoch, trainer.fit_loop
+    total = loop.epoch_loop.batch_progress.total
+    at_batch_end = total.ready == total.started == total.processed == total.completed + 1
+    if loop.restarting and at_batch_end and loop.epoch_loop.batch_progress.is_last_batch:
+        return epoch + 1
+    return epoch
+
+
 @dataclass(frozen=True)
 class SyntheticData:
     """Parameters of the synthetic shards used when ``source: synthetic``."""
@@ -219,13 +232,17 @@ class ClipDataModule(L.LightningDataModule):
             persistent_workers=self.num_workers > 0,  # started once per run; the epoch reaches them (EpochLoader)
             prefetch_factor=PREFETCH_FACTOR if self.num_workers > 0 else None,
             pin_memory=False,
-            epoch_source=lambda: self.trainer.current_epoch if self.trainer else 0,
+            epoch_source=(lambda: training_epoch(self.trainer) if self.trainer else 0) if split == "train" else self._epoch,
             progress_source=self._trained_batches if split == "train" else None,
         )
 
+    def _epoch(self) -> int:
+        return self.trainer.current_epoch if self.trainer else 0
+
     def _trained_batches(self) -> int:
-        """Batches of the current training pass the trainer has trained on (for exact resume)."""
-        return self.trainer.fit_loop.epoch_loop.batch_progress.current.processed if self.trainer else 0
+        """Batches the trainer has trained on in this run, resumes included (for exact resume):
+        Lightning's total, which, unlike its count of the epoch's batches, is never left stale."""
+        return self.trainer.fit_loop.epoch_loop.batch_progress.total.processed if self.trainer else 0
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         """uint8 frames (``uint8_frames: true``) become [-1, 1] floats here, on the device."""

@@ -449,13 +449,16 @@ class EpochLoader(DataLoader):
     ``persistent_workers`` the stream keeps its epoch in shared memory, so the workers, started
     once per run, see it change.
 
-    Exact resume: with ``progress_source`` (the batches of the current pass the trainer has
-    trained on), the loader is stateful. Lightning stores :meth:`state_dict` in each checkpoint and
-    hands it to :meth:`load_state_dict` when a run resumes. It holds the epoch, that count, and on
-    every rank torch's random state and each reader's position (the ``stream_position`` of the last
-    example trained on, see :class:`ClipStream`). The resumed pass starts each reader after its
-    position, reading the samples before it without decoding them, and the first new batch meets
-    the random state the interrupted run had there, so the noise the steps draw is the same too.
+    Exact resume: with ``progress_source`` (the run's count of trained batches, restored on resume:
+    Lightning's total; the loader notes it when a pass begins), the loader is stateful. Lightning
+    stores :meth:`state_dict` in each checkpoint and hands it to :meth:`load_state_dict` when a run
+    resumes. It holds the epoch, the batches of the pass trained on, and on every rank torch's
+    random state and each reader's position (the ``stream_position`` of the last example trained
+    on, see :class:`ClipStream`). The resumed pass starts each reader after its position, reading
+    the samples before it without decoding them, and the first new batch meets the random state the
+    interrupted run had there, so the noise the steps draw is the same too. A checkpoint after a
+    pass's last batch resumes with the next epoch's pass from its start (``pass_done``), whether
+    Lightning asks for that pass at once or finishes the saved one first.
     """
 
     def __init__(
@@ -477,6 +480,8 @@ class EpochLoader(DataLoader):
         self._resume: dict | None = None
         self._passes = 0
         self._positions: list[torch.Tensor] = []  # per batch of this pass: its last example's stream_position
+        self._pass_done = False  # every batch of this pass fetched
+        self._count_before_pass = 0  # progress_source's count less the batches of this pass trained before it began
         self._resumed_from: tuple[int, dict, int] = (0, {}, 0)  # before _positions[0]: batches trained, the readers' positions, the next reader
 
     def __iter__(self):
@@ -486,6 +491,11 @@ class EpochLoader(DataLoader):
         if self.dataset.skips.ledger.shared:
             self.dataset.skips.ledger.reset()
         resume, self._resume = self._resume, None
+        if resume is not None and resume.get("pass_done") and epoch == resume["epoch"] - 1:
+            # Saved after its pass's last batch, resumed where Lightning finishes that pass first (a
+            # checkpoint of on_train_epoch_end): nothing is left of it; the next pass takes the resume.
+            self._resume, self._pass_done = resume, True
+            return iter(())
         if resume is not None and resume["epoch"] != epoch:
             resume = None  # the checkpoint ended its pass: this one starts from the beginning
         if resume is not None and "positions" in resume and resume.get("readers", self._readers()) != self._readers():
@@ -495,7 +505,7 @@ class EpochLoader(DataLoader):
                 *self._readers(), *resume["readers"], resume["batches"],
             )  # fmt: skip
             resume = {key: value for key, value in resume.items() if key != "positions"}
-        self._positions, self._resumed_from = [], (0, {}, 0)
+        self._positions, self._resumed_from, self._pass_done = [], (0, {}, 0), False
         self.dataset.set_rotation(0)
         if resume is not None and "positions" in resume:
             rank = default_rank()[0] if len(resume["positions"]) > 1 else 0
@@ -507,6 +517,8 @@ class EpochLoader(DataLoader):
             self.dataset.set_rotation(next_reader)
             self.dataset.resume_positions = dict(resume["positions"][rank])  # the readers start after these
             self._resumed_from = (resume["batches"], dict(resume["positions"][rank]), next_reader)
+        if self._progress_source is not None:
+            self._count_before_pass = int(self._progress_source()) - self._resumed_from[0]
         batches = super().__iter__()
         if self.num_workers > 0:  # the workers hold their copies now; workers started later must not resume
             self.dataset.resume_positions = None
@@ -532,6 +544,7 @@ class EpochLoader(DataLoader):
             if index == skip and resume is not None:
                 set_random_state(resume["random_states"])
             yield batch
+        self._pass_done = True
         self.dataset.skips.check()
 
     # -- exact resume (Lightning's stateful-loader protocol) ---------------------------------
@@ -543,8 +556,12 @@ class EpochLoader(DataLoader):
     def state_dict(self) -> dict:
         if self._progress_source is None:
             return {}
-        trained = int(self._progress_source())
+        trained = int(self._progress_source()) - self._count_before_pass  # batches of this pass trained
         before, positions, next_reader = self._resumed_from[0], dict(self._resumed_from[1]), self._resumed_from[2]
+        if self._pass_done and trained - before == len(self._positions):
+            # All of the pass trained: a resume starts the next epoch's pass, from its beginning.
+            return {"epoch": self.dataset.epoch + 1, "pass_done": True, "batches": 0, "readers": self._readers(),
+                    "random_states": random_states()}  # fmt: skip
         # Only the batches trained on: Lightning has fetched one more than it trained.
         for reader, *position in (p.tolist() for p in self._positions[: trained - before]):
             positions[reader] = tuple(position)  # a reader's batches come in order: the last one counts

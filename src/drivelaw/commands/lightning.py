@@ -478,7 +478,6 @@ def lightning_main(args: list[str]) -> int:
     return 0
 
 
-
 def finish_wandb_run() -> None:
     """End the W&B run a command's ``WandbLogger`` started, so that the next command in the same
     process (a notebook, a test) gets a run and a checkpoint folder of its own instead of reusing it."""

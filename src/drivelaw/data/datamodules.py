@@ -232,12 +232,15 @@ class ClipDataModule(L.LightningDataModule):
             persistent_workers=self.num_workers > 0,  # started once per run; the epoch reaches them (EpochLoader)
             prefetch_factor=PREFETCH_FACTOR if self.num_workers > 0 else None,
             pin_memory=False,
-            epoch_source=(lambda: training_epoch(self.trainer) if self.trainer else 0) if split == "train" else self._epoch,
+            epoch_source=self._training_epoch if split == "train" else self._epoch,
             progress_source=self._trained_batches if split == "train" else None,
         )
 
     def _epoch(self) -> int:
         return self.trainer.current_epoch if self.trainer else 0
+
+    def _training_epoch(self) -> int:
+        return training_epoch(self.trainer) if self.trainer else 0
 
     def _trained_batches(self) -> int:
         """Batches the trainer has trained on in this run, resumes included (for exact resume):

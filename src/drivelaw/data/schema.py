@@ -107,7 +107,7 @@ def nuscenes_ego(lidar_forward_m: float = NUSCENES_LIDAR_FORWARD_M) -> EgoShape:
     sits :data:`STP3_BOX_AHEAD_OF_LIDAR_M` ahead of the LiDAR, so its centre is ``lidar_forward_m +
     0.5`` m ahead of the rear axle (about 1.46 m; a box centred at the rear axle would reach only
     2 m forward and miss what the car's front hits)."""
-    return EgoShape(4.084, 1.85, lidar_forward_m + STP3_BOX_AHEAD_OF_LIDAR_M)
+    return EgoShape(pose_to_center=lidar_forward_m + STP3_BOX_AHEAD_OF_LIDAR_M)  # the defaults' ST-P3 size
 
 
 NUSCENES_EGO = nuscenes_ego()
@@ -118,7 +118,7 @@ NAVSIM_EGO = EgoShape(5.176, 2.297, 1.461)
 SYNTHETIC_EGO = EgoShape(4.6, 1.9, 0.0)
 """The synthetic world's ego car (``drivelaw.data.synth.world.WorldParams.ego_length_m`` /
 ``ego_width_m``); the world places a vehicle by its centre, so the pose is the box centre."""
-DEFAULT_EGO = EgoShape(4.084, 1.85, 0.0)
+DEFAULT_EGO = EgoShape()
 """The box of a clip of an unknown source without ``json["ego_shape"]``: the ST-P3 / UniAD size,
 centred at the pose (where such a pose sits in the car is not known)."""
 SOURCE_EGO_SHAPES = {"nuscenes": NUSCENES_EGO, "navsim": NAVSIM_EGO, "nuplan": NAVSIM_EGO, "synthetic": SYNTHETIC_EGO}

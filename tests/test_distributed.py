@@ -288,3 +288,45 @@ def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     assert main(["export", "--ckpt", str(folder), "--out", str(tmp_path / "vae")]) == 0
     vae = AutoencoderKLLTXVideo.from_pretrained(tmp_path / "vae" / "vae")
     assert vae.decoder.timestep_scale_multiplier.dim() == 0 and vae.latents_std.gt(0).all()
+
+
+def validation_metrics(root: Path) -> dict[int, dict[str, float]]:
+    """Per validation (by step): its ``val/`` metrics."""
+    return {r["step"]: r["metrics"] for r in map(json.loads, (root / "val.jsonl").read_text().splitlines())}
+
+
+def micro_batch_steps(root: Path, accumulated: int) -> dict[int, tuple[list[str], float]]:
+    """Per optimizer step of a one-process run under ``accumulate_grad_batches=accumulated``: its
+    micro-batches' keys and their summed losses (Lightning logs each divided by ``accumulated``)."""
+    records = [json.loads(line) for line in (root / "steps.jsonl").read_text().splitlines()]
+    groups = [records[i : i + accumulated] for i in range(0, len(records), accumulated)]
+    return {group[-1]["step"]: ([key for r in group for key in r["keys"]], sum(r["loss"] for r in group)) for group in groups}
+
+
+@pytest.mark.parametrize("stage", ["stage2", "stage3"])
+def test_gradient_accumulation_trains_and_validates_as_the_whole_batch(tmp_path, cache, single_runs, stage):
+    """Batch 1 with 2 accumulated micro-batches (README: how a smaller GPU keeps the paper's global
+    batch) against batch 2: the same batches and losses, the EMA updated once per optimizer step, and
+    the same validation (noise per sample key; Lightning counts ``val_check_interval`` and
+    ``normalizer_batches`` in micro-batches)."""
+    from drivelaw.commands.main import main
+
+    root, reference = tmp_path / "accumulated", single_runs(stage)
+    args = [arg for arg in tiny_fit_args(stage, root, cache) if arg != "--data.init_args.batch_size=2"]
+    twice = {"stage2": ["--trainer.val_check_interval=8"],
+             "stage3": ["--trainer.val_check_interval=6", "--model.init_args.normalizer_batches=4"]}[stage]  # fmt: skip
+    assert main(["fit", *args, "--data.init_args.batch_size=1", "--trainer.accumulate_grad_batches=2",
+                 "--trainer.limit_val_batches=2", *twice]) == 0  # fmt: skip
+    ours, theirs = micro_batch_steps(root, 2), global_steps(reference)
+    assert sorted(ours) == sorted(theirs) == [1, 2, 3, 4]
+    for step, (keys, loss) in theirs.items():
+        assert ours[step][0] == keys and ours[step][1] == pytest.approx(loss, rel=1e-5), step
+    validations, expected = validation_metrics(root), validation_metrics(reference)
+    assert sorted(validations) == sorted(expected) == ([3] if stage == "stage3" else [4])
+    for step, metrics in expected.items():
+        assert validations[step] == pytest.approx(metrics, rel=1e-5), step
+    mine, yours = last_state(root), last_state(reference)
+    counter = "ema.averaged.n_averaged" if stage == "stage3" else "ema.n_averaged"
+    assert int(mine[counter]) == int(yours[counter]) == 4
+    floats = [key for key in yours if yours[key].is_floating_point()]
+    assert all(torch.allclose(mine[key], yours[key], atol=2e-4) for key in floats)

@@ -316,15 +316,14 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         return loss
 
     def validation_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        # A fixed generator per batch makes validation losses comparable across epochs.
-        generator = torch.Generator(self.device).manual_seed(10_000 + batch_idx)
-        loss = self.flow_loss(batch, generator=generator)
+        # Noise per sample key (the same every epoch): the loss depends on the samples, not on the
+        # batch size, the rank count or the order (keyed_noise.py), so runs and epochs compare.
+        loss = self.flow_loss(batch, draws=KeyedDraws([str(key) for key in batch["key"]], "val-flow-loss"))
         self.log("val/loss", loss, prog_bar=True, batch_size=len(batch["key"]), sync_dist=True)
         return loss
 
     def test_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        generator = torch.Generator(self.device).manual_seed(20_000 + batch_idx)
-        loss = self.flow_loss(batch, generator=generator)
+        loss = self.flow_loss(batch, draws=KeyedDraws([str(key) for key in batch["key"]], "test-flow-loss"))
         self.log("test/loss", loss, batch_size=len(batch["key"]), sync_dist=True)
         return loss
 

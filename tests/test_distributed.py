@@ -271,7 +271,8 @@ def test_stage3_fit_on_two_processes_matches_one_process(tmp_path, cache, single
 
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     """Stage 0 under FSDP2: encoder and decoder sharded (rank 1 builds them on the meta device), the
-    decoder's 0-d parameter whole on each rank; the sharded checkpoint exports a diffusers VAE."""
+    decoder's 0-d parameter whole on each rank, the GAN's discriminator on from step 1 (its optimizer
+    steps through the strategy, uncounted); the sharded checkpoint exports a diffusers VAE."""
     from diffusers import AutoencoderKLLTXVideo
 
     from drivelaw.commands.main import main
@@ -280,7 +281,7 @@ def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     args = ["--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
             "--config", str(CONFIGS / "trainer" / "fsdp.yaml"), "--trainer.devices=2",
             "--trainer.strategy.init_args.param_dtype=float32", "--trainer.accelerator=cpu", "--trainer.max_steps=2",
-            "--trainer.limit_val_batches=0", "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
+            "--model.init_args.gan_start_step=1", "--trainer.limit_val_batches=0", "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
             *[arg for arg in tiny_clip_overrides() if "sampling_steps" not in arg],
             f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}"]  # fmt: skip
     fit(args)

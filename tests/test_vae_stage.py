@@ -324,3 +324,14 @@ def test_long_synthetic_vae_overlay_trains_from_scratch_on_its_schedule_and_expo
     assert scheduler["_last_lr"][0] == pytest.approx(3e-5)  # 3e-4, a tenth after step 2
     assert main(["export", "--ckpt", str(checkpoint), "--out", str(tmp_path / "vae")]) == 0
     assert AutoencoderKLLTXVideo.from_pretrained(tmp_path / "vae" / "vae").config.latent_channels == video_preset("tiny").vae["latent_channels"]
+
+
+def test_a_training_step_is_one_batch_with_the_gan_on():
+    """The discriminator's optimizer step does not count as a training step (it did: Lightning counts
+    every optimizer's steps in manual optimization, so 6 steps trained 4 batches here)."""
+    model = VideoAutoencoder(preset="tiny", gan_weight=0.5, gan_start_step=2, discriminator_channels=8)
+    batches = []
+    model.on_train_batch_end = lambda outputs, batch, batch_idx: batches.append(model.trainer.global_step)
+    trainer = train(model, 6)
+    assert trainer.global_step == 6 and batches == [1, 2, 3, 4, 5, 6]
+    assert model.gan_active

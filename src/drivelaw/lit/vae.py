@@ -260,7 +260,7 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
             disc_optimizer.zero_grad(set_to_none=True)
             self.manual_backward(terms["discriminator"])
             self._clip(disc_optimizer)
-            disc_optimizer.step()
+            self._step_uncounted(disc_optimizer)
         scheduler = self.lr_schedulers()
         if scheduler is not None:
             (scheduler[0] if isinstance(scheduler, list) else scheduler).step()
@@ -269,6 +269,14 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
         self.log("train/psnr", psnr(out["reconstruction"].detach().clamp(-1, 1), video).mean(), prog_bar=True, batch_size=batch_size)
         self.log_dict({f"train/{k}": v for k, v in terms.items() if k != "loss"}, batch_size=batch_size)
         return loss
+
+    def _step_uncounted(self, optimizer) -> None:
+        """Step ``optimizer`` as ``optimizer.step()`` does (through the strategy and its precision),
+        without counting a training step: in manual optimization Lightning counts every optimizer's
+        steps in ``global_step`` (Lightning issue #17958), so the discriminator's made each batch
+        count twice once the GAN was on, and ``max_steps``, ``every_n_train_steps`` and the
+        ``*_start_step`` options ran on a clock twice as fast (20000 steps trained 12500 batches)."""
+        self.trainer.strategy.optimizer_step(optimizer.optimizer, closure=lambda: None, model=self)
 
     def _clip(self, optimizer) -> None:
         if self.hparams.gradient_clip:

@@ -54,6 +54,15 @@ def test_a_tool_command_reports_a_config_error_in_one_line(tmp_path, capsys):
     assert "model.init_args.init_checkpoint: auto found no stage1 checkpoint" in err
 
 
+def test_trainer_settings_lightning_refuses_are_one_line_too(tmp_path, capsys):
+    # Stage 0 optimizes by hand (the GAN's two optimizers): Lightning refuses to accumulate for it.
+    argv = ["fit", "--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+            "--trainer.accumulate_grad_batches=2", "--trainer.logger=false", f"--trainer.default_root_dir={tmp_path}",
+            f"--data.init_args.cache_dir={tmp_path / 'cache'}", "--data.init_args.synthetic.train_scenes=2",
+            "--data.init_args.synthetic.val_scenes=1", "--data.init_args.num_workers=0"]  # fmt: skip
+    assert "accumulate_grad_batches=2" in one_line_error(capsys, argv)
+
+
 def test_import_official_names_its_own_option_for_a_missing_video_folder(tmp_path, capsys):
     assert main(["import-official", "--video", str(tmp_path / "nope"), "--act", str(tmp_path), "--out", str(tmp_path / "o.ckpt")]) == 2
     err = capsys.readouterr().err

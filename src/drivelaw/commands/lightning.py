@@ -46,6 +46,7 @@ import warnings
 from pathlib import Path
 
 import lightning as L
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.cli import LightningCLI
 
 from drivelaw.checkpoint_files import checkpoint_file, is_sharded_checkpoint, recover_replaced_folders
@@ -455,15 +456,16 @@ def drop_monitors_without_a_logger(trainer: L.Trainer) -> None:
 
 
 def lightning_main(args: list[str]) -> int:
-    """Run a LightningCLI command; a :class:`ConfigError` becomes one line on stderr and exit code 2,
-    a run stopped by :class:`~drivelaw.data.skips.TooManyBadSamples` one line and exit code 1
-    (``--debug`` or ``DRIVELAW_DEBUG=1``: the traceback instead)."""
+    """Run a LightningCLI command; a :class:`ConfigError` (or Lightning's own
+    ``MisconfigurationException``: trainer settings that do not fit the run) becomes one line on
+    stderr and exit code 2, a run stopped by :class:`~drivelaw.data.skips.TooManyBadSamples` one
+    line and exit code 1 (``--debug`` or ``DRIVELAW_DEBUG=1``: the traceback instead)."""
     debug = "--debug" in args or os.environ.get("DRIVELAW_DEBUG", "") not in ("", "0")
     args = [arg for arg in args if arg != "--debug"]
     command = args[0] if args else "fit"
     try:
         DriveLawCLI(args=args)
-    except ConfigError as error:
+    except (ConfigError, MisconfigurationException) as error:
         if debug:
             raise
         print(f"drivelaw {command}: error: {one_line(str(error))}", file=sys.stderr)

@@ -119,6 +119,17 @@ def test_a_split_too_small_for_one_batch_per_rank_is_refused(shards):
         ClipStream(shards[:1], key_only).set_distributed(0, 2, batch_size=16)
 
 
+def test_a_test_or_predict_split_on_several_ranks_warns_that_its_numbers_are_not_exactly_the_splits(shards, caplog):
+    with caplog.at_level("WARNING", logger="drivelaw.data"):
+        ClipStream(shards, key_only).set_distributed(0, 2, batch_size=5)  # a fit's split: no warning
+        ClipStream(shards, key_only).set_distributed(1, 2, batch_size=5, scored=True)  # rank 0 says it, once for all
+        assert not [record for record in caplog.records if "on 2 ranks" in record.message]
+        ClipStream(shards, key_only).set_distributed(0, 2, batch_size=5, scored=True)
+    (record,) = [record for record in caplog.records if "on 2 ranks" in record.message]
+    assert "24 samples in" in record.message and "each rank reads 2 batches, 20 samples in all (4 fewer)" in record.message
+    assert "--trainer.devices=1" in record.message
+
+
 def test_one_rank_reads_every_sample_once_whatever_the_batch_size(shards):
     stream = ClipStream(shards, key_only)
     stream.set_distributed(0, 1, batch_size=5)

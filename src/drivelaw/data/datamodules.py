@@ -210,7 +210,7 @@ class ClipDataModule(L.LightningDataModule):
                 max_skip_fraction=self.max_skip_fraction,
                 expand_examples=self.expand_examples or many,
             )
-            stream.set_distributed(rank, world_size, self.batch_size, self.rank_split)
+            stream.set_distributed(rank, world_size, self.batch_size, self.rank_split, scored=stage != "fit")
             self.datasets["predict" if predicting else split] = stream
 
     def _loader(self, split: Stage) -> EpochLoader | list:

@@ -16,6 +16,7 @@ sync) waits forever. :meth:`ClipStream.set_distributed` with a ``batch_size`` th
 batches per rank and pass at ``floor(samples / (world_size * batch_size))`` (samples from the shard
 indexes): a reader whose shards run out first reads them again, reshuffled, and the rest of a
 pass is dropped, as ``DistributedSampler`` pads and trims. One rank alone reads every sample once.
+A test, validate or predict run on several ranks says so in a warning, with the counts.
 
 ``rank_split="batch"`` splits the other way, for checks against one process: every rank reads the
 stream one process would read and keeps its slice of each global batch (rank ``r`` of ``N`` at
@@ -226,11 +227,13 @@ class ClipStream(IterableDataset):
         self.skips.ledger.share()
 
     def set_distributed(
-        self, rank: int, world_size: int, batch_size: int | None = None, rank_split: RankSplit = "shard"
+        self, rank: int, world_size: int, batch_size: int | None = None, rank_split: RankSplit = "shard", scored: bool = False
     ) -> None:
         """This stream's rank; with ``batch_size`` on several ranks, also the equal batches per rank
         (module docstring). Raises when the split has fewer samples than one batch on every rank.
-        ``rank_split="batch"``: each rank keeps its slice of the global batches of one process's stream."""
+        ``rank_split="batch"``: each rank keeps its slice of the global batches of one process's stream.
+        ``scored``: the split of a ``test``, ``validate`` or ``predict`` run, whose numbers and outputs
+        should be the whole split's; rank 0 warns that equal batches make them only nearly so."""
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world size {world_size}")
         if rank_split not in RANK_SPLITS:
@@ -251,6 +254,15 @@ class ClipStream(IterableDataset):
                 f"{samples} samples in {len(self.urls)} shards ({self.urls[0]} ...) give no batch of {batch_size} "
                 f"on each of {world_size} ranks; lower data.init_args.batch_size or add samples"
             )
+        read = self.batches_per_rank * world_size * batch_size
+        if scored and rank == 0:
+            log.warning(
+                "%d samples in %d shards (%s ...) on %d ranks at batch %d: each rank reads %d batches, %d samples in all "
+                "(%d fewer), each DataLoader worker its share of them: one whose shards hold more leaves the rest out, one "
+                "whose shards hold fewer reads some twice. Metrics and written outputs are then not exactly the split's; "
+                "for exact ones run on one device (--trainer.devices=1)",
+                samples, len(self.urls), self.urls[0], world_size, batch_size, self.batches_per_rank, read, samples - read,
+            )  # fmt: skip
 
     # -- iteration ------------------------------------------------------------------------------
 

@@ -319,12 +319,12 @@ def test_video_report_fvd_frames_takes_the_first_predicted_frames_for_fvd_only()
     module = SimpleNamespace(hparams=SimpleNamespace(history_frames=9), device=torch.device("cpu"),
                              generate=lambda batch, generator: {"video": truth.clone()})  # fmt: skip
     run = SimpleNamespace(precision_plugin=SimpleNamespace(forward_context=nullcontext))
-    callback.score(run, module, {"video": truth}, seed=0)
+    callback.score(run, module, {"video": truth, "key": ["a", "b"]})
     assert callback.frechet["fvd"].seen == [((2, 3, 16, 8, 8), True), ((2, 3, 16, 8, 8), False)]
     assert callback.frechet["fid"].seen == [((2, 3, 20, 8, 8), True), ((2, 3, 20, 8, 8), False)]
     callback.fvd_frames = 24
     with pytest.raises(ValueError, match="fvd_frames=24 but the model predicts 20 frames after its 9 conditioning"):
-        callback.score(run, module, {"video": truth}, seed=0)
+        callback.score(run, module, {"video": truth, "key": ["a", "b"]})
     with pytest.raises(ValueError, match="fvd_frames=0 must be >= 1"):
         VideoMetricsReport(metrics=[], fvd_frames=0)
 

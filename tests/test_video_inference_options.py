@@ -131,6 +131,26 @@ def test_posterior_samples_conditioning_noise_and_anchor_reach_the_dit_in_one_ge
         model.generate(cached, decode=False)
 
 
+def test_a_clip_generated_with_its_own_generator_does_not_depend_on_its_batch():
+    """Every draw of a generation (posterior sample, anchor and conditioning noise, initial noise,
+    noised decoding) comes from the clip's own generator when given one per clip: predict and
+    VideoMetricsReport give a clip the same frames at any batch size, on any rank."""
+    from drivelaw.diffusion.keyed_noise import keyed_generators
+
+    model = VideoWorldModel(
+        preset="tiny", history_frames=9, sampling_steps=2, conditioning_noise_scale=0.15, anchor_frame=True,
+        conditioning_latents="sample", hybrid_t1=0.05,
+    ).eval()  # fmt: skip
+    clips = [one_clip(seed=seed) for seed in (0, 1)]
+    pair = {"video": torch.cat([clip["video"] for clip in clips]), "prompt": ["moving at low speed"] * 2, "key": ["a", "b"], "fps": 8.0}
+    together = model.generate(pair, generator=keyed_generators(pair["key"], "predict"))["video"]
+    for index, key in enumerate(pair["key"]):
+        alone = {**clips[index], "key": [key]}
+        torch.testing.assert_close(model.generate(alone, generator=keyed_generators([key], "predict"))["video"], together[index : index + 1])
+    other = model.generate(pair, generator=keyed_generators(["b", "a"], "predict"))["video"]  # the keys choose the noise
+    assert not torch.allclose(other, together, atol=1e-3)
+
+
 def test_t5_with_the_padding_mask_makes_the_prompt_length_matter_only_by_truncation(guided_model):
     text = guided_model.text
     prompt = ["moving at low speed"]

@@ -19,6 +19,7 @@ from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.callbacks.report_file import write_report
+from drivelaw.diffusion.keyed_noise import keyed_generators
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 
 
@@ -131,7 +132,8 @@ class VideoMetricsReport(Callback):
             fid_image_batch: Frames per InceptionV3 call.
             min_samples: Fewest samples per side for a distance (null: feature dims + 1; lower only for smoke tests).
             allow_random_weights: Tests only: detectors without weights keep random weights.
-            seed: Seed of the generation noise (batch ``i`` uses ``seed + i``).
+            seed: Seed of the generation noise: each clip draws from its own generator, seeded by
+                ``seed`` and its key (``drivelaw.diffusion.keyed_noise.keyed_generators``).
             output: JSON report path (default ``<trainer.default_root_dir>/test_metrics.json``).
         """
         super().__init__()
@@ -225,9 +227,9 @@ class VideoMetricsReport(Callback):
         loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
         if isinstance(loss, torch.Tensor):
             self.metrics["loss"].update(loss.detach().float(), weight=len(batch["key"]))
-        self.score(trainer, pl_module, batch, self.seed + batch_idx)
+        self.score(trainer, pl_module, batch)
 
-    def score(self, trainer, pl_module, batch: dict, seed: int) -> None:
+    def score(self, trainer, pl_module, batch: dict) -> None:
         """Generate from ``batch``'s conditioning frames and add the predicted frames to FVD / FID."""
         history = int(pl_module.hparams.history_frames)
         if "video" not in batch:
@@ -240,7 +242,7 @@ class VideoMetricsReport(Callback):
         self.metrics["frames"].update(float(truth.shape[0] * (truth.shape[2] - history)))
         if not self.frechet:
             return
-        generator = torch.Generator(pl_module.device).manual_seed(seed)
+        generator = keyed_generators(batch["key"], f"video-report-{self.seed}")  # per clip: the same at any batch size or rank count
         with trainer.precision_plugin.forward_context():
             generated = pl_module.generate(batch, generator=generator)["video"]
         length = min(generated.shape[2], truth.shape[2])
@@ -267,9 +269,9 @@ class VideoMetricsReport(Callback):
         view, _ = self._view_and_stream(trainer)
         batch_size = getattr(trainer.datamodule, "batch_size", 1)
         examples = window_examples(view, self.extra_windows, self.shard_of)
-        for index, items in enumerate(batched(examples, batch_size)):
+        for items in batched(examples, batch_size):
             batch = move_data_to_device(collate_clips(items), pl_module.device)
-            self.score(trainer, pl_module, batch, self.seed + 1_000_000 + trainer.global_rank * 100_000 + index)
+            self.score(trainer, pl_module, batch)
 
     # -- report ---------------------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
+from diffusers.utils.torch_utils import randn_tensor
 from torch import Tensor
 
 from drivelaw.diffusion.sampler import Denoiser
@@ -29,7 +30,7 @@ class AnchorFrame:
     and the conditioning noise: at step level s it is shown as ``clean + noise_scale s^2 eps``, one eps
     per level from ``generator`` (guidance's two passes and reinjection's extra pass at one step share it)."""
 
-    def __init__(self, latents: Tensor, position: int, noise_scale: float = 0.0, generator: torch.Generator | None = None):
+    def __init__(self, latents: Tensor, position: int, noise_scale: float = 0.0, generator: torch.Generator | list[torch.Generator] | None = None):
         if latents.ndim != 5 or latents.shape[2] != 1:
             raise ValueError(f"the anchor is one latent frame (B, C, 1, h, w), got {tuple(latents.shape)}")
         self.latents = latents
@@ -44,7 +45,7 @@ class AnchorFrame:
         if self.noise_scale == 0:
             return self.latents
         if level != self._level:
-            noise = torch.randn(self.latents.shape, generator=self.generator, device=self.latents.device, dtype=self.latents.dtype)
+            noise = randn_tensor(self.latents.shape, generator=self.generator, device=self.latents.device, dtype=self.latents.dtype)
             self._level, self._shown = level, self.latents + (self.noise_scale * level**2) * noise
         return self._shown
 

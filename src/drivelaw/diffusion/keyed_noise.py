@@ -2,7 +2,8 @@
 
 Evaluation and prediction draw the planner's action noise (and the Video DiT's future-latent noise)
 with :func:`keyed_randn`: every row comes from its own generator seeded by a hash of
-``(salt, key)``. A test run then gives the same plan for a sample at any batch size, in any order,
+``(salt, key)``. Video generation in ``predict`` and ``VideoMetricsReport`` takes one such generator
+per clip (:func:`keyed_generators`) for all of its draws. A test run then gives the same plan for a sample at any batch size, in any order,
 on any number of ranks, and ``drivelaw predict`` writes exactly the plans ``drivelaw test`` scored.
 
 Training does the same with ``training_noise: keyed`` (:class:`KeyedDraws`, salted with the step):
@@ -89,6 +90,13 @@ def draw_rand(shape: tuple[int, ...], name: str, *args, **kwargs) -> torch.Tenso
 
 def draw_randn(shape: tuple[int, ...], name: str, *args, **kwargs) -> torch.Tensor:
     return draw("randn", shape, name, *args, **kwargs)
+
+
+def keyed_generators(keys: Sequence, salt: str) -> list[torch.Generator]:
+    """One CPU generator per sample, seeded by ``(salt, key)``: generation given this list (diffusers'
+    ``randn_tensor`` draws row ``i`` from generator ``i``) draws each clip's noise from its own, so a
+    generated clip depends on its sample, not on its batch, its rank or the clips before it."""
+    return [torch.Generator().manual_seed(key_seed(str(key), salt)) for key in keys]
 
 
 def training_draws(mode: str, keys: Sequence, step: int) -> KeyedDraws | None:

@@ -29,6 +29,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
+from diffusers.utils.torch_utils import randn_tensor
 from torch import Tensor
 
 from drivelaw.diffusion.flow import expand_sigma, x0_from_velocity
@@ -213,8 +214,5 @@ class ReinjectionHook:
             mask = mask * generated.to(mask.dtype)
         self.last_mask_fraction = float(mask.sum() / generated.sum().clamp_min(1))
 
-        noise_device = state.generator.device if state.generator is not None else latents.device
-        noise = torch.randn(
-            latents.shape, generator=state.generator, device=noise_device, dtype=latents.dtype
-        )
-        return latents + self.strength * mask * noise.to(latents.device)  # (B, C, F, h, w)
+        noise = randn_tensor(latents.shape, generator=state.generator, device=latents.device, dtype=latents.dtype)
+        return latents + self.strength * mask * noise  # (B, C, F, h, w)

@@ -30,6 +30,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
+from diffusers.utils.torch_utils import randn_tensor
 from torch import Tensor
 
 from drivelaw.diffusion.flow import SigmaLike, expand_sigma
@@ -57,7 +58,7 @@ class StepState:
     """The sampler's denoiser; calls made through it are counted in ``velocities_evaluated``."""
     previous_velocity: Tensor | None
     """``(B, C, F, h, w)``: the velocity of the previous Euler step (None at step 0)."""
-    generator: torch.Generator | None
+    generator: torch.Generator | list[torch.Generator] | None
     denoise_unanchored: Denoiser | None = None
     """The same denoiser on the sampled tokens alone, without extra conditioning tokens such as the
     anchor frame (``anchor.py``), counted the same way; None where there are none (use ``denoise``)."""
@@ -174,7 +175,7 @@ class FlowEulerSampler:
         clean_latents: Tensor | None = None,
         clean_mask: Tensor | None = None,
         hooks: Sequence[StepHook] = (),
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
         conditioning_noise_scale: float = 0.0,
         denoise_unanchored: Denoiser | None = None,
     ) -> SampleResult:
@@ -188,7 +189,7 @@ class FlowEulerSampler:
             clean_mask: bool ``(B, 1 or C, F, h, w)`` or ``(B, F, h, w)``, True on conditioning tokens.
             hooks: called in order before each step; each may return new latents.
             generator: handed to hooks (for example for reinjection noise); also draws the
-                conditioning noise.
+                conditioning noise. One generator, or one per sample (row ``i`` drawn from the ``i``-th).
             conditioning_noise_scale: c >= 0: at step level s the conditioning tokens are
                 ``clean + c s^2 eps``, eps ~ N(0, 1) of ``latents``' shape drawn from ``generator``
                 at the start of each step (0: exactly clean, no draw).
@@ -211,7 +212,7 @@ class FlowEulerSampler:
         def noised_conditioning(sigma: float) -> Tensor | None:
             if clean_mask is None or conditioning_noise_scale == 0:
                 return None
-            noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+            noise = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
             # The noise shrinks with s^2, so the last steps see nearly clean conditioning.
             return clean_latents + (conditioning_noise_scale * sigma**2) * noise
 

@@ -26,6 +26,7 @@ from typing import Literal
 
 import lightning as L
 import torch
+from diffusers.utils.torch_utils import randn_tensor
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from drivelaw.checkpoint_files import checkpoint_file, load_checkpoint_file
@@ -42,6 +43,7 @@ from drivelaw.diffusion.keyed_noise import (
     check_training_noise,
     draw_rand,
     draw_randn,
+    keyed_generators,
     training_draws,
 )
 from drivelaw.diffusion.sampler import FlowEulerSampler, guided
@@ -261,7 +263,11 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
     # -- inputs --------------------------------------------------------------------------------
 
     def encode_batch(
-        self, batch: dict, drop_prompts: bool = False, draws: KeyedDraws | None = None, posterior: torch.Generator | None = None
+        self,
+        batch: dict,
+        drop_prompts: bool = False,
+        draws: KeyedDraws | None = None,
+        posterior: torch.Generator | list[torch.Generator] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(latents (B, C, F, h, w), prompt embeds (B, L, D), prompt mask (B, L)) from raw or cached inputs;
         ``draws`` (keyed training noise) decides the prompt dropout per sample; ``posterior``: encode the
@@ -364,14 +370,15 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         batch: dict,
         steps: int | None = None,
         hooks: Sequence[Callable] | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
         decode: bool = True,
     ) -> dict:
         """Predict the frames after the conditioning frames of ``batch``.
 
-        Returns ``latents`` (normalized, ``(B, C, F, h, w)``), ``dit_calls`` and, with
-        ``decode``, ``video`` ``(B, 3, T, H, W)`` in [-1, 1] whose first ``history_frames`` frames are
-        the decoded conditioning frames.
+        ``generator``: one for the batch, or one per sample (:func:`~drivelaw.diffusion.keyed_noise.keyed_generators`:
+        each clip's draws then do not depend on its batch). Returns ``latents`` (normalized,
+        ``(B, C, F, h, w)``), ``dit_calls`` and, with ``decode``, ``video`` ``(B, 3, T, H, W)`` in
+        [-1, 1] whose first ``history_frames`` frames are the decoded conditioning frames.
         """
         with self.vae.tiled(self.hparams.vae_tiling):
             return self._generate(batch, steps, hooks, generator, decode)
@@ -411,7 +418,7 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         self.sampler.set_timesteps(
             steps or self.hparams.sampling_steps, num_tokens=frames * height * width, shift=self.hparams.sampling_shift
         )
-        noise = torch.randn(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
+        noise = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
         result = self.sampler.sample(
             denoise,
             noise,
@@ -436,22 +443,21 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
             )
         return batch["video"]
 
-    def anchor_latents(self, batch: dict, generator: torch.Generator | None) -> torch.Tensor:
+    def anchor_latents(self, batch: dict, generator: torch.Generator | list[torch.Generator] | None) -> torch.Tensor:
         """The last conditioning frame encoded alone: ``(B, C, 1, h, w)``, at pixel frame ``history_frames``."""
         last = self.hparams.history_frames - 1
         video = self.pixel_frames(batch, "anchor_frame")[:, :, last : last + 1]  # (B, 3, 1, H, W)
         sample = self.hparams.conditioning_latents == "sample"
         return self.vae.encode(video, generator=(generator or torch.default_generator) if sample else None).to(self.dtype)
 
-    def decode(self, latents: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def decode(self, latents: torch.Tensor, generator: torch.Generator | list[torch.Generator] | None = None) -> torch.Tensor:
         """Normalized latents -> frames ``(B, 3, T, H, W)`` in [-1, 1], with hybrid decoding if set."""
         return self.vae.decode(
             latents, timestep=self.hparams.hybrid_t1, noise_scale=self.hparams.hybrid_noise_scale, generator=generator
         )
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        generator = torch.Generator(self.device).manual_seed(30_000 + batch_idx)
-        out = self.generate(batch, generator=generator)
+        out = self.generate(batch, generator=keyed_generators(batch["key"], "predict"))
         return {
             "key": batch["key"],
             "prompt": batch["prompt"],

@@ -14,6 +14,7 @@ from contextlib import contextmanager
 
 import torch
 from diffusers import AutoencoderKLLTXVideo
+from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
 
@@ -84,7 +85,7 @@ class VideoVAE(nn.Module):
         return mean, std / self.vae.config.scaling_factor
 
     @torch.no_grad()
-    def encode(self, video: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def encode(self, video: torch.Tensor, generator: torch.Generator | list[torch.Generator] | None = None) -> torch.Tensor:
         """``(B, 3, T, H, W)`` in [-1, 1] -> normalized float32 latents ``(B, C, F, h, w)``, whatever the
         VAE's own dtype: the posterior mean, or a posterior sample drawn from ``generator`` when given."""
         posterior = self.vae.encode(video.to(self.vae.dtype)).latent_dist
@@ -103,7 +104,7 @@ class VideoVAE(nn.Module):
         latents: torch.Tensor,
         timestep: float | None = None,
         noise_scale: float | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
     ) -> torch.Tensor:
         """Normalized latents ``(B, C, F, h, w)`` -> video ``(B, 3, T, H, W)`` clamped to [-1, 1].
 
@@ -124,7 +125,7 @@ class VideoVAE(nn.Module):
                     "VAE has timestep_conditioning: false; set hybrid_t1: null (or use an LTX-Video >= 0.9.1 VAE)"
                 )
             scale = timestep if noise_scale is None else noise_scale
-            noise = torch.randn(raw.shape, generator=generator, device=raw.device, dtype=raw.dtype)
+            noise = randn_tensor(raw.shape, generator=generator, device=raw.device, dtype=raw.dtype)
             raw = (1.0 - scale) * raw + scale * noise
             temb = torch.full((raw.shape[0],), float(timestep), dtype=raw.dtype, device=raw.device)
         elif self.timestep_conditioning:

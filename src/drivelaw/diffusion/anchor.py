@@ -30,7 +30,13 @@ class AnchorFrame:
     and the conditioning noise: at step level s it is shown as ``clean + noise_scale s^2 eps``, one eps
     per level from ``generator`` (guidance's two passes and reinjection's extra pass at one step share it)."""
 
-    def __init__(self, latents: Tensor, position: int, noise_scale: float = 0.0, generator: torch.Generator | list[torch.Generator] | None = None):
+    def __init__(
+        self,
+        latents: Tensor,
+        position: int,
+        noise_scale: float = 0.0,
+        generator: torch.Generator | list[torch.Generator] | None = None,
+    ):
         if latents.ndim != 5 or latents.shape[2] != 1:
             raise ValueError(f"the anchor is one latent frame (B, C, 1, h, w), got {tuple(latents.shape)}")
         self.latents = latents

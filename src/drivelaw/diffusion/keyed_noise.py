@@ -2,9 +2,10 @@
 
 Evaluation and prediction draw the planner's action noise (and the Video DiT's future-latent noise)
 with :func:`keyed_randn`: every row comes from its own generator seeded by a hash of
-``(salt, key)``. Video generation in ``predict`` and ``VideoMetricsReport`` takes one such generator
-per clip (:func:`keyed_generators`) for all of its draws. A test run then gives the same plan for a sample at any batch size, in any order,
+``(salt, key)``. A test run then gives the same plan for a sample at any batch size, in any order,
 on any number of ranks, and ``drivelaw predict`` writes exactly the plans ``drivelaw test`` scored.
+Video generation in ``predict`` and ``VideoMetricsReport`` takes one such generator per clip
+(:func:`keyed_generators`) for all of its draws.
 
 Training does the same with ``training_noise: keyed`` (:class:`KeyedDraws`, salted with the step):
 N ranks at batch ``b`` then draw exactly the noise one process draws at batch ``N x b``.

@@ -10,19 +10,28 @@
 3. reads the shards and shuffles their raw samples through a buffer seeded by ``(seed, epoch, reader)``,
 4. applies ``transform`` (decoding happens here, inside the DataLoader worker).
 
-On several ranks every rank must see the same number of batches, or the ranks reach the end of a
+On several ranks every rank must run the same number of steps, or the ranks reach the end of a
 pass at different steps and the next collective (an FSDP all-gather, a DDP all-reduce, a metric
-sync) waits forever. :meth:`ClipStream.set_distributed` with a ``batch_size`` therefore fixes the
-batches per rank and pass at ``floor(samples / (world_size * batch_size))`` (samples from the shard
-indexes): a reader whose shards run out first reads them again, reshuffled, and the rest of a
-pass is dropped, as ``DistributedSampler`` pads and trims. One rank alone reads every sample once.
-A test, validate or predict run on several ranks says so in a warning, with the counts.
+sync) waits forever. There are two ways to get there:
+
+- Training (and the validation inside a fit): :meth:`ClipStream.set_distributed` with a
+  ``batch_size`` fixes the batches per rank and pass at ``floor(samples / (world_size *
+  batch_size))`` (samples from the shard indexes): a reader whose shards run out first reads them
+  again, reshuffled, and the rest of a pass is dropped, as ``DistributedSampler`` pads and trims.
+- A scored split (``scored``: ``test``, ``validate``, ``predict``, ``cache-features``): every
+  reader reads its shards exactly once, as one process does, so the ranks together read every
+  sample once; the :class:`EpochLoader` evens the step counts (``any_rank``): while any rank still
+  has a batch, a rank that is out yields a copy of its last real batch, and every batch carries
+  ``batch["padding"]`` (True on the copies' rows) for the consumers to drop
+  (:mod:`drivelaw.data.padding`). Metrics and outputs are then exactly the split's.
+
+One rank alone reads every sample once.
 
 ``rank_split="batch"`` splits the other way, for checks against one process: every rank reads the
 stream one process would read and keeps its slice of each global batch (rank ``r`` of ``N`` at
 batch ``b``: the ``r``-th ``b`` examples of every ``N x b``; an incomplete last global batch is
-dropped). N ranks then train on exactly the batches of one process at batch ``N x b``, at N times
-the reading.
+dropped, so a scored split on several ranks leaves up to ``N x b - 1`` examples out, with a warning). N
+ranks then train on exactly the batches of one process at batch ``N x b``, at N times the reading.
 
 Positions for exact resume (``track_positions``, the train split): every example carries
 ``stream_position`` ``(reader, raw, sub, ordinal, skipped)``: its reader (DataLoader worker), the raw
@@ -51,6 +60,7 @@ from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from webdataset.tariterators import tarfile_samples
 
+from drivelaw.data.padding import copied, marked
 from drivelaw.data.shard_index import read_index, split_samples
 from drivelaw.data.skips import DATA_ERRORS, RESUMED_REASON, SkipCounter, SkipLedger
 
@@ -180,6 +190,9 @@ class ClipStream(IterableDataset):
         self.batch_size: int | None = None
         self.batches_per_rank: int | None = None
         """Batches of ``batch_size`` every rank yields per pass on several ranks (None: every sample once)."""
+        self.uneven_ranks = False
+        """Several ranks each read their share once (a scored split), so their batch counts differ:
+        the :class:`EpochLoader` must even them (``any_rank``)."""
         self.rank_split: RankSplit = "shard"
         self.track_positions = False
         """Tag each example with its ``stream_position`` (set by the stateful :class:`EpochLoader`)."""
@@ -229,11 +242,13 @@ class ClipStream(IterableDataset):
     def set_distributed(
         self, rank: int, world_size: int, batch_size: int | None = None, rank_split: RankSplit = "shard", scored: bool = False
     ) -> None:
-        """This stream's rank; with ``batch_size`` on several ranks, also the equal batches per rank
-        (module docstring). Raises when the split has fewer samples than one batch on every rank.
-        ``rank_split="batch"``: each rank keeps its slice of the global batches of one process's stream.
-        ``scored``: the split of a ``test``, ``validate`` or ``predict`` run, whose numbers and outputs
-        should be the whole split's; rank 0 warns that equal batches make them only nearly so."""
+        """This stream's rank; with ``batch_size`` on several ranks, also how the ranks come to
+        equal step counts (module docstring). ``rank_split="batch"``: each rank keeps its slice of
+        the global batches of one process's stream. ``scored``: the split of a ``test``,
+        ``validate`` or ``predict`` run, whose numbers and outputs must be the whole split's: each
+        reader reads its shards once and the loader evens the ranks (:attr:`uneven_ranks`).
+        Otherwise the batches per rank are fixed, and a split with fewer samples than one batch
+        on every rank is refused."""
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is outside world size {world_size}")
         if rank_split not in RANK_SPLITS:
@@ -241,8 +256,19 @@ class ClipStream(IterableDataset):
         if rank_split == "batch" and batch_size is None:
             raise ValueError("rank_split: batch slices global batches, so it needs the batch size")
         self.rank, self.world_size, self.rank_split = rank, world_size, rank_split
-        self.batch_size, self.batches_per_rank = batch_size, None
-        if batch_size is None or world_size == 1 or rank_split == "batch":
+        self.batch_size, self.batches_per_rank, self.uneven_ranks = batch_size, None, False
+        if batch_size is None or world_size == 1:
+            return
+        if rank_split == "batch":
+            if scored and rank == 0:
+                log.warning(
+                    "rank_split: batch on %d ranks at batch %d drops the last incomplete global batch (up to %d examples), "
+                    "so metrics and written outputs may miss the split's last examples; rank_split: shard scores every one",
+                    world_size, batch_size, world_size * batch_size - 1,
+                )  # fmt: skip
+            return
+        if scored:
+            self.uneven_ranks = True  # each reader its shards once; EpochLoader(any_rank=...) evens the steps
             return
         samples, unindexed = split_samples(self.urls)
         if unindexed:
@@ -254,15 +280,6 @@ class ClipStream(IterableDataset):
                 f"{samples} samples in {len(self.urls)} shards ({self.urls[0]} ...) give no batch of {batch_size} "
                 f"on each of {world_size} ranks; lower data.init_args.batch_size or add samples"
             )
-        read = self.batches_per_rank * world_size * batch_size
-        if scored and rank == 0:
-            log.warning(
-                "%d samples in %d shards (%s ...) on %d ranks at batch %d: each rank reads %d batches, %d samples in all "
-                "(%d fewer), each DataLoader worker its share of them: one whose shards hold more leaves the rest out, one "
-                "whose shards hold fewer reads some twice. Metrics and written outputs are then not exactly the split's; "
-                "for exact ones run on one device (--trainer.devices=1)",
-                samples, len(self.urls), self.urls[0], world_size, batch_size, self.batches_per_rank, read, samples - read,
-            )  # fmt: skip
 
     # -- iteration ------------------------------------------------------------------------------
 
@@ -471,6 +488,12 @@ class EpochLoader(DataLoader):
     interrupted run had there, so the noise the steps draw is the same too. A checkpoint after a
     pass's last batch resumes with the next epoch's pass from its start (``pass_done``), whether
     Lightning asks for that pass at once or finishes the saved one first.
+
+    Even steps over ranks (a stream with :attr:`ClipStream.uneven_ranks`): with ``any_rank``
+    (``any_rank(flag)``: whether ``flag`` holds on any rank, a collective every rank calls at the
+    same step) the loader asks before each batch whether any rank still has one, and while one
+    has, a rank that is out yields a copy of its last real batch. Every batch then carries
+    ``batch["padding"]`` bool ``(B,)`` (:mod:`drivelaw.data.padding`).
     """
 
     def __init__(
@@ -479,9 +502,16 @@ class EpochLoader(DataLoader):
         *args,
         epoch_source: Callable[[], int] | None = None,
         progress_source: Callable[[], int] | None = None,
+        any_rank: Callable[[bool], bool] | None = None,
         **kwargs,
     ) -> None:
         super().__init__(dataset, *args, **kwargs)
+        if getattr(dataset, "uneven_ranks", False) and any_rank is None:
+            raise ValueError(
+                "this stream's ranks each read their share once (a scored split on several ranks), so their batch counts "
+                "differ: give EpochLoader any_rank (a max all-reduce of a flag) to even them, or the ranks wait on each other"
+            )
+        self._any_rank = any_rank
         if self.persistent_workers:
             dataset.share_epoch()
         if self.num_workers > 0:
@@ -534,7 +564,35 @@ class EpochLoader(DataLoader):
         batches = super().__iter__()
         if self.num_workers > 0:  # the workers hold their copies now; workers started later must not resume
             self.dataset.resume_positions = None
+        if self._any_rank is not None:
+            batches = self._evened(batches)
         return self._checked(batches, resume)
+
+    def _evened(self, batches: Iterator[dict]) -> Iterator[dict]:
+        """``batches`` marked real, then padding copies of the last one while another rank still
+        has real batches: every rank yields as many. Every rank calls ``any_rank`` once per batch
+        and once at the end (twice at the first batch), so the collectives pair up."""
+        batches, last = iter(batches), None
+        while True:
+            batch = next(batches, None)
+            if not self._any_rank(batch is not None):
+                return  # every rank is out: the pass ends on all of them at this step
+            if last is None and self._any_rank(batch is None):
+                raise RuntimeError(self._no_batch_text(batch is None))
+            if batch is not None:
+                last = dict(marked(batch, padding=False))  # its entries as yielded: a step may add some (features)
+                yield batch
+            else:
+                yield marked(copied(last), padding=True)  # a copy each time: steps may change the batch dict
+
+    def _no_batch_text(self, here: bool) -> str:
+        rank, world_size = default_rank()
+        who = f"rank {rank}" if here else "another rank"
+        return (
+            f"{who} of {world_size} has no example of this split ({len(self.dataset.urls)} shard(s), {self.dataset.urls[0]} "
+            f"...), so it has no batch to run the other ranks' steps with: run on fewer ranks (--trainer.devices) or "
+            "split the data into more shards"
+        )
 
     def _checked(self, batches: Iterator, resume: dict | None = None):
         """The pass's batches (after those a resumed run trained on), then the stop decision on the

@@ -150,13 +150,18 @@ def test_evaluation_at_every_keyframe_anchor_yields_one_example_per_anchor(shard
     assert [key for batch in one.test_dataloader() for key in batch["key"]] == [f"clip-00-{clip:03d}" for clip in range(3)]
 
 
-def test_evaluation_at_every_anchor_on_several_ranks_says_what_to_set(shards):
+def test_evaluation_at_every_anchor_on_several_ranks_reads_each_rank_once_and_evens_the_steps(shards):
     from types import SimpleNamespace
 
-    dm = PlanningDataModule(width=64, height=32, future_poses=6, eval_anchors="all", test_shards=shards, batch_size=1, num_workers=0)
+    dm = PlanningDataModule(width=64, height=32, future_poses=6, eval_anchors="all", train_shards=shards, test_shards=shards,
+                            batch_size=1, num_workers=0)  # fmt: skip
     dm.trainer = SimpleNamespace(global_rank=0, world_size=2)
-    with pytest.raises(ValueError, match="rank_split: batch"):
-        dm.setup("test")
+    dm.setup("test")  # every anchor once: each reader reads its clips once, the loader evens the ranks
+    stream = dm.datasets["test"]
+    assert stream.expand_examples and stream.uneven_ranks and stream.batches_per_rank is None
+    assert dm.test_dataloader()._any_rank is not None
+    dm.setup("fit")
+    assert not dm.datasets["train"].uneven_ranks and dm.datasets["train"].batches_per_rank is not None  # training: equal batches
 
 
 def test_agent_categories_keep_vehicles_and_humans_valid_only():

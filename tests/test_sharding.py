@@ -1,5 +1,6 @@
 """Shards split across ranks and workers give disjoint samples; shuffling is a function of (seed, epoch)."""
 
+import threading
 from pathlib import Path
 
 import lightning as L
@@ -119,15 +120,95 @@ def test_a_split_too_small_for_one_batch_per_rank_is_refused(shards):
         ClipStream(shards[:1], key_only).set_distributed(0, 2, batch_size=16)
 
 
-def test_a_test_or_predict_split_on_several_ranks_warns_that_its_numbers_are_not_exactly_the_splits(shards, caplog):
+def test_a_scored_split_on_several_ranks_reads_once_and_only_rank_split_batch_warns(shards, caplog):
     with caplog.at_level("WARNING", logger="drivelaw.data"):
-        ClipStream(shards, key_only).set_distributed(0, 2, batch_size=5)  # a fit's split: no warning
-        ClipStream(shards, key_only).set_distributed(1, 2, batch_size=5, scored=True)  # rank 0 says it, once for all
-        assert not [record for record in caplog.records if "on 2 ranks" in record.message]
-        ClipStream(shards, key_only).set_distributed(0, 2, batch_size=5, scored=True)
-    (record,) = [record for record in caplog.records if "on 2 ranks" in record.message]
-    assert "24 samples in" in record.message and "each rank reads 2 batches, 20 samples in all (4 fewer)" in record.message
-    assert "--trainer.devices=1" in record.message
+        stream = ClipStream(shards, key_only)
+        stream.set_distributed(0, 2, batch_size=5, scored=True)  # each reader its shards once: exact, no warning
+        assert stream.uneven_ranks and stream.batches_per_rank is None
+        assert not caplog.records
+        ClipStream(shards, key_only).set_distributed(1, 2, batch_size=5, rank_split="batch", scored=True)  # rank 0 says it
+        assert not caplog.records
+        ClipStream(shards, key_only).set_distributed(0, 2, batch_size=5, rank_split="batch", scored=True)
+    (record,) = caplog.records
+    assert "drops the last incomplete global batch (up to 9 examples)" in record.message and "rank_split: shard" in record.message
+
+
+class Collective:
+    """``any_rank`` of ranks simulated by threads: a max all-reduce of one flag per rank."""
+
+    def __init__(self, world_size: int) -> None:
+        self.flags = [False] * world_size
+        self.barrier = threading.Barrier(world_size, timeout=30)
+
+    def for_rank(self, rank: int):
+        def any_rank(flag: bool) -> bool:
+            self.flags[rank] = flag
+            self.barrier.wait()
+            result = any(self.flags)
+            self.barrier.wait()  # every rank has read the flags before the next call writes them
+            return result
+
+        return any_rank
+
+
+def evened_passes(shards: list[str], world_size: int, batch_size: int, workers: int, transform=key_only) -> list:
+    """Each simulated rank's batches of one scored pass (or the error it raised), the ranks in threads."""
+    collective, iterators = Collective(world_size), []
+    for rank in range(world_size):
+        stream = ClipStream(shards, transform)
+        stream.set_distributed(rank, world_size, batch_size, scored=True)
+        loader = EpochLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate_clips,
+                             any_rank=collective.for_rank(rank))  # fmt: skip
+        iterators.append(iter(loader))  # the workers start here, before any thread does
+    results: list = [None] * world_size
+
+    def run(rank: int) -> None:
+        try:
+            results[rank] = list(iterators[rank])
+        except Exception as error:  # noqa: BLE001 - handed to the test (a rank that fails alone leaves the other to time out)
+            results[rank] = error
+
+    threads = [threading.Thread(target=run, args=(rank,)) for rank in range(world_size)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    return results
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_scored_pass_on_two_ranks_reads_every_sample_once_and_pads_the_short_rank(tmp_path, workers):
+    # 3 shards of 5, 2 and 4 samples on 2 ranks: shard-wise the ranks hold 9 (5 + 4) and 2 samples.
+    shards = []
+    for index, count in enumerate((5, 2, 4)):
+        shards += write_clip_shards(tmp_path / f"s{index}", shards=1, per_shard=count, num_frames=9)
+    ranks = evened_passes(shards, world_size=2, batch_size=2, workers=workers)
+    assert len(ranks[0]) == len(ranks[1])  # the same steps on both (workers 0: 5 and 1 real batches; 2: by sample, 4 and 3)
+    real = [key for batches in ranks for batch in batches for key, pad in zip(batch["key"], batch["padding"].tolist()) if not pad]
+    assert sorted(real) == sorted(keys_of(ClipStream(shards, key_only), workers=0))  # every sample exactly once
+    short = min(ranks, key=lambda batches: sum(not batch["padding"].any() for batch in batches))
+    last_real = [batch for batch in short if not batch["padding"].any()][-1]
+    padding = [batch for batch in short if batch["padding"].any()]
+    assert padding and all(batch["padding"].all() and batch["key"] == last_real["key"] for batch in padding)
+    assert all(batch["padding"].dtype == torch.bool and batch["padding"].shape == (len(batch["key"]),) for b in ranks for batch in b)
+
+
+def test_a_scored_pass_refuses_a_rank_without_any_example(tmp_path):
+    one_sample = write_clip_shards(tmp_path, shards=1, per_shard=1, num_frames=9)  # the second rank reads nothing
+    results = evened_passes(one_sample, world_size=2, batch_size=2, workers=0)
+    assert all(isinstance(result, RuntimeError) for result in results)
+    assert "rank 1 of 2 has no example" in str(results[1]) and "another rank of 2" in str(results[0])
+    assert "fewer ranks" in str(results[1]) and "more shards" in str(results[1])
+
+
+def test_an_uneven_stream_needs_a_loader_that_evens_the_ranks(shards):
+    stream = ClipStream(shards, key_only)
+    stream.set_distributed(0, 2, batch_size=2, scored=True)
+    with pytest.raises(ValueError, match="any_rank"):
+        EpochLoader(stream, batch_size=2, collate_fn=collate_clips)
+    one = ClipStream(shards, key_only)
+    one.set_distributed(0, 1, batch_size=2, scored=True)
+    assert not any("padding" in batch for batch in EpochLoader(one, batch_size=2, collate_fn=collate_clips))  # one rank: as it was
 
 
 def test_one_rank_reads_every_sample_once_whatever_the_batch_size(shards):

@@ -15,7 +15,9 @@ Per batch:
    rounding (batched matmuls), whatever the batch size, rank or worker count. (Online frozen
    training draws fresh noise every step instead; the cache fixes one draw per sample.)
 2. ``on_predict_batch_end`` writes the ``features`` that ``predict_step`` returned (or the batch's)
-   in ``dtype`` with everything the planner and the metrics need from the example.
+   in ``dtype`` with everything the planner and the metrics need from the example; on several
+   ranks, only the real rows (a padding batch evens the ranks' steps: :mod:`drivelaw.data.padding`),
+   so the ranks' shards together hold every sample of the split once.
 
 Before the first batch rank 0 prints the split it caches; after the first batch it prints the bytes
 per sample (``L x N x D x itemsize`` of the features plus the other members and tar headers) and
@@ -44,6 +46,7 @@ from drivelaw.data.features import (
     feature_key,
     feature_sample,
 )
+from drivelaw.data.padding import PADDING, real_rows
 from drivelaw.data.schema import SPLITS
 from drivelaw.data.writer import ShardSink, tar_writer
 
@@ -226,8 +229,11 @@ class DenoiseStepLatentCache(Callback):
             sigma = getattr(pl_module.features, "last_feature_sigma", None)
             if sigma is not None:
                 self.provenance["feature_sigma"] = float(sigma)
+        real = real_rows(batch)  # several ranks: padding rows (drivelaw.data.padding) were computed, are not written
         for row, (key, meta) in enumerate(zip(keys, metas)):
-            example = {name: value[row] for name, value in batch.items() if name != "features"}
+            if real is not None and not bool(real[row]):
+                continue
+            example = {name: value[row] for name, value in batch.items() if name not in ("features", PADDING)}
             sample = feature_sample(key, example, encode_features(stacked[row], self.dtype), self.provenance, meta)
             if self.bytes_per_sample is None:
                 self._report_size(trainer, sample)

@@ -34,6 +34,7 @@ from drivelaw.callbacks.planning_report import plan_of
 from drivelaw.callbacks.planning_writer import draw_bev
 from drivelaw.callbacks.video_report import build_frechet_metrics, frechet_result
 from drivelaw.callbacks.video_writer import side_by_side, to_uint8_frames
+from drivelaw.data.padding import real_part, real_values
 from drivelaw.data.video_codec import encode_mp4
 from drivelaw.distributed import is_sharded
 
@@ -268,6 +269,7 @@ class TrajectoryPlotLogger(Callback):
         plan = plan_of(outputs, pl_module, batch)
         if plan is None:
             return
+        (plan,), batch = real_values(batch, plan), real_part(batch)  # padding rows repeat samples (drivelaw.data.padding)
         plan = plan.detach().float().cpu().numpy()
         for row, key in enumerate(batch["key"][: self.num_samples - len(self.samples)]):
             self.samples.append(

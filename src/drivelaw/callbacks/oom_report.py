@@ -13,6 +13,8 @@ import logging
 import lightning as L
 import torch
 
+from drivelaw.data.padding import real_count, real_rows
+
 log = logging.getLogger("drivelaw")
 
 KNOBS = (
@@ -28,9 +30,10 @@ def describe_batch(batch) -> str:
     if not isinstance(batch, dict):
         return type(batch).__name__
     keys = list(batch.get("key", []))
+    padding = f" ({len(keys) - real_count(batch)} padding rows)" if real_rows(batch) is not None and keys else ""
     shapes = [f"{name} {tuple(value.shape)} {str(value.dtype).removeprefix('torch.')}"
               for name, value in batch.items() if isinstance(value, torch.Tensor)]  # fmt: skip
-    return f"keys {keys[:8]}{' ...' if len(keys) > 8 else ''}; " + ", ".join(shapes)
+    return f"keys {keys[:8]}{' ...' if len(keys) > 8 else ''}{padding}; " + ", ".join(shapes)
 
 
 class OOMReport(L.Callback):

@@ -11,7 +11,8 @@ future (``events``, synthetic clips) also get L2 per event kind and for the "eye
 (examples with any event) against the rest.
 
 Every metric is a torchmetrics ``Metric`` with sum states, so the numbers of a multi-process test
-are those of the union of all ranks' samples; rank zero prints and writes
+are those of the union of all ranks' samples (padding rows, which even the ranks' step counts, are
+left out: :mod:`drivelaw.data.padding`); rank zero prints and writes
 ``<default_root_dir>/test_metrics.json`` (or ``output``, section ``planning``). Planning metrics
 are fractions in the JSON and percent in the printed tables, as in the paper.
 """
@@ -29,6 +30,8 @@ from torch import nn
 from torchmetrics import SumMetric
 
 from drivelaw.callbacks.report_file import write_report
+from drivelaw.data.padding import real_rows, real_values, take_rows
+from drivelaw.data.pipeline import gathered
 from drivelaw.data.synth.events import EVENT_KINDS
 from drivelaw.metrics.planning import CollisionRate, PDMSLocal, PlanningL2
 from drivelaw.metrics.planning.geometry import EgoShape
@@ -125,9 +128,17 @@ class PlanningMetricsReport(Callback):
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if "trajectory" not in batch:
             return
-        plan = plan_of(outputs, pl_module, batch)
+        plan = plan_of(outputs, pl_module, batch)  # of the whole batch: a module's plan runs on every rank alike
         if plan is None:
             return
+        variants = outputs.get("variants") if isinstance(outputs, dict) else None
+        rows = real_rows(batch)
+        if rows is not None:  # several ranks: score the real rows only (drivelaw.data.padding)
+            if not bool(rows.any()):
+                return
+            variants = variants or {}
+            plan, *variant_plans = real_values(batch, plan, *variants.values())
+            variants, batch = dict(zip(variants, variant_plans)), take_rows(batch, rows)
         plan, target = plan.detach().float(), batch["trajectory"].float()
         self.metrics["l2"].update(plan, target)
         self.metrics["scenes"].update(float(plan.shape[0]))
@@ -139,7 +150,6 @@ class PlanningMetricsReport(Callback):
         if self.pdms_local and all(name in batch for name in ("agents", "map", "velocity")):
             self.metrics["pdms"].update(plan, target, batch["agents"], batch["map"], batch["velocity"], ego_shape)
             self.updated.add("pdms")
-        variants = outputs.get("variants") if isinstance(outputs, dict) else None
         if variants:
             self.update_reliance(plan, variants, batch)
         if "events" in batch:
@@ -203,6 +213,10 @@ class PlanningMetricsReport(Callback):
             if trainer.is_global_zero:
                 print("PlanningMetricsReport: no test batch had a trajectory and a plan; nothing to report", flush=True)
             return
+        # Every rank computes (a collective) the metrics any rank updated: a rank whose batches had
+        # no agents, or only one-row batches (no reliance variants), must not leave the others waiting.
+        self.updated = set().union(*gathered(self.updated))
+        self.reliance_updated = set().union(*gathered(self.reliance_updated))
         values = self.compute()
         reliance = self.compute_reliance()
         for variant, quantities in reliance.items():

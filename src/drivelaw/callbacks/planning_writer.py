@@ -1,6 +1,6 @@
 """``PlanningPredictionWriter``: ``drivelaw predict`` output for the planner.
 
-Writes ``trajectories.json`` (per key: predicted and ground-truth poses, x/y in metres and heading
+Writes ``trajectories.json`` (every rank's samples, each once; per key: predicted and ground-truth poses, x/y in metres and heading
 in radians in the anchor's ego frame) and one BEV plot ``<key>.png`` per sample: drivable area
 (grey), lane centerlines (white), agent boxes at the anchor (blue), history (black dots), ground
 truth (green) and prediction (red). x (forward) points up, y (left) points left.
@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 from lightning.pytorch.callbacks import BasePredictionWriter
 
+from drivelaw.data.padding import real_rows
+from drivelaw.data.pipeline import gathered
 from drivelaw.data.schema import AGENT, DEFAULT_EGO
 
 
@@ -125,7 +127,10 @@ class PlanningPredictionWriter(BasePredictionWriter):
         folder = self.folder(trainer)
         plans = prediction["plan"].float().cpu().numpy()
         truths = batch.get("trajectory")
+        real = real_rows(batch)  # several ranks: padding rows (drivelaw.data.padding) are not written
         for row, key in enumerate(prediction["key"]):
+            if real is not None and not bool(real[row]):
+                continue
             truth = truths[row].float().cpu().numpy() if truths is not None else None
             self.records[key] = {"plan": plans[row].round(4).tolist(), "ground_truth": None if truth is None else truth.round(4).tolist()}
             if self.plots:
@@ -133,7 +138,8 @@ class PlanningPredictionWriter(BasePredictionWriter):
                 cv2.imwrite(str(folder / f"{key.replace('/', '_')}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
 
     def on_predict_epoch_end(self, trainer, pl_module) -> None:
-        if trainer.is_global_zero and self.records:
-            payload = {"frame": "anchor ego frame (x forward, y left; m, rad)", "dt_s": 0.5, "trajectories": self.records}
+        records = {key: record for rank_records in gathered(self.records) for key, record in rank_records.items()}  # all ranks'
+        self.records = {}
+        if trainer.is_global_zero and records:
+            payload = {"frame": "anchor ego frame (x forward, y left; m, rad)", "dt_s": 0.5, "trajectories": records}
             (self.folder(trainer) / "trajectories.json").write_text(json.dumps(payload))
-            self.records = {}

@@ -4,8 +4,9 @@
 conditioning frames against the ground truth (Table 1), with the sample count, the clip sampler
 (:mod:`drivelaw.metrics.eval_sampler`) and each detector's preprocessing beside them. Both metrics
 are torchmetrics ``Metric`` objects with sum states, so a multi-process test scores the union of
-all ranks' clips; rank zero prints and writes ``<default_root_dir>/test_metrics.json`` (or
-``output``, section ``video``).
+all ranks' clips (each rank generates for its padding rows too, which even the ranks' step counts,
+and scores only its real ones: :mod:`drivelaw.data.padding`); rank zero prints and writes
+``<default_root_dir>/test_metrics.json`` (or ``output``, section ``video``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.callbacks.report_file import write_report
+from drivelaw.data.padding import batch_weight, real_values
 from drivelaw.diffusion.keyed_noise import keyed_generators
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 
@@ -225,19 +227,20 @@ class VideoMetricsReport(Callback):
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
-        if isinstance(loss, torch.Tensor):
-            self.metrics["loss"].update(loss.detach().float(), weight=len(batch["key"]))
+        if isinstance(loss, torch.Tensor) and batch_weight(batch):  # a batch of padding rows counts for nothing
+            self.metrics["loss"].update(loss.detach().float(), weight=batch_weight(batch))
         self.score(trainer, pl_module, batch)
 
     def score(self, trainer, pl_module, batch: dict) -> None:
-        """Generate from ``batch``'s conditioning frames and add the predicted frames to FVD / FID."""
+        """Generate from ``batch``'s conditioning frames and add the predicted frames of its real rows
+        to FVD / FID (every row generates: under FSDP2 every rank must run the same forwards)."""
         history = int(pl_module.hparams.history_frames)
         if "video" not in batch:
             if not self.reported_no_pixels:
                 rank_zero_info("VideoMetricsReport: batches hold no pixel video (latent shards?): FVD / FID need the clip shards")
                 self.reported_no_pixels = True
             return
-        truth = batch["video"]
+        (truth,) = real_values(batch, batch["video"])  # (R, 3, T, H, W): the real rows (drivelaw.data.padding)
         self.metrics["clips"].update(float(truth.shape[0]))
         self.metrics["frames"].update(float(truth.shape[0] * (truth.shape[2] - history)))
         if not self.frechet:
@@ -245,6 +248,9 @@ class VideoMetricsReport(Callback):
         generator = keyed_generators(batch["key"], f"video-report-{self.seed}")  # per clip: the same at any batch size or rank count
         with trainer.precision_plugin.forward_context():
             generated = pl_module.generate(batch, generator=generator)["video"]
+        (generated,) = real_values(batch, generated)
+        if not len(truth):
+            return
         length = min(generated.shape[2], truth.shape[2])
         real = truth[:, :, history:length].float()  # (B, 3, T - history, H, W)
         fake = generated[:, :, history:length].float().clamp(-1, 1)

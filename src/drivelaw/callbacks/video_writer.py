@@ -3,7 +3,7 @@
 For each generated clip it writes ``<key>.mp4`` with ground truth (left) and generation (right)
 side by side (the first ``history_frames`` frames are the conditioning past on both sides; a red
 bar marks generated frames), ``<key>.png`` with a few frames of both, and one
-``predictions.json`` listing what was generated from which prompt.
+``predictions.json`` listing what was generated from which prompt (every rank's clips, each once).
 
 With ground truth, each clip also gets PSNR figures (dB, on the [-1, 1] frames before mp4
 encoding): ``psnr_history_db`` (decoded conditioning frames: what the VAE keeps),
@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 
+from drivelaw.data.padding import real_rows
+from drivelaw.data.pipeline import gathered
 from drivelaw.data.video_codec import encode_mp4
 
 
@@ -90,7 +92,10 @@ class VideoPredictionWriter(BasePredictionWriter):
             return
         folder = self.folder(trainer)
         truths = prediction.get("ground_truth")
+        real = real_rows(batch)  # several ranks: padding rows (drivelaw.data.padding) are not written
         for row, key in enumerate(prediction["key"]):
+            if real is not None and not bool(real[row]):
+                continue
             generated = to_uint8_frames(prediction["generated"][row])
             truth = to_uint8_frames(truths[row]) if truths is not None else None
             frames = side_by_side(truth, generated, prediction["history_frames"])
@@ -119,11 +124,12 @@ class VideoPredictionWriter(BasePredictionWriter):
             )
 
     def on_predict_epoch_end(self, trainer, pl_module) -> None:
-        if trainer.is_global_zero and self.records:
+        records = [record for rank_records in gathered(self.records) for record in rank_records]  # every rank's clips
+        self.records = []
+        if trainer.is_global_zero and records:
             path = self.folder(trainer) / "predictions.json"
-            names = sorted({k for record in self.records for k in record if k.startswith("psnr_")})
-            summary = {k: round(float(np.mean([r[k] for r in self.records if k in r])), 2) for k in names}
-            path.write_text(json.dumps({"summary": summary, "clips": self.records}, indent=1))
+            names = sorted({k for record in records for k in record if k.startswith("psnr_")})
+            summary = {k: round(float(np.mean([r[k] for r in records if k in r])), 2) for k in names}
+            path.write_text(json.dumps({"summary": summary, "clips": records}, indent=1))
             if summary:
                 print("mean PSNR (dB): " + ", ".join(f"{k[5:-3]} {v:.1f}" for k, v in summary.items()), flush=True)
-            self.records = []

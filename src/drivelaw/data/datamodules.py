@@ -195,12 +195,6 @@ class ClipDataModule(L.LightningDataModule):
                 continue
             view = replace(self.make_view(split), train=False) if predicting else self.make_view(split)
             many = bool(getattr(view, "many_examples", False))  # a planning view at every anchor
-            if many and world_size > 1 and self.rank_split == "shard":
-                raise ValueError(
-                    f"eval_anchors: all on {world_size} ranks: the equal batches per rank count clips, not their "
-                    "anchors, so most anchors would go unscored; run `drivelaw test` on one device, or set "
-                    "data.init_args.rank_split: batch"
-                )
             stream = ClipStream(
                 shards,
                 view,
@@ -234,7 +228,13 @@ class ClipDataModule(L.LightningDataModule):
             pin_memory=False,
             epoch_source=self._training_epoch if split == "train" else self._epoch,
             progress_source=self._trained_batches if split == "train" else None,
+            any_rank=self._any_rank if self.datasets[split].uneven_ranks else None,
         )
+
+    def _any_rank(self, flag: bool) -> bool:
+        """Whether ``flag`` holds on any rank (a max all-reduce: every rank calls it at the same step)."""
+        strategy = self.trainer.strategy
+        return bool(strategy.reduce(torch.tensor(float(flag), device=strategy.root_device), reduce_op="max") > 0)
 
     def _epoch(self) -> int:
         return self.trainer.current_epoch if self.trainer else 0

@@ -21,6 +21,13 @@ PADDING = "padding"
 """The batch entry that marks padding rows: bool ``(B,)``."""
 
 
+def batch_rows(batch: Mapping) -> int:
+    """B: the rows of a collated batch (its keys, else its first tensor's rows)."""
+    if "key" in batch:
+        return len(batch["key"])
+    return next(value.shape[0] for value in batch.values() if isinstance(value, torch.Tensor) and value.dim() > 0)
+
+
 def real_rows(batch: Mapping) -> torch.Tensor | None:
     """Bool ``(B,)``, True for the rows that are samples of the split; None when the batch has no
     padding mark (all its rows are real)."""
@@ -31,7 +38,14 @@ def real_rows(batch: Mapping) -> torch.Tensor | None:
 def real_count(batch: Mapping) -> int:
     """How many rows of ``batch`` are samples of the split (all of them without a padding mark)."""
     rows = real_rows(batch)
-    return len(batch["key"]) if rows is None else int(rows.sum())
+    return batch_rows(batch) if rows is None else int(rows.sum())
+
+
+def real_values(batch: Mapping, *values: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``values`` (tensors of the batch's B rows: a plan, a target) at the batch's real rows; as
+    they are when it has no padding mark."""
+    rows = real_rows(batch)
+    return values if rows is None else tuple(value[rows.to(value.device)] for value in values)
 
 
 def take_rows(batch: Mapping, rows: torch.Tensor) -> dict:
@@ -62,7 +76,7 @@ def batch_weight(batch: Mapping) -> int:
     a batch with both kinds of rows is refused, since its mean would count the padding rows."""
     rows = real_rows(batch)
     if rows is None or bool(rows.all()):
-        return len(batch["key"])
+        return batch_rows(batch)
     if not bool(rows.any()):
         return 0
     raise ValueError(
@@ -73,7 +87,7 @@ def batch_weight(batch: Mapping) -> int:
 
 def marked(batch: dict, padding: bool) -> dict:
     """``batch`` with ``padding`` set on every row (``batch["padding"]`` bool ``(B,)``)."""
-    batch[PADDING] = torch.full((len(batch["key"]),), padding, dtype=torch.bool)
+    batch[PADDING] = torch.full((batch_rows(batch),), padding, dtype=torch.bool)
     return batch
 
 

@@ -586,7 +586,7 @@ class EpochLoader(DataLoader):
                 yield marked(copied(last), padding=True)  # a copy each time: steps may change the batch dict
 
     def _no_batch_text(self, here: bool) -> str:
-        rank, world_size = default_rank()
+        rank, world_size = self.dataset.rank, self.dataset.world_size
         who = f"rank {rank}" if here else "another rank"
         return (
             f"{who} of {world_size} has no example of this split ({len(self.dataset.urls)} shard(s), {self.dataset.urls[0]} "

@@ -20,6 +20,7 @@ import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.data.padding import real_values
 from drivelaw.distributed import parallelize_for_trainer
 from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
@@ -94,8 +95,12 @@ class BaselinePlanner(NonFiniteLossGuard, L.LightningModule):
         return loss
 
     def _evaluate(self, batch: dict, prefix: str) -> dict:
-        metrics = l2_at_horizons(scored_plan(self.plan(batch), batch["trajectory"]), batch["trajectory"])
-        self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
+        """L2 of the batch's real rows, logged (nothing for a batch of padding rows: drivelaw.data.padding)."""
+        plan, truth = real_values(batch, scored_plan(self.plan(batch), batch["trajectory"]), batch["trajectory"])  # (R, F, 3)
+        if not len(plan):
+            return {}
+        metrics = l2_at_horizons(plan, truth)
+        self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(plan), sync_dist=True)
         return metrics
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict:

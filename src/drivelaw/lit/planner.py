@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import move_data_to_device, rank_zero_warn
 
+from drivelaw.data.padding import batch_weight, real_rows, real_values
 from drivelaw.diffusion.flow import add_noise, flow_matching_loss, sample_token_sigmas, velocity_target
 from drivelaw.diffusion.flow_times import FlowTimeSampling, check_flow_time_sampling, draw_flow_times
 from drivelaw.diffusion.keyed_noise import (
@@ -521,16 +522,22 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
 
     def _evaluate(self, batch: dict, prefix: str) -> dict:
         # Noise per sample key: a sample's plan does not depend on its batch (see keyed_noise.py).
+        # Every forward runs on the whole batch, padding rows too (under FSDP2 all ranks run the same
+        # ones); the logged means take the real rows only (drivelaw.data.padding).
         features = self.compute_features(batch, keyed=True)
         plan = scored_plan(self.plan(batch, features=features), batch["trajectory"])  # (B, F, 3)
-        metrics = l2_at_horizons(plan, batch["trajectory"])
+        real_plan, real_truth = real_values(batch, plan, batch["trajectory"])  # (R, F, 3): the real rows
+        metrics = l2_at_horizons(real_plan, real_truth) if len(real_plan) else {}
         if plan.shape[1] == self.action_dit.config.horizon:  # the flow loss needs the whole horizon's ground truth
             draws = KeyedDraws([str(key) for key in batch["key"]], f"{prefix}-action-loss")  # as the plans: per sample
-            metrics["action_loss"] = self.action_loss(batch, features, draws=draws)
+            loss = self.action_loss(batch, features, draws=draws)
+            if batch_weight(batch):  # a mean over the whole batch: logged for batches of real rows only
+                metrics["action_loss"] = loss
         sigma = self.feature_sigma()
-        if sigma is not None:  # where on the video schedule the features were read (the denoise-step ablation's rows)
+        if sigma is not None and metrics:  # where on the video schedule the features were read (the denoise-step ablation's rows)
             metrics["feature_sigma"] = sigma
-        self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(batch["key"]), sync_dist=True)
+        if metrics:  # a padding batch logs nothing: a weight of 0 would still make its NaN the mean's
+            self.log_dict({f"{prefix}/{k}": v for k, v in metrics.items()}, batch_size=len(real_plan), sync_dist=True)
         return {"plan": plan, "features": features, **metrics}
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict:
@@ -546,11 +553,17 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         if self.hparams.reliance_checks and len(batch["key"]) >= 2:
             variants = self.reliance_plans(batch, features)
             out["variants"] = {name: scored_plan(plan, batch["trajectory"]) for name, plan in variants.items()}
+        elif self.hparams.reliance_checks and real_rows(batch) is not None:
+            # Several ranks, a last batch of one: its variants cannot be scored (no other sample to
+            # take features from), but under FSDP2 its forwards must match the other ranks' at this step.
+            self.reliance_plans(batch, features, order=torch.zeros(1, dtype=torch.long, device=features[0].device))
         return out
 
-    def reliance_plans(self, batch: dict, features: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Plans ``(B, H, 3)`` with another sample's features, zeroed features, zeroed ego status."""
-        order = derangement(len(batch["key"]), features[0].device)
+    def reliance_plans(self, batch: dict, features: list[torch.Tensor], order: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Plans ``(B, H, 3)`` with another sample's features (``order`` ``(B,)``: whose; default a
+        derangement), zeroed features, zeroed ego status."""
+        order = derangement(len(batch["key"]), features[0].device) if order is None else order
+
         return {
             "deranged_features": self.plan(batch, features=[f[order] for f in features]),
             "zero_features": self.plan(batch, features=self.blank_features(features)),

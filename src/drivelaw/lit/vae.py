@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from drivelaw.data.padding import batch_weight
 from drivelaw.distributed import (
     average_replicated_grads,
     parallel_config,
@@ -291,7 +292,9 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
             "loss": terms["loss"], "l1": terms["l1"], "psnr": psnr(reconstruction, video).mean(),
             "detail_psnr": detail_psnr(reconstruction, video),
         }
-        self.log_dict({f"{prefix}/{k}": v for k, v in values.items()}, prog_bar=prefix == "val", batch_size=video.shape[0], sync_dist=True)
+        weight = batch_weight(batch)  # means over the batch: a batch of padding rows (drivelaw.data.padding) logs nothing
+        if weight:
+            self.log_dict({f"{prefix}/{k}": v for k, v in values.items()}, prog_bar=prefix == "val", batch_size=weight, sync_dist=True)
         return {"reconstruction": reconstruction, **values}
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict:

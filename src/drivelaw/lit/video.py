@@ -30,6 +30,7 @@ from diffusers.utils.torch_utils import randn_tensor
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from drivelaw.checkpoint_files import checkpoint_file, load_checkpoint_file
+from drivelaw.data.padding import batch_weight
 from drivelaw.diffusion.anchor import AnchorFrame, anchored
 from drivelaw.diffusion.flow import (
     add_noise,
@@ -325,12 +326,14 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
         # Noise per sample key (the same every epoch): the loss depends on the samples, not on the
         # batch size, the rank count or the order (keyed_noise.py), so runs and epochs compare.
         loss = self.flow_loss(batch, draws=KeyedDraws([str(key) for key in batch["key"]], "val-flow-loss"))
-        self.log("val/loss", loss, prog_bar=True, batch_size=len(batch["key"]), sync_dist=True)
+        if batch_weight(batch):  # a batch of padding rows (drivelaw.data.padding) runs the forward, logs nothing
+            self.log("val/loss", loss, prog_bar=True, batch_size=batch_weight(batch), sync_dist=True)
         return loss
 
     def test_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         loss = self.flow_loss(batch, draws=KeyedDraws([str(key) for key in batch["key"]], "test-flow-loss"))
-        self.log("test/loss", loss, batch_size=len(batch["key"]), sync_dist=True)
+        if batch_weight(batch):
+            self.log("test/loss", loss, batch_size=batch_weight(batch), sync_dist=True)
         return loss
 
     def optimizer_step(self, *args, **kwargs) -> None:

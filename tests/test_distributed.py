@@ -331,3 +331,54 @@ def test_gradient_accumulation_trains_and_validates_as_the_whole_batch(tmp_path,
     assert int(mine[counter]) == int(yours[counter]) == 4
     floats = [key for key in yours if yours[key].is_floating_point()]
     assert all(torch.allclose(mine[key], yours[key], atol=2e-4) for key in floats)
+
+
+def tiny_test_args(root: Path, cache: Path, checkpoint: Path, processes: int) -> list[str]:
+    """``drivelaw test`` of the tiny stage-3 planner at batch 2 on 5 test clips (shards of 2, 2 and 1):
+    on 2 processes the ranks hold 3 and 2 clips, so one rank pads a step; equal batches would have
+    scored 4 of the 5. Each rank reads its own shards (``rank_split: shard``)."""
+    fit_args = [arg for arg in tiny_fit_args("stage3", root, cache, step_log=False)
+                if arg not in ("--trainer.devices=1", "--data.init_args.rank_split=batch")]  # fmt: skip
+    ranks = ["--config", str(CONFIGS / "trainer" / "ddp.yaml"), "--trainer.devices=2"] if processes > 1 else []
+    return [*fit_args, *ranks, "--data.init_args.batch_size=2", "--data.init_args.synthetic.test_scenes=5",
+            f"--ckpt_path={checkpoint}", "--trainer.logger=false"]  # fmt: skip
+
+
+def test_metrics_of(root: Path) -> dict:
+    (path,) = root.rglob("test_metrics.json")
+    return json.loads(path.read_text())["planning"]["metrics"]
+
+
+def trajectories_of(root: Path) -> dict[str, dict]:
+    (path,) = root.rglob("trajectories.json")
+    return json.loads(path.read_text())["trajectories"]
+
+
+def run_on_two_processes(command: str, args: list[str]) -> None:
+    done = subprocess.run(drivelaw_command(command, *args, processes=2), capture_output=True, text=True, timeout=240,
+                          env=subprocess_env())  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_ddp_test_and_predict_on_two_processes_take_every_test_clip_once_as_one_process(tmp_path, cache, single_runs):
+    """The shorter rank pads its last step with a copy of its last batch (the other's last batch has
+    one clip, whose reliance forwards run unscored); the padding rows are neither scored nor written."""
+    from drivelaw.commands.main import main
+
+    (checkpoint,) = single_runs("stage3").rglob("last.ckpt")
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["test", *tiny_test_args(one, cache, checkpoint, processes=1)]) == 0
+    run_on_two_processes("test", tiny_test_args(two, cache, checkpoint, processes=2))
+    ours, theirs = test_metrics_of(two), test_metrics_of(one)
+    assert theirs["scenes"] == ours["scenes"] == 5  # every clip, none twice
+    assert sorted(ours) == sorted(theirs)
+    for name, value in theirs.items():
+        assert ours[name] == pytest.approx(value, rel=1e-5, abs=1e-5, nan_ok=True), name
+
+    predict = ["--data.init_args.predict_split=test"]
+    assert main(["predict", *tiny_test_args(one, cache, checkpoint, processes=1), *predict]) == 0
+    run_on_two_processes("predict", [*tiny_test_args(two, cache, checkpoint, processes=2), *predict])
+    ours, theirs = trajectories_of(two), trajectories_of(one)
+    assert sorted(ours) == sorted(theirs) and len(theirs) == 5  # both ranks' plans, each once
+    for key, record in theirs.items():
+        assert torch.allclose(torch.tensor(ours[key]["plan"]), torch.tensor(record["plan"]), atol=2e-4), key  # noise per key

@@ -11,8 +11,8 @@
 # (agent_categories), as ST-P3 / UniAD / VAD's rasterised check does; PlanningMetricsReport's
 # defaults already follow their footprint (anchor heading) and skip steps where the GT box
 # collides. Compare with the paper on the UniAD rows
-# (test/l2_uniad_*, test/collision_uniad_*). Run it on one device (several ranks: set
-# data.init_args.rank_split: batch).
+# (test/l2_uniad_*, test/collision_uniad_*). On several ranks every anchor is scored once too
+# (each rank reads its own scenes once; drivelaw.data.pipeline).
 data:
   init_args:
     future_poses: 6

@@ -5,7 +5,8 @@ conditioning frames against the ground truth (Table 1), with the sample count, t
 (:mod:`drivelaw.metrics.eval_sampler`) and each detector's preprocessing beside them. Both metrics
 are torchmetrics ``Metric`` objects with sum states, so a multi-process test scores the union of
 all ranks' clips (each rank generates for its padding rows too, which even the ranks' step counts,
-and scores only its real ones: :mod:`drivelaw.data.padding`); rank zero prints and writes
+and scores only its real ones: :mod:`drivelaw.data.padding`; the same for the windows after each
+scene's first, which the ranks share out and generate at test end); rank zero prints and writes
 ``<default_root_dir>/test_metrics.json`` (or ``output``, section ``video``).
 """
 
@@ -20,7 +21,7 @@ from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.callbacks.report_file import write_report
-from drivelaw.data.padding import batch_weight, real_values
+from drivelaw.data.padding import batch_weight, marked, real_values
 from drivelaw.diffusion.keyed_noise import keyed_generators
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 
@@ -72,6 +73,14 @@ def build_frechet_metrics(
             "evaluation never downloads weights)"
         )
     return metrics, skipped
+
+
+def any_rank(trainer, flag: bool) -> bool:
+    """Whether ``flag`` holds on any rank (a max all-reduce every rank calls at the same point)."""
+    if trainer.world_size == 1:
+        return flag
+    strategy = trainer.strategy
+    return bool(strategy.reduce(torch.tensor(float(flag), device=strategy.root_device), reduce_op="max") > 0)
 
 
 def needed_samples(metric) -> int:
@@ -155,6 +164,7 @@ class VideoMetricsReport(Callback):
             {**self.frechet, "clips": SumMetric(), "frames": SumMetric(), "loss": MeanMetric()}
         )
         self.extra_windows: list[tuple[str, int]] = []
+        self.template_windows: list[tuple[str, int]] = []
         self.shard_of: dict[str, str] = {}
         self.sampler_text = ""
         self.planned_windows: int | None = None
@@ -172,7 +182,7 @@ class VideoMetricsReport(Callback):
             reasons = "; ".join(f"{name.upper()} {why}" for name, why in sorted(self.skipped.items()))
             print(f"VideoMetricsReport: {reasons}. Reporting the test loss only.", flush=True)
         view, stream = self._view_and_stream(trainer)
-        self.extra_windows, self.shard_of, self.planned_windows = [], {}, None
+        self.extra_windows, self.template_windows, self.shard_of, self.planned_windows = [], [], {}, None
         if view is None:
             self.sampler_text = "sampler: the test dataloader's batches as they come (no video view to describe)"
             return
@@ -185,6 +195,7 @@ class VideoMetricsReport(Callback):
         # Window 0 of each scene is the val view's window (the test batches); this rank builds its share of the rest.
         later = [window for window in windows if window[1] > 0]
         self.extra_windows = later[trainer.global_rank :: trainer.world_size]
+        self.template_windows = later[:1]  # what a rank whose windows ran out generates from, unscored
         if trainer.is_global_zero:
             self.warn_if_too_few(len(windows), len(windows) * (view.num_frames - int(pl_module.hparams.history_frames)))
 
@@ -270,14 +281,22 @@ class VideoMetricsReport(Callback):
         from drivelaw.data.collate import collate_clips
         from drivelaw.metrics.eval_sampler import batched, window_examples
 
-        if not self.extra_windows:
+        if not self.template_windows:  # no window after a scene's first, on any rank
             return
         view, _ = self._view_and_stream(trainer)
         batch_size = getattr(trainer.datamodule, "batch_size", 1)
-        examples = window_examples(view, self.extra_windows, self.shard_of)
-        for items in batched(examples, batch_size):
-            batch = move_data_to_device(collate_clips(items), pl_module.device)
-            self.score(trainer, pl_module, batch)
+        batches = batched(window_examples(view, self.extra_windows, self.shard_of), batch_size)
+        last = None
+        while True:
+            items = next(batches, None)
+            if not any_rank(trainer, items is not None):
+                return
+            padding = items is None  # another rank still generates: so does this one (FSDP2), unscored
+            if padding:
+                items = last or list(window_examples(view, self.template_windows, self.shard_of))
+            batch = marked(collate_clips(items), padding) if trainer.world_size > 1 else collate_clips(items)
+            self.score(trainer, pl_module, move_data_to_device(batch, pl_module.device))
+            last = items
 
     # -- report ---------------------------------------------------------------------------------
 

@@ -152,6 +152,21 @@ def test_planning_report_scores_each_sample_with_its_batch_ego_box_else_its_own(
     assert default.compute()["collision_any_1s"] == 0.0
 
 
+def test_planning_report_scores_the_real_rows_of_a_padded_batch_only():
+    """Several ranks: padding rows (drivelaw.data.padding) run the forwards and count for nothing."""
+    plan = torch.zeros(2, 8, 3)
+    shapes = torch.from_numpy(np.stack([NAVSIM_EGO.as_array(), NUSCENES_EGO.as_array()]))  # row 0 collides, row 1 not
+    back = plan.clone()
+    back[..., 0] = -10.0
+    outputs = {"plan": plan, "variants": {"deranged_features": back}}
+    report = PlanningMetricsReport()
+    report.on_test_batch_end(None, None, outputs, {**stopped_scenes_with_an_agent_ahead(shapes), "padding": torch.tensor([False, True])}, 0)
+    report.on_test_batch_end(None, None, outputs, {**stopped_scenes_with_an_agent_ahead(shapes), "padding": torch.tensor([True, True])}, 1)
+    values = report.compute()
+    assert values["scenes"] == 1 and values["collision_any_1s"] == 1.0 and values["pdms_local/scenes"] == 1
+    assert report.compute_reliance()["deranged_features"]["collision_any_3s"]["n"] == 1
+
+
 def test_reliance_counts_collisions_as_the_collision_table_does():
     # The expert stood where the plan stands, its Pacifica inside the agent: a ground-truth collision,
     # which the table leaves out (exclude_gt_collisions). A variant plan 10 m back is clear of it.
@@ -322,6 +337,10 @@ def test_video_report_fvd_frames_takes_the_first_predicted_frames_for_fvd_only()
     callback.score(run, module, {"video": truth, "key": ["a", "b"]})
     assert callback.frechet["fvd"].seen == [((2, 3, 16, 8, 8), True), ((2, 3, 16, 8, 8), False)]
     assert callback.frechet["fid"].seen == [((2, 3, 20, 8, 8), True), ((2, 3, 20, 8, 8), False)]
+    padded = {"video": truth, "key": ["a", "b"], "padding": torch.tensor([False, True])}
+    callback.score(run, module, padded)  # the whole batch generates; the padding row is not scored
+    assert callback.frechet["fvd"].seen[2:] == [((1, 3, 16, 8, 8), True), ((1, 3, 16, 8, 8), False)]
+    assert int(callback.metrics["clips"].compute()) == 3
     callback.fvd_frames = 24
     with pytest.raises(ValueError, match="fvd_frames=24 but the model predicts 20 frames after its 9 conditioning"):
         callback.score(run, module, {"video": truth, "key": ["a", "b"]})

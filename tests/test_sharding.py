@@ -401,3 +401,15 @@ def test_a_fit_resumed_from_the_last_batch_of_an_epoch_trains_the_next_epochs_ba
         again = []
         fit(again, tmp_path / "again", ckpt=tmp_path / "resumed" / "epoch=1-step=6.ckpt")
         assert again == [step for step in whole if step[0] > 6]
+
+
+def test_padding_helpers_take_the_real_rows_and_refuse_a_mean_over_a_mixed_batch():
+    from drivelaw.data.padding import batch_weight, real_count, real_part
+
+    batch = {"key": ["a", "b", "c"], "x": torch.arange(3), "fps": 8.0, "map": [1, 2, 3], "padding": torch.tensor([False, True, False])}
+    real = real_part(batch)
+    assert real["key"] == ["a", "c"] and real["x"].tolist() == [0, 2] and real["map"] == [1, 3] and real["fps"] == 8.0
+    assert real_count(batch) == 2 and real_part({"key": ["a"]}) == {"key": ["a"]}
+    assert batch_weight({"key": ["a", "b"]}) == 2 and batch_weight({**batch, "padding": torch.ones(3, dtype=torch.bool)}) == 0
+    with pytest.raises(ValueError, match="2 real and 1 padding rows"):
+        batch_weight(batch)

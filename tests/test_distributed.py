@@ -344,7 +344,7 @@ def tiny_test_args(root: Path, cache: Path, checkpoint: Path, processes: int) ->
             f"--ckpt_path={checkpoint}", "--trainer.logger=false"]  # fmt: skip
 
 
-def test_metrics_of(root: Path) -> dict:
+def reported_metrics(root: Path) -> dict:
     (path,) = root.rglob("test_metrics.json")
     return json.loads(path.read_text())["planning"]["metrics"]
 
@@ -369,7 +369,7 @@ def test_ddp_test_and_predict_on_two_processes_take_every_test_clip_once_as_one_
     one, two = tmp_path / "one", tmp_path / "two"
     assert main(["test", *tiny_test_args(one, cache, checkpoint, processes=1)]) == 0
     run_on_two_processes("test", tiny_test_args(two, cache, checkpoint, processes=2))
-    ours, theirs = test_metrics_of(two), test_metrics_of(one)
+    ours, theirs = reported_metrics(two), reported_metrics(one)
     assert theirs["scenes"] == ours["scenes"] == 5  # every clip, none twice
     assert sorted(ours) == sorted(theirs)
     for name, value in theirs.items():

@@ -382,3 +382,25 @@ def test_ddp_test_and_predict_on_two_processes_take_every_test_clip_once_as_one_
     assert sorted(ours) == sorted(theirs) and len(theirs) == 5  # both ranks' plans, each once
     for key, record in theirs.items():
         assert torch.allclose(torch.tensor(ours[key]["plan"]), torch.tensor(record["plan"]), atol=2e-4), key  # noise per key
+
+
+def cached_keys(folder: Path) -> list[str]:
+    """The sample keys of every feature shard in ``folder`` (all ranks'), repeats kept."""
+    import tarfile
+
+    keys = []
+    for path in sorted(folder.glob("*-features-*.tar")):
+        with tarfile.open(path) as tar:
+            keys += [member.name.split(".", 1)[0] for member in tar if member.name.endswith(".features.npy")]
+    return keys
+
+
+def test_cache_features_on_two_processes_writes_every_test_clip_once(tmp_path, cache):
+    """Both ranks' shards together hold each of the 5 test clips once: the padding step's features are computed, not written."""
+    args = [arg for arg in tiny_test_args(tmp_path, cache, Path("none"), processes=2) if not arg.startswith("--ckpt_path")]
+    args += ["--config", str(CONFIGS / "ablations" / "video_mode_frozen.yaml"), "--out", str(tmp_path / "features"),
+             "--split", "test", "--dtype", "float32"]  # fmt: skip
+    run_on_two_processes("cache-features", args)
+    keys = cached_keys(tmp_path / "features")
+    assert len(keys) == len(set(keys)) == 5
+    assert {path.name.split("-")[2] for path in (tmp_path / "features").glob("*.tar")} == {"r0", "r1"}

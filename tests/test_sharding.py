@@ -12,6 +12,7 @@ from torch.utils.data import DataLoader
 from drivelaw.data.collate import collate_clips
 from drivelaw.data.datamodules import training_epoch
 from drivelaw.data.pipeline import ClipStream, EpochLoader
+from drivelaw.errors import ConfigError
 
 from helpers import write_clip_shards
 
@@ -196,7 +197,7 @@ def test_a_scored_pass_on_two_ranks_reads_every_sample_once_and_pads_the_short_r
 def test_a_scored_pass_refuses_a_rank_without_any_example(tmp_path):
     one_sample = write_clip_shards(tmp_path, shards=1, per_shard=1, num_frames=9)  # the second rank reads nothing
     results = evened_passes(one_sample, world_size=2, batch_size=2, workers=0)
-    assert all(isinstance(result, RuntimeError) for result in results)
+    assert all(isinstance(result, ConfigError) for result in results)  # the drivelaw command prints one line, exit 2
     assert "rank 1 of 2 has no example" in str(results[1]) and "another rank of 2" in str(results[0])
     assert "fewer ranks" in str(results[1]) and "more shards" in str(results[1])
 

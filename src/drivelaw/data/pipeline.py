@@ -63,6 +63,7 @@ from webdataset.tariterators import tarfile_samples
 from drivelaw.data.padding import copied, marked
 from drivelaw.data.shard_index import read_index, split_samples
 from drivelaw.data.skips import DATA_ERRORS, RESUMED_REASON, SkipCounter, SkipLedger
+from drivelaw.errors import ConfigError
 
 log = logging.getLogger("drivelaw.data")
 
@@ -578,7 +579,7 @@ class EpochLoader(DataLoader):
             if not self._any_rank(batch is not None):
                 return  # every rank is out: the pass ends on all of them at this step
             if last is None and self._any_rank(batch is None):
-                raise RuntimeError(self._no_batch_text(batch is None))
+                raise ConfigError(self._no_batch_text(batch is None))
             if batch is not None:
                 last = dict(marked(batch, padding=False))  # its entries as yielded: a step may add some (features)
                 yield batch

@@ -21,7 +21,7 @@ from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.callbacks.report_file import write_report
-from drivelaw.data.padding import batch_weight, marked, real_values
+from drivelaw.data.padding import any_rank, batch_weight, marked, real_values
 from drivelaw.diffusion.keyed_noise import keyed_generators
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 
@@ -73,14 +73,6 @@ def build_frechet_metrics(
             "evaluation never downloads weights)"
         )
     return metrics, skipped
-
-
-def any_rank(trainer, flag: bool) -> bool:
-    """Whether ``flag`` holds on any rank (a max all-reduce every rank calls at the same point)."""
-    if trainer.world_size == 1:
-        return flag
-    strategy = trainer.strategy
-    return bool(strategy.reduce(torch.tensor(float(flag), device=strategy.root_device), reduce_op="max") > 0)
 
 
 def needed_samples(metric) -> int:
@@ -289,7 +281,8 @@ class VideoMetricsReport(Callback):
         last = None
         while True:
             items = next(batches, None)
-            if not any_rank(trainer, items is not None):
+            more = items is not None
+            if not (any_rank(trainer.strategy, more) if trainer.world_size > 1 else more):
                 return
             padding = items is None  # another rank still generates: so does this one (FSDP2), unscored
             if padding:

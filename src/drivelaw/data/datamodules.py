@@ -19,6 +19,7 @@ import lightning as L
 import torch
 
 from drivelaw.data.collate import collate_clips
+from drivelaw.data.padding import any_rank
 from drivelaw.data.pipeline import RANK_SPLITS, ClipStream, EpochLoader, RankSplit, Transform, expand_shards
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
@@ -232,9 +233,8 @@ class ClipDataModule(L.LightningDataModule):
         )
 
     def _any_rank(self, flag: bool) -> bool:
-        """Whether ``flag`` holds on any rank (a max all-reduce: every rank calls it at the same step)."""
-        strategy = self.trainer.strategy
-        return bool(strategy.reduce(torch.tensor(float(flag), device=strategy.root_device), reduce_op="max") > 0)
+        """Whether ``flag`` holds on any rank (every rank calls it at the same step)."""
+        return any_rank(self.trainer.strategy, flag)
 
     def _epoch(self) -> int:
         return self.trainer.current_epoch if self.trainer else 0

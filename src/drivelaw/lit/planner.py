@@ -563,7 +563,6 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         """Plans ``(B, H, 3)`` with another sample's features (``order`` ``(B,)``: whose; default a
         derangement), zeroed features, zeroed ego status."""
         order = derangement(len(batch["key"]), features[0].device) if order is None else order
-
         return {
             "deranged_features": self.plan(batch, features=[f[order] for f in features]),
             "zero_features": self.plan(batch, features=self.blank_features(features)),

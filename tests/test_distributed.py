@@ -267,6 +267,22 @@ def test_stage3_fit_on_two_processes_matches_one_process(tmp_path, cache, single
         (folder,) = root.rglob("last.ckpt")
         planning = DriveLaW.from_checkpoint(folder).model.state_dict()
         assert all(torch.equal(planning[live], ours[average]) for average, live in pairs)
+        assert_two_process_test_scores_as_one(tmp_path, cache, folder, trainer)
+
+
+def assert_two_process_test_scores_as_one(tmp_path: Path, cache: Path, checkpoint: Path, trainer: str) -> None:
+    """``drivelaw test`` of ``checkpoint`` on 2 processes under ``trainer`` gives one process's metrics:
+    every clip once, the padding step run and not scored (:func:`tiny_test_args`)."""
+    from drivelaw.commands.main import main
+
+    one, two = tmp_path / "test-one", tmp_path / "test-two"
+    assert main(["test", *tiny_test_args(one, cache, checkpoint, processes=1)]) == 0
+    run_on_two_processes("test", tiny_test_args(two, cache, checkpoint, processes=2, trainer=trainer))
+    ours, theirs = reported_metrics(two), reported_metrics(one)
+    assert theirs["scenes"] == ours["scenes"] == 5  # every clip, none twice
+    assert sorted(ours) == sorted(theirs)
+    for name, value in theirs.items():
+        assert ours[name] == pytest.approx(value, rel=1e-5, abs=1e-5, nan_ok=True), name
 
 
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
@@ -333,13 +349,15 @@ def test_gradient_accumulation_trains_and_validates_as_the_whole_batch(tmp_path,
     assert all(torch.allclose(mine[key], yours[key], atol=2e-4) for key in floats)
 
 
-def tiny_test_args(root: Path, cache: Path, checkpoint: Path, processes: int) -> list[str]:
+def tiny_test_args(root: Path, cache: Path, checkpoint: Path, processes: int, trainer: str = "ddp.yaml") -> list[str]:
     """``drivelaw test`` of the tiny stage-3 planner at batch 2 on 5 test clips (shards of 2, 2 and 1):
     on 2 processes the ranks hold 3 and 2 clips, so one rank pads a step; equal batches would have
     scored 4 of the 5. Each rank reads its own shards (``rank_split: shard``)."""
     fit_args = [arg for arg in tiny_fit_args("stage3", root, cache, step_log=False)
                 if arg not in ("--trainer.devices=1", "--data.init_args.rank_split=batch")]  # fmt: skip
-    ranks = ["--config", str(CONFIGS / "trainer" / "ddp.yaml"), "--trainer.devices=2"] if processes > 1 else []
+    ranks = ["--config", str(CONFIGS / "trainer" / trainer), "--trainer.devices=2"] if processes > 1 else []
+    if processes > 1 and trainer == "fsdp.yaml":
+        ranks.append("--trainer.strategy.init_args.param_dtype=float32")  # exact comparison: no bf16 gather
     return [*fit_args, *ranks, "--data.init_args.batch_size=2", "--data.init_args.synthetic.test_scenes=5",
             f"--ckpt_path={checkpoint}", "--trainer.logger=false"]  # fmt: skip
 
@@ -367,13 +385,7 @@ def test_ddp_test_and_predict_on_two_processes_take_every_test_clip_once_as_one_
 
     (checkpoint,) = single_runs("stage3").rglob("last.ckpt")
     one, two = tmp_path / "one", tmp_path / "two"
-    assert main(["test", *tiny_test_args(one, cache, checkpoint, processes=1)]) == 0
-    run_on_two_processes("test", tiny_test_args(two, cache, checkpoint, processes=2))
-    ours, theirs = reported_metrics(two), reported_metrics(one)
-    assert theirs["scenes"] == ours["scenes"] == 5  # every clip, none twice
-    assert sorted(ours) == sorted(theirs)
-    for name, value in theirs.items():
-        assert ours[name] == pytest.approx(value, rel=1e-5, abs=1e-5, nan_ok=True), name
+    assert_two_process_test_scores_as_one(tmp_path, cache, checkpoint, "ddp.yaml")
 
     predict = ["--data.init_args.predict_split=test"]
     assert main(["predict", *tiny_test_args(one, cache, checkpoint, processes=1), *predict]) == 0

@@ -4,8 +4,10 @@
 conditioning frames against the ground truth (Table 1), with the sample count, the clip sampler
 (:mod:`drivelaw.metrics.eval_sampler`) and each detector's preprocessing beside them. Both metrics
 are torchmetrics ``Metric`` objects with sum states, so a multi-process test scores the union of
-all ranks' clips; rank zero prints and writes ``<default_root_dir>/test_metrics.json`` (or
-``output``, section ``video``).
+all ranks' clips (each rank generates for its padding rows too, which even the ranks' step counts,
+and scores only its real ones: :mod:`drivelaw.data.padding`; the same for the windows after each
+scene's first, which the ranks share out and generate at test end); rank zero prints and writes
+``<default_root_dir>/test_metrics.json`` (or ``output``, section ``video``).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.callbacks.report_file import write_report
+from drivelaw.data.padding import any_rank, batch_weight, marked, real_values
 from drivelaw.diffusion.keyed_noise import keyed_generators
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 
@@ -153,6 +156,7 @@ class VideoMetricsReport(Callback):
             {**self.frechet, "clips": SumMetric(), "frames": SumMetric(), "loss": MeanMetric()}
         )
         self.extra_windows: list[tuple[str, int]] = []
+        self.template_windows: list[tuple[str, int]] = []
         self.shard_of: dict[str, str] = {}
         self.sampler_text = ""
         self.planned_windows: int | None = None
@@ -170,7 +174,7 @@ class VideoMetricsReport(Callback):
             reasons = "; ".join(f"{name.upper()} {why}" for name, why in sorted(self.skipped.items()))
             print(f"VideoMetricsReport: {reasons}. Reporting the test loss only.", flush=True)
         view, stream = self._view_and_stream(trainer)
-        self.extra_windows, self.shard_of, self.planned_windows = [], {}, None
+        self.extra_windows, self.template_windows, self.shard_of, self.planned_windows = [], [], {}, None
         if view is None:
             self.sampler_text = "sampler: the test dataloader's batches as they come (no video view to describe)"
             return
@@ -183,6 +187,7 @@ class VideoMetricsReport(Callback):
         # Window 0 of each scene is the val view's window (the test batches); this rank builds its share of the rest.
         later = [window for window in windows if window[1] > 0]
         self.extra_windows = later[trainer.global_rank :: trainer.world_size]
+        self.template_windows = later[:1]  # what a rank whose windows ran out generates from, unscored
         if trainer.is_global_zero:
             self.warn_if_too_few(len(windows), len(windows) * (view.num_frames - int(pl_module.hparams.history_frames)))
 
@@ -225,19 +230,20 @@ class VideoMetricsReport(Callback):
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
-        if isinstance(loss, torch.Tensor):
-            self.metrics["loss"].update(loss.detach().float(), weight=len(batch["key"]))
+        if isinstance(loss, torch.Tensor) and batch_weight(batch):  # a batch of padding rows counts for nothing
+            self.metrics["loss"].update(loss.detach().float(), weight=batch_weight(batch))
         self.score(trainer, pl_module, batch)
 
     def score(self, trainer, pl_module, batch: dict) -> None:
-        """Generate from ``batch``'s conditioning frames and add the predicted frames to FVD / FID."""
+        """Generate from ``batch``'s conditioning frames and add the predicted frames of its real rows
+        to FVD / FID (every row generates: under FSDP2 every rank must run the same forwards)."""
         history = int(pl_module.hparams.history_frames)
         if "video" not in batch:
             if not self.reported_no_pixels:
                 rank_zero_info("VideoMetricsReport: batches hold no pixel video (latent shards?): FVD / FID need the clip shards")
                 self.reported_no_pixels = True
             return
-        truth = batch["video"]
+        (truth,) = real_values(batch, batch["video"])  # (R, 3, T, H, W): the real rows (drivelaw.data.padding)
         self.metrics["clips"].update(float(truth.shape[0]))
         self.metrics["frames"].update(float(truth.shape[0] * (truth.shape[2] - history)))
         if not self.frechet:
@@ -245,6 +251,9 @@ class VideoMetricsReport(Callback):
         generator = keyed_generators(batch["key"], f"video-report-{self.seed}")  # per clip: the same at any batch size or rank count
         with trainer.precision_plugin.forward_context():
             generated = pl_module.generate(batch, generator=generator)["video"]
+        (generated,) = real_values(batch, generated)
+        if not len(truth):
+            return
         length = min(generated.shape[2], truth.shape[2])
         real = truth[:, :, history:length].float()  # (B, 3, T - history, H, W)
         fake = generated[:, :, history:length].float().clamp(-1, 1)
@@ -264,14 +273,23 @@ class VideoMetricsReport(Callback):
         from drivelaw.data.collate import collate_clips
         from drivelaw.metrics.eval_sampler import batched, window_examples
 
-        if not self.extra_windows:
+        if not self.template_windows:  # no window after a scene's first, on any rank
             return
         view, _ = self._view_and_stream(trainer)
         batch_size = getattr(trainer.datamodule, "batch_size", 1)
-        examples = window_examples(view, self.extra_windows, self.shard_of)
-        for items in batched(examples, batch_size):
-            batch = move_data_to_device(collate_clips(items), pl_module.device)
-            self.score(trainer, pl_module, batch)
+        batches = batched(window_examples(view, self.extra_windows, self.shard_of), batch_size)
+        last = None
+        while True:
+            items = next(batches, None)
+            more = items is not None
+            if not (any_rank(trainer.strategy, more) if trainer.world_size > 1 else more):
+                return
+            padding = items is None  # another rank still generates: so does this one (FSDP2), unscored
+            if padding:
+                items = last or list(window_examples(view, self.template_windows, self.shard_of))
+            batch = marked(collate_clips(items), padding) if trainer.world_size > 1 else collate_clips(items)
+            self.score(trainer, pl_module, move_data_to_device(batch, pl_module.device))
+            last = items
 
     # -- report ---------------------------------------------------------------------------------
 

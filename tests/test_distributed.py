@@ -386,6 +386,9 @@ def test_ddp_test_and_predict_on_two_processes_take_every_test_clip_once_as_one_
     (checkpoint,) = single_runs("stage3").rglob("last.ckpt")
     one, two = tmp_path / "one", tmp_path / "two"
     assert_two_process_test_scores_as_one(tmp_path, cache, checkpoint, "ddp.yaml")
+    # Under FSDP2 too, from the same one-file checkpoint (without the frozen VAE and T5, which
+    # Lightning's FSDP2 loading asked the file for: KeyError).
+    assert_two_process_test_scores_as_one(tmp_path / "fsdp", cache, checkpoint, "fsdp.yaml")
 
     predict = ["--data.init_args.predict_split=test"]
     assert main(["predict", *tiny_test_args(one, cache, checkpoint, processes=1), *predict]) == 0

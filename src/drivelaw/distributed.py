@@ -48,6 +48,8 @@ from lightning.pytorch.strategies import ModelParallelStrategy
 from lightning.pytorch.utilities import rank_zero_only
 from torch import nn
 
+from drivelaw.errors import ConfigError
+
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
 
 FORWARD_METHODS = ("project_features",)
@@ -127,6 +129,30 @@ class FSDP2Strategy(ModelParallelStrategy):
         if self.global_rank == 0:
             replace_folder(partial, path)
         self.barrier()
+
+    def load_checkpoint(self, checkpoint_path, weights_only: bool | None = None) -> dict:
+        """Lightning's loading, with one-file checkpoints (one process's, an imported one, or
+        ``save_distributed_checkpoint: false``'s) held to the module's own state dict: Lightning's
+        FSDP2 loading asks the file for every parameter and buffer, and the frozen parts a module
+        keeps out of its state dict (``keep_out_of_state_dict``: the VAE, T5) are in no checkpoint.
+        Missing or extra keys of the state dict itself are still refused."""
+        path = Path(self.broadcast(str(checkpoint_path)))
+        module = self.lightning_module
+        if not path.is_file() or not module.strict_loading:
+            return super().load_checkpoint(path, weights_only)
+        saved = set(torch.load(path, mmap=True, map_location="cpu", weights_only=weights_only)["state_dict"])  # as Lightning reads it
+        wanted = set(module.state_dict())  # under FSDP2 its shards: only the names are read
+        missing, extra = sorted(wanted - saved), sorted(saved - wanted)
+        if missing or extra:
+            raise ConfigError(
+                f"checkpoint {path} does not fit this model: {len(missing)} of its weights missing ({missing[:3]}), "
+                f"{len(extra)} unknown ({extra[:3]}); was it written by another stage or preset?"
+            )
+        module.strict_loading = False  # the state dict's keys match: what Lightning would miss are the frozen parts
+        try:
+            return super().load_checkpoint(path, weights_only)
+        finally:
+            module.strict_loading = True
 
     def setup_environment(self) -> None:
         # Known only once the cluster environment is: every process of every node shards the model.

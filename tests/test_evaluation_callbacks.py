@@ -263,14 +263,20 @@ def test_video_report_says_when_n_is_too_small_for_the_gaussians(one_clip, tmp_p
 
 
 def test_video_report_epona_windows_give_an_fvd(one_clip, tmp_path, capsys):
-    callback = VideoMetricsReport(metrics=["fvd"], min_samples=2, sampler="epona", **RANDOM_DETECTORS)
-    trainer(tmp_path, [callback]).test(video_model(), datamodule=video_data(one_clip), verbose=False)
-    printed = capsys.readouterr().out
-    # 49 frames at 8 Hz hold two non-overlapping 17-frame windows (starts 0 and 17): the val view's and one more
-    assert "n = 2 windows from 1 scenes" in printed and "2 clips" in printed
-    report = json.loads((tmp_path / "test_metrics.json").read_text())["video"]
-    assert report["n_clips"] == 2 and report["fvd"] is not None and report["fvd"] >= 0
-    assert report["fid"] is None and "not requested" in report["fid_note"]
+    fvds = []
+    for uint8_frames in (False, True):  # the stage configs' uint8 frames: the windows too become floats on the device
+        torch.manual_seed(0)  # the same random I3D both times
+        callback = VideoMetricsReport(metrics=["fvd"], min_samples=2, sampler="epona", **RANDOM_DETECTORS)
+        run = trainer(tmp_path / str(uint8_frames), [callback])
+        run.test(video_model(), datamodule=video_data(one_clip, uint8_frames=uint8_frames), verbose=False)
+        printed = capsys.readouterr().out
+        # 49 frames at 8 Hz hold two non-overlapping 17-frame windows (starts 0 and 17): the val view's and one more
+        assert "n = 2 windows from 1 scenes" in printed and "2 clips" in printed
+        report = json.loads((tmp_path / str(uint8_frames) / "test_metrics.json").read_text())["video"]
+        assert report["n_clips"] == 2 and report["fvd"] is not None and report["fvd"] >= 0
+        assert report["fid"] is None and "not requested" in report["fid_note"]
+        fvds.append(report["fvd"])
+    assert fvds[1] == pytest.approx(fvds[0], rel=1e-4)  # the same pixels, the same noise per clip key
 
 
 # ---------------------------------------------------------------------------------------------

@@ -288,8 +288,16 @@ class VideoMetricsReport(Callback):
             if padding:
                 items = last or list(window_examples(view, self.template_windows, self.shard_of))
             batch = marked(collate_clips(items), padding) if trainer.world_size > 1 else collate_clips(items)
-            self.score(trainer, pl_module, move_data_to_device(batch, pl_module.device))
+            self.score(trainer, pl_module, self._transferred(trainer, move_data_to_device(batch, pl_module.device)))
             last = items
+
+    @staticmethod
+    def _transferred(trainer, batch: dict) -> dict:
+        """``batch`` as the test loop hands the model its own batches: after the data module's
+        ``on_after_batch_transfer`` (``uint8_frames: true``, the stage configs: uint8 frames become
+        [-1, 1] floats there; without it the windows reached the VAE and the detectors as 0-255)."""
+        datamodule = getattr(trainer, "datamodule", None)
+        return datamodule.on_after_batch_transfer(batch, 0) if datamodule is not None else batch
 
     # -- report ---------------------------------------------------------------------------------
 

@@ -354,10 +354,11 @@ def test_video_report_fvd_frames_takes_the_first_predicted_frames_for_fvd_only()
         VideoMetricsReport(metrics=[], fvd_frames=0)
 
 
-def test_fvd_logger_writes_mp4s_and_logs_a_video_table(shards, tmp_path, wandb_logger):
+@pytest.mark.parametrize("uint8_frames", [False, True])  # True: the stage configs' (the clips it reads itself become floats too)
+def test_fvd_logger_writes_mp4s_and_logs_a_video_table(shards, tmp_path, wandb_logger, uint8_frames):
     logger, logged = wandb_logger
     callback = FVDLogger(every_n_steps=1, num_clips=2, metrics=["fvd"], min_samples=2, **RANDOM_DETECTORS)
-    data = video_data(shards, train_shards=shards)
+    data = video_data(shards, train_shards=shards, uint8_frames=uint8_frames)
     trainer(tmp_path, [callback], logger=logger, max_steps=1, limit_val_batches=0, log_every_n_steps=1).fit(video_model(), datamodule=data)
     videos = sorted((tmp_path / "media" / "generations").rglob("*.mp4"))
     assert len(videos) == 2 and all(path.stat().st_size > 0 for path in videos)

@@ -28,8 +28,9 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import WandbLogger
-from lightning.pytorch.utilities import move_data_to_device, rank_zero_info
+from lightning.pytorch.utilities import rank_zero_info
 
+from drivelaw.callbacks.batches import on_device
 from drivelaw.callbacks.planning_report import plan_of
 from drivelaw.callbacks.planning_writer import draw_bev
 from drivelaw.callbacks.video_report import build_frechet_metrics, frechet_result
@@ -190,7 +191,7 @@ class FVDLogger(Callback):
         rows, clips, frames = [], 0, 0
         try:
             for index, cpu_batch in enumerate(subset):
-                batch = move_data_to_device(cpu_batch, pl_module.device)
+                batch = on_device(trainer, cpu_batch, pl_module.device)  # uint8 frames to floats, as the loop does
                 generator = torch.Generator(pl_module.device).manual_seed(self.seed + index)
                 with trainer.precision_plugin.forward_context():
                     generated = pl_module.generate(batch, steps=self.sampling_steps, generator=generator)["video"]

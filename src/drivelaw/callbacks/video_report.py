@@ -16,10 +16,11 @@ from typing import Literal
 
 import torch
 from lightning.pytorch.callbacks import Callback
-from lightning.pytorch.utilities import move_data_to_device, rank_zero_info
+from lightning.pytorch.utilities import rank_zero_info
 from torch import nn
 from torchmetrics import MeanMetric, SumMetric
 
+from drivelaw.callbacks.batches import on_device
 from drivelaw.callbacks.report_file import write_report
 from drivelaw.data.padding import any_rank, batch_weight, marked, real_values
 from drivelaw.diffusion.keyed_noise import keyed_generators
@@ -288,16 +289,8 @@ class VideoMetricsReport(Callback):
             if padding:
                 items = last or list(window_examples(view, self.template_windows, self.shard_of))
             batch = marked(collate_clips(items), padding) if trainer.world_size > 1 else collate_clips(items)
-            self.score(trainer, pl_module, self._transferred(trainer, move_data_to_device(batch, pl_module.device)))
+            self.score(trainer, pl_module, on_device(trainer, batch, pl_module.device))
             last = items
-
-    @staticmethod
-    def _transferred(trainer, batch: dict) -> dict:
-        """``batch`` as the test loop hands the model its own batches: after the data module's
-        ``on_after_batch_transfer`` (``uint8_frames: true``, the stage configs: uint8 frames become
-        [-1, 1] floats there; without it the windows reached the VAE and the detectors as 0-255)."""
-        datamodule = getattr(trainer, "datamodule", None)
-        return datamodule.on_after_batch_transfer(batch, 0) if datamodule is not None else batch
 
     # -- report ---------------------------------------------------------------------------------
 

@@ -140,7 +140,7 @@ class FSDP2Strategy(ModelParallelStrategy):
         module = self.lightning_module
         if not path.is_file() or not module.strict_loading:
             return super().load_checkpoint(path, weights_only)
-        saved = set(torch.load(path, mmap=True, map_location="cpu", weights_only=weights_only)["state_dict"])  # as Lightning reads it
+        saved = set(torch.load(path, mmap=True, map_location="cpu", weights_only=True)["state_dict"])  # its keys only
         wanted = set(module.state_dict())  # under FSDP2 its shards: only the names are read
         missing, extra = sorted(wanted - saved), sorted(saved - wanted)
         if missing or extra:

@@ -285,6 +285,21 @@ def assert_two_process_test_scores_as_one(tmp_path: Path, cache: Path, checkpoin
         assert ours[name] == pytest.approx(value, rel=1e-5, abs=1e-5, nan_ok=True), name
 
 
+def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cache):
+    """``save_distributed_checkpoint: false`` gathers each checkpoint into one file, without the
+    frozen VAE and T5; Lightning's FSDP2 loading asked that file for them (KeyError), so such a run
+    could not resume (FSDP2Strategy.load_checkpoint)."""
+    root = tmp_path / "one-file"
+    args = [arg for arg in tiny_fit_args("stage3", root, cache, "fsdp.yaml", step_log=False) if not arg.startswith("--trainer.max_steps")]
+    args += ["--trainer.strategy.init_args.save_distributed_checkpoint=false", "--trainer.val_check_interval=2"]
+    fit([*args, "--trainer.max_steps=2"], torchrun=True)
+    (checkpoint,) = root.rglob("last.ckpt")
+    assert checkpoint.is_file()
+    fit([*args, "--trainer.max_steps=3", f"--ckpt_path={checkpoint}"], torchrun=True)
+    resumed = max(root.rglob("last.ckpt"), key=lambda path: path.stat().st_mtime)  # the resumed run's own folder
+    assert resumed != checkpoint and torch.load(resumed, map_location="cpu", weights_only=True)["global_step"] == 3
+
+
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     """Stage 0 under FSDP2: encoder and decoder sharded (rank 1 builds them on the meta device), the
     decoder's 0-d parameter whole on each rank, the GAN's discriminator on from step 1 (its optimizer

@@ -285,10 +285,11 @@ def assert_two_process_test_scores_as_one(tmp_path: Path, cache: Path, checkpoin
         assert ours[name] == pytest.approx(value, rel=1e-5, abs=1e-5, nan_ok=True), name
 
 
-def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cache):
+def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cache, single_runs):
     """``save_distributed_checkpoint: false`` gathers each checkpoint into one file, without the
     frozen VAE and T5; Lightning's FSDP2 loading asked that file for them (KeyError), so such a run
-    could not resume (FSDP2Strategy.load_checkpoint)."""
+    could not resume (FSDP2Strategy.load_checkpoint). A one-process run's file, whose optimizer state
+    numbers the parameters otherwise, is refused for a resume in one line."""
     root = tmp_path / "one-file"
     args = [arg for arg in tiny_fit_args("stage3", root, cache, "fsdp.yaml", step_log=False) if not arg.startswith("--trainer.max_steps")]
     args += ["--trainer.strategy.init_args.save_distributed_checkpoint=false", "--trainer.val_check_interval=2"]
@@ -298,6 +299,11 @@ def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cac
     fit([*args, "--trainer.max_steps=3", f"--ckpt_path={checkpoint}"], torchrun=True)
     resumed = max(root.rglob("last.ckpt"), key=lambda path: path.stat().st_mtime)  # the resumed run's own folder
     assert resumed != checkpoint and torch.load(resumed, map_location="cpu", weights_only=True)["global_step"] == 3
+
+    (one_process,) = single_runs("stage3").rglob("last.ckpt")
+    command = drivelaw_command("fit", *args, "--trainer.max_steps=5", f"--ckpt_path={one_process}", processes=2)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=subprocess_env())
+    assert done.returncode != 0 and "was written by one process or DDP, and its optimizer state does not fit FSDP2's" in done.stderr
 
 
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):

@@ -83,6 +83,11 @@ class ParallelConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r}; choose one of {sorted(DTYPES)}")
 
 
+FSDP2_OPTIMIZER_LAYOUT = "drivelaw_fsdp2_optimizer_layout"
+"""The mark of a one-file checkpoint an FSDP2 run wrote: its optimizer state numbers the parameters
+as Lightning's FSDP2 loading expects (a one-process run's numbers only the trained ones)."""
+
+
 class FSDP2Strategy(ModelParallelStrategy):
     """``ModelParallelStrategy`` for FSDP2 only: all ranks in one data-parallel dimension.
 
@@ -115,8 +120,8 @@ class FSDP2Strategy(ModelParallelStrategy):
         """A sharded checkpoint is written whole into a hidden sibling folder first, then put in
         place (:func:`~drivelaw.checkpoint_files.replace_folder`): Lightning writes the shards over
         the old folder's, so a kill while saving would leave a mix of two checkpoints."""
-        if not self._save_distributed_checkpoint:
-            return super().save_checkpoint(checkpoint, filepath, storage_options)
+        if not self._save_distributed_checkpoint:  # one file, its optimizer state in FSDP2's layout: say so
+            return super().save_checkpoint({**checkpoint, FSDP2_OPTIMIZER_LAYOUT: True}, filepath, storage_options)
         from drivelaw.checkpoint_files import replace_folder
 
         path = Path(self.broadcast(str(filepath)))
@@ -135,12 +140,19 @@ class FSDP2Strategy(ModelParallelStrategy):
         ``save_distributed_checkpoint: false``'s) held to the module's own state dict: Lightning's
         FSDP2 loading asks the file for every parameter and buffer, and the frozen parts a module
         keeps out of its state dict (``keep_out_of_state_dict``: the VAE, T5) are in no checkpoint.
-        Missing or extra keys of the state dict itself are still refused."""
+        Missing or extra keys of the state dict itself are still refused, and so is resuming from the
+        optimizer state of a file that an FSDP2 run did not write (its parameter numbering differs)."""
         path = Path(self.broadcast(str(checkpoint_path)))
         module = self.lightning_module
         if not path.is_file() or not module.strict_loading:
             return super().load_checkpoint(path, weights_only)
-        saved = set(torch.load(path, mmap=True, map_location="cpu", weights_only=True)["state_dict"])  # its keys only
+        checkpoint = torch.load(path, mmap=True, map_location="cpu", weights_only=True)
+        if self.optimizers and checkpoint.get("optimizer_states") and not checkpoint.get(FSDP2_OPTIMIZER_LAYOUT):
+            raise ConfigError(
+                f"checkpoint {path} was written by one process or DDP, and its optimizer state does not fit FSDP2's: resume "
+                "it without configs/trainer/fsdp.yaml (one process or configs/trainer/ddp.yaml); test and predict take it under FSDP2"
+            )
+        saved = set(checkpoint["state_dict"])
         wanted = set(module.state_dict())  # under FSDP2 its shards: only the names are read
         missing, extra = sorted(wanted - saved), sorted(saved - wanted)
         if missing or extra:

@@ -1,7 +1,7 @@
 """Training-time media loggers: generated clips with FVD / FID, and BEV trajectory plots.
 
 - :class:`FVDLogger` (stages 1-2): every ``every_n_steps`` training steps (or ``every_n_epochs``
-  epochs) it generates the first ``num_clips`` val clips with a fixed generator seed, computes FVD
+  epochs) it generates the first ``num_clips`` val clips with fixed noise per clip, computes FVD
   and per-frame FID of the generated frames when detector weights are given, logs the numbers and
   writes ``ground truth | generated`` mp4 files (``encode_mp4``; no moviepy) that go to W&B as a
   table of ``wandb.Video``.
@@ -37,6 +37,7 @@ from drivelaw.callbacks.video_report import build_frechet_metrics, frechet_resul
 from drivelaw.callbacks.video_writer import side_by_side, to_uint8_frames
 from drivelaw.data.padding import real_part, real_values
 from drivelaw.data.video_codec import encode_mp4
+from drivelaw.diffusion.keyed_noise import keyed_generators
 from drivelaw.distributed import is_sharded
 
 
@@ -108,7 +109,8 @@ class FVDLogger(Callback):
             every_n_steps: Log after every this many training steps (null: by epochs only).
             every_n_epochs: Log after every this many training epochs (null: by steps only).
             num_clips: The first this many val clips (the deterministic val view) are generated.
-            seed: Generator seed: batch ``i`` of the subset uses ``seed + i`` every time.
+            seed: Seed of the generation noise: each clip draws from its own generator, seeded by
+                ``seed`` and its key (the same noise at every generation and any batch size).
             i3d_weights: Local FVD detector weights (null: no FVD, media only).
             inception_weights: Local FID InceptionV3 weights (null: no FID).
             fvd_detector: ``inception_i3d`` or ``torchscript``.
@@ -190,9 +192,9 @@ class FVDLogger(Callback):
         pl_module.eval()
         rows, clips, frames = [], 0, 0
         try:
-            for index, cpu_batch in enumerate(subset):
+            for cpu_batch in subset:
                 batch = on_device(trainer, cpu_batch, pl_module.device)  # uint8 frames to floats, as the loop does
-                generator = torch.Generator(pl_module.device).manual_seed(self.seed + index)
+                generator = keyed_generators(batch["key"], f"fvd-logger-{self.seed}")  # per clip, as VideoMetricsReport
                 with trainer.precision_plugin.forward_context():
                     generated = pl_module.generate(batch, steps=self.sampling_steps, generator=generator)["video"]
                 if not trainer.is_global_zero:

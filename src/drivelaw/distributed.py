@@ -83,6 +83,12 @@ class ParallelConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r}; choose one of {sorted(DTYPES)}")
 
 
+def any_rank(strategy, flag: bool) -> bool:
+    """Whether ``flag`` holds on any rank of a Lightning ``strategy`` (a max all-reduce: every rank
+    calls it at the same point)."""
+    return bool(strategy.reduce(torch.tensor(float(flag), device=strategy.root_device), reduce_op="max") > 0)
+
+
 FSDP2_OPTIMIZER_LAYOUT = "drivelaw_fsdp2_optimizer_layout"
 """The mark of a one-file checkpoint an FSDP2 run wrote: its optimizer state numbers the parameters
 as Lightning's FSDP2 loading expects (a one-process run's numbers only the trained ones)."""
@@ -153,6 +159,7 @@ class FSDP2Strategy(ModelParallelStrategy):
                 "it without configs/trainer/fsdp.yaml (one process or configs/trainer/ddp.yaml); test and predict take it under FSDP2"
             )
         saved = set(checkpoint["state_dict"])
+        del checkpoint  # its keys are all this needs; Lightning reads the file itself
         wanted = set(module.state_dict())  # under FSDP2 its shards: only the names are read
         missing, extra = sorted(wanted - saved), sorted(saved - wanted)
         if missing or extra:

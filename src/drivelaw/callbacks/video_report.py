@@ -22,8 +22,9 @@ from torchmetrics import MeanMetric, SumMetric
 
 from drivelaw.callbacks.batches import on_device
 from drivelaw.callbacks.report_file import write_report
-from drivelaw.data.padding import any_rank, batch_weight, marked, real_values
+from drivelaw.data.padding import batch_weight, marked, real_values
 from drivelaw.diffusion.keyed_noise import keyed_generators
+from drivelaw.distributed import any_rank
 from drivelaw.metrics.frechet import NotEnoughSamplesError
 
 

@@ -19,7 +19,6 @@ import lightning as L
 import torch
 
 from drivelaw.data.collate import collate_clips
-from drivelaw.data.padding import any_rank
 from drivelaw.data.pipeline import RANK_SPLITS, ClipStream, EpochLoader, RankSplit, Transform, expand_shards
 from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
@@ -28,6 +27,7 @@ from drivelaw.data.synth.events import EventMix
 from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
 from drivelaw.data.worker_batches import WorkerCollate
+from drivelaw.distributed import any_rank
 
 log = logging.getLogger(__name__)
 

@@ -102,9 +102,3 @@ def copied(value):
     if isinstance(value, (list, tuple)):
         return type(value)(copied(item) for item in value)
     return value
-
-
-def any_rank(strategy, flag: bool) -> bool:
-    """Whether ``flag`` holds on any rank of a Lightning ``strategy`` (a max all-reduce: every rank
-    calls it at the same point)."""
-    return bool(strategy.reduce(torch.tensor(float(flag), device=strategy.root_device), reduce_op="max") > 0)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from lightning.pytorch.utilities import rank_zero_warn
 
+from drivelaw.distributed import any_rank
 from drivelaw.errors import ConfigError
 
 
@@ -40,7 +41,7 @@ class NonFiniteLossGuard:
         bad = ~torch.isfinite(loss.detach()).all()
         trainer = self._trainer  # None when a test or a script calls training_step directly
         if trainer is not None and trainer.world_size > 1:
-            bad = trainer.strategy.reduce(bad.float(), reduce_op="max") > 0
+            bad = any_rank(trainer.strategy, bool(bad))
         if not bool(bad):
             self._nonfinite_in_a_row = 0
             return loss

@@ -288,8 +288,12 @@ def assert_two_process_test_scores_as_one(tmp_path: Path, cache: Path, checkpoin
 def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cache, single_runs):
     """``save_distributed_checkpoint: false`` gathers each checkpoint into one file, without the
     frozen VAE and T5; Lightning's FSDP2 loading asked that file for them (KeyError), so such a run
-    could not resume (FSDP2Strategy.load_checkpoint). A one-process run's file, whose optimizer state
-    numbers the parameters otherwise, is refused for a resume in one line."""
+    could not resume (FSDP2Strategy.load_checkpoint); the file resumes on one process too. A
+    one-process run's file, whose optimizer state numbers the parameters by the optimizer's order (it
+    stopped Lightning's FSDP2 loading with a size mismatch), resumes under FSDP2 and trains on as one
+    process does."""
+    from drivelaw.commands.main import main
+
     root = tmp_path / "one-file"
     args = [arg for arg in tiny_fit_args("stage3", root, cache, "fsdp.yaml", step_log=False) if not arg.startswith("--trainer.max_steps")]
     args += ["--trainer.strategy.init_args.save_distributed_checkpoint=false", "--trainer.val_check_interval=2"]
@@ -299,11 +303,34 @@ def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cac
     fit([*args, "--trainer.max_steps=3", f"--ckpt_path={checkpoint}"], torchrun=True)
     resumed = max(root.rglob("last.ckpt"), key=lambda path: path.stat().st_mtime)  # the resumed run's own folder
     assert resumed != checkpoint and torch.load(resumed, map_location="cpu", weights_only=True)["global_step"] == 3
+    # The same file resumed on one process trains step 3 as the FSDP2 resume did.
+    single = [*tiny_fit_args("stage3", tmp_path / "from-fsdp-single", cache, step_log=False), "--trainer.val_check_interval=2"]
+    assert main(["fit", *single, "--trainer.max_steps=3", f"--ckpt_path={checkpoint}"]) == 0
+    assert_trained_on_alike(resumed, tmp_path / "from-fsdp-single", step=3)
 
+    # The one-process reference's step-4 checkpoint, resumed to step 5 under FSDP2 and on one process.
     (one_process,) = single_runs("stage3").rglob("last.ckpt")
-    command = drivelaw_command("fit", *args, "--trainer.max_steps=5", f"--ckpt_path={one_process}", processes=2)
-    done = subprocess.run(command, capture_output=True, text=True, timeout=240, env=subprocess_env())
-    assert done.returncode != 0 and "was written by one process or DDP, and its optimizer state does not fit FSDP2's" in done.stderr
+    sharded_root, single_root = tmp_path / "from-one-process-fsdp", tmp_path / "from-one-process-single"
+    sharded_args = [arg for arg in args if not arg.startswith("--trainer.default_root_dir")]
+    fit([*sharded_args, f"--trainer.default_root_dir={sharded_root}", "--trainer.max_steps=5", f"--ckpt_path={one_process}"], torchrun=True)
+    single = [*tiny_fit_args("stage3", single_root, cache, step_log=False), "--trainer.val_check_interval=2"]
+    assert main(["fit", *single, "--trainer.max_steps=5", f"--ckpt_path={one_process}"]) == 0
+    (sharded_file,) = sharded_root.rglob("last.ckpt")
+    assert_trained_on_alike(sharded_file, single_root, step=5)
+
+
+def assert_trained_on_alike(checkpoint: Path, single_root: Path, step: int) -> None:
+    """``checkpoint`` (one file) and ``single_root``'s last.ckpt, both resumed from one checkpoint and
+    trained to ``step``: Adam's moments went on from the resumed step (a fresh optimizer state would
+    count 1 step and move each weight by ~lr), and the weights are equal (measured within 2e-7;
+    from a fresh state 1.8e-3 apart)."""
+    (single_file,) = single_root.rglob("last.ckpt")
+    ours, alone = (torch.load(path, map_location="cpu", weights_only=True) for path in (checkpoint, single_file))
+    assert ours["global_step"] == alone["global_step"] == step
+    for state in (ours, alone):
+        assert {int(values["step"]) for optimizer in state["optimizer_states"] for values in optimizer["state"].values()} == {step}
+    weights = [key for key, value in alone["state_dict"].items() if value.is_floating_point()]
+    assert weights and all(torch.allclose(ours["state_dict"][key], alone["state_dict"][key], atol=1e-5) for key in weights)
 
 
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):

@@ -91,7 +91,41 @@ def any_rank(strategy, flag: bool) -> bool:
 
 FSDP2_OPTIMIZER_LAYOUT = "drivelaw_fsdp2_optimizer_layout"
 """The mark of a one-file checkpoint an FSDP2 run wrote: its optimizer state numbers the parameters
-as Lightning's FSDP2 loading expects (a one-process run's numbers only the trained ones)."""
+as Lightning's FSDP2 loading expects, by the module's parameter order (a one-process or DDP run's
+``Optimizer.state_dict()`` numbers them by the optimizer's own order, the trained ones only)."""
+
+
+def optimizer_state_by_name(state: dict, optimizer: torch.optim.Optimizer, model: torch.nn.Module) -> dict:
+    """``state``, an ``Optimizer.state_dict()`` written by one process or DDP (parameters numbered 0,
+    1, ... in ``optimizer``'s order over its param groups), keyed by parameter name instead, as
+    ``set_optimizer_state_dict(..., full_state_dict=True)`` takes it. The names, in that order, are
+    torch's own (``get_optimizer_state_dict``: wrapper prefixes such as activation checkpointing's
+    removed). Raises ConfigError when the groups or the state's shapes do not fit ``optimizer``'s."""
+    from torch.distributed.checkpoint.state_dict import get_optimizer_state_dict
+
+    groups = get_optimizer_state_dict(model, optimizer)["param_groups"]  # this optimizer's groups, by name
+    sizes, saved_sizes = [len(g["params"]) for g in groups], [len(g["params"]) for g in state["param_groups"]]
+    if sizes != saved_sizes:
+        raise ConfigError(
+            f"the checkpoint's optimizer holds param groups of {saved_sizes} parameters, this run's {sizes}: "
+            "was it written by another stage or with other parameters trained?"
+        )
+    name, shape = {}, {}
+    for saved, group, live in zip(state["param_groups"], groups, optimizer.param_groups):
+        for index, fqn, parameter in zip(saved["params"], group["params"], live["params"]):
+            name[index], shape[fqn] = fqn, tuple(parameter.shape)  # a DTensor's shape is the whole parameter's
+    by_name = {}
+    for index, values in state["state"].items():
+        fqn = name[index]
+        for key, value in values.items():
+            if isinstance(value, torch.Tensor) and value.ndim and tuple(value.shape) != shape[fqn]:
+                raise ConfigError(
+                    f"the checkpoint's optimizer state {key!r} of {fqn} has shape {tuple(value.shape)}, the "
+                    f"parameter {shape[fqn]}: was it written by another preset?"
+                )
+        by_name[fqn] = values
+    saved_groups = [{**g, "params": [name[index] for index in g["params"]]} for g in state["param_groups"]]
+    return {"state": by_name, "param_groups": saved_groups}
 
 
 class FSDP2Strategy(ModelParallelStrategy):
@@ -146,18 +180,15 @@ class FSDP2Strategy(ModelParallelStrategy):
         ``save_distributed_checkpoint: false``'s) held to the module's own state dict: Lightning's
         FSDP2 loading asks the file for every parameter and buffer, and the frozen parts a module
         keeps out of its state dict (``keep_out_of_state_dict``: the VAE, T5) are in no checkpoint.
-        Missing or extra keys of the state dict itself are still refused, and so is resuming from the
-        optimizer state of a file that an FSDP2 run did not write (its parameter numbering differs)."""
+        Missing or extra keys of the state dict itself are still refused. A resume from the optimizer
+        state of a file that an FSDP2 run did not write (one process's, DDP's: numbered by the
+        optimizer's order, not the module's) reads it by parameter name (:func:`optimizer_state_by_name`)."""
         path = Path(self.broadcast(str(checkpoint_path)))
         module = self.lightning_module
         if not path.is_file() or not module.strict_loading:
             return super().load_checkpoint(path, weights_only)
         checkpoint = torch.load(path, mmap=True, map_location="cpu", weights_only=True)
-        if self.optimizers and checkpoint.get("optimizer_states") and not checkpoint.get(FSDP2_OPTIMIZER_LAYOUT):
-            raise ConfigError(
-                f"checkpoint {path} was written by one process or DDP, and its optimizer state does not fit FSDP2's: resume "
-                "it without configs/trainer/fsdp.yaml (one process or configs/trainer/ddp.yaml); test and predict take it under FSDP2"
-            )
+        foreign_optimizer = bool(self.optimizers and checkpoint.get("optimizer_states")) and not checkpoint.get(FSDP2_OPTIMIZER_LAYOUT)
         saved = set(checkpoint["state_dict"])
         del checkpoint  # its keys are all this needs; Lightning reads the file itself
         wanted = set(module.state_dict())  # under FSDP2 its shards: only the names are read
@@ -167,11 +198,31 @@ class FSDP2Strategy(ModelParallelStrategy):
                 f"checkpoint {path} does not fit this model: {len(missing)} of its weights missing ({missing[:3]}), "
                 f"{len(extra)} unknown ({extra[:3]}); was it written by another stage or preset?"
             )
+        # Lightning would read a one-process optimizer state's numbers as the module's parameter order:
+        # such a state is loaded here instead, by name, after Lightning has loaded the rest.
+        optimizers = self.optimizers
         module.strict_loading = False  # the state dict's keys match: what Lightning would miss are the frozen parts
+        if foreign_optimizer:
+            self.optimizers = []
         try:
-            return super().load_checkpoint(path, weights_only)
+            checkpoint = super().load_checkpoint(path, weights_only)
         finally:
             module.strict_loading = True
+            self.optimizers = optimizers
+        if foreign_optimizer:
+            self._load_foreign_optimizer_states(checkpoint["optimizer_states"])
+        return checkpoint
+
+    def _load_foreign_optimizer_states(self, states: list[dict]) -> None:
+        """Load one process's (or DDP's) optimizer ``states``, one per optimizer, into the sharded ones."""
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+        if len(states) != len(self.optimizers):
+            raise ConfigError(f"the checkpoint holds {len(states)} optimizer states, this run has {len(self.optimizers)} optimizers")
+        options = StateDictOptions(full_state_dict=True, broadcast_from_rank0=True)
+        for optimizer, state in zip(self.optimizers, states):
+            by_name = optimizer_state_by_name(state, optimizer, self.model)
+            set_optimizer_state_dict(self.model, optimizer, optim_state_dict=by_name, options=options)
 
     def setup_environment(self) -> None:
         # Known only once the cluster environment is: every process of every node shards the model.

@@ -6,6 +6,8 @@
 # values below are drivelaw's choice (the paper gives none for this stage).
 # Use the result in any stage: drivelaw export --ckpt CKPT --out DIR, then model.init_args.vae=DIR/vae.
 # Outputs go to <default_root_dir>/stage0. CPU try-out: add --config configs/tiny.yaml.
+# Several GPUs: configs/trainer/fsdp.yaml, or configs/trainer/ddp.yaml with
+# --trainer.strategy.init_args.find_unused_parameters=true (the GAN's second backward pass).
 seed_everything: 0
 stage: stage0
 trainer:

@@ -355,6 +355,33 @@ def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     assert vae.decoder.timestep_scale_multiplier.dim() == 0 and vae.latents_std.gt(0).all()
 
 
+def stage0_gan_args(root: Path, cache: Path) -> list[str]:
+    """A 3-step tiny stage-0 fit on 2 processes at batch 1 under ``configs/trainer/ddp.yaml``, its GAN on from step 0."""
+    return ["--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+            "--config", str(CONFIGS / "trainer" / "ddp.yaml"), "--trainer.devices=2", "--trainer.accelerator=cpu",
+            "--trainer.precision=32-true", "--trainer.max_steps=3", "--model.init_args.gan_start_step=0",
+            "--trainer.limit_val_batches=0", "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
+            *[arg for arg in tiny_clip_overrides() if "sampling_steps" not in arg],
+            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}"]  # fmt: skip
+
+
+def test_ddp_stage0_gan_is_refused_without_find_unused_parameters_and_keeps_the_ranks_equal_with_it(tmp_path, cache):
+    """The discriminator steps on a second backward pass a batch, which reaches its parameters only.
+    Under ddp.yaml as shipped (``find_unused_parameters: false``) DDP stopped at the step after the GAN
+    came on (step 5001 of stage0_vae.yaml) with "parameters that were not used"; the run is now
+    refused before its first step. With the flag on, both ranks keep equal VAEs and discriminators
+    (their batches differ, so unsynchronized gradients would part them)."""
+    args = stage0_gan_args(tmp_path / "stage0", cache)
+    done = subprocess.run(drivelaw_command("fit", *args, processes=2), capture_output=True, text=True, timeout=240, env=subprocess_env())
+    assert done.returncode != 0 and "under DDP needs find_unused_parameters" in done.stderr
+    assert not list((tmp_path / "stage0").rglob("*.ckpt"))
+    digest = tmp_path / "digest"
+    fit([*args, "--trainer.strategy.init_args.find_unused_parameters=true",
+         "--trainer.callbacks+=rank_digest.ParameterDigest", f"--trainer.callbacks.path={digest}"], torchrun=True)  # fmt: skip
+    ranks = [json.loads(Path(f"{digest}.{rank}.json").read_text()) for rank in (0, 1)]
+    assert ranks[0]["discriminator"] and ranks[0] == ranks[1]
+
+
 def validation_metrics(root: Path) -> dict[int, dict[str, float]]:
     """Per validation (by step): its ``val/`` metrics."""
     return {r["step"]: r["metrics"] for r in map(json.loads, (root / "val.jsonl").read_text().splitlines())}

@@ -34,7 +34,8 @@ Validation and test report ``psnr`` (dB, clean decode of the posterior mean, ove
 the clip) and ``detail_psnr`` (the same over the high-contrast pixels only: objects and edges);
 ``drivelaw predict`` returns input | reconstruction pairs for ``VideoPredictionWriter``.
 Optimization is manual (two optimizers when the GAN is on), so gradient clipping is this module's
-``gradient_clip`` and not the trainer's ``gradient_clip_val``.
+``gradient_clip`` and not the trainer's ``gradient_clip_val``. Under DDP the GAN needs
+``find_unused_parameters: true``: the discriminator's backward pass reaches its own parameters only.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from torch.nn.parallel import DistributedDataParallel
 
 from drivelaw.data.padding import batch_weight
 from drivelaw.distributed import (
@@ -51,6 +53,7 @@ from drivelaw.distributed import (
     parallelize_for_trainer,
     sharded_init_device,
 )
+from drivelaw.errors import ConfigError
 from drivelaw.lit.lr_schedules import scheduler_config
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.vae_cache import resolve_vae
@@ -327,6 +330,20 @@ class VideoAutoencoder(NonFiniteLossGuard, L.LightningModule):
         parallelize_for_trainer(self._trainer, vae_fsdp_units(self.vae), whole=self.vae)  # with the latent statistics
         if self.discriminator is not None:
             parallelize_for_trainer(self._trainer, [(self.discriminator, [])])
+
+    def on_fit_start(self) -> None:
+        """Refuse, before the first step, a GAN under DDP that would stop once the GAN is on: the
+        discriminator's step is a second backward pass a batch that reaches only its parameters, and
+        Lightning readies DDP for each manual backward expecting every parameter's gradient unless
+        DDP finds the unused ones (``Expected to have finished reduction`` at the next step)."""
+        ddp = self.trainer.strategy.model
+        if self.discriminator is not None and isinstance(ddp, DistributedDataParallel) and not ddp.find_unused_parameters:
+            raise ConfigError(
+                f"gan_weight={self.hparams.gan_weight} under DDP needs find_unused_parameters (the discriminator's backward "
+                f"pass reaches its own parameters only; without it the run stops at the step after gan_start_step="
+                f"{self.hparams.gan_start_step}): add --trainer.strategy.init_args.find_unused_parameters=true after "
+                "configs/trainer/ddp.yaml, or use configs/trainer/fsdp.yaml"
+            )
 
     def on_after_backward(self) -> None:
         # Under FSDP2 the decoder's 0-d parameters stay whole on every rank: average their gradients.

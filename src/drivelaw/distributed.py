@@ -208,7 +208,8 @@ class FSDP2Strategy(ModelParallelStrategy):
             checkpoint = super().load_checkpoint(path, weights_only)
         finally:
             module.strict_loading = True
-            self.optimizers = optimizers
+            if foreign_optimizer:
+                self.optimizers = optimizers
         if foreign_optimizer:
             self._load_foreign_optimizer_states(checkpoint["optimizer_states"])
         return checkpoint

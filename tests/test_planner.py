@@ -135,9 +135,12 @@ def test_isolated_mode_without_future_frames_says_what_to_set(batch):
         model.training_step(without, 0)
 
 
-def test_the_official_recipe_trains_the_dit_on_the_action_loss_alone_without_a_video_pass(batch):
-    """configs/ablations/video_mode_official.yaml: joint, video_loss_weight 0 (the released stage 3)."""
-    model = planner("joint", video_loss_weight=0.0)
+@pytest.mark.parametrize("denoise_step", [1, 2])
+def test_the_official_recipe_trains_the_dit_on_the_action_loss_alone_without_a_video_pass(batch, denoise_step):
+    """configs/ablations/video_mode_official.yaml: joint, video_loss_weight 0 (the released stage 3).
+    Every parameter it trains receives a gradient, as DDP requires: at denoise step 1 the output head
+    (after the last block read) is reached by nothing and frozen; from step 2 the Euler steps reach it."""
+    model = planner("joint", video_loss_weight=0.0, denoise_step=denoise_step)
     with torch.no_grad():  # open the adaLN-Zero gates, as in dit_gradients
         for parameter in model.action_dit.parameters():
             parameter.add_(0.02 * torch.randn_like(parameter))
@@ -149,10 +152,14 @@ def test_the_official_recipe_trains_the_dit_on_the_action_loss_alone_without_a_v
     without = {k: v for k, v in batch.items() if k != "future"}  # with_future_frames: false
     loss = model.training_step(without, 0)
     handle.remove()
-    assert len(passes) == 1  # the feature pass (denoise step 1) only: no video-loss pass
+    assert len(passes) == denoise_step  # the feature pass after its Euler steps only: no video-loss pass
     assert "train/video_loss" not in logged and torch.isfinite(loss)
     loss.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.features.dit.parameters())
+    unreached = [name for name, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert unreached == []
+    head = model.features.dit.transformer.proj_out.weight
+    assert head.requires_grad == (denoise_step > 1)
     with pytest.raises(ValueError, match="video_loss_weight=-1.0 must be >= 0"):
         planner("joint", video_loss_weight=-1.0)
 

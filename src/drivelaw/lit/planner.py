@@ -14,7 +14,9 @@ it trains (``drivelaw.lit.planner_ema``).
 - ``isolated`` (the paper's gradient isolation): features reach the planner detached, and the DiT
   keeps training on its own flow loss over history + future frames (``future`` in the batch);
 - ``joint``: the action loss flows into the DiT as well; with ``video_loss_weight: 0`` it is the
-  only loss (the released code's stage 3), and the video loss's DiT pass is skipped.
+  only loss (the released code's stage 3), and the video loss's DiT pass is skipped; at denoise
+  step 1 it then never reaches the blocks after the last one read nor the output head, which are
+  frozen (trained by nothing either way; DDP expects a gradient for every trained parameter).
 
 ``representation`` picks the feature source of the ablation: ``video`` (default), ``image`` (a
 ResNet's perspective features: the paper's "BEV features" row) or ``vlm`` (LLaVA or Qwen2.5-VL
@@ -299,6 +301,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
+        if representation == "video" and video_mode == "joint" and video_loss_weight == 0 and denoise_step == 1:
+            # The action loss alone, on the block outputs of one DiT pass, never reaches the later blocks
+            # and the output head: trained by nothing, they are frozen (DDP expects a gradient for every
+            # trained parameter; from denoise step 2 the earlier Euler steps reach them all).
+            for parameter in self.features.dit.parameters_after(max(self.features.blocks)):
+                parameter.requires_grad_(False)
         if representation == "video":
             self.features.dit.set_gradient_checkpointing(gradient_checkpointing)
         self.ema = PlannerEMA(self.ema_parts(), ema) if ema is not None else None

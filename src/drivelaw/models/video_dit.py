@@ -49,6 +49,13 @@ class VideoDiT(nn.Module):
     def blocks(self) -> nn.ModuleList:
         return self.transformer.transformer_blocks
 
+    def parameters_after(self, block: int) -> list[nn.Parameter]:
+        """The parameters that a loss on the output of ``blocks[block]`` alone never reaches: the later
+        blocks' and the output head's (LTX's final scale-shift table, norm and projection)."""
+        head = self.transformer
+        later = [parameter for later_block in self.blocks[block + 1 :] for parameter in later_block.parameters()]
+        return later + [head.scale_shift_table, *head.norm_out.parameters(), *head.proj_out.parameters()]
+
     @property
     def hidden_size(self) -> int:
         return self.transformer.config.num_attention_heads * self.transformer.config.attention_head_dim

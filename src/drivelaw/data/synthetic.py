@@ -27,9 +27,10 @@ from drivelaw.data.writer import ShardSink, encode_clip_sample
 
 SOURCE = "synthetic"
 MANIFEST = "manifest.json"
-WORLD_VERSION = 2
+WORLD_VERSION = 3
 """Bumped whenever the synthetic world's dynamics, rendering or event detection change, so a cache
-made by an older world is never reused (version 2: staged events, crossing traffic, lamps in fog).
+made by an older world is never reused (version 2: staged events, crossing traffic, lamps in fog;
+version 3: a 40-degree camera instead of 70, the same scenes and trajectories).
 The json's ``ego_shape`` came without a bump: a version-2 cache without it reads the same box
 (:data:`drivelaw.data.schema.SYNTHETIC_EGO`, by its source), and frames and arrays are unchanged."""
 

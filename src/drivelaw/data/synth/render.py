@@ -48,10 +48,10 @@ class RenderParams:
 
     hfov_deg: float = 40.0
     """Horizontal field of view; fx = fy = (width / 2) / tan(hfov / 2). Narrower than a real front
-    camera's 70 degrees because the world is seen at 128 x 64 pixels (the tiny overlay): at 70 degrees
-    a red lamp at braking distance was under half a pixel and a lead car a third of a VAE latent
-    cell, and the tiny chain's planner could not read them; 40 degrees draws every object 1.9x as
-    large (docs/tiny_chain.md, section 0)."""
+    camera's 70 degrees because the world is seen at 128 x 64 pixels (the tiny overlay): at 70
+    degrees a red lamp at braking distance (about 30 m) was under one pixel wide and a lead car a
+    third of a VAE latent cell, and the tiny chain's planner could not read them; 40 degrees draws
+    every object 1.9x as large (docs/tiny_chain.md, section 0)."""
     camera_height_m: float = 1.5
     camera_forward_m: float = 1.0
     """Camera position ahead of the ego reference point (the vehicle centre)."""

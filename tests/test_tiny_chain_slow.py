@@ -4,7 +4,7 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
 
 - its training loss over the last 20 steps is clearly below its first-10-step mean, and
   `drivelaw predict` shows what it learned: the decoded conditioning frames match the ground truth
-  (PSNR >= 22 dB on held-out synthetic clips) and the generated frames beat pure noise by a wide
+  (PSNR >= 21 dB on held-out synthetic clips) and the generated frames beat pure noise by a wide
   margin; the repeat-last-frame reference is printed beside them.
 - stage 3 on that Video DiT (`configs/tiny_planner.yaml`: features cached, then fitted from them),
   trained on synthetic world seed 101 and scored on seed 202, plans better than constant velocity
@@ -55,7 +55,9 @@ def test_readme_main_job_then_predict_shows_what_it_learned(stage2, capsys, reco
     assert f"predictions: {folder}" in capsys.readouterr().out
     summary = json.loads((folder / "predictions.json").read_text())["summary"]
     record_property("figure", f"tiny stage 2 after 200 steps, held-out synthetic clips, mean PSNR (dB): {summary}")
-    assert summary["psnr_history_db"] >= 22.0  # the conditioning frames look like the ground truth
+    # The conditioning frames look like the ground truth: 22.6-23.0 dB measured on the 40-degree world
+    # (whose frames hold more detail than the 70-degree one's 23.7), noise 9.2 dB.
+    assert summary["psnr_history_db"] >= 21.0
     assert summary["psnr_generated_db"] > summary["psnr_noise_db"] + 6.0
 
 

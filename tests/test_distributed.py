@@ -333,6 +333,15 @@ def assert_trained_on_alike(checkpoint: Path, single_root: Path, step: int) -> N
     assert weights and all(torch.allclose(ours["state_dict"][key], alone["state_dict"][key], atol=1e-5) for key in weights)
 
 
+def tiny_stage0_args(root: Path, cache: Path, trainer: str, *extra: str) -> list[str]:
+    """A tiny stage-0 fit on 2 processes at batch 1 under ``configs/trainer/<trainer>``, without validation."""
+    return ["--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
+            "--config", str(CONFIGS / "trainer" / trainer), "--trainer.devices=2", "--trainer.accelerator=cpu",
+            "--trainer.limit_val_batches=0", "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
+            *[arg for arg in tiny_clip_overrides() if "sampling_steps" not in arg],
+            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}", *extra]  # fmt: skip
+
+
 def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     """Stage 0 under FSDP2: encoder and decoder sharded (rank 1 builds them on the meta device), the
     decoder's 0-d parameter whole on each rank, the GAN's discriminator on from step 1 (its optimizer
@@ -342,27 +351,13 @@ def test_fsdp_stage0_fit_gives_a_vae_that_exports(tmp_path, cache):
     from drivelaw.commands.main import main
 
     root = tmp_path / "stage0"
-    args = ["--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
-            "--config", str(CONFIGS / "trainer" / "fsdp.yaml"), "--trainer.devices=2",
-            "--trainer.strategy.init_args.param_dtype=float32", "--trainer.accelerator=cpu", "--trainer.max_steps=2",
-            "--model.init_args.gan_start_step=1", "--trainer.limit_val_batches=0", "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
-            *[arg for arg in tiny_clip_overrides() if "sampling_steps" not in arg],
-            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}"]  # fmt: skip
+    args = tiny_stage0_args(root, cache, "fsdp.yaml", "--trainer.strategy.init_args.param_dtype=float32",
+                            "--trainer.max_steps=2", "--model.init_args.gan_start_step=1")  # fmt: skip
     fit(args)
     (folder,) = root.rglob("last.ckpt")
     assert main(["export", "--ckpt", str(folder), "--out", str(tmp_path / "vae")]) == 0
     vae = AutoencoderKLLTXVideo.from_pretrained(tmp_path / "vae" / "vae")
     assert vae.decoder.timestep_scale_multiplier.dim() == 0 and vae.latents_std.gt(0).all()
-
-
-def stage0_gan_args(root: Path, cache: Path) -> list[str]:
-    """A 3-step tiny stage-0 fit on 2 processes at batch 1 under ``configs/trainer/ddp.yaml``, its GAN on from step 0."""
-    return ["--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
-            "--config", str(CONFIGS / "trainer" / "ddp.yaml"), "--trainer.devices=2", "--trainer.accelerator=cpu",
-            "--trainer.precision=32-true", "--trainer.max_steps=3", "--model.init_args.gan_start_step=0",
-            "--trainer.limit_val_batches=0", "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
-            *[arg for arg in tiny_clip_overrides() if "sampling_steps" not in arg],
-            f"--trainer.default_root_dir={root}", f"--data.init_args.cache_dir={cache}"]  # fmt: skip
 
 
 def test_ddp_stage0_gan_is_refused_without_find_unused_parameters_and_keeps_the_ranks_equal_with_it(tmp_path, cache):
@@ -371,7 +366,7 @@ def test_ddp_stage0_gan_is_refused_without_find_unused_parameters_and_keeps_the_
     came on (step 5001 of stage0_vae.yaml) with "parameters that were not used"; the run is now
     refused before its first step. With the flag on, both ranks keep equal VAEs and discriminators
     (their batches differ, so unsynchronized gradients would part them)."""
-    args = stage0_gan_args(tmp_path / "stage0", cache)
+    args = tiny_stage0_args(tmp_path / "stage0", cache, "ddp.yaml", "--trainer.max_steps=3", "--model.init_args.gan_start_step=0")
     done = subprocess.run(drivelaw_command("fit", *args, processes=2), capture_output=True, text=True, timeout=240, env=subprocess_env())
     assert done.returncode != 0 and "under DDP needs find_unused_parameters" in done.stderr
     assert not list((tmp_path / "stage0").rglob("*.ckpt"))

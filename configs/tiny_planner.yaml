@@ -6,7 +6,7 @@
 # from the feature shards (cached as float32: the measured figures) in about four minutes; the
 # README's "Then plan on that world model" gives the commands.
 trainer:
-  max_steps: 2000  # L2 at 3 s 1.34-1.36 m, a derangement penalty of 4.5-4.7 standard errors (README, world version 3)
+  max_steps: 2000  # L2 at 3 s 1.34-1.36 m, a derangement penalty of 4.4-4.5 standard errors (README, world version 3)
   val_check_interval: 500
 model:
   init_args:

@@ -65,6 +65,11 @@ class KeyedDraws:
     keys: Sequence[str]
     salt: str
 
+    @classmethod
+    def of(cls, keys: Sequence, salt: str) -> KeyedDraws:
+        """The draws of samples ``keys`` (any printable keys, e.g. a batch's ``key``) under ``salt``."""
+        return cls([str(key) for key in keys], salt)
+
     def rand(self, name: str, shape: tuple[int, ...], device=None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``(B, *shape)`` uniform in [0, 1)."""
         return keyed_randn(self.keys, shape, f"{self.salt}/{name}", device, dtype, kind="rand")
@@ -102,4 +107,4 @@ def keyed_generators(keys: Sequence, salt: str) -> list[torch.Generator]:
 
 def training_draws(mode: str, keys: Sequence, step: int) -> KeyedDraws | None:
     """A training step's :class:`KeyedDraws` under ``training_noise: keyed``; None under ``batch``."""
-    return KeyedDraws([str(key) for key in keys], f"train-{step}") if mode == "keyed" else None
+    return KeyedDraws.of(keys, f"train-{step}") if mode == "keyed" else None

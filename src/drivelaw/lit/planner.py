@@ -537,7 +537,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         real_plan, real_truth = real_values(batch, plan, batch["trajectory"])  # (R, F, 3): the real rows
         metrics = l2_at_horizons(real_plan, real_truth) if len(real_plan) else {}
         if plan.shape[1] == self.action_dit.config.horizon:  # the flow loss needs the whole horizon's ground truth
-            draws = KeyedDraws([str(key) for key in batch["key"]], f"{prefix}-action-loss")  # as the plans: per sample
+            draws = KeyedDraws.of(batch["key"], f"{prefix}-action-loss")  # as the plans: per sample
             loss = self.action_loss(batch, features, draws=draws)
             if batch_weight(batch):  # a mean over the whole batch: logged for batches of real rows only
                 metrics["action_loss"] = loss

@@ -325,13 +325,13 @@ class VideoWorldModel(NonFiniteLossGuard, L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         # Noise per sample key (the same every epoch): the loss depends on the samples, not on the
         # batch size, the rank count or the order (keyed_noise.py), so runs and epochs compare.
-        loss = self.flow_loss(batch, draws=KeyedDraws([str(key) for key in batch["key"]], "val-flow-loss"))
+        loss = self.flow_loss(batch, draws=KeyedDraws.of(batch["key"], "val-flow-loss"))
         if batch_weight(batch):  # a batch of padding rows (drivelaw.data.padding) runs the forward, logs nothing
             self.log("val/loss", loss, prog_bar=True, batch_size=batch_weight(batch), sync_dist=True)
         return loss
 
     def test_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        loss = self.flow_loss(batch, draws=KeyedDraws([str(key) for key in batch["key"]], "test-flow-loss"))
+        loss = self.flow_loss(batch, draws=KeyedDraws.of(batch["key"], "test-flow-loss"))
         if batch_weight(batch):
             self.log("test/loss", loss, batch_size=batch_weight(batch), sync_dist=True)
         return loss

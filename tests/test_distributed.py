@@ -304,8 +304,10 @@ def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cac
     resumed = max(root.rglob("last.ckpt"), key=lambda path: path.stat().st_mtime)  # the resumed run's own folder
     assert resumed != checkpoint and torch.load(resumed, map_location="cpu", weights_only=True)["global_step"] == 3
     # The same file resumed on one process trains step 3 as the FSDP2 resume did.
-    single = [*tiny_fit_args("stage3", tmp_path / "from-fsdp-single", cache, step_log=False), "--trainer.val_check_interval=2"]
-    assert main(["fit", *single, "--trainer.max_steps=3", f"--ckpt_path={checkpoint}"]) == 0
+    def single(root: Path) -> list[str]:  # the same run on one process
+        return [*tiny_fit_args("stage3", root, cache, step_log=False), "--trainer.val_check_interval=2"]
+
+    assert main(["fit", *single(tmp_path / "from-fsdp-single"), "--trainer.max_steps=3", f"--ckpt_path={checkpoint}"]) == 0
     assert_trained_on_alike(resumed, tmp_path / "from-fsdp-single", step=3)
 
     # The one-process reference's step-4 checkpoint, resumed to step 5 under FSDP2 and on one process.
@@ -313,8 +315,7 @@ def test_an_fsdp_fit_saving_one_file_checkpoints_resumes_from_them(tmp_path, cac
     sharded_root, single_root = tmp_path / "from-one-process-fsdp", tmp_path / "from-one-process-single"
     sharded_args = [arg for arg in args if not arg.startswith("--trainer.default_root_dir")]
     fit([*sharded_args, f"--trainer.default_root_dir={sharded_root}", "--trainer.max_steps=5", f"--ckpt_path={one_process}"], torchrun=True)
-    single = [*tiny_fit_args("stage3", single_root, cache, step_log=False), "--trainer.val_check_interval=2"]
-    assert main(["fit", *single, "--trainer.max_steps=5", f"--ckpt_path={one_process}"]) == 0
+    assert main(["fit", *single(single_root), "--trainer.max_steps=5", f"--ckpt_path={one_process}"]) == 0
     (sharded_file,) = sharded_root.rglob("last.ckpt")
     assert_trained_on_alike(sharded_file, single_root, step=5)
 

@@ -52,9 +52,9 @@ class VideoDiT(nn.Module):
     def parameters_after(self, block: int) -> list[nn.Parameter]:
         """The parameters that a loss on the output of ``blocks[block]`` alone never reaches: the later
         blocks' and the output head's (LTX's final scale-shift table, norm and projection)."""
-        head = self.transformer
+        transformer = self.transformer
         later = [parameter for later_block in self.blocks[block + 1 :] for parameter in later_block.parameters()]
-        return later + [head.scale_shift_table, *head.norm_out.parameters(), *head.proj_out.parameters()]
+        return later + [transformer.scale_shift_table, *transformer.norm_out.parameters(), *transformer.proj_out.parameters()]
 
     @property
     def hidden_size(self) -> int:

@@ -4,14 +4,17 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
 from webdataset.tariterators import tarfile_samples
 
 from drivelaw.commands.main import main
-from drivelaw.data import SyntheticData, VideoClipDataModule
+from drivelaw.data import PlanningDataModule, SyntheticData, VideoClipDataModule
 from drivelaw.data.clip import parse_clip
 from drivelaw.data.schema import SYNTHETIC_EGO, ego_shape_of
 from drivelaw.data.synth.world import WorldParams
 from drivelaw.data.synthetic import MANIFEST, SynthSpec, cache_lock, synthetic_shards, write_synthetic_shards
+from drivelaw.errors import ConfigError
 
 SMALL = dict(scenes=3, seed=7, split="train", frames=17, fps=8.0, width=64, height=32, scenes_per_shard=2)
 
@@ -99,3 +102,32 @@ def test_video_datamodule_on_the_synthetic_source(tmp_path):
     video = batch["video"].numpy()
     assert video[:, :, :, :8].mean() != video[:, :, :, -8:].mean()  # sky differs from road: not noise
     assert np.isfinite(video).all()
+
+
+def test_a_planning_view_without_future_frames_draws_only_the_history(tmp_path):
+    """draw_future_frames: false renders the frames up to the last anchor's history, pixel for pixel
+    as a full render, and the planning examples are the same; views that read the rest refuse it."""
+    spec = dict(train_scenes=2, val_scenes=1, frames=12, fps=2.0, width=64, height=32, scenes_per_shard=2)
+    planning = dict(width=64, height=32, source="synthetic", cache_dir=str(tmp_path), batch_size=2, num_workers=0)
+    full = PlanningDataModule(**planning, synthetic=SyntheticData(**spec))
+    history = PlanningDataModule(**planning, synthetic=SyntheticData(**spec, draw_future_frames=False))
+    assert history.drawn_frames == 4  # 4 history frames at 2 Hz end at the only anchor, frame 3
+    (full_shard,), (history_shard,) = full.split_shards("train"), history.split_shards("train")
+    assert full_shard != history_shard  # a cache folder of its own
+    full_clip, history_clip = (parse_clip(next(tarfile_samples([{"url": shard}]))) for shard in (full_shard, history_shard))
+    assert np.array_equal(full_clip.frames()[:4], history_clip.frames()[:4]) and history_clip.frames()[4:].max() == 0
+    assert full_clip.frames()[4:].max() > 0 and np.array_equal(full_clip.ego, history_clip.ego)
+    assert history_clip.meta["drawn_frames"] == 4 and "drawn_frames" not in full_clip.meta
+    for module in (full, history):
+        module.setup("fit")
+    full_batch, history_batch = next(iter(full.train_dataloader())), next(iter(history.train_dataloader()))
+    assert torch.equal(full_batch["history"], history_batch["history"])
+    assert torch.equal(full_batch["trajectory"], history_batch["trajectory"])
+
+    with pytest.raises(ConfigError, match="with_future_frames: true"):
+        PlanningDataModule(**planning, with_future_frames=True, synthetic=SyntheticData(**spec, draw_future_frames=False))
+    with pytest.raises(ConfigError, match="VideoClipDataModule reads every frame"):
+        VideoClipDataModule(num_frames=9, width=64, height=32, history_frames=1, source="synthetic",
+                            synthetic=SyntheticData(draw_future_frames=False))
+    with pytest.raises(ValueError, match="drawn_frames=13 must be between 1 and frames=12"):
+        SynthSpec(frames=12, drawn_frames=13)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import lightning as L
+import numpy as np
 import torch
 
 from drivelaw.data.collate import collate_clips
@@ -28,6 +29,7 @@ from drivelaw.data.synthetic import SynthSpec, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
 from drivelaw.data.worker_batches import WorkerCollate
 from drivelaw.distributed import any_rank
+from drivelaw.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -78,12 +80,18 @@ class SyntheticData:
     events: EventMix = field(default_factory=EventMix)
     """Share of scenes built around an event only the camera shows (red light, lead stopping,
     crossing car, curve at speed); ``drivelaw.data.synth.events``."""
+    draw_future_frames: bool = True
+    """False: draw only the frames a planning view without ``with_future_frames`` reads (its
+    history), in about half the time; the later frames of the clips are black. Poses, agents and
+    map are unchanged, and so are the history frames, pixel for pixel."""
 
-    def spec(self, split: str) -> SynthSpec:
+    def spec(self, split: str, drawn_frames: int | None = None) -> SynthSpec:
+        """The shards of ``split``, their first ``drawn_frames`` frames drawn (None: all)."""
         scenes = {"train": self.train_scenes, "val": self.val_scenes}.get(split)
         if scenes is None:
             scenes = self.val_scenes if self.test_scenes is None else self.test_scenes
-        return SynthSpec(scenes, self.seed, split, self.frames, self.fps, self.width, self.height, self.scenes_per_shard, self.events)
+        return SynthSpec(scenes, self.seed, split, self.frames, self.fps, self.width, self.height, self.scenes_per_shard,
+                         self.events, drawn_frames)  # fmt: skip
 
 
 class ClipDataModule(L.LightningDataModule):
@@ -158,6 +166,8 @@ class ClipDataModule(L.LightningDataModule):
         self.datasets: dict[str, ClipStream] = {}
         self.expand_examples = False
         """Set by tools whose view returns several examples per clip (``drivelaw cache-features --anchors all``)."""
+        self.drawn_frames = None if source != "synthetic" or self.synthetic.draw_future_frames else self.frames_read()
+        """Frames drawn from each synthetic clip's start (``synthetic.draw_future_frames: false``); None: all."""
 
     view: VideoView | PlanningView
     """Set by the subclass before ``super().__init__``: how a raw sample becomes an example."""
@@ -171,8 +181,15 @@ class ClipDataModule(L.LightningDataModule):
     def split_shards(self, split: Stage) -> list[str] | None:
         """The shard patterns ``split`` reads (synthetic ones are rendered first, once)."""
         if self.source == "synthetic":  # each split, test included, has scenes of its own
-            return synthetic_shards(self.synthetic.spec(split), self.cache_dir, self.synthetic.workers)
+            return synthetic_shards(self.synthetic.spec(split, self.drawn_frames), self.cache_dir, self.synthetic.workers)
         return self.shards[split]
+
+    def frames_read(self) -> int:
+        """How many frames from a synthetic clip's start the view reads (``draw_future_frames: false``)."""
+        raise ConfigError(
+            f"data.init_args.synthetic.draw_future_frames: false is for a planning view (PlanningDataModule without "
+            f"with_future_frames); {type(self).__name__} reads every frame: remove it"
+        )
 
     def prepare_data(self) -> None:
         if self.source == "synthetic":
@@ -357,6 +374,18 @@ class PlanningDataModule(ClipDataModule):
     def planning_view(self) -> dict:
         """The planning view (:data:`~drivelaw.data.planning_view.PLANNING_VIEW_FIELDS`) these batches come from."""
         return self.view.record
+
+    def frames_read(self) -> int:
+        """The frames up to the last anchor's history: no anchor reads a later one without ``with_future_frames``."""
+        spec = self.synthetic
+        if self.view.with_future_frames:
+            raise ConfigError(
+                "data.init_args.synthetic.draw_future_frames: false leaves the future frames black, and "
+                "with_future_frames: true (the video loss) reads them: set draw_future_frames: true"
+            )
+        timestamps = np.asarray([round(frame * 1e6 / spec.fps) for frame in range(spec.frames)])  # as the clips hold them
+        anchors = self.view.valid_anchors(timestamps)
+        return spec.frames if len(anchors) == 0 else self.view.frames_needed(timestamps, int(anchors[-1]))
 
     def fit_trajectories(self, count: int) -> dict[str, torch.Tensor]:
         """``trajectory`` ``(N <= count, future_poses, 3)`` and ``ego_status`` ``(N, 8)`` of this rank's

@@ -57,6 +57,9 @@ class SynthSpec:
     """Clips per tar shard."""
     events: EventMix = field(default_factory=EventMix)
     """Share of scenes built around an event only the camera shows (``drivelaw.data.synth.events``)."""
+    drawn_frames: int | None = None
+    """Frames drawn from each clip's start; the later ones are black (null: all). A planner that
+    reads only history frames needs only those drawn: drawing is most of a clip's cost."""
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
@@ -66,9 +69,14 @@ class SynthSpec:
                 raise ValueError(f"synthetic {name} must be positive, got {getattr(self, name)}")
         if self.fps <= 0:
             raise ValueError(f"synthetic fps must be positive, got {self.fps}")
+        if self.drawn_frames is not None and not 1 <= self.drawn_frames <= self.frames:
+            raise ValueError(f"synthetic drawn_frames={self.drawn_frames} must be between 1 and frames={self.frames}")
 
     def digest(self) -> str:
-        payload = json.dumps({"schema": SCHEMA, "world_version": WORLD_VERSION, **asdict(self)}, sort_keys=True)
+        fields = asdict(self)
+        if self.drawn_frames is None:
+            del fields["drawn_frames"]  # the folders written before the field existed stay valid
+        payload = json.dumps({"schema": SCHEMA, "world_version": WORLD_VERSION, **fields}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 
@@ -82,7 +90,8 @@ def render_clip_sample(spec: SynthSpec, index: int) -> dict:
     """Simulate, render and encode scene ``index`` of ``spec`` as a WebDataset sample dict."""
     from drivelaw.data.synth.scene import make_scene
 
-    scene = make_scene(scene_seed(spec, index), spec.frames, spec.fps, spec.width, spec.height, events=spec.events)
+    scene = make_scene(scene_seed(spec, index), spec.frames, spec.fps, spec.width, spec.height, events=spec.events,
+                       drawn_frames=spec.drawn_frames)
     timestamps_us = [round(frame * 1e6 / spec.fps) for frame in range(spec.frames)]
     commands = driving_commands(scene.ego, np.asarray(timestamps_us))
     name = f"{spec.split}-s{spec.seed}-{index:06d}"
@@ -95,6 +104,7 @@ def render_clip_sample(spec: SynthSpec, index: int) -> dict:
         "width": spec.width,
         "height": spec.height,
         "num_frames": spec.frames,
+        **({} if spec.drawn_frames is None else {"drawn_frames": spec.drawn_frames}),
         "timestamps_us": timestamps_us,
         "command": [int(c) for c in commands],
         "camera": scene.camera,

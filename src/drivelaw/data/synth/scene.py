@@ -72,6 +72,7 @@ def make_scene(
     look_params: LookParams | None = None,
     events: EventMix | None = None,
     object_labels: bool = False,
+    drawn_frames: int | None = None,
 ) -> SyntheticScene:
     """Build, drive and render one clip, deterministically from ``seed``.
 
@@ -88,9 +89,14 @@ def make_scene(
     scenes around one event whose effect only the camera shows (its scenario keys come first,
     ``scenario`` overrides them); every scene reports the events that happened in it.
     ``object_labels`` also returns which object each pixel of each frame shows.
+    ``drawn_frames`` (default: all) draws only the first frames; the others stay black (label 0).
+    The drawn frames, the dynamics and everything else are the same as when all are drawn.
     """
     if num_frames < 1 or fps <= 0 or width < 1 or height < 1:
         raise ValueError(f"need num_frames, fps, width, height > 0; got {num_frames}, {fps}, {width}, {height}")
+    drawn_frames = num_frames if drawn_frames is None else drawn_frames
+    if not 1 <= drawn_frames <= num_frames:
+        raise ValueError(f"drawn_frames={drawn_frames} must be between 1 and num_frames={num_frames}")
     scenario = dict(scenario or {})
     unknown = sorted(set(scenario) - set(SCENARIO_KEYS) - set(LOOK_KEYS))
     if unknown:
@@ -118,9 +124,9 @@ def make_scene(
     camera = Camera.create(width, height, render_params)
     renderer = Renderer(world.roads, world.light, camera, look, render_params, seed=render_seed)
     paints = [vehicle.paint for vehicle in world.vehicles[1:]] or [0]
-    frames = np.empty((num_frames, height, width, 3), dtype=np.uint8)
-    labels = np.empty((num_frames, height, width), dtype=np.uint8) if object_labels else None
-    for frame in range(num_frames):
+    frames = np.zeros((num_frames, height, width, 3), dtype=np.uint8)
+    labels = np.zeros((num_frames, height, width), dtype=np.uint8) if object_labels else None
+    for frame in range(drawn_frames):
         args = (trajectory.ego[frame], trajectory.agents[frame], paints, trajectory.agent_accel[frame],
                 int(trajectory.light_states[frame]), frame)
         if object_labels:

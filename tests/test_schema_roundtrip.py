@@ -162,3 +162,21 @@ def test_a_video_only_clip_with_an_ego_shape_is_refused():
     meta = {**decode_json(make_clip_sample(num_frames=9)["json"]), "has_ego": False, "ego_shape": NUSCENES_EGO.to_json()}
     with pytest.raises(SchemaError, match='has an ego_shape but says "has_ego": false'):
         validate_meta(meta)
+
+
+@pytest.mark.parametrize("array", [np.arange(24, dtype=np.float32).reshape(2, 3, 4), np.asfortranarray(np.arange(6.0).reshape(2, 3)),
+                                   np.zeros((0, 5), np.float16), np.array([True, False]), np.array(["ab", "c"])])  # fmt: skip
+def test_decode_npy_reads_what_np_load_reads_writable(array):
+    for _ in range(2):  # the second read takes the parsed header from the cache
+        decoded = decode_npy(encode_npy(array))
+        assert decoded.dtype == array.dtype and decoded.shape == array.shape and np.array_equal(decoded, array)
+        assert decoded.flags.writeable
+
+
+def test_decode_npy_fails_on_bad_bytes_as_np_load_does():
+    with pytest.raises(ValueError, match="expected 40 bytes got 36"):
+        decode_npy(encode_npy(np.zeros(10, np.float32))[:-4])
+    with pytest.raises(ValueError, match="pickled"):
+        decode_npy(b"garbage")
+    with pytest.raises(EOFError):
+        decode_npy(b"")

@@ -18,6 +18,7 @@ No pickle anywhere: arrays are ``.npy`` read with ``allow_pickle=False``, metada
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import math
@@ -160,7 +161,30 @@ def encode_npy(array: np.ndarray) -> bytes:
 
 
 def decode_npy(data: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(data), allow_pickle=False)
+    """A ``.npy`` file's bytes -> a writable array, as ``np.load`` reads it (and fails on it).
+
+    A shard's headers repeat from sample to sample, so each distinct header is parsed once: a planning
+    sample holds ten small arrays, and ``np.load`` spent most of its 20 us each on the header."""
+    try:
+        size = 2 if data[6] == 1 else 4  # header-length bytes: format 1.0, or 2.0 / 3.0
+        end = 8 + size + int.from_bytes(data[8 : 8 + size], "little")
+        shape, fortran_order, dtype = _npy_header(bytes(data[:end]))
+        array = np.frombuffer(data, dtype, count=math.prod(shape), offset=end)
+    except (ValueError, IndexError, TypeError):
+        return np.load(io.BytesIO(data), allow_pickle=False)  # malformed: numpy's own error
+    return array.reshape(shape, order="F" if fortran_order else "C").copy()
+
+
+@functools.lru_cache(maxsize=1024)
+def _npy_header(header: bytes) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """``(shape, fortran_order, dtype)`` of a ``.npy`` header (magic string included)."""
+    stream = io.BytesIO(header)
+    major, _ = np.lib.format.read_magic(stream)
+    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+    shape, fortran_order, dtype = read(stream)
+    if dtype.hasobject:
+        raise ValueError("object arrays are not allowed")  # np.load(allow_pickle=False) says why
+    return shape, fortran_order, dtype
 
 
 def encode_json(obj: Any) -> bytes:

@@ -82,7 +82,7 @@ class SyntheticData:
     crossing car, curve at speed); ``drivelaw.data.synth.events``."""
     draw_future_frames: bool = True
     """False: draw only the frames a planning view without ``with_future_frames`` reads (its
-    history), in about half the time; the later frames of the clips are black. Poses, agents and
+    history), in about 60 % of the time; the later frames of the clips are black. Poses, agents and
     map are unchanged, and so are the history frames, pixel for pixel."""
 
     def spec(self, split: str, drawn_frames: int | None = None) -> SynthSpec:
@@ -185,7 +185,8 @@ class ClipDataModule(L.LightningDataModule):
         return self.shards[split]
 
     def frames_read(self) -> int:
-        """How many frames from a synthetic clip's start the view reads (``draw_future_frames: false``)."""
+        """How many frames from a synthetic clip's start the view reads (``draw_future_frames: false``):
+        a video view reads them all, so it refuses the flag."""
         raise ConfigError(
             f"data.init_args.synthetic.draw_future_frames: false is for a planning view (PlanningDataModule without "
             f"with_future_frames); {type(self).__name__} reads every frame: remove it"

@@ -59,7 +59,7 @@ class SynthSpec:
     """Share of scenes built around an event only the camera shows (``drivelaw.data.synth.events``)."""
     drawn_frames: int | None = None
     """Frames drawn from each clip's start; the later ones are black (null: all). A planner that
-    reads only history frames needs only those drawn: drawing is most of a clip's cost."""
+    reads only history frames needs only those drawn: drawing is most of a clip's time."""
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:

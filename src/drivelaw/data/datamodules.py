@@ -25,7 +25,7 @@ from drivelaw.data.planning_view import PlanningView
 from drivelaw.data.prompts import MotionWindow
 from drivelaw.data.schema import SchemaError
 from drivelaw.data.synth.events import EventMix
-from drivelaw.data.synthetic import SynthSpec, synthetic_shards
+from drivelaw.data.synthetic import SynthSpec, clip_timestamps_us, synthetic_shards
 from drivelaw.data.video_view import VideoView, uint8_to_model
 from drivelaw.data.worker_batches import WorkerCollate
 from drivelaw.distributed import any_rank
@@ -384,7 +384,7 @@ class PlanningDataModule(ClipDataModule):
                 "data.init_args.synthetic.draw_future_frames: false leaves the future frames black, and "
                 "with_future_frames: true (the video loss) reads them: set draw_future_frames: true"
             )
-        timestamps = np.asarray([round(frame * 1e6 / spec.fps) for frame in range(spec.frames)])  # as the clips hold them
+        timestamps = np.asarray(clip_timestamps_us(spec.frames, spec.fps))
         anchors = self.view.valid_anchors(timestamps)
         return spec.frames if len(anchors) == 0 else self.view.frames_needed(timestamps, int(anchors[-1]))
 

@@ -86,13 +86,18 @@ def scene_seed(spec: SynthSpec, index: int) -> int:
     return int(sequence.generate_state(1)[0])
 
 
+def clip_timestamps_us(frames: int, fps: float) -> list[int]:
+    """The frame times (us) of a synthetic clip: ``frames`` at ``fps`` from 0."""
+    return [round(frame * 1e6 / fps) for frame in range(frames)]
+
+
 def render_clip_sample(spec: SynthSpec, index: int) -> dict:
     """Simulate, render and encode scene ``index`` of ``spec`` as a WebDataset sample dict."""
     from drivelaw.data.synth.scene import make_scene
 
     scene = make_scene(scene_seed(spec, index), spec.frames, spec.fps, spec.width, spec.height, events=spec.events,
                        drawn_frames=spec.drawn_frames)
-    timestamps_us = [round(frame * 1e6 / spec.fps) for frame in range(spec.frames)]
+    timestamps_us = clip_timestamps_us(spec.frames, spec.fps)
     commands = driving_commands(scene.ego, np.asarray(timestamps_us))
     name = f"{spec.split}-s{spec.seed}-{index:06d}"
     meta = {

@@ -3,10 +3,10 @@
 # The tiny chain's planner recipe: what makes the tiny Action DiT use the tiny stage-2 Video DiT's
 # features on the synthetic world (README, "Where the tiny chain stands": measured training on
 # world seed 101 and scoring on seed 202). Features are cached once, then the planner trains
-# from the feature shards (cached as float32: the measured figures) in about three minutes; the
+# from the feature shards (cached as float32: the measured figures) in about two minutes; the
 # README's "Then plan on that world model" gives the commands.
 trainer:
-  max_steps: 2000  # L2 at 3 s 1.34-1.36 m, a derangement penalty of 4.4-4.5 standard errors (README, world version 3)
+  max_steps: 2000  # L2 at 3 s 1.33 / 1.31 m, derangement penalties of 4.7 / 6.3 standard errors (README: seeds 202 / 303)
   val_check_interval: 500
 model:
   init_args:
@@ -20,6 +20,11 @@ model:
     normalizer_batches: 64  # 2048 clips / 32: the whole train split fits the statistics
     # The history frames' tokens only: the tiny Video DiT's noised future tokens drown them.
     feature_tokens: history
+    # The flow plans the trajectory minus the kinematic plan (present velocity, present braking kept
+    # to standstill; nothing learned beside the flow): the near poses come out precise. Without it
+    # the first pose's error breaks the comfort bound on some clips and the planner is only level
+    # with the ego-status MLP (README, "Where the tiny chain stands"; not in the paper).
+    kinematic_residual: true
     # Score the plan from the noise's mean (the measured figures); 1 samples as the paper does.
     action_noise_scale: 0.0
     # The recipe the figures were measured with, where stage3.yaml now takes the released trainer's

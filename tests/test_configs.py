@@ -84,6 +84,10 @@ def test_stage3_takes_the_released_trainers_recipe_where_the_paper_is_silent_but
     tiny = parse(CONFIGS / "stage3.yaml", CONFIGS / "tiny.yaml", CONFIGS / "tiny_planner.yaml")["model"]["init_args"]
     assert (tiny["ema"], tiny["prompt_dropout"], tiny["action_time_sampling"]) == (None, 0.0, "uniform")
     assert tiny["lr_scheduler"]["class_path"] == "torch.optim.lr_scheduler.CosineAnnealingLR"
+    assert tiny["kinematic_residual"] and not tiny["ego_prior"]
+    # the ego prior's overlay, stacked after it, replaces the kinematic residual (the two are refused together)
+    prior = parse(CONFIGS / "stage3.yaml", CONFIGS / "tiny.yaml", CONFIGS / "tiny_planner.yaml", CONFIGS / "ablations" / "ego_prior.yaml")
+    assert prior["model"]["init_args"]["ego_prior"] and not prior["model"]["init_args"]["kinematic_residual"]
 
 
 def test_the_nuscenes_overlay_scores_every_keyframe_anchor_at_3_s():

@@ -7,7 +7,7 @@ import torch
 from drivelaw.data import PlanningDataModule
 from drivelaw.lit.baselines import BaselinePlanner
 from drivelaw.lit.planner import ChainedPlanner
-from drivelaw.models.ego_prior import EgoPrior, kinematic_plan
+from drivelaw.models.ego_prior import EgoPrior, KinematicPrior, kinematic_plan
 from drivelaw.models.planning_policy import euler_plan, load_planning_policy
 
 from helpers import write_clip_shards
@@ -111,6 +111,52 @@ def test_the_official_action_expert_takes_no_ego_prior():
 
     with pytest.raises(ConfigError, match="ego_prior: false"):
         ChainedPlanner(preset="tiny", representation="pixels", video_mode="frozen", action_arch="official", ego_prior=True)
+
+
+def kinematic_planner(**kwargs) -> ChainedPlanner:
+    return ChainedPlanner(preset="tiny", representation="pixels", video_mode="frozen", kinematic_residual=True, normalizer_batches=2,
+                          action_noise_scale=0.0, **kwargs)  # fmt: skip
+
+
+def test_a_kinematic_residual_planner_plans_the_kinematic_plan_plus_its_flow_and_learns_nothing_else(clips, tmp_path):
+    model = kinematic_planner()
+    assert model.ego_prior is None and isinstance(model.plan_prior, KinematicPrior)
+    assert not list(model.kinematic_prior.parameters()) and not model.kinematic_prior.state_dict()
+    trainer = fit(model, clips, tmp_path)
+    trainer.save_checkpoint(tmp_path / "kinematic.ckpt")  # plans the same without Lightning
+    policy = load_planning_policy(tmp_path / "kinematic.ckpt")
+    assert isinstance(policy.ego_prior, KinematicPrior)
+    val = first_batch(clips, "val")
+    torch.testing.assert_close(policy.plan(val), model.eval().plan(val))
+    batch = first_batch(clips)
+    kinematic = kinematic_plan(batch["ego_status"], 8, 0.5)
+    torch.testing.assert_close(model.kinematic_prior(batch["ego_status"]), kinematic)
+    # the normalizer was fitted on the flow's target, the residual: its mean is not the trajectories'
+    plain = ChainedPlanner(preset="tiny", representation="pixels", video_mode="frozen", normalizer_batches=2)
+    fit(plain, clips, tmp_path / "plain", steps=1)
+    assert not torch.allclose(model.normalizer.mean, plain.normalizer.mean)
+
+    model.eval()
+    features = model.compute_features(batch, keyed=True)
+    with torch.no_grad():
+        torch.nn.init.normal_(model.action_dit.final_layer.proj.weight, std=0.5)  # a flow that moves the plan
+        flow_only = euler_plan(model.action_dit, model.normalizer, model.scene_features(features), batch["ego_status"], 5, 0.0)
+    torch.testing.assert_close(model.plan(batch, features=features), flow_only + kinematic)
+    # the training target is the residual: the loss of a batch is that of a plain planner on trajectory - kinematic
+    residual = {**batch, "trajectory": batch["trajectory"] - kinematic}
+    model.kinematic_prior = None
+    without = model.action_loss(residual, features, torch.Generator().manual_seed(0))
+    model.kinematic_prior = KinematicPrior(8)
+    torch.testing.assert_close(model.action_loss(batch, features, torch.Generator().manual_seed(0)), without)
+
+
+def test_the_kinematic_residual_is_refused_beside_the_ego_prior_and_the_official_expert():
+    from drivelaw.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="kinematic_residual: false"):
+        kinematic_planner(ego_prior=True)
+    with pytest.raises(ConfigError, match="kinematic_residual: false"):
+        ChainedPlanner(preset="tiny", representation="pixels", video_mode="frozen", action_arch="official", kinematic_residual=True)
 
 
 def test_the_ego_prior_baseline_fits_its_moments_at_fit_start_and_learns(clips, tmp_path):

@@ -7,11 +7,10 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
   (PSNR >= 21 dB on held-out synthetic clips) and the generated frames beat pure noise by a wide
   margin; the repeat-last-frame reference is printed beside them.
 - stage 3 on that Video DiT (`configs/tiny_planner.yaml`: features cached, then fitted from them),
-  trained on synthetic world seed 101 and scored on seed 202, plans better than constant velocity
-  and stays on the drivable area as often. It runs on CHAIN_CLIPS clips, a minute and a half of
-  the suite; the derangement penalty is printed, not asserted: it is within noise at this size. The
-  README's table (2048 clips, 2000 steps, the ego-status MLP beside it) is where the features
-  count; it takes about 15 minutes on 2 cores, more than the suite's whole budget.
+  trained on CHAIN_CLIPS clips of synthetic world seed 101 and scored on CHAIN_TEST_CLIPS of seed
+  202, meets issue #12's item 3 beside the ego-status MLP as configured and constant velocity: L2
+  at 3 s below both, a derangement penalty above three standard errors, and DAC and comfort at
+  least constant velocity's. The README's table is the same chain at the recipe's sizes.
 
 The figures are printed in the run's "figures" section (tests/conftest.py).
 """
@@ -26,9 +25,12 @@ from drivelaw.commands.main import main
 CONFIGS = Path(__file__).parents[1] / "configs"
 STAGE2 = ["--config", str(CONFIGS / "stage2.yaml"), "--config", str(CONFIGS / "tiny.yaml")]
 STAGE3 = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "tiny.yaml"), "--config", str(CONFIGS / "tiny_planner.yaml")]
-FROM_FEATURES = ["--data", "drivelaw.data.FeatureDataModule", "--data.train_shards=null", "--data.val_shards=null"]
-CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS = 192, 128, 300
-"""The tiny chain's stage 3 at a suite's scale: train / test clips and steps (tiny_planner.yaml: 2048 / 512 / 2000)."""
+FROM_FEATURES = ["--data", "drivelaw.data.FeatureDataModule", "--data.train_shards=null", "--data.val_shards=null",
+                 "--data.init_args.num_workers=0"]  # fmt: skip
+"""Fitted and scored from cached features, read in the trainer's own process (the README's fit: faster on 2 cores)."""
+CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS = 1024, 1024, 1000
+"""The tiny chain's stage 3 at the suite's scale: train / test clips and steps (tiny_planner.yaml: 2048 / 512 / 2000).
+The test clips are as many as the training ones: the penalty's standard error shrinks with them."""
 
 
 @pytest.fixture(scope="module")
@@ -65,31 +67,60 @@ def planning_report(root: Path) -> dict:
     return json.loads((root / "stage3" / "test_metrics.json").read_text())["planning"]
 
 
-@pytest.mark.slow
-def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, record_property):
-    root, checkpoint = stage2
+def chain_args(root: Path, checkpoint: Path, sizes: tuple[int, int, int]) -> list[str]:
+    """Stage 3's flags: the output root, the stage-2 checkpoint and the (train clips, test clips,
+    steps) that replace the recipe's 2048 / 512 / 2000."""
+    clips, test_clips, steps = sizes
+    return [f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false", f"--model.init_args.video_checkpoint={checkpoint}",
+            f"--data.init_args.synthetic.train_scenes={clips}", f"--data.init_args.synthetic.test_scenes={test_clips}",
+            f"--trainer.max_steps={steps}", f"--model.init_args.lr_scheduler.init_args.T_max={steps}",
+            f"--model.init_args.normalizer_batches={clips // 32}"]  # fmt: skip
+
+
+def run_chain(root: Path, checkpoint: Path, sizes: tuple[int, int, int]) -> dict[str, dict]:
+    """The README's "Then plan on that world model": features of seed 101 (train) and 202 (test)
+    cached, the planner and the ego-status MLP fitted from them and scored, and constant velocity
+    scored. The planning reports by method."""
     features = root / "features"
-    common = [f"--trainer.default_root_dir={root}", "--trainer.enable_progress_bar=false",
-              f"--model.init_args.video_checkpoint={checkpoint}", f"--data.init_args.synthetic.train_scenes={CHAIN_CLIPS}",
-              f"--data.init_args.synthetic.test_scenes={CHAIN_TEST_CLIPS}", f"--trainer.max_steps={CHAIN_STEPS}",
-              f"--model.init_args.lr_scheduler.init_args.T_max={CHAIN_STEPS}", f"--model.init_args.normalizer_batches={CHAIN_CLIPS // 32}"]  # fmt: skip
+    common = chain_args(root, checkpoint, sizes)
     assert main(["cache-features", *STAGE3, *common, "--out", str(features), "--split", "train", "--dtype", "float32"]) == 0
     assert main(["cache-features", *STAGE3, *common, "--out", str(features), "--split", "test", "--dtype", "float32",
                  "--data.init_args.synthetic.seed=202"]) == 0  # fmt: skip
     train, test = f"--data.train_shards=[{features}/train-features-*.tar]", f"--data.test_shards=[{features}/test-features-*.tar]"
-    assert main(["fit", *STAGE3, *common, *FROM_FEATURES, train, "--trainer.limit_val_batches=0"]) == 0
-    (planner,) = (root / "stage3").glob("drivelaw/*/checkpoints/last.ckpt")
-    assert main(["test", *STAGE3, *common, *FROM_FEATURES, test, f"--ckpt_path={planner}", "--trainer.logger=false"]) == 0
-    report = planning_report(root)
+    without_video = [arg for arg in common if not arg.startswith("--model.init_args.video_checkpoint")]  # the MLP has none
+    learners = {"planner": common, "ego-status MLP": [*without_video, "--config", str(CONFIGS / "ablations" / "baseline_ego_status_mlp.yaml"),
+                                                      f"--trainer.default_root_dir={root / 'mlp'}"]}  # fmt: skip
+    reports = {}
+    for method, args in learners.items():
+        args = [*STAGE3, *args, *FROM_FEATURES]
+        out = root if method == "planner" else root / "mlp"
+        assert main(["fit", *args, train, "--trainer.limit_val_batches=0"]) == 0
+        (trained,) = (out / "stage3").glob("drivelaw/*/checkpoints/last.ckpt")
+        assert main(["test", *args, test, f"--ckpt_path={trained}", "--trainer.logger=false"]) == 0
+        reports[method] = planning_report(out)
     baseline = [*STAGE3, *common, "--config", str(CONFIGS / "ablations" / "baseline_constant_velocity.yaml"), *FROM_FEATURES]
     assert main(["test", *baseline, test, "--trainer.logger=false"]) == 0
-    constant_velocity = planning_report(root)
+    reports["constant velocity"] = planning_report(root)
+    return reports
 
-    l2 = report["metrics"]["l2_uniad_3s"]
-    penalty = report["feature_reliance"]["deranged_features"]["l2_uniad_3s"]
-    record_property("figure", f"tiny chain, {CHAIN_CLIPS} clips of seed 101 -> {CHAIN_TEST_CLIPS} of seed 202: "
-                    f"L2 at 3 s {l2:.3f} m (constant velocity {constant_velocity['metrics']['l2_uniad_3s']:.3f}), derangement penalty "
-                    f"{penalty['mean']:+.3f} +- {penalty['se']:.3f} m, DAC {report['pdms_local']['DAC']:.3f} "
-                    f"(constant velocity {constant_velocity['pdms_local']['DAC']:.3f}), comfort {report['pdms_local']['C']:.3f}")  # fmt: skip
-    assert l2 < constant_velocity["metrics"]["l2_uniad_3s"]
-    assert report["pdms_local"]["DAC"] >= constant_velocity["pdms_local"]["DAC"]
+
+def chain_figure(name: str, reports: dict[str, dict]) -> str:
+    """One line: L2 at 3 s, DAC and comfort of each method, and the planner's derangement penalty."""
+    penalty = reports["planner"]["feature_reliance"]["deranged_features"]["l2_uniad_3s"]
+    methods = ", ".join(f"{method} {report['metrics']['l2_uniad_3s']:.3f} m (DAC {report['pdms_local']['DAC']:.3f}, "
+                        f"comfort {report['pdms_local']['C']:.3f})" for method, report in reports.items())  # fmt: skip
+    return f"{name}: L2 at 3 s {methods}; derangement penalty {penalty['mean']:+.3f} +- {penalty['se']:.3f} m"
+
+
+@pytest.mark.slow
+def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, record_property):
+    root, checkpoint = stage2
+    reports = run_chain(root, checkpoint, (CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS))
+    planner, mlp, constant_velocity = reports["planner"], reports["ego-status MLP"], reports["constant velocity"]
+    record_property("figure", chain_figure(f"tiny chain, {CHAIN_CLIPS} clips of seed 101 -> {CHAIN_TEST_CLIPS} of seed 202", reports))
+    l2 = planner["metrics"]["l2_uniad_3s"]
+    assert l2 < mlp["metrics"]["l2_uniad_3s"] and l2 < constant_velocity["metrics"]["l2_uniad_3s"]
+    penalty = planner["feature_reliance"]["deranged_features"]["l2_uniad_3s"]
+    assert penalty["mean"] > 3 * penalty["se"]
+    for term in ("DAC", "C"):  # plans as smooth as constant velocity's, and on the drivable area as often
+        assert planner["pdms_local"][term] >= constant_velocity["pdms_local"][term]

@@ -8,3 +8,4 @@
 model:
   init_args:
     ego_prior: true
+    kinematic_residual: false  # the ego prior's own kinematic plan replaces tiny_planner.yaml's

@@ -54,6 +54,7 @@ from drivelaw.lit.lr_schedules import step_schedule
 from drivelaw.lit.nonfinite import NonFiniteLossGuard, check_max_nonfinite_steps
 from drivelaw.lit.planner_ema import PlannerEMA
 from drivelaw.metrics.planning.reliance import derangement
+from drivelaw.models.ego_prior import EgoPrior, KinematicPrior
 from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.official_action import OfficialActionExpert
 from drivelaw.models.planning_policy import (
@@ -62,6 +63,7 @@ from drivelaw.models.planning_policy import (
     build_action_model,
     build_ego_prior,
     build_feature_source,
+    build_kinematic_prior,
     euler_plan,
     source_features,
 )
@@ -145,6 +147,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         dropout_prompt: str = "",
         ema: dict[str, bool | int | float] | None = None,
         ego_prior: bool = False,
+        kinematic_residual: bool = False,
         video_loss_weight: float = 1.0,
         normalizer_batches: int = 50,
         reliance_checks: bool = True,
@@ -239,6 +242,12 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
                 plans from ego status, and the Action DiT's flow learns only the rest
                 (``trajectory - prior``, the prior detached), so its job is what the scene adds.
                 Off (the paper): the flow learns the whole trajectory. ``action_arch: paper`` only.
+            kinematic_residual: Plan the kinematic plan (present velocity, a present braking kept until
+                standstill: :class:`~drivelaw.models.ego_prior.KinematicPrior`) + the flow's residual,
+                nothing learned beside the flow, so whatever it adds beyond present motion comes from
+                the features and ego status. The near poses, nearly fixed by present motion, are then
+                standardized by the residual's small spread and planned precisely. Off (the paper):
+                the whole trajectory. ``ego_prior`` includes it. ``action_arch: paper`` only.
             video_loss_weight: Weight of the Video DiT's own flow loss (isolated / joint); 0 skips that
                 loss's DiT pass altogether, so no future frames are needed. ``joint`` with 0 is the
                 released code's stage 3 (every Video DiT weight trained by the action loss alone;
@@ -292,12 +301,17 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
             keep_out_of_state_dict(self, FROZEN_PARTS)
         if action_arch == "official" and feature_norm:
             raise ConfigError("action_arch: official reads the Video DiT's block outputs as they are; set feature_norm: false")
-        if action_arch == "official" and ego_prior:
-            raise ConfigError("action_arch: official samples the whole trajectory in its fixed range; set ego_prior: false")
+        if action_arch == "official" and (ego_prior or kinematic_residual):
+            raise ConfigError(
+                "action_arch: official samples the whole trajectory in its fixed range; set ego_prior: false and kinematic_residual: false"
+            )
+        if ego_prior and kinematic_residual:
+            raise ConfigError("ego_prior: true already plans from the kinematic plan (and corrects it); set kinematic_residual: false")
         action_preset = action_preset or ("tiny" if preset == "tiny" else "paper")
         self.action_dit, self.normalizer = build_action_model(action_arch, action_preset, self.features.feature_dims)
         self.feature_normalizer = FeatureNormalizer(len(self.features.feature_dims)) if feature_norm else None
         self.ego_prior = build_ego_prior(ego_prior, self.action_dit)
+        self.kinematic_prior = build_kinematic_prior(kinematic_residual, self.action_dit)
         self.optimizer, self.lr_scheduler = optimizer, lr_scheduler
         if video_mode == "frozen" and representation == "video":
             self.features.dit.requires_grad_(False)
@@ -310,6 +324,11 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         if representation == "video":
             self.features.dit.set_gradient_checkpointing(gradient_checkpointing)
         self.ema = PlannerEMA(self.ema_parts(), ema) if ema is not None else None
+
+    @property
+    def plan_prior(self) -> EgoPrior | KinematicPrior | None:
+        """What the flow's residual plan is added to: the ego prior, the kinematic plan or nothing."""
+        return self.ego_prior if self.ego_prior is not None else self.kinematic_prior
 
     def ema_parts(self) -> dict[str, torch.nn.Module]:
         """The parts stage 3 trains, by their :class:`~drivelaw.lit.planner_ema.PlannerEMA` names."""
@@ -404,13 +423,16 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
     ) -> torch.Tensor:
         """The flow-matching loss of the Action DiT; noise from ``draws`` (keyed) when given, else ``generator``.
         With ``ego_prior`` the flow's target is the trajectory minus the prior's plan, and the prior's L1
-        loss is added (the two share no parameter)."""
+        loss is added (the two share no parameter); with ``kinematic_residual`` the target is the
+        trajectory minus the kinematic plan."""
         trajectory = batch["trajectory"].to(self.dtype)  # (B, H, 3)
         prior_loss = 0.0
         if self.ego_prior is not None:
             prior = self.ego_prior(batch["ego_status"].to(self.dtype))  # (B, H, 3)
             prior_loss = F.l1_loss(prior, trajectory)
             trajectory = trajectory - prior.detach()
+        elif self.kinematic_prior is not None:
+            trajectory = trajectory - self.kinematic_prior(batch["ego_status"].to(self.dtype))
         a0 = self.normalizer.normalize(trajectory)  # (B, H, 3)
         hp = self.hparams
         t = draw_flow_times(
@@ -602,7 +624,7 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         return euler_plan(
             self.action_dit, self.normalizer, self.scene_features(features), batch["ego_status"],
             steps or self.hparams.action_steps, self.hparams.action_noise_scale,
-            keys=list(batch["key"]) if keyed else None, generator=generator, refresh=refresh, ego_prior=self.ego_prior,
+            keys=list(batch["key"]) if keyed else None, generator=generator, refresh=refresh, ego_prior=self.plan_prior,
         )
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
@@ -703,11 +725,13 @@ class ChainedPlanner(NonFiniteLossGuard, L.LightningModule):
         and ``ego_status`` ``(N, 8)``.
 
         With ``ego_prior`` the normalizer standardizes the flow's target, so it is fitted on the
-        trajectories minus the prior's kinematic plan (its MLP is untrained yet and learns the rest)."""
+        trajectories minus the prior's kinematic plan (its MLP is untrained yet and learns the rest),
+        as with ``kinematic_residual``."""
         trajectories = examples["trajectory"]
         if self.ego_prior is not None:
             self.ego_prior.fit(examples["ego_status"]).to(self.device)
-            trajectories = trajectories - self.ego_prior.kinematic(examples["ego_status"])
+        if self.plan_prior is not None:
+            trajectories = trajectories - self.plan_prior.kinematic(examples["ego_status"])
         self.normalizer.fit(trajectories)
         self.normalizer.to(self.device)
 

@@ -26,6 +26,8 @@ from drivelaw.models.baselines import EgoStatusMLP
 
 KINEMATIC = 4
 """Leading ego-status entries that are standardized: velocity (2) and acceleration (2); the command one-hot is kept."""
+POSE_STEP_S = 0.5
+"""Seconds between planned poses (the 2 Hz planning view), the priors' default ``dt``."""
 MIN_STD = 1e-3
 """Floor on each ego-status std (m/s, m/s^2): a dataset that never turns would otherwise divide by 0."""
 
@@ -45,6 +47,31 @@ def kinematic_plan(ego_status: Tensor, horizon: int, dt: float) -> Tensor:
     return torch.cat([xy, torch.zeros_like(xy[..., :1])], dim=-1)
 
 
+class KinematicPrior(nn.Module):
+    """``forward(ego_status (B, 8)) -> (B, H, 3)``: :func:`kinematic_plan` alone, with nothing learned.
+
+    ``ChainedPlanner(kinematic_residual=True)`` plans ``trajectory - kinematic_plan``: the flow
+    learns everything beyond the present velocity and braking, from the features and ego status as
+    before, and the near poses, which the kinematic plan nearly fixes, are standardized by the
+    residual's small spread, so an error of the flow moves them little (the first pose's error is
+    what broke the comfort bound on the synthetic world: docs/tiny_chain.md, section 0).
+    """
+
+    def __init__(self, horizon: int = 8, dt: float = POSE_STEP_S):
+        super().__init__()
+        self.horizon, self.dt = horizon, dt
+
+    def kinematic(self, ego_status: Tensor) -> Tensor:
+        """:func:`kinematic_plan` ``(B, H, 3)`` at this prior's horizon and ``dt``."""
+        return kinematic_plan(ego_status, self.horizon, self.dt)
+
+    def forward(self, ego_status: Tensor) -> Tensor:
+        return self.kinematic(ego_status)
+
+    def extra_repr(self) -> str:
+        return f"horizon={self.horizon}, dt={self.dt}"
+
+
 class EgoPrior(nn.Module):
     """``forward(ego_status (B, 8)) -> (B, H, 3)``: :func:`kinematic_plan` plus an Ego Status MLP's
     correction from standardized velocity and acceleration.
@@ -54,7 +81,7 @@ class EgoPrior(nn.Module):
     time between poses (s).
     """
 
-    def __init__(self, horizon: int = 8, pose_dim: int = 3, dt: float = 0.5, hidden_dim: int = 512, layers: int = 3):
+    def __init__(self, horizon: int = 8, pose_dim: int = 3, dt: float = POSE_STEP_S, hidden_dim: int = 512, layers: int = 3):
         super().__init__()
         self.horizon, self.pose_dim, self.dt = horizon, pose_dim, dt
         self.mlp = EgoStatusMLP(hidden_dim=hidden_dim, layers=layers, horizon=horizon, pose_dim=pose_dim)

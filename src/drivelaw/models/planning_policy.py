@@ -21,7 +21,7 @@ from torch import nn
 from drivelaw.diffusion.keyed_noise import keyed_randn
 from drivelaw.errors import ConfigError
 from drivelaw.models.action_dit import ActionDiT, build_action_dit
-from drivelaw.models.ego_prior import EgoPrior
+from drivelaw.models.ego_prior import EgoPrior, KinematicPrior
 from drivelaw.models.feature_norm import FeatureNormalizer
 from drivelaw.models.official_action import (
     OFFICIAL_ACTION_PRESETS,
@@ -172,7 +172,7 @@ def euler_plan(
     keys: list[str] | None = None,
     generator: torch.Generator | None = None,
     refresh: Callable[[], list[torch.Tensor]] | None = None,
-    ego_prior: EgoPrior | None = None,
+    ego_prior: EgoPrior | KinematicPrior | None = None,
 ) -> torch.Tensor:
     """Trajectories ``(B, H, 3)`` (x, y in m, heading in rad; anchor ego frame): ``steps`` Euler
     steps of the Action DiT's flow from t = 1 to 0 (uniform in t; an :class:`OfficialActionExpert`
@@ -182,7 +182,8 @@ def euler_plan(
     plan does not depend on its batch), else from ``generator``. ``scene_features`` are what the
     Action DiT reads (already standardized); their keys and values are projected once for all
     steps, unless ``refresh`` gives new ones before every step after the first. With ``ego_prior``
-    the flow plans the residual and the prior's plan is added to it.
+    (an :class:`EgoPrior`, or the :class:`KinematicPrior` of ``kinematic_residual``) the flow plans
+    the residual and the prior's plan is added to it.
     """
     dtype = next(action_dit.parameters()).dtype
     ego_status = ego_status.to(dtype)
@@ -215,6 +216,11 @@ def build_ego_prior(enabled: bool, action_dit: nn.Module) -> EgoPrior | None:
     return EgoPrior(action_dit.config.horizon, action_dit.config.pose_dim) if enabled else None
 
 
+def build_kinematic_prior(enabled: bool, action_dit: nn.Module) -> KinematicPrior | None:
+    """The plan a ``kinematic_residual: true`` planner's flow is added to, at its Action DiT's horizon, or None."""
+    return KinematicPrior(action_dit.config.horizon) if enabled else None
+
+
 class PlanningPolicy(nn.Module):
     """A trained planner for inference: ``plan(batch) -> (B, H, 3)``.
 
@@ -231,7 +237,7 @@ class PlanningPolicy(nn.Module):
         representation: str = "video",
         action_steps: int = 5,
         action_noise_scale: float = 1.0,
-        ego_prior: EgoPrior | None = None,
+        ego_prior: EgoPrior | KinematicPrior | None = None,
     ) -> None:
         super().__init__()
         self.features, self.action_dit, self.normalizer = features, action_dit, normalizer
@@ -290,6 +296,8 @@ def load_planning_policy(
     action_dit, normalizer = build_action_model(hp.get("action_arch", "paper"), action_preset, source.feature_dims)
     feature_normalizer = FeatureNormalizer(len(source.feature_dims)) if hp.get("feature_norm") else None
     ego_prior = build_ego_prior(bool(hp.get("ego_prior")), action_dit)
+    if ego_prior is None:
+        ego_prior = build_kinematic_prior(bool(hp.get("kinematic_residual")), action_dit)
     policy = PlanningPolicy(
         source, action_dit, normalizer, feature_normalizer, hp["representation"], hp["action_steps"], hp["action_noise_scale"],
         ego_prior,

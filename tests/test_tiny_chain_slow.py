@@ -7,10 +7,15 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
   (PSNR >= 21 dB on held-out synthetic clips) and the generated frames beat pure noise by a wide
   margin; the repeat-last-frame reference is printed beside them.
 - stage 3 on that Video DiT (`configs/tiny_planner.yaml`: features cached, then fitted from them),
-  trained on CHAIN_CLIPS clips of synthetic world seed 101 and scored on CHAIN_TEST_CLIPS of seed
-  202, meets issue #12's item 3 beside the ego-status MLP as configured and constant velocity: L2
-  at 3 s below both, a derangement penalty above three standard errors, and DAC and comfort at
-  least constant velocity's. The README's table is the same chain at the recipe's sizes.
+  trained on synthetic world seed 101 and scored on seed 202, plans better than constant velocity
+  and stays on the drivable area as often. It runs on CHAIN_SIZES, a minute and a half of the
+  suite; the derangement penalty is printed, not asserted: it is within noise at this size.
+- opt-in (``--run-chain-full``): the same chain at FULL_CHAIN_SIZES with the ego-status MLP as
+  configured beside it, asserting all three of issue #12's item-3 conditions: L2 at 3 s below the
+  MLP's and constant velocity's, a derangement penalty above three standard errors, DAC and
+  comfort at least constant velocity's. About 5 minutes in one process on 2 cores (305 s) and 10
+  in the suite's two workers, where the whole suite has 15 to spare:
+  ``python -m pytest -n 0 tests/test_tiny_chain_slow.py --run-chain-full``.
 
 The figures are printed in the run's "figures" section (tests/conftest.py).
 """
@@ -28,9 +33,11 @@ STAGE3 = ["--config", str(CONFIGS / "stage3.yaml"), "--config", str(CONFIGS / "t
 FROM_FEATURES = ["--data", "drivelaw.data.FeatureDataModule", "--data.train_shards=null", "--data.val_shards=null",
                  "--data.init_args.num_workers=0"]  # fmt: skip
 """Fitted and scored from cached features, read in the trainer's own process (the README's fit: faster on 2 cores)."""
-CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS = 1024, 1024, 1000
-"""The tiny chain's stage 3 at the suite's scale: train / test clips and steps (tiny_planner.yaml: 2048 / 512 / 2000).
-The test clips are as many as the training ones: the penalty's standard error shrinks with them."""
+CHAIN_SIZES = (192, 128, 300)
+"""The suite's chain: train clips, test clips, steps (tiny_planner.yaml: 2048 / 512 / 2000)."""
+FULL_CHAIN_SIZES = (1024, 1024, 1000)
+"""The opt-in chain's, the smallest measured to meet item 3 (docs/tiny_chain.md, section 0): as
+many test clips as training ones, since the penalty's standard error shrinks with them."""
 
 
 @pytest.fixture(scope="module")
@@ -77,10 +84,10 @@ def chain_args(root: Path, checkpoint: Path, sizes: tuple[int, int, int]) -> lis
             f"--model.init_args.normalizer_batches={clips // 32}"]  # fmt: skip
 
 
-def run_chain(root: Path, checkpoint: Path, sizes: tuple[int, int, int]) -> dict[str, dict]:
+def run_chain(root: Path, checkpoint: Path, sizes: tuple[int, int, int], with_mlp: bool) -> dict[str, dict]:
     """The README's "Then plan on that world model": features of seed 101 (train) and 202 (test)
-    cached, the planner and the ego-status MLP fitted from them and scored, and constant velocity
-    scored. The planning reports by method."""
+    cached, the planner fitted from them and scored, constant velocity scored and, with
+    ``with_mlp``, the ego-status MLP fitted and scored. The planning reports by method."""
     features = root / "features"
     common = chain_args(root, checkpoint, sizes)
     assert main(["cache-features", *STAGE3, *common, "--out", str(features), "--split", "train", "--dtype", "float32"]) == 0
@@ -88,8 +95,10 @@ def run_chain(root: Path, checkpoint: Path, sizes: tuple[int, int, int]) -> dict
                  "--data.init_args.synthetic.seed=202"]) == 0  # fmt: skip
     train, test = f"--data.train_shards=[{features}/train-features-*.tar]", f"--data.test_shards=[{features}/test-features-*.tar]"
     without_video = [arg for arg in common if not arg.startswith("--model.init_args.video_checkpoint")]  # the MLP has none
-    learners = {"planner": common, "ego-status MLP": [*without_video, "--config", str(CONFIGS / "ablations" / "baseline_ego_status_mlp.yaml"),
-                                                      f"--trainer.default_root_dir={root / 'mlp'}"]}  # fmt: skip
+    learners = {"planner": common}
+    if with_mlp:
+        learners["ego-status MLP"] = [*without_video, "--config", str(CONFIGS / "ablations" / "baseline_ego_status_mlp.yaml"),
+                                      f"--trainer.default_root_dir={root / 'mlp'}"]  # fmt: skip
     reports = {}
     for method, args in learners.items():
         args = [*STAGE3, *args, *FROM_FEATURES]
@@ -115,9 +124,20 @@ def chain_figure(name: str, reports: dict[str, dict]) -> str:
 @pytest.mark.slow
 def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, record_property):
     root, checkpoint = stage2
-    reports = run_chain(root, checkpoint, (CHAIN_CLIPS, CHAIN_TEST_CLIPS, CHAIN_STEPS))
+    reports = run_chain(root, checkpoint, CHAIN_SIZES, with_mlp=False)
+    planner, constant_velocity = reports["planner"], reports["constant velocity"]
+    record_property("figure", chain_figure("tiny chain, {} clips of seed 101 -> {} of seed 202, {} steps".format(*CHAIN_SIZES), reports))
+    assert planner["metrics"]["l2_uniad_3s"] < constant_velocity["metrics"]["l2_uniad_3s"]
+    assert planner["pdms_local"]["DAC"] >= constant_velocity["pdms_local"]["DAC"]
+
+
+@pytest.mark.slow
+@pytest.mark.chain_full
+def test_tiny_chain_meets_item_3_beside_the_ego_status_mlp(stage2, tmp_path, record_property):
+    _, checkpoint = stage2
+    reports = run_chain(tmp_path, checkpoint, FULL_CHAIN_SIZES, with_mlp=True)
     planner, mlp, constant_velocity = reports["planner"], reports["ego-status MLP"], reports["constant velocity"]
-    record_property("figure", chain_figure(f"tiny chain, {CHAIN_CLIPS} clips of seed 101 -> {CHAIN_TEST_CLIPS} of seed 202", reports))
+    record_property("figure", chain_figure("tiny chain, {} clips of seed 101 -> {} of seed 202, {} steps".format(*FULL_CHAIN_SIZES), reports))
     l2 = planner["metrics"]["l2_uniad_3s"]
     assert l2 < mlp["metrics"]["l2_uniad_3s"] and l2 < constant_velocity["metrics"]["l2_uniad_3s"]
     penalty = planner["feature_reliance"]["deranged_features"]["l2_uniad_3s"]

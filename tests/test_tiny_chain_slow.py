@@ -14,8 +14,8 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
   configured beside it, asserting all three of issue #12's item-3 conditions: L2 at 3 s below the
   MLP's and constant velocity's, a derangement penalty above three standard errors, DAC and
   comfort at least constant velocity's. About 5 minutes in one process on 2 cores (305 s) and 10
-  in the suite's two workers, where the whole suite has 15 to spare:
-  ``python -m pytest -n 0 tests/test_tiny_chain_slow.py --run-chain-full``.
+  in the suite's two workers, which took the whole suite to 17 minutes (its budget is 15), so it
+  runs on request: ``python -m pytest -n 0 tests/test_tiny_chain_slow.py --run-chain-full``.
 
 The figures are printed in the run's "figures" section (tests/conftest.py).
 """

@@ -3,7 +3,7 @@
 # The tiny chain's planner recipe: what makes the tiny Action DiT use the tiny stage-2 Video DiT's
 # features on the synthetic world (README, "Where the tiny chain stands": measured training on
 # world seed 101 and scoring on seed 202). Features are cached once, then the planner trains
-# from the feature shards (cached as float32: the measured figures) in about two minutes; the
+# from the feature shards (cached as float32: the measured figures) in 2 to 3 minutes; the
 # README's "Then plan on that world model" gives the commands.
 trainer:
   max_steps: 2000  # L2 at 3 s 1.33 / 1.31 m, derangement penalties of 4.7 / 6.3 standard errors (README: seeds 202 / 303)

@@ -94,15 +94,14 @@ def run_chain(root: Path, checkpoint: Path, sizes: tuple[int, int, int], with_ml
     assert main(["cache-features", *STAGE3, *common, "--out", str(features), "--split", "test", "--dtype", "float32",
                  "--data.init_args.synthetic.seed=202"]) == 0  # fmt: skip
     train, test = f"--data.train_shards=[{features}/train-features-*.tar]", f"--data.test_shards=[{features}/test-features-*.tar]"
-    without_video = [arg for arg in common if not arg.startswith("--model.init_args.video_checkpoint")]  # the MLP has none
-    learners = {"planner": common}
+    learners = {"planner": (root, common)}  # method: (its output root, its flags)
     if with_mlp:
-        learners["ego-status MLP"] = [*without_video, "--config", str(CONFIGS / "ablations" / "baseline_ego_status_mlp.yaml"),
-                                      f"--trainer.default_root_dir={root / 'mlp'}"]  # fmt: skip
+        mlp = root / "mlp"
+        mlp_args = [arg for arg in chain_args(mlp, checkpoint, sizes) if not arg.startswith("--model.init_args.video_checkpoint")]
+        learners["ego-status MLP"] = (mlp, [*mlp_args, "--config", str(CONFIGS / "ablations" / "baseline_ego_status_mlp.yaml")])
     reports = {}
-    for method, args in learners.items():
+    for method, (out, args) in learners.items():
         args = [*STAGE3, *args, *FROM_FEATURES]
-        out = root if method == "planner" else root / "mlp"
         assert main(["fit", *args, train, "--trainer.limit_val_batches=0"]) == 0
         (trained,) = (out / "stage3").glob("drivelaw/*/checkpoints/last.ckpt")
         assert main(["test", *args, test, f"--ckpt_path={trained}", "--trainer.logger=false"]) == 0

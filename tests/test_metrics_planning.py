@@ -18,7 +18,7 @@ from drivelaw.metrics.planning import (
 )
 from drivelaw.metrics.planning.geometry import box_corners, ego_boxes
 from drivelaw.metrics.planning.kinematics import kinematics
-from drivelaw.metrics.planning.map_geometry import ego_progress
+from drivelaw.metrics.planning.map_geometry import MapGeometry, ego_progress
 
 STEPS = 8
 TIMES = torch.arange(1, STEPS + 1, dtype=torch.float64) * 0.5  # 0.5 .. 4.0 s
@@ -275,6 +275,19 @@ def test_scene_without_map_is_skipped_and_counted():
     assert all(name.startswith("pdms_local/") for name in out)
     per_scene = metric.per_scene(straight(), straight(), torch.zeros(1, STEPS + 1, 0, 8), [empty], VELOCITY)
     assert not per_scene["scored"][0] and math.isnan(float(per_scene["score"][0]))
+
+
+def test_a_map_built_once_scores_every_plan_as_its_dict_does():
+    empty = {"drivable_area": [], "lane_centerlines": []}
+    maps = [ROAD, ROAD, empty]
+    geometry = [MapGeometry.of(map_data) for map_data in maps]
+    assert MapGeometry.of(geometry[0]) is geometry[0] and geometry[2].drivable is None
+    target = torch.cat([straight()] * 3)
+    for plan in (target, torch.cat([straight(5.0), straight(12.0), straight()]), torch.cat([stopped(), straight(), stopped()])):
+        args = (target, torch.zeros(3, STEPS + 1, 0, 8))
+        from_dicts, from_geometry = (PDMSLocal().per_scene(plan, *args, source, VELOCITY.repeat(3, 1)) for source in (maps, geometry))
+        for name, value in from_dicts.items():
+            assert torch.equal(value.nan_to_num(-1.0), from_geometry[name].nan_to_num(-1.0)), name
 
 
 def test_ego_shape_offset_moves_the_box():

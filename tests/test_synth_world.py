@@ -13,6 +13,7 @@ from shapely.geometry import Polygon
 from drivelaw.data.schema import AGENT, EGO, validate_arrays, validate_map
 from drivelaw.data.synth import SyntheticScene, make_scene
 from drivelaw.data.synth.render import Camera, Renderer, RenderParams, make_look
+from drivelaw.data.synth.scene import MAP_TOLERANCE_M, _map_dict
 from drivelaw.data.synth.world import PIECES, WorldParams, build_world
 
 PARAMS = WorldParams()
@@ -62,6 +63,21 @@ def test_shapes_dtypes_and_json(seed):
     assert scene.camera["name"] == "CAM_FRONT" and intrinsics.shape == (3, 3)
     assert intrinsics[0, 2] == pytest.approx(65 / 2) and intrinsics[1, 2] == pytest.approx(33 / 2)
     assert np.abs(scene.ego[:, :2]).max() < 10_000
+
+
+@pytest.mark.parametrize("route", [["straight", "sharp_left", "curve_right"], ["straight", "junction_left"]])
+def test_the_exported_map_is_the_worlds_to_a_centimetre_in_far_fewer_points(route):
+    world = build_world(np.random.default_rng(3), 6.0, {"route": route}, PARAMS)
+    exported = _map_dict(world, np.zeros(12, dtype=int))
+    dense_lanes = [lane.points for lane in world.lanes] + list(world.arm_lanes)
+    dense_edges = np.concatenate([edge for road in world.roads for edge in road.edges()])
+    tolerance = MAP_TOLERANCE_M + 1e-3  # and the millimetre rounding
+    for line, dense in zip(exported["lane_centerlines"], dense_lanes, strict=True):
+        assert shapely.hausdorff_distance(shapely.LineString(line), shapely.LineString(dense)) <= tolerance
+    boundaries = shapely.MultiLineString([shapely.LinearRing(polygon) for polygon in exported["drivable_area"]])
+    assert shapely.distance(boundaries, shapely.points(dense_edges)).max() <= tolerance
+    points = sum(len(item) for name in ("drivable_area", "lane_centerlines") for item in exported[name])
+    assert points < 0.25 * (len(dense_edges) + sum(len(lane) for lane in dense_lanes))
 
 
 def test_picture_and_size_do_not_change_dynamics():
@@ -122,11 +138,10 @@ def test_ego_columns_are_consistent(seed):
 @pytest.mark.parametrize("seed", [0, 1, 5])
 def test_vehicles_stay_on_lanes_and_road(seed):
     scene = _scene(seed, 25, 2.0)
-    centerline = np.concatenate([np.asarray(line) for line in scene.map["lane_centerlines"]])
+    centerlines = shapely.MultiLineString(scene.map["lane_centerlines"])
     road = shapely.union_all([Polygon(polygon) for polygon in scene.map["drivable_area"]])
     ego_xy = scene.ego[:, :2].astype(np.float64)
-    nearest = np.linalg.norm(ego_xy[:, None] - centerline[None], axis=2).min(axis=1)
-    assert nearest.max() < 0.5
+    assert shapely.distance(centerlines, shapely.points(ego_xy)).max() < 0.5
     assert shapely.contains_xy(road, ego_xy[:, 0], ego_xy[:, 1]).all()
     valid = scene.agents[..., AGENT["valid"]] > 0
     agent_xy = scene.agents[..., [AGENT["x"], AGENT["y"]]][valid].astype(np.float64)

@@ -35,6 +35,7 @@ from drivelaw.data.pipeline import gathered
 from drivelaw.data.synth.events import EVENT_KINDS
 from drivelaw.metrics.planning import CollisionRate, PDMSLocal, PlanningL2
 from drivelaw.metrics.planning.geometry import EgoShape
+from drivelaw.metrics.planning.map_geometry import MapGeometry
 from drivelaw.metrics.planning.protocols import HORIZONS_S, horizon_name
 from drivelaw.metrics.planning.reliance import VARIANTS, PairedDifference, per_sample_values
 
@@ -148,6 +149,8 @@ class PlanningMetricsReport(Callback):
             self.metrics["collision"].update(plan, batch["agents"], ego_shape, target)
             self.updated.add("collision")
         if self.pdms_local and all(name in batch for name in ("agents", "map", "velocity")):
+            # Built once for the plan and every reliance variant: the union is most of a map's scoring.
+            batch = {**batch, "map": [MapGeometry.of(map_data) for map_data in batch["map"]]}
             self.metrics["pdms"].update(plan, target, batch["agents"], batch["map"], batch["velocity"], ego_shape)
             self.updated.add("pdms")
         if variants:

@@ -33,6 +33,10 @@ made by an older world is never reused (version 2: staged events, crossing traff
 version 3: a 40-degree camera instead of 70, the same scenes and trajectories).
 The json's ``ego_shape`` came without a bump: a version-2 cache without it reads the same box
 (:data:`drivelaw.data.schema.SYNTHETIC_EGO`, by its source), and frames and arrays are unchanged."""
+MAP_VERSION = 2
+"""Bumped whenever the exported ``map.json`` changes but the frames do not (version 2: polylines
+simplified to 1 cm, ``drivelaw.data.synth.scene.MAP_TOLERANCE_M``): it names the shard cache
+folder, not the tiny VAE's (which follows the frames, :data:`WORLD_VERSION`)."""
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,7 @@ class SynthSpec:
         fields = asdict(self)
         if self.drawn_frames is None:
             del fields["drawn_frames"]  # the folders written before the field existed stay valid
-        payload = json.dumps({"schema": SCHEMA, "world_version": WORLD_VERSION, **fields}, sort_keys=True)
+        payload = json.dumps({"schema": SCHEMA, "world_version": WORLD_VERSION, "map_version": MAP_VERSION, **fields}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 

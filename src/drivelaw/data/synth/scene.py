@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from drivelaw.data.schema import SYNTHETIC_EGO, EgoShape
 from drivelaw.data.synth.dynamics import simulate
@@ -19,6 +20,10 @@ from drivelaw.data.synth.world import SCENARIO_KEYS, World, WorldParams, build_w
 
 LOOK_KEYS = ("variant", "weather")
 """Scenario keys that choose the picture only; see :func:`make_scene`."""
+MAP_TOLERANCE_M = 0.01
+"""The exported map's polylines keep the world's points to within this (Douglas-Peucker,
+``shapely.simplify``): straight stretches keep their ends only, so a map holds about a tenth of
+the world's 0.5 m samples, and its JSON, its checks and the metrics' geometry cost that much less."""
 
 
 @dataclass(frozen=True)
@@ -176,17 +181,26 @@ def _rounded(points: np.ndarray) -> list:
     return np.round(np.asarray(points, dtype=np.float64), 3).tolist()
 
 
+def _simplified(points: np.ndarray) -> np.ndarray:
+    """``[N, 2]`` polyline points within :data:`MAP_TOLERANCE_M` of the polyline, its ends kept."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < 3:
+        return points
+    return shapely.get_coordinates(shapely.simplify(shapely.LineString(points), MAP_TOLERANCE_M))
+
+
 def _map_dict(world: World, light_states: np.ndarray) -> dict:
-    """The map that drove the clip, world metres rounded to millimetres."""
+    """The map that drove the clip, world metres rounded to millimetres, its polylines simplified
+    (:data:`MAP_TOLERANCE_M`; a polygon's two edges each on its own, so its corners stay)."""
     route, *arms = world.roads
     left_edge, right_edge = route.edges()
     drivable = []
     for piece in world.pieces:
         index = np.nonzero((world.reference_s >= piece.s_start) & (world.reference_s <= piece.s_end))[0]
-        drivable.append(_rounded(np.concatenate([left_edge[index], right_edge[index][::-1]])))
+        drivable.append(_rounded(np.concatenate([_simplified(left_edge[index]), _simplified(right_edge[index][::-1])])))
     for arm in arms:
         arm_left, arm_right = arm.edges()
-        drivable.append(_rounded(np.concatenate([arm_left, arm_right[::-1]])))
+        drivable.append(_rounded(np.concatenate([_simplified(arm_left), _simplified(arm_right[::-1])])))
     lanes = [lane.points for lane in world.lanes] + list(world.arm_lanes)
     lights, stop_lines = [], []
     if world.light is not None:
@@ -194,7 +208,7 @@ def _map_dict(world: World, light_states: np.ndarray) -> dict:
         lights.append({"position": _rounded(world.light.position), "states": [int(s) for s in light_states]})
     return {
         "drivable_area": drivable,
-        "lane_centerlines": [_rounded(points) for points in lanes],
+        "lane_centerlines": [_rounded(_simplified(points)) for points in lanes],
         "stop_lines": stop_lines,
         "traffic_lights": lights,
     }

@@ -1,7 +1,8 @@
 """Map-based sub-scores with shapely: drivable-area compliance and ego progress along the route.
 
 Maps are the planning view's dict: ``drivable_area`` and ``lane_centerlines``, lists of ``[N, 2]``
-point arrays (x, y metres, anchor ego frame).
+point arrays (x, y metres, anchor ego frame), or that dict as :class:`MapGeometry`, built once
+for every plan scored on the scene (a test batch's plan and its feature-reliance variants).
 
 - **DAC**: 1 if all four corners of the ego box lie inside (or on) the union of the drivable-area
   polygons at every planned pose, else 0.
@@ -17,6 +18,7 @@ point arrays (x, y metres, anchor ego frame).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import shapely
@@ -43,6 +45,22 @@ def drivable_union(polygons: Sequence) -> BaseGeometry | None:
     return union
 
 
+@dataclass(frozen=True)
+class MapGeometry:
+    """One scene's map as shapely geometry: the prepared drivable union (``None`` without a
+    drivable area) and the lane centerlines as polylines."""
+
+    drivable: BaseGeometry | None
+    centerlines: tuple[shapely.LineString, ...]
+
+    @classmethod
+    def of(cls, map_data: dict | MapGeometry) -> MapGeometry:
+        """The geometry of a planning-view map dict (a :class:`MapGeometry` is returned as it is)."""
+        if isinstance(map_data, MapGeometry):
+            return map_data
+        return cls(drivable_union(map_data.get("drivable_area", [])), _lines(map_data.get("lane_centerlines", [])))
+
+
 def drivable_area_compliance(trajectory: np.ndarray, drivable: BaseGeometry, ego: EgoLike) -> float:
     """1.0 if every ego-box corner at every pose ``(F, 3)`` is in ``drivable``, else 0.0; ``ego`` is an
     :class:`~drivelaw.data.schema.EgoShape` or this scene's ``(3,)`` length, width, pose_to_center (m)."""
@@ -60,9 +78,17 @@ def _polyline(points: np.ndarray) -> shapely.LineString:
     return shapely.LineString(points)
 
 
+def _lines(centerlines: Sequence) -> tuple[shapely.LineString, ...]:
+    """Centerlines (``[N, 2]`` point arrays or polylines already) as polylines; those of one point dropped."""
+    if all(isinstance(item, shapely.LineString) for item in centerlines):
+        return tuple(centerlines)
+    return tuple(_polyline(points) for points in map(_points, centerlines) if len(points) >= 2)
+
+
 def route_line(centerlines: Sequence, expert_positions: np.ndarray) -> tuple[shapely.LineString, str]:
-    """The route polyline and its kind (``"centerline"`` or ``"expert path"``)."""
-    lines = [_polyline(points) for points in map(_points, centerlines) if len(points) >= 2]
+    """The route polyline and its kind (``"centerline"`` or ``"expert path"``); ``centerlines`` are
+    ``[N, 2]`` point arrays or :attr:`MapGeometry.centerlines`."""
+    lines = _lines(centerlines)
     if not lines:
         return _polyline(expert_positions), "expert path"
     points = shapely.points(expert_positions)
@@ -79,7 +105,8 @@ def progress(line: shapely.LineString, final_position: np.ndarray) -> float:
 def ego_progress(
     trajectory: np.ndarray, target: np.ndarray, centerlines: Sequence, min_progress_m: float = 5.0
 ) -> float:
-    """EP in [0, 1] of planned poses ``(F, 3)`` against GT poses ``(F, 3)``; see the module docstring."""
+    """EP in [0, 1] of planned poses ``(F, 3)`` against GT poses ``(F, 3)`` along ``centerlines``
+    (as :func:`route_line` takes them); see the module docstring."""
     expert_positions = np.vstack([np.zeros((1, 2)), np.asarray(target, np.float64)[:, :2]])
     line, _ = route_line(centerlines, expert_positions)
     expert = progress(line, expert_positions[-1])

@@ -53,7 +53,7 @@ from drivelaw.metrics.planning.geometry import (
     ego_boxes,
 )
 from drivelaw.metrics.planning.kinematics import kinematics
-from drivelaw.metrics.planning.map_geometry import drivable_area_compliance, drivable_union, ego_progress
+from drivelaw.metrics.planning.map_geometry import MapGeometry, drivable_area_compliance, ego_progress
 
 PREFIX = "pdms_local"
 SUBSCORES = ("nc", "dac", "ttc", "comfort", "ep", "score")
@@ -93,7 +93,7 @@ def pdms_local_per_scene(
     trajectory: Tensor,
     target: Tensor,
     agents: Tensor,
-    maps: Sequence[dict],
+    maps: Sequence[dict | MapGeometry],
     velocity: Tensor,
     step_s: float = 0.5,
     ego: EgoLike | None = None,
@@ -107,7 +107,8 @@ def pdms_local_per_scene(
     Args:
         trajectory: planned poses ``(B, F, 3)``; target: GT poses ``(B, F, 3)`` (anchor ego frame).
         agents: ``(B, 1 + F, A, 8)`` GT agents at the anchor and each future pose time.
-        maps: ``B`` planning-view map dicts. velocity: ego velocity at the anchor ``(B, 2)``, m/s.
+        maps: ``B`` planning-view map dicts, or their :class:`MapGeometry` (built once for several
+            plans of the same scenes). velocity: ego velocity at the anchor ``(B, 2)``, m/s.
 
     ``ego`` (one :class:`EgoShape` or per-scene ``(B, 3)`` boxes) defaults to :class:`EgoShape`
     (4.084 x 1.85 m, centred) and ``comfort_bounds`` to NAVSIM v1's.
@@ -132,14 +133,12 @@ def pdms_local_per_scene(
     dac = torch.full_like(nc, float("nan"))
     ep = torch.full_like(nc, float("nan"))
     for scene, map_data in enumerate(maps):
-        drivable = drivable_union(map_data.get("drivable_area", []))
-        if drivable is None:
+        geometry = MapGeometry.of(map_data)
+        if geometry.drivable is None:
             continue
         scene_ego = ego if isinstance(ego, EgoShape) else ego[scene]  # (3,)
-        dac[scene] = drivable_area_compliance(trajectory[scene].numpy(), drivable, scene_ego)
-        ep[scene] = ego_progress(
-            trajectory[scene].numpy(), target[scene].numpy(), map_data.get("lane_centerlines", []), min_progress_m
-        )
+        dac[scene] = drivable_area_compliance(trajectory[scene].numpy(), geometry.drivable, scene_ego)
+        ep[scene] = ego_progress(trajectory[scene].numpy(), target[scene].numpy(), geometry.centerlines, min_progress_m)
     score = nc * dac * (5 * ttc + 5 * ep + 2 * comfort) / 12
     scored = ~torch.isnan(score)
     out = {"nc": nc, "dac": dac, "ttc": ttc, "comfort": comfort, "ep": ep, "score": score}
@@ -150,7 +149,7 @@ class PDMSLocal(Metric):
     """Mean "PDMS-style, local" sub-scores and score; ``compute()`` -> ``{"pdms_local/<name>": scalar}``.
 
     Not the official NAVSIM PDMS (see the module docstring). ``update(trajectory (B, F, 3),
-    target (B, F, 3), agents (B, 1 + F, A, 8), maps: list of B dicts, velocity (B, 2),
+    target (B, F, 3), agents (B, 1 + F, A, 8), maps: B map dicts or MapGeometry, velocity (B, 2),
     ego_shape (B, 3) | None)``; with a planning-view batch: ``update(pred, batch["trajectory"],
     batch["agents"], batch["map"], batch["velocity"], batch["ego_shape"])``. States: sums per
     sub-score and scene counts (scored, skipped).
@@ -190,7 +189,7 @@ class PDMSLocal(Metric):
         self.add_state("skipped", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def per_scene(
-        self, trajectory: Tensor, target: Tensor, agents: Tensor, maps: Sequence[dict], velocity: Tensor,
+        self, trajectory: Tensor, target: Tensor, agents: Tensor, maps: Sequence[dict | MapGeometry], velocity: Tensor,
         ego_shape: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """The per-scene dict of :func:`pdms_local_per_scene` with this metric's settings; ``ego_shape``
@@ -201,7 +200,7 @@ class PDMSLocal(Metric):
         )
 
     def update(
-        self, trajectory: Tensor, target: Tensor, agents: Tensor, maps: Sequence[dict], velocity: Tensor,
+        self, trajectory: Tensor, target: Tensor, agents: Tensor, maps: Sequence[dict | MapGeometry], velocity: Tensor,
         ego_shape: Tensor | None = None,
     ) -> None:
         scores = self.per_scene(trajectory, target, agents, maps, velocity, ego_shape)

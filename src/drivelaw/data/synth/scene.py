@@ -186,7 +186,9 @@ def _simplified(points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if len(points) < 3:
         return points
-    return shapely.get_coordinates(shapely.simplify(shapely.LineString(points), MAP_TOLERANCE_M))
+    # Douglas-Peucker itself: the topology-preserving variant is 15x slower, and one polyline has no
+    # other to cross.
+    return shapely.get_coordinates(shapely.simplify(shapely.LineString(points), MAP_TOLERANCE_M, preserve_topology=False))
 
 
 def _map_dict(world: World, light_states: np.ndarray) -> dict:

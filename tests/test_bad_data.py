@@ -62,6 +62,16 @@ def test_truncated_tar_keeps_the_samples_before_the_cut(tmp_path):
     assert stream.skips.skipped >= 1
 
 
+def test_a_memory_cache_replays_a_truncated_tar_with_its_failure(tmp_path):
+    shard = write_shard(tmp_path / "train-x-000000.tar", [good(i) for i in range(4)])
+    shard.write_bytes(shard.read_bytes()[: int(shard.stat().st_size * 0.7)])
+    stream = ClipStream([str(shard)], VIEW, max_skip_fraction=0.9, memory_cache_bytes=2**30)
+    first = [item["key"] for item in stream]
+    skipped = stream.skips.skipped
+    assert str(shard) in stream.memo.shards  # read to its end, the cut included
+    assert [item["key"] for item in stream] == first and stream.skips.skipped == skipped >= 1
+
+
 def test_garbage_tar_is_skipped_and_the_next_shard_still_read(tmp_path):
     garbage = tmp_path / "train-x-000000.tar"
     garbage.write_bytes(b"this is not a tar file at all" * 100)

@@ -53,6 +53,7 @@ def test_train_crops_are_random_per_epoch_val_crops_fixed(shards):
         ({"num_frames": 24}, "8k\\+1.*use 17 or 25"),
         ({"width": 740}, "width=740.*use 736"),
         ({"height": 100}, "height=100.*use 96"),
+        ({"memory_cache_gb": -1.0}, "memory_cache_gb=-1.0 must be >= 0"),
     ],
 )
 def test_bad_video_sizes_are_refused_with_the_fix(kwargs, message):

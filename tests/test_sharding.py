@@ -9,6 +9,7 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
+from drivelaw.data import pipeline
 from drivelaw.data.collate import collate_clips
 from drivelaw.data.datamodules import training_epoch
 from drivelaw.data.pipeline import ClipStream, EpochLoader
@@ -53,6 +54,27 @@ def test_shuffle_is_deterministic_per_seed_and_epoch_and_changes_across_epochs(s
     assert order(0, 0) != order(0, 1)
     assert order(0, 0) != order(1, 0)
     assert sorted(order(0, 0)) == sorted(order(0, 1))
+
+
+def test_a_memory_cache_gives_the_same_passes_and_reads_each_shard_once(shards, monkeypatch):
+    reads = []
+    real = pipeline.read_shard
+    monkeypatch.setattr(pipeline, "read_shard", lambda url: reads.append(url) or real(url))
+
+    def passes(memory_cache_bytes: int) -> list[list[str]]:
+        stream = ClipStream(shards, key_only, shuffle=True, shuffle_buffer=8, memory_cache_bytes=memory_cache_bytes)
+        orders = []
+        for epoch in range(3):
+            stream.set_epoch(epoch)
+            orders.append(keys_of(stream, workers=0))
+        return orders
+
+    plain = passes(0)
+    assert len(reads) == 3 * len(shards)
+    reads.clear()
+    assert passes(2**30) == plain and sorted(reads) == sorted(shards)  # each tar parsed once
+    reads.clear()
+    assert passes(1) == plain and len(reads) == 3 * len(shards)  # over its budget: read from disk again
 
 
 def test_epoch_loader_passes_the_epoch_to_the_stream(shards):

@@ -112,6 +112,7 @@ class ClipDataModule(L.LightningDataModule):
         max_skip_fraction: float = 0.1,
         predict_split: Stage = "val",
         rank_split: RankSplit = "shard",
+        memory_cache_gb: float = 0.0,
     ) -> None:
         """
         Args:
@@ -132,6 +133,10 @@ class ClipDataModule(L.LightningDataModule):
                 or ``batch`` (each reads one process's stream and keeps its slice of every global
                 batch: N ranks at ``batch_size`` b see exactly one process's batches at N x b, at N
                 times the reading; for checks against one process, see ``drivelaw.data.pipeline``).
+            memory_cache_gb: Raw shard bytes each reader (the process, or each DataLoader worker)
+                keeps in memory per split after reading them once, so later epochs skip the tar
+                parsing (:class:`~drivelaw.data.pipeline.ShardMemo`); 0 (default): none. For a split
+                read many times that fits in memory (1024 tiny feature samples: 0.3 GB).
         """
         super().__init__()
         if predict_split not in ("train", "val", "test"):
@@ -151,6 +156,8 @@ class ClipDataModule(L.LightningDataModule):
             raise ValueError(f"rank_split must be 'shard' or 'batch', got {rank_split!r}")
         if batch_size < 1 or num_workers < 0:
             raise ValueError(f"batch_size={batch_size} must be >= 1 and num_workers={num_workers} >= 0")
+        if not memory_cache_gb >= 0:
+            raise ValueError(f"memory_cache_gb={memory_cache_gb} must be >= 0 (GB of shard bytes kept per reader; 0: none)")
         self.save_hyperparameters()
         self.shards = {"train": train_shards, "val": val_shards, "test": test_shards or val_shards}
         self.source = source
@@ -163,6 +170,7 @@ class ClipDataModule(L.LightningDataModule):
         self.max_skip_fraction = max_skip_fraction
         self.predict_split: Stage = predict_split
         self.rank_split: RankSplit = rank_split
+        self.memory_cache_gb = memory_cache_gb
         self.datasets: dict[str, ClipStream] = {}
         self.expand_examples = False
         """Set by tools whose view returns several examples per clip (``drivelaw cache-features --anchors all``)."""
@@ -222,6 +230,7 @@ class ClipDataModule(L.LightningDataModule):
                 seed=self.seed,
                 max_skip_fraction=self.max_skip_fraction,
                 expand_examples=self.expand_examples or many,
+                memory_cache_bytes=int(self.memory_cache_gb * 2**30),
             )
             stream.set_distributed(rank, world_size, self.batch_size, self.rank_split, scored=stage != "fit")
             self.datasets["predict" if predicting else split] = stream
@@ -425,6 +434,7 @@ class DerivedShardDataModule(ClipDataModule):
         max_skip_fraction: float = 0.1,
         predict_split: Stage = "val",
         rank_split: RankSplit = "shard",
+        memory_cache_gb: float = 0.0,
     ) -> None:
         """
         Args:
@@ -438,6 +448,8 @@ class DerivedShardDataModule(ClipDataModule):
             max_skip_fraction: Stop when more than this fraction of samples is bad.
             predict_split: Split that ``predict`` reads.
             rank_split: How several ranks share a split (:class:`ClipDataModule`).
+            memory_cache_gb: Raw shard bytes kept in memory per reader and split after their first
+                read (:class:`ClipDataModule`); 0 (default): none.
         """
         if not train_shards and not val_shards and not test_shards:
             raise ValueError(f"{type(self).__name__} needs train_shards/val_shards: shards written by `{self.made_by}`")
@@ -454,6 +466,7 @@ class DerivedShardDataModule(ClipDataModule):
             max_skip_fraction=max_skip_fraction,
             predict_split=predict_split,
             rank_split=rank_split,
+            memory_cache_gb=memory_cache_gb,
         )
         self.provenance: dict | None = None
         """The provenance record of the first sample (set in ``setup``); every sample must match it."""

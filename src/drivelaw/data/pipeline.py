@@ -159,6 +159,43 @@ def read_shard(url: str) -> Iterator[tuple[dict | None, ShardFailure | None]]:
         yield None, ShardFailure(f"shard ends early: {read} of {expected} samples (its index says {expected})", expected - read)
 
 
+class ShardMemo:
+    """The raw samples of the shards one reader has read to their end, kept in memory up to
+    ``budget_bytes`` (their members' bytes), so later passes replay them instead of parsing the
+    tars again: a feature split re-read for many epochs spends most of its reading on tar headers
+    (11 members a sample). A shard read only in part, or one over what is left of the budget, is
+    read from disk again next time. Replays are exactly what :func:`read_shard` gave, failures
+    included, so skips are counted as before, and each sample is a fresh dict."""
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget_bytes = budget_bytes
+        self.used_bytes = 0
+        self.shards: dict[str, list[tuple[dict | None, ShardFailure | None]]] = {}
+
+    def read(self, url: str) -> Iterator[tuple[dict | None, ShardFailure | None]]:
+        """:func:`read_shard` of ``url``, from memory once it has been read to its end."""
+        if url in self.shards:
+            for sample, failure in self.shards[url]:
+                yield (None if sample is None else dict(sample)), failure
+            return
+        keep = self.used_bytes < self.budget_bytes
+        entries, size = [], 0
+        for sample, failure in read_shard(url):
+            if keep and sample is not None:
+                size += sum(len(value) for value in sample.values() if isinstance(value, bytes))
+                keep = self.used_bytes + size <= self.budget_bytes
+            if keep:
+                entries.append((sample, failure))
+            yield (None if sample is None else dict(sample)), failure
+        if keep:  # read to its end and within the budget
+            self.shards[url] = entries
+            self.used_bytes += size
+
+    def __getstate__(self) -> dict:
+        # A stream pickled to a spawned DataLoader worker starts with an empty memo of its own.
+        return {**self.__dict__, "used_bytes": 0, "shards": {}}
+
+
 class ClipStream(IterableDataset):
     """An epoch-aware, rank- and worker-split stream of transformed clip samples."""
 
@@ -173,8 +210,11 @@ class ClipStream(IterableDataset):
         max_skip_fraction: float = 0.1,
         min_samples_before_check: int = 50,
         expand_examples: bool = False,
+        memory_cache_bytes: int = 0,
     ) -> None:
         self.urls = expand_shards(shards)
+        self.memo = ShardMemo(memory_cache_bytes) if memory_cache_bytes > 0 else None
+        """Raw samples kept after their first read (``memory_cache_bytes``; per reader process)."""
         self.transform = transform
         self.expand_examples = expand_examples
         """A transform's ``{"examples": [...]}`` (a multi-anchor view) is yielded example by example."""
@@ -313,8 +353,9 @@ class ClipStream(IterableDataset):
         """``(url, raw sample)`` of ``urls`` in order; unreadable tar parts are skipped and counted.
         ``share = (reader, readers)`` keeps every ``readers``-th sample only, from the ``reader``-th."""
         position = 0
+        read = read_shard if self.memo is None else self.memo.read
         for url in urls:
-            for sample, failure in read_shard(url):
+            for sample, failure in read(url):
                 if failure is None:
                     position += 1
                     if share is None or (position - 1) % share[1] == share[0]:

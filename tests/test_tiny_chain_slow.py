@@ -15,7 +15,8 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
   MLP's and constant velocity's, a derangement penalty above three standard errors, DAC and
   comfort at least constant velocity's. 3.5 minutes in one process on 2 cores (210 s, rendering
   its 2048 clips included), but 5.3 in the suite's two workers, which took the whole suite to
-  12:49 and CI's script to 14:29 (the budget is 15), so it runs on request:
+  12:49 and CI's script to 14:29 (11:08 and 12:57 with the 192-clip chain on the same machine;
+  the budget is 15), so it runs on request:
   ``python -m pytest -n 0 tests/test_tiny_chain_slow.py --run-chain-full``.
 
 The figures are printed in the run's "figures" section (tests/conftest.py).

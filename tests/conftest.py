@@ -2,8 +2,6 @@ import os
 import sys
 from pathlib import Path
 
-import pytest
-
 # Nothing in the tests may wait for a W&B login or reach a model hub.
 os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -36,19 +34,9 @@ third module at once and waits minutes to start it: a short one goes there, and 
 takes the next long ones."""
 
 
-def pytest_addoption(parser):
-    parser.addoption("--run-chain-full", action="store_true",
-                     help="also run the chain_full tests: the tiny chain at the size that meets issue #12 item 3 (minutes)")
-
-
 def pytest_collection_modifyitems(config, items):
     rank = {name: index for index, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
-    if not config.getoption("--run-chain-full"):
-        skip = pytest.mark.skip(reason="the tiny chain at the size that meets issue #12 item 3: pass --run-chain-full to run it")
-        for item in items:
-            if "chain_full" in item.keywords:
-                item.add_marker(skip)
 
 
 _figures: list[str] = []

@@ -6,18 +6,13 @@ Stage 2 (the README's main job: 200 steps, `vae: synthetic`) runs once for the m
   `drivelaw predict` shows what it learned: the decoded conditioning frames match the ground truth
   (PSNR >= 21 dB on held-out synthetic clips) and the generated frames beat pure noise by a wide
   margin; the repeat-last-frame reference is printed beside them.
-- stage 3 on that Video DiT (`configs/tiny_planner.yaml`: features cached, then fitted from them),
-  trained on synthetic world seed 101 and scored on seed 202, plans better than constant velocity
-  and stays on the drivable area as often. It runs on CHAIN_SIZES, a minute and a half of the
-  suite; the derangement penalty is printed, not asserted: it is within noise at this size.
-- opt-in (``--run-chain-full``): the same chain at FULL_CHAIN_SIZES with the ego-status MLP as
-  configured beside it, asserting all three of issue #12's item-3 conditions: L2 at 3 s below the
-  MLP's and constant velocity's, a derangement penalty above three standard errors, DAC and
-  comfort at least constant velocity's. 3.5 minutes in one process on 2 cores (210 s, rendering
-  its 2048 clips included), but 5.3 in the suite's two workers, which took the whole suite to
-  12:49 and CI's script to 14:29 (11:08 and 12:57 with the 192-clip chain on the same machine;
-  the budget is 15), so it runs on request:
-  ``python -m pytest -n 0 tests/test_tiny_chain_slow.py --run-chain-full``.
+- stage 3 on that Video DiT (`configs/tiny_planner.yaml`: features cached, then fitted from them,
+  as the README runs it), trained on synthetic world seed 101 and scored on seed 202, at
+  CHAIN_SIZES, with the ego-status MLP as configured beside it: issue #12's item-3 conditions
+  hold, L2 at 3 s below the MLP's and constant velocity's, a derangement penalty above three
+  standard errors, DAC and comfort at least constant velocity's. 3.5 minutes in one process on 2
+  cores (rendering its 2048 clips included), about 5 in the suite's two workers. It replaced a
+  192-clip chain that asserted the planner beat constant velocity only.
 
 The figures are printed in the run's "figures" section (tests/conftest.py).
 """
@@ -36,11 +31,10 @@ FROM_FEATURES = ["--data", "drivelaw.data.FeatureDataModule", "--data.train_shar
                  "--data.init_args.num_workers=0", "--data.init_args.memory_cache_gb=1"]  # fmt: skip
 """Fitted and scored from cached features, read in the trainer's own process and parsed once (the
 README's fit: faster on 2 cores)."""
-CHAIN_SIZES = (192, 128, 300)
-"""The suite's chain: train clips, test clips, steps (tiny_planner.yaml: 2048 / 512 / 2000)."""
-FULL_CHAIN_SIZES = (1024, 1024, 1000)
-"""The opt-in chain's, the smallest measured to meet item 3 (docs/tiny_chain.md, section 0): as
-many test clips as training ones, since the penalty's standard error shrinks with them."""
+CHAIN_SIZES = (1024, 1024, 1000)
+"""Train clips, test clips, steps (tiny_planner.yaml: 2048 / 512 / 2000): the smallest measured to
+meet item 3 (docs/tiny_chain.md, section 0), with as many test clips as training ones, since the
+penalty's standard error shrinks with them."""
 
 
 @pytest.fixture(scope="module")
@@ -124,22 +118,11 @@ def chain_figure(name: str, reports: dict[str, dict]) -> str:
 
 
 @pytest.mark.slow
-def test_tiny_chain_plans_with_what_the_world_model_sees(stage2, record_property):
+def test_tiny_chain_meets_item_3_beside_the_ego_status_mlp(stage2, record_property):
     root, checkpoint = stage2
-    reports = run_chain(root, checkpoint, CHAIN_SIZES, with_mlp=False)
-    planner, constant_velocity = reports["planner"], reports["constant velocity"]
-    record_property("figure", chain_figure("tiny chain, {} clips of seed 101 -> {} of seed 202, {} steps".format(*CHAIN_SIZES), reports))
-    assert planner["metrics"]["l2_uniad_3s"] < constant_velocity["metrics"]["l2_uniad_3s"]
-    assert planner["pdms_local"]["DAC"] >= constant_velocity["pdms_local"]["DAC"]
-
-
-@pytest.mark.slow
-@pytest.mark.chain_full
-def test_tiny_chain_meets_item_3_beside_the_ego_status_mlp(stage2, tmp_path, record_property):
-    _, checkpoint = stage2
-    reports = run_chain(tmp_path, checkpoint, FULL_CHAIN_SIZES, with_mlp=True)
+    reports = run_chain(root, checkpoint, CHAIN_SIZES, with_mlp=True)
     planner, mlp, constant_velocity = reports["planner"], reports["ego-status MLP"], reports["constant velocity"]
-    record_property("figure", chain_figure("tiny chain, {} clips of seed 101 -> {} of seed 202, {} steps".format(*FULL_CHAIN_SIZES), reports))
+    record_property("figure", chain_figure("tiny chain, {} clips of seed 101 -> {} of seed 202, {} steps".format(*CHAIN_SIZES), reports))
     l2 = planner["metrics"]["l2_uniad_3s"]
     assert l2 < mlp["metrics"]["l2_uniad_3s"] and l2 < constant_velocity["metrics"]["l2_uniad_3s"]
     penalty = planner["feature_reliance"]["deranged_features"]["l2_uniad_3s"]

@@ -28,7 +28,7 @@ if _workers > 1:
 LONGEST_FIRST = ("test_tiny_chain_slow.py", "test_resume.py", "test_synth_world.py", "test_distributed.py",
                  "test_notebooks.py", "test_sweeps.py", "test_api.py")
 """Modules in the order workers take them (`--dist loadfile --no-loadscope-reorder`), ahead of the
-rest: the README main job's module (9 of the suite's 20 CPU minutes) first. xdist hands a worker
+rest: the README main job's module (9 of the suite's 22 CPU minutes) first. xdist hands a worker
 its next module as soon as two or fewer of its tests are pending, so the chain's worker gets the
 third module at once and waits minutes to start it: a short one goes there, and the other worker
 takes the next long ones."""

@@ -59,7 +59,8 @@ def test_trainer_settings_lightning_refuses_are_one_line_too(tmp_path, capsys):
     argv = ["fit", "--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
             "--trainer.accumulate_grad_batches=2", "--trainer.logger=false", f"--trainer.default_root_dir={tmp_path}",
             f"--data.init_args.cache_dir={tmp_path / 'cache'}", "--data.init_args.synthetic.train_scenes=2",
-            "--data.init_args.synthetic.val_scenes=1", "--data.init_args.num_workers=0"]  # fmt: skip
+            "--data.init_args.synthetic.val_scenes=1", "--data.init_args.num_workers=0",
+            "--model.init_args.vae=null"]  # the preset's random VAE: run alone, this test would train the tiny one first  # fmt: skip
     assert "accumulate_grad_batches=2" in one_line_error(capsys, argv)
 
 

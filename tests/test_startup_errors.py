@@ -56,11 +56,12 @@ def test_a_tool_command_reports_a_config_error_in_one_line(tmp_path, capsys):
 
 def test_trainer_settings_lightning_refuses_are_one_line_too(tmp_path, capsys):
     # Stage 0 optimizes by hand (the GAN's two optimizers): Lightning refuses to accumulate for it.
+    # On the preset's random VAE: run alone, `vae: synthetic` would train the tiny one first.
     argv = ["fit", "--config", str(CONFIGS / "stage0_vae.yaml"), "--config", str(CONFIGS / "tiny.yaml"),
             "--trainer.accumulate_grad_batches=2", "--trainer.logger=false", f"--trainer.default_root_dir={tmp_path}",
             f"--data.init_args.cache_dir={tmp_path / 'cache'}", "--data.init_args.synthetic.train_scenes=2",
             "--data.init_args.synthetic.val_scenes=1", "--data.init_args.num_workers=0",
-            "--model.init_args.vae=null"]  # the preset's random VAE: run alone, this test would train the tiny one first  # fmt: skip
+            "--model.init_args.vae=null"]  # fmt: skip
     assert "accumulate_grad_batches=2" in one_line_error(capsys, argv)
 
 
